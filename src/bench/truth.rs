@@ -1,0 +1,109 @@
+//! The ground-truth sidecar written beside each benchmark recording (`truth.json`).
+//!
+//! It holds what SUMO knows and a roadside camera does not: the lane shapes that serve each
+//! movement, the true signal-group ↔ movement mapping, the true vehicle ids behind the sensed
+//! track ids, and the field of view. It is for checks (geometry accuracy, association accuracy,
+//! stats), never for training. All coordinates are in the site's own (recording) frame.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::ImportError;
+use crate::data::Location;
+
+/// File name of the sidecar inside a site directory.
+pub const TRUTH_FILE: &str = "truth.json";
+
+/// Turn type of a movement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Turn {
+    Left,
+    Through,
+    Right,
+    UTurn,
+}
+
+/// One SUMO lane path (incoming lane → junction-internal lane(s) → outgoing lane) serving a
+/// movement, with how many simulated vehicles drove it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthLanePath {
+    /// SUMO lane ids along the path.
+    pub lane_ids: Vec<String>,
+    /// The concatenated lane shapes, metres, in the site frame.
+    pub shape: Vec<[f64; 2]>,
+    /// Vehicles that used this path over the whole simulation.
+    pub vehicles: usize,
+}
+
+/// A movement (entry leg → exit leg) as SUMO simulated it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthMovement {
+    /// Stable id, e.g. `N-S` for entering from the north leg and leaving by the south leg.
+    pub id: String,
+    /// The leg the movement enters from.
+    pub entry_leg: String,
+    /// The leg the movement leaves by.
+    pub exit_leg: String,
+    /// Turn type.
+    pub turn: Turn,
+    /// The lane paths that served it.
+    pub lanes: Vec<TruthLanePath>,
+    /// Where its vehicles stop on red: the stop-line centre, metres, site frame (one per
+    /// incoming lane that serves the movement).
+    pub stop_points: Vec<[f64; 2]>,
+}
+
+/// The circular field of view of the simulated roadside camera.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FieldOfView {
+    /// Centre, metres, site frame.
+    pub center: [f64; 2],
+    /// Radius, metres.
+    pub radius_m: f64,
+}
+
+/// Everything the checks may compare against.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SiteTruth {
+    /// The site.
+    pub site_id: String,
+    /// Region of the driver population (`R1`, `R2`).
+    pub region: String,
+    /// Field of view of the sensing layer.
+    pub field_of_view: FieldOfView,
+    /// Movements with demand, as simulated.
+    pub movements: Vec<TruthMovement>,
+    /// Controller signal group → the movement ids it governs.
+    pub signal_groups: BTreeMap<String, Vec<String>>,
+    /// Sensed track id → SUMO vehicle or person id (a fragmented vehicle has several sensed ids).
+    pub track_ids: BTreeMap<String, String>,
+    /// Nominal cycle length of the signal plan, seconds.
+    pub nominal_cycle_s: f64,
+    /// The sensed rotation applied to SUMO's frame, radians, and the offset, metres.
+    pub frame_rotation_rad: f64,
+    /// Offset added after the rotation, metres.
+    pub frame_offset_m: [f64; 2],
+}
+
+impl SiteTruth {
+    /// Writes the sidecar to `dir/truth.json` atomically.
+    pub fn write(&self, dir: &Path) -> Result<(), ImportError> {
+        let bytes = serde_json::to_vec_pretty(self).expect("truth serialises");
+        crate::data::store::write_atomically(&dir.join(TRUTH_FILE), |file| {
+            use std::io::Write;
+            file.write_all(&bytes).map_err(|e| e.to_string())
+        })
+    }
+
+    /// Reads `dir/truth.json`.
+    pub fn read(dir: &Path) -> Result<SiteTruth, ImportError> {
+        let path = dir.join(TRUTH_FILE);
+        let name = path.display().to_string();
+        let bytes = std::fs::read(&path).map_err(|e| ImportError::unreadable(&name, e))?;
+        serde_json::from_slice(&bytes)
+            .map_err(|e| ImportError::invalid(Location::file(&name), e.to_string()))
+    }
+}

@@ -1,0 +1,9 @@
+//! PhaseShift: one trajectory backbone shared across signalized intersections.
+//!
+//! The rooms follow the data flow of `DESIGN.md`: [`data`] (recordings, importers, partitions,
+//! windows) → geometry → harmonize → model → eval; [`bench`] builds the SUMO benchmark that
+//! stands in for field data, and [`server`] is the thin HTTP adapter over the library.
+
+pub mod bench;
+pub mod data;
+pub mod server;

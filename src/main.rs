@@ -1,0 +1,97 @@
+//! The `phaseshift` command line: the service and the benchmark tools.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use phaseshift::bench;
+
+#[derive(Parser)]
+#[command(name = "phaseshift", version, about = "Shared trajectory backbone for signalized intersections")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the HTTP service.
+    Serve {
+        /// Address to listen on.
+        #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
+        addr: SocketAddr,
+    },
+    /// The SUMO multi-intersection benchmark.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Build the benchmark sites with SUMO and write each site's recording and truth sidecar.
+    Generate {
+        /// Output directory (one sub-directory per site).
+        #[arg(long)]
+        out: PathBuf,
+        /// Comma-separated site ids (default: all five).
+        #[arg(long, value_delimiter = ',')]
+        sites: Option<Vec<String>>,
+        /// Simulated minutes per site.
+        #[arg(long, default_value_t = 90.0)]
+        minutes: f64,
+        /// Global seed; each site derives its own from it.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
+    /// Print the paper's site table measured from generated recordings.
+    Stats {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Serve { addr } => {
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(phaseshift::server::serve(addr)).context("serving")?;
+        }
+        Command::Bench { command } => match command {
+            BenchCommand::Generate { out, sites, minutes, seed } => {
+                let sites = match sites {
+                    Some(ids) => ids,
+                    None => bench::sites::SITE_IDS.iter().map(|s| s.to_string()).collect(),
+                };
+                bench::generate::generate(&bench::generate::GenerateOptions {
+                    out,
+                    sites,
+                    minutes,
+                    seed,
+                })?;
+            }
+            BenchCommand::Stats { dir, json } => {
+                let table = bench::stats::measure_dir(&dir)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&table)?);
+                } else {
+                    print!("{}", table.to_markdown());
+                }
+            }
+        },
+    }
+    Ok(())
+}
