@@ -6,4 +6,5 @@
 
 pub mod bench;
 pub mod data;
+pub mod harmonize;
 pub mod server;

@@ -1,0 +1,276 @@
+//! The site map as the harmonizer reads it: movement polylines cut into chunks of short
+//! directed segments, stop lines with their signal group, and which groups each stop line's
+//! movements must yield to — everything precomputed once per site so the per-step hot path only
+//! scans flat arrays.
+
+use serde::{Deserialize, Serialize};
+
+/// Turn classes in the model's one-hot order.
+pub const TURN_CLASSES: usize = 4;
+
+/// One movement as the harmonizer needs it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapMovement {
+    /// Movement id (from the site geometry).
+    pub id: String,
+    /// Entry zone id.
+    pub entry_zone: String,
+    /// Exit zone id.
+    pub exit_zone: String,
+    /// Turn class index: 0 left, 1 through, 2 right, 3 U-turn.
+    pub turn_index: usize,
+    /// Representative path, metres, site frame.
+    pub polyline: Vec<[f64; 2]>,
+}
+
+/// One stop line: a segment, the movements it holds and the signal group governing them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapStopLine {
+    /// Segment end points, metres, site frame.
+    pub segment: [[f64; 2]; 2],
+    /// Indices into the map's movements.
+    pub movements: Vec<usize>,
+    /// The controller's group id.
+    pub signal_group: String,
+}
+
+/// A run of up to `VECTORS_PER_POLYLINE` directed segments of one movement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LaneChunk {
+    /// Segment end points; `points[k]..points[k+1]` is segment k.
+    pub points: [[f64; 2]; VECTORS_PER_POLYLINE + 1],
+    /// Segments in use (1..=VECTORS_PER_POLYLINE).
+    pub segments: usize,
+    /// Turn class of the movement.
+    pub turn_index: usize,
+    /// Chunk centre, for the radius test.
+    pub center: [f64; 2],
+    /// Half the chunk's extent: a chunk whose centre is within radius + this may touch it.
+    pub reach_m: f64,
+}
+
+/// A stop line prepared for the hot path.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct PreparedStopLine {
+    /// Centre, metres.
+    pub center: [f64; 2],
+    /// Direction of travel across the line, radians.
+    pub heading_rad: f64,
+    /// Length of the line, metres.
+    pub length_m: f64,
+    /// Index into [`SceneMap::groups`].
+    pub group: usize,
+    /// Groups with a conflicting movement of equal or higher priority: while one of them is
+    /// green, this line's green is permissive.
+    pub yields_to: Vec<usize>,
+}
+
+/// Directed segments per lane polyline token (paper: 3).
+pub const VECTORS_PER_POLYLINE: usize = 3;
+/// Target length of one directed segment, metres.
+pub const SEGMENT_LENGTH_M: f64 = 2.0;
+
+/// The precomputed map of one site.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneMap {
+    pub(crate) chunks: Vec<LaneChunk>,
+    pub(crate) stop_lines: Vec<PreparedStopLine>,
+    /// Signal group ids referenced by stop lines.
+    pub groups: Vec<String>,
+}
+
+/// Priority when two movements conflict: a through movement outranks a right turn, which
+/// outranks a left turn, which outranks a U-turn (index order 1, 2, 0, 3).
+fn priority(turn_index: usize) -> u8 {
+    match turn_index {
+        1 => 3,
+        2 => 2,
+        0 => 1,
+        _ => 0,
+    }
+}
+
+impl SceneMap {
+    /// Cuts every movement polyline into chunks of short directed segments and prepares the
+    /// stop lines and their yield relations.
+    pub fn new(movements: &[MapMovement], stop_lines: &[MapStopLine]) -> SceneMap {
+        let chunks = movements.iter().flat_map(chunk_movement).collect();
+        let mut groups: Vec<String> = Vec::new();
+        let group_of = |groups: &mut Vec<String>, id: &str| match groups.iter().position(|g| g == id) {
+            Some(i) => i,
+            None => {
+                groups.push(id.to_string());
+                groups.len() - 1
+            }
+        };
+        let line_groups: Vec<usize> =
+            stop_lines.iter().map(|s| group_of(&mut groups, &s.signal_group)).collect();
+        let movement_group = |m: usize| -> Option<usize> {
+            stop_lines.iter().position(|s| s.movements.contains(&m)).map(|i| line_groups[i])
+        };
+        let prepared = stop_lines
+            .iter()
+            .zip(&line_groups)
+            .map(|(line, &group)| {
+                let [a, b] = line.segment;
+                let center = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+                let heading_rad = line
+                    .movements
+                    .first()
+                    .and_then(|&m| movements.get(m))
+                    .map(|m| heading_near(&m.polyline, center))
+                    .unwrap_or(0.0);
+                let mut yields_to: Vec<usize> = Vec::new();
+                for &mine in &line.movements {
+                    let Some(me) = movements.get(mine) else { continue };
+                    for (other, them) in movements.iter().enumerate() {
+                        let Some(g) = movement_group(other) else { continue };
+                        if g == group || yields_to.contains(&g) {
+                            continue;
+                        }
+                        if priority(them.turn_index) >= priority(me.turn_index) && conflict(me, them) {
+                            yields_to.push(g);
+                        }
+                    }
+                }
+                PreparedStopLine {
+                    center,
+                    heading_rad,
+                    length_m: (b[0] - a[0]).hypot(b[1] - a[1]),
+                    group,
+                    yields_to,
+                }
+            })
+            .collect();
+        SceneMap { chunks, stop_lines: prepared, groups }
+    }
+
+    /// Number of lane chunks.
+    pub fn chunk_count(&self) -> usize {
+        self.chunks.len()
+    }
+}
+
+/// Two movements conflict when their paths cross or merge: movements from the same entry zone
+/// diverge and do not conflict; movements to the same exit zone merge and do.
+fn conflict(a: &MapMovement, b: &MapMovement) -> bool {
+    if a.entry_zone == b.entry_zone {
+        return false;
+    }
+    if a.exit_zone == b.exit_zone {
+        return true;
+    }
+    a.polyline.windows(2).any(|s| b.polyline.windows(2).any(|t| segments_cross(s[0], s[1], t[0], t[1])))
+}
+
+fn segments_cross(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> bool {
+    let orient = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+    let d1 = orient(q1, q2, p1);
+    let d2 = orient(q1, q2, p2);
+    let d3 = orient(p1, p2, q1);
+    let d4 = orient(p1, p2, q2);
+    (d1 * d2 < 0.0) && (d3 * d4 < 0.0)
+}
+
+/// Direction of the polyline segment nearest to `p`.
+fn heading_near(polyline: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    polyline
+        .windows(2)
+        .min_by(|s, t| dist_to_segment(p, s[0], s[1]).total_cmp(&dist_to_segment(p, t[0], t[1])))
+        .map(|s| (s[1][1] - s[0][1]).atan2(s[1][0] - s[0][0]))
+        .unwrap_or(0.0)
+}
+
+/// Distance from `p` to the segment `a`–`b`, metres.
+pub(crate) fn dist_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    (p[0] - (a[0] + t * dx)).hypot(p[1] - (a[1] + t * dy))
+}
+
+/// Resamples a movement's polyline at [`SEGMENT_LENGTH_M`] and groups the segments in threes.
+fn chunk_movement(movement: &MapMovement) -> Vec<LaneChunk> {
+    let points = resample(&movement.polyline, SEGMENT_LENGTH_M);
+    let segments = points.len().saturating_sub(1);
+    (0..segments)
+        .step_by(VECTORS_PER_POLYLINE)
+        .map(|first| {
+            let used = VECTORS_PER_POLYLINE.min(segments - first);
+            let mut chunk_points = [[0.0; 2]; VECTORS_PER_POLYLINE + 1];
+            chunk_points[..=used].copy_from_slice(&points[first..=first + used]);
+            let (a, b) = (chunk_points[0], chunk_points[used]);
+            let center = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+            let reach_m = chunk_points[..=used]
+                .iter()
+                .map(|p| (p[0] - center[0]).hypot(p[1] - center[1]))
+                .fold(0.0, f64::max);
+            LaneChunk { points: chunk_points, segments: used, turn_index: movement.turn_index, center, reach_m }
+        })
+        .collect()
+}
+
+/// Points every `step_m` of arc length along `polyline`, both ends included.
+pub(crate) fn resample(polyline: &[[f64; 2]], step_m: f64) -> Vec<[f64; 2]> {
+    let mut out = Vec::new();
+    let Some(&first) = polyline.first() else { return out };
+    out.push(first);
+    let mut carried = 0.0;
+    for seg in polyline.windows(2) {
+        let (a, b) = (seg[0], seg[1]);
+        let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+        if len == 0.0 {
+            continue;
+        }
+        let mut s = step_m - carried;
+        while s <= len {
+            let f = s / len;
+            out.push([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]);
+            s += step_m;
+        }
+        carried = len - (s - step_m);
+    }
+    let last = *polyline.last().expect("non-empty");
+    if out.len() == 1 || out.last().is_some_and(|p| (p[0] - last[0]).hypot(p[1] - last[1]) > 1e-6) {
+        out.push(last);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resampling_keeps_ends_and_spacing() {
+        let pts = resample(&[[0.0, 0.0], [5.0, 0.0]], 2.0);
+        assert_eq!(pts, vec![[0.0, 0.0], [2.0, 0.0], [4.0, 0.0], [5.0, 0.0]]);
+    }
+
+    #[test]
+    fn left_turn_yields_to_opposing_through() {
+        // North-south through (entering from the south) and a left turn entering from the north.
+        let through = MapMovement {
+            id: "S-N".into(),
+            entry_zone: "S".into(),
+            exit_zone: "N".into(),
+            turn_index: 1,
+            polyline: vec![[2.0, -30.0], [2.0, 30.0]],
+        };
+        let left = MapMovement {
+            id: "N-E".into(),
+            entry_zone: "N".into(),
+            exit_zone: "E".into(),
+            turn_index: 0,
+            polyline: vec![[-2.0, 30.0], [-2.0, 5.0], [5.0, -2.0], [30.0, -2.0]],
+        };
+        let lines = vec![
+            MapStopLine { segment: [[0.0, -10.0], [4.0, -10.0]], movements: vec![0], signal_group: "2".into() },
+            MapStopLine { segment: [[-4.0, 10.0], [0.0, 10.0]], movements: vec![1], signal_group: "5".into() },
+        ];
+        let map = SceneMap::new(&[through, left], &lines);
+        assert_eq!(map.stop_lines[1].yields_to, vec![0], "the left turn yields to group 2");
+        assert!(map.stop_lines[0].yields_to.is_empty(), "the through movement yields to nobody");
+        assert!((map.stop_lines[1].heading_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,546 @@
+//! The harmonization operator h_m: one (recording, time, ego) → [`SceneTokens`] in the ego's
+//! frame, free of the site's coordinates, orientation, ids and controller labels.
+//!
+//! Every token is an ego-relative pose (Δx, Δy, sin Δψ, cos Δψ) plus a type-specific
+//! descriptor; positions are divided by [`HarmonizeConfig::position_scale_m`] and speeds by
+//! [`HarmonizeConfig::speed_scale_mps`] (paper: 20 m/s). A missing observation removes a token
+//! (its mask is false and its features are zero); nothing is imputed. Signal states reach the
+//! model only as canonical states attached to stop lines.
+
+pub mod map;
+
+use crate::data::{AgentClass, CanonicalSignal, DT_S, Recording};
+use map::{SceneMap, TURN_CLASSES, VECTORS_PER_POLYLINE};
+
+/// Pose features of every token: Δx, Δy (scaled), sin Δψ, cos Δψ.
+pub const POSE_FEATURES: usize = 4;
+/// Agent descriptor: class one-hot (6), speed, yaw rate, speed valid, yaw rate valid.
+pub const AGENT_FEATURES: usize = AgentClass::ALL.len() + 4;
+/// Neighbour / pedestrian token width: pose + agent descriptor.
+pub const NEIGHBOR_TOKEN: usize = POSE_FEATURES + AGENT_FEATURES;
+/// Lane segment token width: pose + length + turn one-hot.
+pub const LANE_TOKEN: usize = POSE_FEATURES + 1 + TURN_CLASSES;
+/// Canonical signal states, in one-hot order.
+pub const SIGNAL_STATES: [CanonicalSignal; 5] = [
+    CanonicalSignal::Red,
+    CanonicalSignal::Yellow,
+    CanonicalSignal::ProtectedGreen,
+    CanonicalSignal::PermissiveGreen,
+    CanonicalSignal::Unknown,
+];
+/// Stop-line token width: pose + line length + signal one-hot.
+pub const STOP_TOKEN: usize = POSE_FEATURES + 1 + SIGNAL_STATES.len();
+
+/// Maximum neighbours (paper: 10).
+pub const MAX_NEIGHBORS: usize = 10;
+/// Maximum pedestrians kept as context tokens.
+pub const MAX_PEDESTRIANS: usize = 4;
+/// Maximum lane polylines (paper: 10).
+pub const MAX_POLYLINES: usize = 10;
+/// Maximum stop-line tokens.
+pub const MAX_STOP_LINES: usize = 4;
+
+/// Radii and scales of the harmonizer (the paper's hyper-parameter table).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HarmonizeConfig {
+    /// Neighbour and pedestrian radius, metres (paper: 15).
+    pub neighbor_radius_m: f64,
+    /// Map and signal radius, metres (paper: 15).
+    pub map_radius_m: f64,
+    /// Divides every relative position and length.
+    pub position_scale_m: f64,
+    /// Divides every speed (paper: 20 m/s).
+    pub speed_scale_mps: f64,
+}
+
+impl Default for HarmonizeConfig {
+    fn default() -> Self {
+        HarmonizeConfig {
+            neighbor_radius_m: 15.0,
+            map_radius_m: 15.0,
+            position_scale_m: 15.0,
+            speed_scale_mps: 20.0,
+        }
+    }
+}
+
+/// The tokens of one scene-step for one ego. Fixed-size, so a batch is one allocation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SceneTokens {
+    /// The ego's own descriptor (no pose: the ego is the frame).
+    pub ego: [f32; AGENT_FEATURES],
+    /// Neighbouring vehicles, nearest first.
+    pub neighbors: [[f32; NEIGHBOR_TOKEN]; MAX_NEIGHBORS],
+    /// Which neighbour slots hold a token.
+    pub neighbor_mask: [bool; MAX_NEIGHBORS],
+    /// Pedestrians, nearest first (context only).
+    pub pedestrians: [[f32; NEIGHBOR_TOKEN]; MAX_PEDESTRIANS],
+    /// Which pedestrian slots hold a token.
+    pub pedestrian_mask: [bool; MAX_PEDESTRIANS],
+    /// Lane polylines of directed segments, nearest first.
+    pub lanes: [[[f32; LANE_TOKEN]; VECTORS_PER_POLYLINE]; MAX_POLYLINES],
+    /// Which segments hold a token.
+    pub lane_mask: [[bool; VECTORS_PER_POLYLINE]; MAX_POLYLINES],
+    /// Stop lines with their canonical signal state, nearest first.
+    pub stop_lines: [[f32; STOP_TOKEN]; MAX_STOP_LINES],
+    /// Which stop-line slots hold a token.
+    pub stop_line_mask: [bool; MAX_STOP_LINES],
+}
+
+impl Default for SceneTokens {
+    fn default() -> Self {
+        SceneTokens {
+            ego: [0.0; AGENT_FEATURES],
+            neighbors: [[0.0; NEIGHBOR_TOKEN]; MAX_NEIGHBORS],
+            neighbor_mask: [false; MAX_NEIGHBORS],
+            pedestrians: [[0.0; NEIGHBOR_TOKEN]; MAX_PEDESTRIANS],
+            pedestrian_mask: [false; MAX_PEDESTRIANS],
+            lanes: [[[0.0; LANE_TOKEN]; VECTORS_PER_POLYLINE]; MAX_POLYLINES],
+            lane_mask: [[false; VECTORS_PER_POLYLINE]; MAX_POLYLINES],
+            stop_lines: [[0.0; STOP_TOKEN]; MAX_STOP_LINES],
+            stop_line_mask: [false; MAX_STOP_LINES],
+        }
+    }
+}
+
+/// An ego pose in the site frame: position, metres, and heading, radians.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    /// x, metres.
+    pub x_m: f64,
+    /// y, metres.
+    pub y_m: f64,
+    /// Counter-clockwise heading, radians.
+    pub heading_rad: f64,
+}
+
+impl Pose {
+    /// `p` in this pose's frame, metres.
+    #[inline]
+    pub fn to_local(&self, x: f64, y: f64) -> (f64, f64) {
+        let (s, c) = self.heading_rad.sin_cos();
+        let (dx, dy) = (x - self.x_m, y - self.y_m);
+        (c * dx + s * dy, -s * dx + c * dy)
+    }
+}
+
+/// How a site's greens become protected or permissive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GreenResolution {
+    /// The controller's labels already say (SUMO `G`/`g`, NEMA green vs flashing yellow).
+    FromLabels,
+    /// The labels cannot tell (a SinD `1`): a green is protected unless a group it must yield
+    /// to — one with a conflicting movement of equal or higher priority — is green too.
+    FromProgram,
+}
+
+/// Kinematics of one sample, derived once per recording.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Kinematics {
+    heading_rad: f64,
+    heading_valid: bool,
+    speed_mps: f64,
+    speed_valid: bool,
+    yaw_rate_rps: f64,
+    yaw_rate_valid: bool,
+}
+
+/// The harmonizer of one recording: an index of who is where at every step, precomputed
+/// kinematics, and the site map.
+pub struct Harmonizer<'a> {
+    recording: &'a Recording,
+    map: &'a SceneMap,
+    config: HarmonizeConfig,
+    green: GreenResolution,
+    /// `kinematics[track][sample]`.
+    kinematics: Vec<Vec<Kinematics>>,
+    /// First step of the frame index.
+    first_step: i64,
+    /// `frame_offsets[k]..frame_offsets[k+1]` indexes `frame_members` for step `first_step + k`.
+    frame_offsets: Vec<u32>,
+    /// (track, sample) pairs present at each step.
+    frame_members: Vec<(u32, u32)>,
+    /// `signal_groups[g]` = index of the map group `g` in `recording.signals`, if logged.
+    signal_logs: Vec<Option<usize>>,
+}
+
+impl<'a> Harmonizer<'a> {
+    /// Indexes `recording` for scene queries over `map`.
+    pub fn new(recording: &'a Recording, map: &'a SceneMap, config: HarmonizeConfig) -> Self {
+        let kinematics = recording.tracks.iter().map(|t| track_kinematics(&t.samples)).collect();
+        let steps = || recording.tracks.iter().flat_map(|t| t.samples.iter().map(|s| s.step()));
+        let first_step = steps().min().unwrap_or(0);
+        let last_step = steps().max().unwrap_or(0);
+        let frames = (last_step - first_step + 1) as usize;
+        let mut counts = vec![0u32; frames + 1];
+        for s in steps() {
+            counts[(s - first_step) as usize + 1] += 1;
+        }
+        for k in 1..counts.len() {
+            counts[k] += counts[k - 1];
+        }
+        let mut cursor = counts.clone();
+        let mut frame_members = vec![(0u32, 0u32); *counts.last().unwrap_or(&0) as usize];
+        for (ti, track) in recording.tracks.iter().enumerate() {
+            for (si, s) in track.samples.iter().enumerate() {
+                let k = (s.step() - first_step) as usize;
+                frame_members[cursor[k] as usize] = (ti as u32, si as u32);
+                cursor[k] += 1;
+            }
+        }
+        let signal_logs = map
+            .groups
+            .iter()
+            .map(|g| recording.signals.iter().position(|log| &log.group_id == g))
+            .collect();
+        let green = if distinguishes_greens(recording) {
+            GreenResolution::FromLabels
+        } else {
+            GreenResolution::FromProgram
+        };
+        Harmonizer {
+            recording,
+            map,
+            config,
+            green,
+            kinematics,
+            first_step,
+            frame_offsets: counts,
+            frame_members,
+            signal_logs,
+        }
+    }
+
+    /// How this site's greens are resolved.
+    pub fn green_resolution(&self) -> GreenResolution {
+        self.green
+    }
+
+    /// The ego pose of `track` at `sample`, if its heading is known.
+    pub fn pose(&self, track: usize, sample: usize) -> Option<Pose> {
+        let s = self.recording.tracks.get(track)?.samples.get(sample)?;
+        let k = self.kinematics[track][sample];
+        k.heading_valid.then_some(Pose { x_m: s.x_m, y_m: s.y_m, heading_rad: k.heading_rad })
+    }
+
+    /// The tokens for the ego `track` as observed at `sample`. `None` when the ego's heading is
+    /// unknown there (no frame can be built).
+    pub fn tokens(&self, track: usize, sample: usize) -> Option<SceneTokens> {
+        let pose = self.pose(track, sample)?;
+        let sample_ref = &self.recording.tracks[track].samples[sample];
+        let mut out = SceneTokens::default();
+        let k = self.kinematics[track][sample];
+        write_agent_descriptor(&mut out.ego, self.recording.tracks[track].class, &k, &self.config);
+        self.write_scene(&mut out, pose, sample_ref.step(), sample_ref.t_s, Some(track));
+        Some(out)
+    }
+
+    /// The tokens around an arbitrary ego `pose` at `step` (as in a rollout, where the ego's
+    /// state is generated): replayed agents, map and signals. `exclude_track` removes the ego's
+    /// own logged track from the neighbours.
+    pub fn tokens_at_pose(
+        &self,
+        pose: Pose,
+        step: i64,
+        exclude_track: Option<usize>,
+        out: &mut SceneTokens,
+    ) {
+        *out = SceneTokens { ego: out.ego, ..SceneTokens::default() };
+        self.write_scene(out, pose, step, step as f64 * DT_S, exclude_track);
+    }
+
+    fn write_scene(&self, out: &mut SceneTokens, pose: Pose, step: i64, t_s: f64, ego: Option<usize>) {
+        self.write_agents(out, pose, step, ego);
+        self.write_lanes(out, pose);
+        self.write_stop_lines(out, pose, t_s);
+    }
+
+    fn frame(&self, step: i64) -> &[(u32, u32)] {
+        let k = step - self.first_step;
+        if k < 0 || k as usize + 1 >= self.frame_offsets.len() {
+            return &[];
+        }
+        let (a, b) = (self.frame_offsets[k as usize], self.frame_offsets[k as usize + 1]);
+        &self.frame_members[a as usize..b as usize]
+    }
+
+    fn write_agents(&self, out: &mut SceneTokens, pose: Pose, step: i64, ego: Option<usize>) {
+        let r2 = self.config.neighbor_radius_m.powi(2);
+        let mut vehicles = Nearest::<MAX_NEIGHBORS>::new();
+        let mut pedestrians = Nearest::<MAX_PEDESTRIANS>::new();
+        for &(ti, si) in self.frame(step) {
+            if Some(ti as usize) == ego {
+                continue;
+            }
+            let s = &self.recording.tracks[ti as usize].samples[si as usize];
+            let d2 = (s.x_m - pose.x_m).powi(2) + (s.y_m - pose.y_m).powi(2);
+            if d2 > r2 {
+                continue;
+            }
+            if self.recording.tracks[ti as usize].class.is_vehicle() {
+                vehicles.offer(d2, (ti, si));
+            } else {
+                pedestrians.offer(d2, (ti, si));
+            }
+        }
+        for (slot, &(ti, si)) in vehicles.sorted().iter().enumerate() {
+            self.write_agent(&mut out.neighbors[slot], pose, ti as usize, si as usize);
+            out.neighbor_mask[slot] = true;
+        }
+        for (slot, &(ti, si)) in pedestrians.sorted().iter().enumerate() {
+            self.write_agent(&mut out.pedestrians[slot], pose, ti as usize, si as usize);
+            out.pedestrian_mask[slot] = true;
+        }
+    }
+
+    fn write_agent(&self, token: &mut [f32; NEIGHBOR_TOKEN], pose: Pose, track: usize, sample: usize) {
+        let s = &self.recording.tracks[track].samples[sample];
+        let k = self.kinematics[track][sample];
+        let (lx, ly) = pose.to_local(s.x_m, s.y_m);
+        let scale = self.config.position_scale_m;
+        let dpsi = k.heading_rad - pose.heading_rad;
+        let (sin, cos) = if k.heading_valid { dpsi.sin_cos() } else { (0.0, 0.0) };
+        token[..POSE_FEATURES].copy_from_slice(&[(lx / scale) as f32, (ly / scale) as f32, sin as f32, cos as f32]);
+        let descriptor: &mut [f32; AGENT_FEATURES] =
+            (&mut token[POSE_FEATURES..]).try_into().expect("descriptor width");
+        write_agent_descriptor(descriptor, self.recording.tracks[track].class, &k, &self.config);
+    }
+
+    fn write_lanes(&self, out: &mut SceneTokens, pose: Pose) {
+        let radius = self.config.map_radius_m;
+        let mut nearest = Nearest::<MAX_POLYLINES>::new();
+        for (ci, chunk) in self.map.chunks.iter().enumerate() {
+            let (cx, cy) = (chunk.center[0] - pose.x_m, chunk.center[1] - pose.y_m);
+            if cx.abs() > radius + chunk.reach_m || cy.abs() > radius + chunk.reach_m {
+                continue;
+            }
+            let d = (0..chunk.segments)
+                .map(|k| map::dist_to_segment([pose.x_m, pose.y_m], chunk.points[k], chunk.points[k + 1]))
+                .fold(f64::INFINITY, f64::min);
+            // Rank by distance to the chunk's centre: the nearest-point distance ties exactly
+            // between consecutive chunks that share an end point, and a tie would let rounding
+            // decide the token order.
+            if d <= radius {
+                nearest.offer(cx.hypot(cy), (ci as u32, 0));
+            }
+        }
+        let scale = self.config.position_scale_m;
+        for (slot, &(ci, _)) in nearest.sorted().iter().enumerate() {
+            let chunk = &self.map.chunks[ci as usize];
+            for k in 0..chunk.segments {
+                let (a, b) = (chunk.points[k], chunk.points[k + 1]);
+                let (lx, ly) = pose.to_local(a[0], a[1]);
+                let dir = (b[1] - a[1]).atan2(b[0] - a[0]) - pose.heading_rad;
+                let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+                let token = &mut out.lanes[slot][k];
+                token[..5].copy_from_slice(&[
+                    (lx / scale) as f32,
+                    (ly / scale) as f32,
+                    dir.sin() as f32,
+                    dir.cos() as f32,
+                    (len / scale) as f32,
+                ]);
+                token[5 + chunk.turn_index] = 1.0;
+                out.lane_mask[slot][k] = true;
+            }
+        }
+    }
+
+    fn write_stop_lines(&self, out: &mut SceneTokens, pose: Pose, t_s: f64) {
+        let r2 = self.config.map_radius_m.powi(2);
+        let mut nearest = Nearest::<MAX_STOP_LINES>::new();
+        for (li, line) in self.map.stop_lines.iter().enumerate() {
+            let d2 = (line.center[0] - pose.x_m).powi(2) + (line.center[1] - pose.y_m).powi(2);
+            if d2 <= r2 {
+                nearest.offer(d2, (li as u32, 0));
+            }
+        }
+        let scale = self.config.position_scale_m;
+        for (slot, &(li, _)) in nearest.sorted().iter().enumerate() {
+            let line = &self.map.stop_lines[li as usize];
+            let (lx, ly) = pose.to_local(line.center[0], line.center[1]);
+            let dir = line.heading_rad - pose.heading_rad;
+            let state = self.signal_state(line, t_s);
+            let token = &mut out.stop_lines[slot];
+            token[..5].copy_from_slice(&[
+                (lx / scale) as f32,
+                (ly / scale) as f32,
+                dir.sin() as f32,
+                dir.cos() as f32,
+                (line.length_m / scale) as f32,
+            ]);
+            let idx = SIGNAL_STATES.iter().position(|s| *s == state).expect("state listed");
+            token[5 + idx] = 1.0;
+            out.stop_line_mask[slot] = true;
+        }
+    }
+
+    /// The canonical state of `group` (a map group index) at `t_s`, as labelled.
+    fn labelled_state(&self, group: usize, t_s: f64) -> CanonicalSignal {
+        let Some(log) = self.signal_logs[group].map(|i| &self.recording.signals[i]) else {
+            return CanonicalSignal::Unknown;
+        };
+        log.raw_state_at(t_s)
+            .map(|raw| self.recording.signal_mapping.canonical(&log.group_id, raw))
+            .unwrap_or(CanonicalSignal::Unknown)
+    }
+
+    fn signal_state(&self, line: &map::PreparedStopLine, t_s: f64) -> CanonicalSignal {
+        let state = self.labelled_state(line.group, t_s);
+        match (self.green, state.is_green()) {
+            (GreenResolution::FromProgram, true) => {
+                if line.yields_to.iter().any(|&g| self.labelled_state(g, t_s).is_green()) {
+                    CanonicalSignal::PermissiveGreen
+                } else {
+                    CanonicalSignal::ProtectedGreen
+                }
+            }
+            _ => state,
+        }
+    }
+
+    /// The canonical signal state at `t_s` of every stop line of the map, in map order.
+    pub fn stop_line_states(&self, t_s: f64) -> Vec<CanonicalSignal> {
+        self.map.stop_lines.iter().map(|l| self.signal_state(l, t_s)).collect()
+    }
+}
+
+/// Whether the site's labels can tell protected from permissive green on their own.
+fn distinguishes_greens(recording: &Recording) -> bool {
+    let mapping = &recording.signal_mapping;
+    let mut seen = [false; 2];
+    for log in &recording.signals {
+        for change in &log.changes {
+            match mapping.canonical(&log.group_id, &change.raw_state) {
+                CanonicalSignal::ProtectedGreen => seen[0] = true,
+                CanonicalSignal::PermissiveGreen => seen[1] = true,
+                _ => {}
+            }
+        }
+    }
+    seen[0] && seen[1]
+}
+
+fn write_agent_descriptor(
+    out: &mut [f32; AGENT_FEATURES],
+    class: AgentClass,
+    k: &Kinematics,
+    config: &HarmonizeConfig,
+) {
+    let classes = AgentClass::ALL.len();
+    let class_index = AgentClass::ALL.iter().position(|c| *c == class).expect("class listed");
+    out.fill(0.0);
+    out[class_index] = 1.0;
+    if k.speed_valid {
+        out[classes] = (k.speed_mps / config.speed_scale_mps) as f32;
+        out[classes + 2] = 1.0;
+    }
+    if k.yaw_rate_valid {
+        out[classes + 1] = k.yaw_rate_rps as f32;
+        out[classes + 3] = 1.0;
+    }
+}
+
+/// Heading, speed and yaw rate per sample: the source's values where given, otherwise derived
+/// from positions of adjacent 10-Hz steps (never across a gap).
+fn track_kinematics(samples: &[crate::data::Sample]) -> Vec<Kinematics> {
+    let adjacent = |i: usize, j: usize| samples[j].step() - samples[i].step() == 1;
+    let mut out: Vec<Kinematics> = samples
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let derived = [(i.checked_sub(1), Some(i)), (Some(i), (i + 1 < samples.len()).then_some(i + 1))]
+                .into_iter()
+                .find_map(|(a, b)| {
+                    let (a, b) = (a?, b?);
+                    if !adjacent(a, b) {
+                        return None;
+                    }
+                    let (dx, dy) = (samples[b].x_m - samples[a].x_m, samples[b].y_m - samples[a].y_m);
+                    Some((dy.atan2(dx), dx.hypot(dy) / DT_S))
+                });
+            let heading = s.heading_rad.or(derived.map(|d| d.0));
+            let speed = s.speed_mps.or(derived.map(|d| d.1));
+            Kinematics {
+                heading_rad: heading.unwrap_or(0.0),
+                heading_valid: heading.is_some(),
+                speed_mps: speed.unwrap_or(0.0),
+                speed_valid: speed.is_some(),
+                yaw_rate_rps: 0.0,
+                yaw_rate_valid: false,
+            }
+        })
+        .collect();
+    for i in 1..out.len() {
+        if adjacent(i - 1, i) && out[i].heading_valid && out[i - 1].heading_valid {
+            let d = wrap_angle(out[i].heading_rad - out[i - 1].heading_rad);
+            out[i].yaw_rate_rps = d / DT_S;
+            out[i].yaw_rate_valid = true;
+        }
+    }
+    out
+}
+
+/// `a` wrapped into (-π, π].
+pub fn wrap_angle(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let w = a.rem_euclid(two_pi);
+    if w > std::f64::consts::PI { w - two_pi } else { w }
+}
+
+/// The `N` smallest keys offered, without allocating.
+struct Nearest<const N: usize> {
+    keys: [f64; N],
+    items: [(u32, u32); N],
+    len: usize,
+}
+
+impl<const N: usize> Nearest<N> {
+    fn new() -> Self {
+        Nearest { keys: [f64::INFINITY; N], items: [(0, 0); N], len: 0 }
+    }
+
+    /// Offers `item` at distance `key`. Keys are compared on a 1 µm (or 1e-12 m²) grid so
+    /// that entities at the same distance up to rounding — the shared approach of two movements
+    /// — are ordered by index, not by floating-point noise.
+    #[inline]
+    fn offer(&mut self, key: f64, item: (u32, u32)) {
+        let key = (key * 1e6).round();
+        if self.len == N && key >= self.keys[N - 1] {
+            return;
+        }
+        let mut i = if self.len < N { self.len } else { N - 1 };
+        while i > 0 && (self.keys[i - 1] > key || (self.keys[i - 1] == key && self.items[i - 1] > item)) {
+            self.keys[i] = self.keys[i - 1];
+            self.items[i] = self.items[i - 1];
+            i -= 1;
+        }
+        self.keys[i] = key;
+        self.items[i] = item;
+        self.len = (self.len + 1).min(N);
+    }
+
+    fn sorted(&self) -> &[(u32, u32)] {
+        &self.items[..self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_keeps_smallest_in_order() {
+        let mut n = Nearest::<3>::new();
+        for (k, v) in [(5.0, 5), (1.0, 1), (4.0, 4), (2.0, 2), (3.0, 3)] {
+            n.offer(k, (v, 0));
+        }
+        assert_eq!(n.sorted(), &[(1, 0), (2, 0), (3, 0)]);
+    }
+
+    #[test]
+    fn wrap_angle_stays_in_range() {
+        assert!((wrap_angle(3.0 * std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
+        assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-12);
+    }
+}
