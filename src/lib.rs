@@ -6,5 +6,6 @@
 
 pub mod bench;
 pub mod data;
+pub mod geometry;
 pub mod harmonize;
 pub mod server;

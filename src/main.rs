@@ -23,6 +23,11 @@ enum Command {
         #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
         addr: SocketAddr,
     },
+    /// Trajectory-induced geometry: check against truth, data curve, pictures.
+    Geometry {
+        #[command(subcommand)]
+        command: GeometryCommand,
+    },
     /// The SUMO multi-intersection benchmark.
     Bench {
         #[command(subcommand)]
@@ -57,6 +62,40 @@ enum BenchCommand {
     },
 }
 
+#[derive(Subcommand)]
+enum GeometryCommand {
+    /// Induce each site's geometry from its geometry-building interval and compare with truth.
+    Check {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Minimum complete tracks for a movement.
+        #[arg(long, default_value_t = 3)]
+        min_support: usize,
+    },
+    /// Lateral error and movement recall against tracks per movement, per site.
+    Curve {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Draw a site's induced geometry over its tracks (truth overlay when present).
+    Render {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Site id (its sub-directory).
+        #[arg(long)]
+        site: String,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -70,6 +109,15 @@ fn main() -> anyhow::Result<()> {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(phaseshift::server::serve(addr)).context("serving")?;
         }
+        Command::Geometry { command } => phaseshift::geometry::cli::run(match command {
+            GeometryCommand::Check { dir, json, min_support } => {
+                phaseshift::geometry::cli::Action::Check { dir, json, min_support }
+            }
+            GeometryCommand::Curve { dir, json } => phaseshift::geometry::cli::Action::Curve { dir, json },
+            GeometryCommand::Render { dir, site, out } => {
+                phaseshift::geometry::cli::Action::Render { dir, site, out }
+            }
+        })?,
         Command::Bench { command } => match command {
             BenchCommand::Generate { out, sites, minutes, seed } => {
                 let sites = match sites {

@@ -1,0 +1,377 @@
+//! `phaseshift geometry check`: each benchmark site's induced geometry against its SUMO truth
+//! sidecar. Induced movements are matched to truth movements by path distance; lateral error is
+//! the distance of induced polyline vertices (inside the field of view) from the movement's truth
+//! path, the usage-weighted mean of the SUMO lane paths that serve it; stop-line error is the
+//! distance of each truth stop point from the induced stop line of its movement; association
+//! accuracy is the share of matched movements whose inferred signal group governs them in truth.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::induce::{InduceConfig, induce};
+use super::path::{self, P};
+use super::SiteGeometry;
+use crate::bench::stats::TARGETS;
+use crate::bench::truth::{FieldOfView, SiteTruth, TruthMovement};
+use crate::data::partition::{PartitionSpec, Split, partition};
+use crate::data::{ImportError, Recording, store};
+
+/// Targets of the issue.
+pub const LATERAL_MEDIAN_TARGET_M: f64 = 0.5;
+/// p95 lateral target.
+pub const LATERAL_P95_TARGET_M: f64 = 1.5;
+/// Stop-line median target.
+pub const STOP_LINE_TARGET_M: f64 = 1.5;
+/// Association target.
+pub const ASSOCIATION_TARGET: f64 = 0.95;
+/// An induced movement further than this (mean distance) from every truth path matches none.
+pub const MATCH_MAX_M: f64 = 6.0;
+
+/// One site's row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SiteCheck {
+    /// Site id.
+    pub site: String,
+    /// Movements in the induced geometry.
+    pub movements_induced: usize,
+    /// Movements in the truth sidecar.
+    pub movements_truth: usize,
+    /// Median lateral error over matched movements, metres.
+    pub lateral_error_median_m: f64,
+    /// 95th-percentile lateral error, metres.
+    pub lateral_error_p95_m: f64,
+    /// Median stop-line error over truth stop points of matched movements, metres.
+    pub stop_line_error_median_m: f64,
+    /// Share of matched movements whose inferred signal group governs them in truth.
+    pub signal_association_accuracy: f64,
+    /// Induced movements matched to a truth movement.
+    pub movements_matched: usize,
+    /// Matched movements whose turn type agrees with the truth.
+    pub turn_accuracy: f64,
+    /// Truth movements with no induced movement, as `id (n complete tracks)`.
+    pub missing: Vec<String>,
+    /// Truth movements with at least the minimum support of complete tracks in the interval.
+    pub movements_truth_supported: usize,
+    /// Of those, how many were induced.
+    pub movements_supported_recovered: usize,
+    /// Induced movements matching no truth movement.
+    pub spurious: Vec<String>,
+    /// Truth stop points of matched movements with no induced stop line.
+    pub stop_points_without_line: usize,
+    /// Targets this site misses, by field name.
+    pub misses: Vec<String>,
+}
+
+/// The report `geometry check --json` prints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckReport {
+    /// One row per site.
+    pub sites: Vec<SiteCheck>,
+}
+
+impl CheckReport {
+    /// As a Markdown table.
+    pub fn to_markdown(&self) -> String {
+        let mut out = String::from(
+            "| site | movements induced / truth | lateral median (m) | lateral p95 (m) | stop line median (m) | association | targets |\n\
+             | --- | ---: | ---: | ---: | ---: | ---: | --- |\n",
+        );
+        for s in &self.sites {
+            out.push_str(&format!(
+                "| {} | {} / {} | {:.2} | {:.2} | {:.2} | {:.1} % | {} |\n",
+                s.site,
+                s.movements_induced,
+                s.movements_truth,
+                s.lateral_error_median_m,
+                s.lateral_error_p95_m,
+                s.stop_line_error_median_m,
+                100.0 * s.signal_association_accuracy,
+                if s.misses.is_empty() { "met".to_string() } else { format!("missed: {}", s.misses.join(", ")) }
+            ));
+        }
+        out
+    }
+}
+
+/// Site directories under `dir` (holding a recording and a truth sidecar), benchmark order
+/// first, then by name.
+pub fn site_dirs(dir: &Path) -> Result<Vec<PathBuf>, ImportError> {
+    let name = dir.display().to_string();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| ImportError::unreadable(&name, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(store::META_FILE).exists())
+        .collect();
+    dirs.sort_by_key(|p| {
+        let id = p.file_name().and_then(|n| n.to_str()).unwrap_or("").to_string();
+        (TARGETS.iter().position(|t| t.site == id).unwrap_or(TARGETS.len()), id)
+    });
+    Ok(dirs)
+}
+
+/// The geometry-building interval of a recording.
+pub fn geometry_interval(recording: &Recording) -> Recording {
+    partition(recording, &PartitionSpec::default()).get(Split::Geometry).recording.clone()
+}
+
+/// Checks every site under `dir`.
+pub fn check_dir(dir: &Path, cfg: &InduceConfig) -> Result<CheckReport, ImportError> {
+    let sites = site_dirs(dir)?
+        .iter()
+        .map(|d| {
+            let recording = store::read_dir(d)?;
+            let truth = SiteTruth::read(d)?;
+            let part = geometry_interval(&recording);
+            let geometry = induce(&part, cfg);
+            Ok(check_site_with(&part, &geometry, &truth, cfg.min_support))
+        })
+        .collect::<Result<Vec<_>, ImportError>>()?;
+    Ok(CheckReport { sites })
+}
+
+/// A truth movement's path: the most used lane path clipped to the field of view (plus 5 m),
+/// each of its 1-m points moved to the usage-weighted mean of the nearest points of all the
+/// movement's lane paths.
+pub fn truth_path(m: &TruthMovement, fov: &FieldOfView) -> Vec<P> {
+    let lanes: Vec<&crate::bench::truth::TruthLanePath> = m.lanes.iter().filter(|l| l.shape.len() >= 2).collect();
+    let Some(reference) = lanes.iter().max_by_key(|l| l.vehicles) else { return Vec::new() };
+    let inside = |p: &P| path::dist(*p, fov.center) <= fov.radius_m + 5.0;
+    let Some(dense) = path::resample(&reference.shape, 1.0) else { return reference.shape.clone() };
+    let (Some(a), Some(b)) = (dense.iter().position(inside), dense.iter().rposition(inside)) else {
+        return Vec::new();
+    };
+    let clipped = &dense[a..=b];
+    let total: f64 = lanes.iter().map(|l| l.vehicles as f64).sum();
+    let weight = |l: &crate::bench::truth::TruthLanePath| {
+        if total > 0.0 { l.vehicles as f64 / total } else { 1.0 / lanes.len() as f64 }
+    };
+    let cums: Vec<Vec<f64>> = lanes.iter().map(|l| path::cumulative(&l.shape)).collect();
+    clipped
+        .iter()
+        .map(|p| {
+            let (mut x, mut y) = (0.0, 0.0);
+            for (l, cum) in lanes.iter().zip(&cums) {
+                let (s, _, _) = path::project(&l.shape, cum, *p);
+                let q = path::point_at(&l.shape, cum, s);
+                let w = weight(l);
+                x += w * q[0];
+                y += w * q[1];
+            }
+            [x, y]
+        })
+        .collect()
+}
+
+/// Mean distance of `poly`'s vertices inside the view from `truth`, or infinity when `poly`
+/// runs against the truth direction.
+pub fn match_cost(poly: &[P], truth: &[P], fov: &FieldOfView) -> f64 {
+    if truth.len() < 2 || poly.len() < 2 {
+        return f64::INFINITY;
+    }
+    let cum = path::cumulative(truth);
+    let s0 = path::project(truth, &cum, poly[0]).0;
+    let s1 = path::project(truth, &cum, *poly.last().unwrap()).0;
+    if s1 <= s0 {
+        return f64::INFINITY;
+    }
+    let errs = lateral_errors(poly, truth, fov);
+    if errs.is_empty() {
+        return f64::INFINITY;
+    }
+    // Symmetric: the truth path inside the view must be covered too.
+    let inner: Vec<P> = truth.iter().copied().filter(|p| path::dist(*p, fov.center) <= fov.radius_m - 5.0).collect();
+    let back = if inner.is_empty() {
+        0.0
+    } else {
+        inner.iter().map(|p| path::distance_to(poly, *p)).sum::<f64>() / inner.len() as f64
+    };
+    0.5 * (errs.iter().sum::<f64>() / errs.len() as f64 + back)
+}
+
+/// Distances of `poly`'s vertices inside the field of view from `truth`.
+pub fn lateral_errors(poly: &[P], truth: &[P], fov: &FieldOfView) -> Vec<f64> {
+    poly.iter()
+        .filter(|p| path::dist(**p, fov.center) <= fov.radius_m)
+        .map(|p| path::distance_to(truth, *p))
+        .collect()
+}
+
+/// Greedy one-to-one matching of induced to truth movements by [`match_cost`]: (induced
+/// index, truth index).
+pub fn match_movements(geometry: &SiteGeometry, truth: &SiteTruth, paths: &[Vec<P>]) -> Vec<(usize, usize)> {
+    let mut costs = Vec::new();
+    for (i, m) in geometry.movements.iter().enumerate() {
+        for (t, p) in paths.iter().enumerate() {
+            let c = match_cost(&m.polyline, p, &truth.field_of_view);
+            if c < MATCH_MAX_M {
+                costs.push((c, i, t));
+            }
+        }
+    }
+    costs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut used_i, mut used_t) = (vec![false; geometry.movements.len()], vec![false; paths.len()]);
+    let mut pairs = Vec::new();
+    for (_, i, t) in costs {
+        if !used_i[i] && !used_t[t] {
+            used_i[i] = true;
+            used_t[t] = true;
+            pairs.push((i, t));
+        }
+    }
+    pairs
+}
+
+/// The `q`-quantile (nearest rank) of `values`; NaN when empty.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+/// Compares one site's induced geometry (from `recording`, its geometry interval) to its truth.
+pub fn check_site(recording: &Recording, geometry: &SiteGeometry, truth: &SiteTruth) -> SiteCheck {
+    check_site_with(recording, geometry, truth, InduceConfig::default().min_support)
+}
+
+/// [`check_site`] with the support threshold used to judge which truth movements were
+/// recoverable.
+pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &SiteTruth, min_support: usize) -> SiteCheck {
+    let fov = &truth.field_of_view;
+    let paths: Vec<Vec<P>> = truth.movements.iter().map(|m| truth_path(m, fov)).collect();
+    let support = truth_support(recording, truth, &paths);
+    let pairs = match_movements(geometry, truth, &paths);
+    let mut lateral = Vec::new();
+    let mut stop_errors = Vec::new();
+    let mut without_line = 0;
+    let mut assoc_ok = 0;
+    let mut turn_ok = 0;
+    let mut truth_groups: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for (g, ids) in &truth.signal_groups {
+        for id in ids {
+            truth_groups.entry(id.as_str()).or_default().push(g.as_str());
+        }
+    }
+    for &(i, t) in &pairs {
+        let m = &geometry.movements[i];
+        let tm = &truth.movements[t];
+        lateral.extend(lateral_errors(&m.polyline, &paths[t], fov));
+        if m.turn.as_str() == serde_json::to_value(tm.turn).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default() {
+            turn_ok += 1;
+        }
+        let line = geometry.stop_lines.iter().find(|l| l.movement_ids.contains(&m.id));
+        for sp in &tm.stop_points {
+            match line {
+                Some(l) => stop_errors.push(path::segment_distance(*sp, l.segment[0], l.segment[1])),
+                None => without_line += 1,
+            }
+        }
+        let inferred = geometry.signal_group_of(&m.id);
+        let governs = truth_groups.get(tm.id.as_str());
+        let ok = match (inferred, governs) {
+            (Some(g), Some(gs)) => gs.contains(&g),
+            (None, None) => true,
+            _ => false,
+        };
+        if ok {
+            assoc_ok += 1;
+        }
+    }
+    let matched_t: Vec<usize> = pairs.iter().map(|p| p.1).collect();
+    let matched_i: Vec<usize> = pairs.iter().map(|p| p.0).collect();
+    let share = |n: usize| if pairs.is_empty() { 0.0 } else { n as f64 / pairs.len() as f64 };
+    let mut row = SiteCheck {
+        site: truth.site_id.clone(),
+        movements_induced: geometry.movements.len(),
+        movements_truth: truth.movements.len(),
+        lateral_error_median_m: quantile(&lateral, 0.5),
+        lateral_error_p95_m: quantile(&lateral, 0.95),
+        stop_line_error_median_m: quantile(&stop_errors, 0.5),
+        signal_association_accuracy: share(assoc_ok),
+        movements_matched: pairs.len(),
+        turn_accuracy: share(turn_ok),
+        missing: (0..truth.movements.len())
+            .filter(|t| !matched_t.contains(t))
+            .map(|t| format!("{} ({} complete tracks)", truth.movements[t].id, support[t]))
+            .collect(),
+        movements_truth_supported: support.iter().filter(|&&n| n >= min_support).count(),
+        movements_supported_recovered: (0..truth.movements.len())
+            .filter(|&t| support[t] >= min_support && matched_t.contains(&t))
+            .count(),
+        spurious: (0..geometry.movements.len())
+            .filter(|i| !matched_i.contains(i))
+            .map(|i| geometry.movements[i].id.clone())
+            .collect(),
+        stop_points_without_line: without_line,
+        misses: Vec::new(),
+    };
+    row.misses = misses(&row);
+    row
+}
+
+/// The targets a row misses.
+pub fn misses(row: &SiteCheck) -> Vec<String> {
+    let mut out = Vec::new();
+    if row.movements_induced != row.movements_truth || row.movements_matched != row.movements_truth {
+        out.push("movements".to_string());
+    }
+    let bad = |v: f64, target: f64| !(v <= target);
+    if bad(row.lateral_error_median_m, LATERAL_MEDIAN_TARGET_M) {
+        out.push("lateral_error_median_m".into());
+    }
+    if bad(row.lateral_error_p95_m, LATERAL_P95_TARGET_M) {
+        out.push("lateral_error_p95_m".into());
+    }
+    if bad(row.stop_line_error_median_m, STOP_LINE_TARGET_M) {
+        out.push("stop_line_error_median_m".into());
+    }
+    if !(row.signal_association_accuracy >= ASSOCIATION_TARGET) {
+        out.push("signal_association_accuracy".into());
+    }
+    out
+}
+
+/// Complete lane-vehicle tracks per truth movement, assigned by truth path alone (both ends
+/// within 10 m of the field-of-view edge, mean distance from the path under 2.5 m, in its
+/// direction): what "enough support" is judged by, independently of the induction.
+pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>]) -> Vec<usize> {
+    let fov = &truth.field_of_view;
+    let cums: Vec<Vec<f64>> = paths.iter().map(|p| path::cumulative(p)).collect();
+    let mut counts = vec![0; paths.len()];
+    let at_edge = |x: f64, y: f64| path::dist([x, y], fov.center) >= fov.radius_m - 10.0;
+    for track in &recording.tracks {
+        if !super::induce::is_lane_vehicle(track.class) {
+            continue;
+        }
+        let (Some(a), Some(b)) = (track.samples.first(), track.samples.last()) else { continue };
+        if !at_edge(a.x_m, a.y_m) || !at_edge(b.x_m, b.y_m) || path::dist([a.x_m, a.y_m], [b.x_m, b.y_m]) < 10.0 {
+            continue;
+        }
+        let pts: Vec<P> = track.samples.iter().step_by(5).map(|s| [s.x_m, s.y_m]).collect();
+        let best = paths
+            .iter()
+            .zip(&cums)
+            .enumerate()
+            .filter(|(_, (p, _))| p.len() >= 2)
+            .filter_map(|(t, (p, cum))| {
+                let s0 = path::project(p, cum, [a.x_m, a.y_m]).0;
+                let s1 = path::project(p, cum, [b.x_m, b.y_m]).0;
+                if s1 <= s0 {
+                    return None;
+                }
+                let mean = pts.iter().map(|q| path::distance_to(p, *q)).sum::<f64>() / pts.len() as f64;
+                Some((mean, t))
+            })
+            .min_by(|x, y| x.0.total_cmp(&y.0));
+        if let Some((mean, t)) = best
+            && mean < 2.5
+        {
+            counts[t] += 1;
+        }
+    }
+    counts
+}

@@ -1,0 +1,263 @@
+//! Stop lines from stopped vehicles: the first stopped vehicle of a queue (nothing stopped
+//! directly ahead of it in its lane) places the line half a vehicle length ahead of its centre.
+//! One line per approach lane group: movements entering by the same zone and held by the same
+//! signal group share a line.
+
+use std::collections::BTreeMap;
+
+use super::induce::{Grouping, InduceConfig, Prepared};
+use super::path::{self, P};
+use super::{Movement, StopLine};
+use crate::data::AgentClass;
+
+/// Nominal half length of a vehicle of `class` (SUMO's default vehicle lengths), metres.
+pub fn half_length_m(class: AgentClass) -> f64 {
+    0.5 * match class {
+        AgentClass::Car => 5.0,
+        AgentClass::Truck => 7.1,
+        AgentClass::Bus => 12.0,
+        AgentClass::Motorcycle => 2.2,
+        AgentClass::Bicycle => 1.6,
+        AgentClass::Pedestrian => 0.5,
+    }
+}
+
+/// A stop of one vehicle: a run of samples below the stop speed.
+#[derive(Debug, Clone, Copy)]
+pub struct Episode {
+    /// Index into the grouping's prepared tracks.
+    pub track: usize,
+    /// Start and end of the stop, seconds.
+    pub t0: f64,
+    /// End of the stop, seconds.
+    pub t1: f64,
+    /// Mean position while stopped.
+    pub pos: P,
+}
+
+/// The stops of one prepared track.
+pub fn episodes(track_idx: usize, p: &Prepared, cfg: &InduceConfig) -> Vec<Episode> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < p.t.len() {
+        if p.speed[i] >= cfg.stop_speed_mps {
+            i += 1;
+            continue;
+        }
+        let mut j = i;
+        while j + 1 < p.t.len() && p.speed[j + 1] < 1.5 * cfg.stop_speed_mps && p.t[j + 1] - p.t[j] < 1.0 {
+            j += 1;
+        }
+        if p.t[j] - p.t[i] >= cfg.min_stop_s {
+            let n = (j - i + 1) as f64;
+            let (x, y) = p.pts[i..=j].iter().fold((0.0, 0.0), |(x, y), q| (x + q[0], y + q[1]));
+            out.push(Episode { track: track_idx, t0: p.t[i], t1: p.t[j], pos: [x / n, y / n] });
+        }
+        i = j + 1;
+    }
+    out
+}
+
+/// A queue head on a movement: where it puts the stop line and when it was stopped.
+#[derive(Debug, Clone, Copy)]
+pub struct Head {
+    /// Arc length of the implied stop line on the movement polyline (centre + half length).
+    pub s: f64,
+    /// Stop start, seconds.
+    pub t0: f64,
+    /// Stop end, seconds.
+    pub t1: f64,
+}
+
+/// A movement's stop-line estimate.
+#[derive(Debug, Clone)]
+pub struct StopEstimate {
+    /// Arc length of the stop line on the movement's polyline.
+    pub s: f64,
+    /// The queue heads seen on the movement.
+    pub heads: Vec<Head>,
+}
+
+/// Per movement: its queue heads and a first stop-line position (the densest cluster of head
+/// positions); `None` where no vehicle of the movement ever led a queue.
+pub fn stop_estimates(
+    grouping: &Grouping,
+    movements: &[Movement],
+    members: &[Vec<usize>],
+    cfg: &InduceConfig,
+) -> Vec<Option<StopEstimate>> {
+    // Every stop of every lane vehicle, indexed on a coarse grid, for the "vehicle ahead" test.
+    let all: Vec<Episode> =
+        grouping.prepared.iter().enumerate().flat_map(|(i, p)| episodes(i, p, cfg)).collect();
+    const CELL: f64 = 20.0;
+    let key = |p: P| ((p[0] / CELL).floor() as i64, (p[1] / CELL).floor() as i64);
+    let mut grid: BTreeMap<(i64, i64), Vec<usize>> = BTreeMap::new();
+    for (k, e) in all.iter().enumerate() {
+        grid.entry(key(e.pos)).or_default().push(k);
+    }
+    let mut by_track: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (k, e) in all.iter().enumerate() {
+        by_track.entry(e.track).or_default().push(k);
+    }
+    movements
+        .iter()
+        .zip(members)
+        .map(|(m, idx)| {
+            let cum = path::cumulative(&m.polyline);
+            let mut heads = Vec::new();
+            for &ti in idx {
+                let class = grouping.prepared[ti].class;
+                for &k in by_track.get(&ti).map(Vec::as_slice).unwrap_or(&[]) {
+                    let e = all[k];
+                    let (s, lat, d) = path::project(&m.polyline, &cum, e.pos);
+                    if d > 2.5 {
+                        continue;
+                    }
+                    let (cx, cy) = key(e.pos);
+                    let blocked = (cx - 1..=cx + 1).flat_map(|x| (cy - 1..=cy + 1).map(move |y| (x, y))).any(|c| {
+                        grid.get(&c).is_some_and(|list| {
+                            list.iter().any(|&o| {
+                                let f = all[o];
+                                if f.track == ti || f.t1.min(e.t1) - f.t0.max(e.t0) < 0.5 {
+                                    return false;
+                                }
+                                if path::dist(f.pos, e.pos) > 16.0 {
+                                    return false;
+                                }
+                                let (s2, lat2, _) = path::project(&m.polyline, &cum, f.pos);
+                                (lat2 - lat).abs() < 1.6 && s2 - s > 1.0 && s2 - s < 16.0
+                            })
+                        })
+                    });
+                    if !blocked {
+                        heads.push(Head { s: s + half_length_m(class), t0: e.t0, t1: e.t1 });
+                    }
+                }
+            }
+            let s = densest(&heads.iter().map(|h| h.s).collect::<Vec<_>>())?;
+            Some(StopEstimate { s, heads })
+        })
+        .collect()
+}
+
+/// The centre of the densest cluster of `values` (1-m histogram smoothed over ±2 m, then the
+/// median of the values within 2.5 m of its peak).
+pub fn densest(values: &[f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min).floor() - 3.0;
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() + 3.0;
+    let n = (hi - lo) as usize + 1;
+    let mut hist = vec![0.0f64; n];
+    for v in values {
+        let b = (v - lo) as usize;
+        for (o, w) in [(-2i64, 1.0), (-1, 2.0), (0, 3.0), (1, 2.0), (2, 1.0)] {
+            let k = b as i64 + o;
+            if k >= 0 && (k as usize) < n {
+                hist[k as usize] += w;
+            }
+        }
+    }
+    let peak = (0..n).max_by(|&a, &b| hist[a].total_cmp(&hist[b]))? as f64 + lo + 0.5;
+    let mut near: Vec<f64> = values.iter().copied().filter(|v| (v - peak).abs() <= 2.5).collect();
+    near.sort_by(f64::total_cmp);
+    near.get(near.len() / 2).copied().or(Some(peak))
+}
+
+/// Builds the stop lines: movements with a stop estimate are grouped by (entry zone, signal
+/// group); each group's line crosses its members' stop points, perpendicular to their mean
+/// direction, wide enough to span them plus half a lane. A movement with no queue of its own
+/// joins the line of its entry zone that its path crosses.
+pub fn build(
+    movements: &[Movement],
+    stops: &[Option<StopEstimate>],
+    groups: &[Option<String>],
+) -> Vec<StopLine> {
+    let mut keyed: BTreeMap<(String, Option<String>), Vec<usize>> = BTreeMap::new();
+    for (i, m) in movements.iter().enumerate() {
+        if stops[i].is_some() {
+            keyed.entry((m.entry_zone.clone(), groups[i].clone())).or_default().push(i);
+        }
+    }
+    let mut lines: Vec<(String, StopLine)> = Vec::new();
+    for ((entry, group), idx) in keyed {
+        let (mut c, mut t, mut w) = ([0.0, 0.0], [0.0, 0.0], 0.0);
+        let mut points = Vec::new();
+        for &i in &idx {
+            let poly = &movements[i].polyline;
+            let cum = path::cumulative(poly);
+            let s = stops[i].as_ref().unwrap().s;
+            let p = path::point_at(poly, &cum, s);
+            let d = path::tangent_at(poly, &cum, s, 3.0);
+            let weight = stops[i].as_ref().unwrap().heads.len().max(1) as f64;
+            c = [c[0] + weight * p[0], c[1] + weight * p[1]];
+            t = [t[0] + weight * d[0], t[1] + weight * d[1]];
+            w += weight;
+            points.push(p);
+        }
+        let c = [c[0] / w, c[1] / w];
+        let tl = t[0].hypot(t[1]).max(1e-12);
+        let n = [-t[1] / tl, t[0] / tl];
+        let spread = points
+            .iter()
+            .map(|p| ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1]).abs())
+            .fold(0.0, f64::max);
+        let half = spread + 1.75;
+        lines.push((
+            entry,
+            StopLine {
+                segment: [[c[0] - half * n[0], c[1] - half * n[1]], [c[0] + half * n[0], c[1] + half * n[1]]],
+                movement_ids: idx.iter().map(|&i| movements[i].id.clone()).collect(),
+                signal_group: group,
+            },
+        ));
+    }
+    for (i, m) in movements.iter().enumerate() {
+        if stops[i].is_some() {
+            continue;
+        }
+        let crossing = lines
+            .iter_mut()
+            .filter(|(entry, _)| *entry == m.entry_zone)
+            .filter_map(|(_, line)| {
+                let off = crossing_offset(&m.polyline, line.segment)?;
+                Some((off, line))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        if let Some((_, line)) = crossing {
+            line.movement_ids.push(m.id.clone());
+        }
+    }
+    lines.into_iter().map(|(_, l)| l).collect()
+}
+
+/// Where `poly` crosses `seg` (extended by a metre each side): the distance of the crossing from
+/// the segment's centre, or `None` when it does not cross.
+fn crossing_offset(poly: &[P], seg: [P; 2]) -> Option<f64> {
+    let (a, b) = (seg[0], seg[1]);
+    let len = path::dist(a, b);
+    let u = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
+    let (a, b) = ([a[0] - u[0], a[1] - u[1]], [b[0] + u[0], b[1] + u[1]]);
+    let mid = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+    for w in poly.windows(2) {
+        if let Some(x) = intersect(w[0], w[1], a, b) {
+            return Some(path::dist(x, mid));
+        }
+    }
+    None
+}
+
+/// Intersection point of segments p1–p2 and q1–q2.
+pub fn intersect(p1: P, p2: P, q1: P, q2: P) -> Option<P> {
+    let r = [p2[0] - p1[0], p2[1] - p1[1]];
+    let s = [q2[0] - q1[0], q2[1] - q1[1]];
+    let den = r[0] * s[1] - r[1] * s[0];
+    if den.abs() < 1e-12 {
+        return None;
+    }
+    let qp = [q1[0] - p1[0], q1[1] - p1[1]];
+    let t = (qp[0] * s[1] - qp[1] * s[0]) / den;
+    let v = (qp[0] * r[1] - qp[1] * r[0]) / den;
+    ((0.0..=1.0).contains(&t) && (0.0..=1.0).contains(&v)).then(|| [p1[0] + t * r[0], p1[1] + t * r[1]])
+}
