@@ -52,6 +52,17 @@ enum BenchCommand {
         #[arg(long, default_value_t = 7)]
         seed: u64,
     },
+    /// Time the harmonizer: scene-steps tokenized per second on one core, per site.
+    Harmonize {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Only these sites (default: every site in DIR).
+        #[arg(long, value_delimiter = ',')]
+        sites: Option<Vec<String>>,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the paper's site table measured from generated recordings.
     Stats {
         /// Directory written by `bench generate`.
@@ -131,6 +142,21 @@ fn main() -> anyhow::Result<()> {
                     seed,
                 })?;
             }
+            BenchCommand::Harmonize { dir, sites, json } => {
+                let rows = harmonize_throughput(&dir, sites.as_deref())?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "sites": rows }))?);
+                } else {
+                    println!("| site | scene-steps | seconds | scene-steps/s (1 core) | mean tokens |");
+                    println!("| --- | ---: | ---: | ---: | ---: |");
+                    for r in &rows {
+                        println!(
+                            "| {} | {} | {:.2} | {:.0} | {:.1} |",
+                            r.site, r.scene_steps, r.seconds, r.scene_steps_per_s, r.mean_tokens
+                        );
+                    }
+                }
+            }
             BenchCommand::Stats { dir, json } => {
                 let table = bench::stats::measure_dir(&dir)?;
                 if json {
@@ -142,4 +168,35 @@ fn main() -> anyhow::Result<()> {
         },
     }
     Ok(())
+}
+
+/// Induces each site's geometry from its geometry-building interval, then times the harmonizer
+/// over the whole recording on this thread.
+fn harmonize_throughput(
+    dir: &std::path::Path,
+    sites: Option<&[String]>,
+) -> anyhow::Result<Vec<phaseshift::harmonize::throughput::Throughput>> {
+    use phaseshift::data::partition::{PartitionSpec, Split, partition};
+    let mut rows = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let site_dir = entry?.path();
+        let Some(site) = site_dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+            continue;
+        };
+        if !site_dir.join(phaseshift::data::store::META_FILE).exists()
+            || sites.is_some_and(|s| !s.contains(&site))
+        {
+            continue;
+        }
+        let recording = phaseshift::data::store::read_dir(&site_dir)?;
+        let parts = partition(&recording, &PartitionSpec::default());
+        let geometry = phaseshift::geometry::induce(
+            &parts.get(Split::Geometry).recording,
+            &phaseshift::geometry::InduceConfig::default(),
+        );
+        let map = phaseshift::harmonize::map::SceneMap::from_geometry(&geometry, phaseshift::harmonize::HarmonizeConfig::default().map_radius_m);
+        rows.push(phaseshift::harmonize::throughput::measure(&recording, &map));
+    }
+    rows.sort_by(|a, b| a.site.cmp(&b.site));
+    Ok(rows)
 }

@@ -116,8 +116,8 @@ proptest! {
     ) {
         let original = site(seed);
         let moved = moved_site(&original, theta, [ox, oy]);
-        let map_a = SceneMap::new(&original.1, &original.2);
-        let map_b = SceneMap::new(&moved.1, &moved.2);
+        let map_a = SceneMap::new(&original.1, &original.2, 15.0);
+        let map_b = SceneMap::new(&moved.1, &moved.2, 15.0);
         let a = Harmonizer::new(&original.0, &map_a, HarmonizeConfig::default());
         let b = Harmonizer::new(&moved.0, &map_b, HarmonizeConfig::default());
         let mut compared = 0;
@@ -143,7 +143,7 @@ proptest! {
 #[test]
 fn scenes_see_neighbours_lanes_and_program_resolved_signals() {
     let (recording, movements, stops) = site(3);
-    let map = SceneMap::new(&movements, &stops);
+    let map = SceneMap::new(&movements, &stops, 15.0);
     let h = Harmonizer::new(&recording, &map, HarmonizeConfig::default());
     assert_eq!(h.green_resolution(), phaseshift::harmonize::GreenResolution::FromProgram);
     // At 0.5 s only A has a state (green): its lines are protected, B is still unknown.

@@ -41,6 +41,10 @@ pub(crate) struct LaneChunk {
     pub points: [[f64; 2]; VECTORS_PER_POLYLINE + 1],
     /// Segments in use (1..=VECTORS_PER_POLYLINE).
     pub segments: usize,
+    /// Unit direction of each segment.
+    pub directions: [[f64; 2]; VECTORS_PER_POLYLINE],
+    /// Length of each segment, metres.
+    pub lengths_m: [f64; VECTORS_PER_POLYLINE],
     /// Turn class of the movement.
     pub turn_index: usize,
     /// Chunk centre, for the radius test.
@@ -56,6 +60,8 @@ pub(crate) struct PreparedStopLine {
     pub center: [f64; 2],
     /// Direction of travel across the line, radians.
     pub heading_rad: f64,
+    /// Unit vector of that direction.
+    pub direction: [f64; 2],
     /// Length of the line, metres.
     pub length_m: f64,
     /// Index into [`SceneMap::groups`].
@@ -70,13 +76,85 @@ pub const VECTORS_PER_POLYLINE: usize = 3;
 /// Target length of one directed segment, metres.
 pub const SEGMENT_LENGTH_M: f64 = 2.0;
 
+/// A uniform grid over the map: each cell lists the chunks that may lie within the map radius
+/// of any point in the cell, so a query scans a handful of chunks instead of all of them.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ChunkGrid {
+    origin: [f64; 2],
+    cell_m: f64,
+    nx: usize,
+    ny: usize,
+    /// `offsets[c]..offsets[c+1]` indexes `items` for cell `c` (row-major).
+    offsets: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl ChunkGrid {
+    fn new(chunks: &[LaneChunk], radius_m: f64, cell_m: f64) -> ChunkGrid {
+        let bbox = |c: &LaneChunk| {
+            let r = c.reach_m + radius_m;
+            [c.center[0] - r, c.center[1] - r, c.center[0] + r, c.center[1] + r]
+        };
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for c in chunks {
+            let b = bbox(c);
+            lo = [lo[0].min(b[0]), lo[1].min(b[1])];
+            hi = [hi[0].max(b[2]), hi[1].max(b[3])];
+        }
+        if chunks.is_empty() {
+            return ChunkGrid { origin: [0.0; 2], cell_m, nx: 0, ny: 0, offsets: vec![0], items: vec![] };
+        }
+        let nx = (((hi[0] - lo[0]) / cell_m).ceil() as usize).max(1);
+        let ny = (((hi[1] - lo[1]) / cell_m).ceil() as usize).max(1);
+        let mut cells: Vec<Vec<u32>> = vec![Vec::new(); nx * ny];
+        for (i, c) in chunks.iter().enumerate() {
+            let b = bbox(c);
+            let cx0 = ((b[0] - lo[0]) / cell_m).floor() as usize;
+            let cy0 = ((b[1] - lo[1]) / cell_m).floor() as usize;
+            let cx1 = (((b[2] - lo[0]) / cell_m).floor() as usize).min(nx - 1);
+            let cy1 = (((b[3] - lo[1]) / cell_m).floor() as usize).min(ny - 1);
+            for cy in cy0..=cy1 {
+                for cx in cx0..=cx1 {
+                    cells[cy * nx + cx].push(i as u32);
+                }
+            }
+        }
+        let mut offsets = Vec::with_capacity(cells.len() + 1);
+        offsets.push(0u32);
+        let mut items = Vec::new();
+        for cell in cells {
+            items.extend(cell);
+            offsets.push(items.len() as u32);
+        }
+        ChunkGrid { origin: lo, cell_m, nx, ny, offsets, items }
+    }
+
+    /// Chunks that may lie within the radius of `p` (a superset; callers test distance).
+    #[inline]
+    pub(crate) fn candidates(&self, p: [f64; 2]) -> &[u32] {
+        let fx = (p[0] - self.origin[0]) / self.cell_m;
+        let fy = (p[1] - self.origin[1]) / self.cell_m;
+        if !(fx >= 0.0 && fy >= 0.0) || fx as usize >= self.nx || fy as usize >= self.ny {
+            return &[];
+        }
+        let c = fy as usize * self.nx + fx as usize;
+        &self.items[self.offsets[c] as usize..self.offsets[c + 1] as usize]
+    }
+}
+
+/// Grid cell size for chunk look-ups, metres.
+const GRID_CELL_M: f64 = 5.0;
+
 /// The precomputed map of one site.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneMap {
     pub(crate) chunks: Vec<LaneChunk>,
+    pub(crate) grid: ChunkGrid,
     pub(crate) stop_lines: Vec<PreparedStopLine>,
     /// Signal group ids referenced by stop lines.
     pub groups: Vec<String>,
+    /// The map radius the grid was built for, metres.
+    pub radius_m: f64,
 }
 
 /// Priority when two movements conflict: a through movement outranks a right turn, which
@@ -93,8 +171,10 @@ fn priority(turn_index: usize) -> u8 {
 impl SceneMap {
     /// Cuts every movement polyline into chunks of short directed segments and prepares the
     /// stop lines and their yield relations.
-    pub fn new(movements: &[MapMovement], stop_lines: &[MapStopLine]) -> SceneMap {
-        let chunks = movements.iter().flat_map(chunk_movement).collect();
+    /// `radius_m` is the map radius of the harmonizer that will query it.
+    pub fn new(movements: &[MapMovement], stop_lines: &[MapStopLine], radius_m: f64) -> SceneMap {
+        let chunks: Vec<LaneChunk> = movements.iter().flat_map(chunk_movement).collect();
+        let grid = ChunkGrid::new(&chunks, radius_m, GRID_CELL_M);
         let mut groups: Vec<String> = Vec::new();
         let group_of = |groups: &mut Vec<String>, id: &str| match groups.iter().position(|g| g == id) {
             Some(i) => i,
@@ -136,13 +216,14 @@ impl SceneMap {
                 PreparedStopLine {
                     center,
                     heading_rad,
+                    direction: [heading_rad.cos(), heading_rad.sin()],
                     length_m: (b[0] - a[0]).hypot(b[1] - a[1]),
                     group,
                     yields_to,
                 }
             })
             .collect();
-        SceneMap { chunks, stop_lines: prepared, groups }
+        SceneMap { chunks, grid, stop_lines: prepared, groups, radius_m }
     }
 
     /// Number of lane chunks.
@@ -183,10 +264,17 @@ fn heading_near(polyline: &[[f64; 2]], p: [f64; 2]) -> f64 {
 
 /// Distance from `p` to the segment `a`–`b`, metres.
 pub(crate) fn dist_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    dist2_to_segment(p, a, b).sqrt()
+}
+
+/// Squared distance from `p` to the segment `a`–`b`, square metres.
+#[inline]
+pub(crate) fn dist2_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len2 = dx * dx + dy * dy;
     let t = if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
-    (p[0] - (a[0] + t * dx)).hypot(p[1] - (a[1] + t * dy))
+    let (ex, ey) = (p[0] - (a[0] + t * dx), p[1] - (a[1] + t * dy));
+    ex * ex + ey * ey
 }
 
 /// Resamples a movement's polyline at [`SEGMENT_LENGTH_M`] and groups the segments in threes.
@@ -205,7 +293,23 @@ fn chunk_movement(movement: &MapMovement) -> Vec<LaneChunk> {
                 .iter()
                 .map(|p| (p[0] - center[0]).hypot(p[1] - center[1]))
                 .fold(0.0, f64::max);
-            LaneChunk { points: chunk_points, segments: used, turn_index: movement.turn_index, center, reach_m }
+            let mut directions = [[0.0; 2]; VECTORS_PER_POLYLINE];
+            let mut lengths_m = [0.0; VECTORS_PER_POLYLINE];
+            for k in 0..used {
+                let (a, b) = (chunk_points[k], chunk_points[k + 1]);
+                let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+                lengths_m[k] = len;
+                directions[k] = if len > 0.0 { [(b[0] - a[0]) / len, (b[1] - a[1]) / len] } else { [1.0, 0.0] };
+            }
+            LaneChunk {
+                points: chunk_points,
+                segments: used,
+                directions,
+                lengths_m,
+                turn_index: movement.turn_index,
+                center,
+                reach_m,
+            }
         })
         .collect()
 }
@@ -268,9 +372,47 @@ mod tests {
             MapStopLine { segment: [[0.0, -10.0], [4.0, -10.0]], movements: vec![0], signal_group: "2".into() },
             MapStopLine { segment: [[-4.0, 10.0], [0.0, 10.0]], movements: vec![1], signal_group: "5".into() },
         ];
-        let map = SceneMap::new(&[through, left], &lines);
+        let map = SceneMap::new(&[through, left], &lines, 15.0);
         assert_eq!(map.stop_lines[1].yields_to, vec![0], "the left turn yields to group 2");
         assert!(map.stop_lines[0].yields_to.is_empty(), "the through movement yields to nobody");
         assert!((map.stop_lines[1].heading_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+    }
+}
+
+impl SceneMap {
+    /// The harmonizer's map of an induced or uploaded site geometry. A stop line without a
+    /// known signal group still becomes a token, with an unknown signal state.
+    pub fn from_geometry(geometry: &crate::geometry::SiteGeometry, radius_m: f64) -> SceneMap {
+        use crate::geometry::Turn;
+        let movements: Vec<MapMovement> = geometry
+            .movements
+            .iter()
+            .map(|m| MapMovement {
+                id: m.id.clone(),
+                entry_zone: m.entry_zone.clone(),
+                exit_zone: m.exit_zone.clone(),
+                turn_index: match m.turn {
+                    Turn::Left => 0,
+                    Turn::Through => 1,
+                    Turn::Right => 2,
+                    Turn::UTurn => 3,
+                },
+                polyline: m.polyline.clone(),
+            })
+            .collect();
+        let stop_lines: Vec<MapStopLine> = geometry
+            .stop_lines
+            .iter()
+            .map(|s| MapStopLine {
+                segment: s.segment,
+                movements: s
+                    .movement_ids
+                    .iter()
+                    .filter_map(|id| movements.iter().position(|m| &m.id == id))
+                    .collect(),
+                signal_group: s.signal_group.clone().unwrap_or_default(),
+            })
+            .collect();
+        SceneMap::new(&movements, &stop_lines, radius_m)
     }
 }

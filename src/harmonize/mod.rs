@@ -8,6 +8,7 @@
 //! model only as canonical states attached to stop lines.
 
 pub mod map;
+pub mod throughput;
 
 use crate::data::{AgentClass, CanonicalSignal, DT_S, Recording};
 use map::{SceneMap, TURN_CLASSES, VECTORS_PER_POLYLINE};
@@ -116,11 +117,37 @@ pub struct Pose {
 
 impl Pose {
     /// `p` in this pose's frame, metres.
-    #[inline]
     pub fn to_local(&self, x: f64, y: f64) -> (f64, f64) {
-        let (s, c) = self.heading_rad.sin_cos();
+        EgoFrame::new(*self).to_local(x, y)
+    }
+}
+
+/// A pose with its heading's sine and cosine computed once, for the per-token transforms.
+#[derive(Debug, Clone, Copy)]
+struct EgoFrame {
+    x_m: f64,
+    y_m: f64,
+    sin: f64,
+    cos: f64,
+}
+
+impl EgoFrame {
+    fn new(pose: Pose) -> Self {
+        let (sin, cos) = pose.heading_rad.sin_cos();
+        EgoFrame { x_m: pose.x_m, y_m: pose.y_m, sin, cos }
+    }
+
+    /// A point in the ego frame, metres.
+    #[inline]
+    fn to_local(&self, x: f64, y: f64) -> (f64, f64) {
         let (dx, dy) = (x - self.x_m, y - self.y_m);
-        (c * dx + s * dy, -s * dx + c * dy)
+        (self.cos * dx + self.sin * dy, -self.sin * dx + self.cos * dy)
+    }
+
+    /// (sin, cos) of the angle of the unit vector `u` relative to the ego heading.
+    #[inline]
+    fn relative_direction(&self, u: [f64; 2]) -> (f64, f64) {
+        (u[1] * self.cos - u[0] * self.sin, u[0] * self.cos + u[1] * self.sin)
     }
 }
 
@@ -138,6 +165,8 @@ pub enum GreenResolution {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Kinematics {
     heading_rad: f64,
+    /// (cos, sin) of the heading.
+    heading_unit: [f64; 2],
     heading_valid: bool,
     speed_mps: f64,
     speed_valid: bool,
@@ -160,8 +189,9 @@ pub struct Harmonizer<'a> {
     frame_offsets: Vec<u32>,
     /// (track, sample) pairs present at each step.
     frame_members: Vec<(u32, u32)>,
-    /// `signal_groups[g]` = index of the map group `g` in `recording.signals`, if logged.
-    signal_logs: Vec<Option<usize>>,
+    /// `timelines[g]`: the labelled canonical states of map group `g`, as (from time, state)
+    /// in increasing time; empty when the group is not logged.
+    timelines: Vec<Vec<(f64, CanonicalSignal)>>,
 }
 
 impl<'a> Harmonizer<'a> {
@@ -188,10 +218,17 @@ impl<'a> Harmonizer<'a> {
                 cursor[k] += 1;
             }
         }
-        let signal_logs = map
+        let timelines = map
             .groups
             .iter()
-            .map(|g| recording.signals.iter().position(|log| &log.group_id == g))
+            .map(|g| match recording.signals.iter().find(|log| &log.group_id == g) {
+                None => Vec::new(),
+                Some(log) => log
+                    .changes
+                    .iter()
+                    .map(|c| (c.t_s, recording.signal_mapping.canonical(g, &c.raw_state)))
+                    .collect(),
+            })
             .collect();
         let green = if distinguishes_greens(recording) {
             GreenResolution::FromLabels
@@ -207,7 +244,7 @@ impl<'a> Harmonizer<'a> {
             first_step,
             frame_offsets: counts,
             frame_members,
-            signal_logs,
+            timelines,
         }
     }
 
@@ -226,13 +263,20 @@ impl<'a> Harmonizer<'a> {
     /// The tokens for the ego `track` as observed at `sample`. `None` when the ego's heading is
     /// unknown there (no frame can be built).
     pub fn tokens(&self, track: usize, sample: usize) -> Option<SceneTokens> {
-        let pose = self.pose(track, sample)?;
-        let sample_ref = &self.recording.tracks[track].samples[sample];
         let mut out = SceneTokens::default();
+        self.tokens_into(track, sample, &mut out).then_some(out)
+    }
+
+    /// [`Harmonizer::tokens`] into a caller's buffer (reused across steps: no allocation).
+    /// Returns false, leaving `out` unspecified, when the ego's heading is unknown.
+    pub fn tokens_into(&self, track: usize, sample: usize, out: &mut SceneTokens) -> bool {
+        let Some(pose) = self.pose(track, sample) else { return false };
+        let sample_ref = &self.recording.tracks[track].samples[sample];
+        *out = SceneTokens::default();
         let k = self.kinematics[track][sample];
         write_agent_descriptor(&mut out.ego, self.recording.tracks[track].class, &k, &self.config);
-        self.write_scene(&mut out, pose, sample_ref.step(), sample_ref.t_s, Some(track));
-        Some(out)
+        self.write_scene(out, pose, sample_ref.step(), sample_ref.t_s, Some(track));
+        true
     }
 
     /// The tokens around an arbitrary ego `pose` at `step` (as in a rollout, where the ego's
@@ -250,9 +294,10 @@ impl<'a> Harmonizer<'a> {
     }
 
     fn write_scene(&self, out: &mut SceneTokens, pose: Pose, step: i64, t_s: f64, ego: Option<usize>) {
-        self.write_agents(out, pose, step, ego);
-        self.write_lanes(out, pose);
-        self.write_stop_lines(out, pose, t_s);
+        let frame = EgoFrame::new(pose);
+        self.write_agents(out, frame, step, ego);
+        self.write_lanes(out, frame);
+        self.write_stop_lines(out, frame, t_s);
     }
 
     fn frame(&self, step: i64) -> &[(u32, u32)] {
@@ -264,7 +309,7 @@ impl<'a> Harmonizer<'a> {
         &self.frame_members[a as usize..b as usize]
     }
 
-    fn write_agents(&self, out: &mut SceneTokens, pose: Pose, step: i64, ego: Option<usize>) {
+    fn write_agents(&self, out: &mut SceneTokens, pose: EgoFrame, step: i64, ego: Option<usize>) {
         let r2 = self.config.neighbor_radius_m.powi(2);
         let mut vehicles = Nearest::<MAX_NEIGHBORS>::new();
         let mut pedestrians = Nearest::<MAX_PEDESTRIANS>::new();
@@ -293,52 +338,57 @@ impl<'a> Harmonizer<'a> {
         }
     }
 
-    fn write_agent(&self, token: &mut [f32; NEIGHBOR_TOKEN], pose: Pose, track: usize, sample: usize) {
+    fn write_agent(&self, token: &mut [f32; NEIGHBOR_TOKEN], pose: EgoFrame, track: usize, sample: usize) {
         let s = &self.recording.tracks[track].samples[sample];
         let k = self.kinematics[track][sample];
         let (lx, ly) = pose.to_local(s.x_m, s.y_m);
         let scale = self.config.position_scale_m;
-        let dpsi = k.heading_rad - pose.heading_rad;
-        let (sin, cos) = if k.heading_valid { dpsi.sin_cos() } else { (0.0, 0.0) };
+        let (sin, cos) = if k.heading_valid { pose.relative_direction(k.heading_unit) } else { (0.0, 0.0) };
         token[..POSE_FEATURES].copy_from_slice(&[(lx / scale) as f32, (ly / scale) as f32, sin as f32, cos as f32]);
         let descriptor: &mut [f32; AGENT_FEATURES] =
             (&mut token[POSE_FEATURES..]).try_into().expect("descriptor width");
         write_agent_descriptor(descriptor, self.recording.tracks[track].class, &k, &self.config);
     }
 
-    fn write_lanes(&self, out: &mut SceneTokens, pose: Pose) {
+    fn write_lanes(&self, out: &mut SceneTokens, pose: EgoFrame) {
         let radius = self.config.map_radius_m;
+        let r2 = radius * radius;
+        let here = [pose.x_m, pose.y_m];
         let mut nearest = Nearest::<MAX_POLYLINES>::new();
-        for (ci, chunk) in self.map.chunks.iter().enumerate() {
+        debug_assert!(radius <= self.map.radius_m, "the map's grid was built for a smaller radius");
+        for &ci in self.map.grid.candidates(here) {
+            let chunk = &self.map.chunks[ci as usize];
             let (cx, cy) = (chunk.center[0] - pose.x_m, chunk.center[1] - pose.y_m);
-            if cx.abs() > radius + chunk.reach_m || cy.abs() > radius + chunk.reach_m {
+            let c2 = cx * cx + cy * cy;
+            let (outer, inner) = (radius + chunk.reach_m, radius - chunk.reach_m);
+            if c2 > outer * outer {
                 continue;
             }
-            let d = (0..chunk.segments)
-                .map(|k| map::dist_to_segment([pose.x_m, pose.y_m], chunk.points[k], chunk.points[k + 1]))
-                .fold(f64::INFINITY, f64::min);
+            // Wholly inside the radius needs no segment distances; straddling it does.
+            let inside = (inner > 0.0 && c2 <= inner * inner)
+                || (0..chunk.segments)
+                    .any(|k| map::dist2_to_segment(here, chunk.points[k], chunk.points[k + 1]) <= r2);
             // Rank by distance to the chunk's centre: the nearest-point distance ties exactly
             // between consecutive chunks that share an end point, and a tie would let rounding
             // decide the token order.
-            if d <= radius {
-                nearest.offer(cx.hypot(cy), (ci as u32, 0));
+            if inside {
+                nearest.offer(c2, (ci, 0));
             }
         }
         let scale = self.config.position_scale_m;
         for (slot, &(ci, _)) in nearest.sorted().iter().enumerate() {
             let chunk = &self.map.chunks[ci as usize];
             for k in 0..chunk.segments {
-                let (a, b) = (chunk.points[k], chunk.points[k + 1]);
+                let a = chunk.points[k];
                 let (lx, ly) = pose.to_local(a[0], a[1]);
-                let dir = (b[1] - a[1]).atan2(b[0] - a[0]) - pose.heading_rad;
-                let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+                let (sin, cos) = pose.relative_direction(chunk.directions[k]);
                 let token = &mut out.lanes[slot][k];
                 token[..5].copy_from_slice(&[
                     (lx / scale) as f32,
                     (ly / scale) as f32,
-                    dir.sin() as f32,
-                    dir.cos() as f32,
-                    (len / scale) as f32,
+                    sin as f32,
+                    cos as f32,
+                    (chunk.lengths_m[k] / scale) as f32,
                 ]);
                 token[5 + chunk.turn_index] = 1.0;
                 out.lane_mask[slot][k] = true;
@@ -346,7 +396,7 @@ impl<'a> Harmonizer<'a> {
         }
     }
 
-    fn write_stop_lines(&self, out: &mut SceneTokens, pose: Pose, t_s: f64) {
+    fn write_stop_lines(&self, out: &mut SceneTokens, pose: EgoFrame, t_s: f64) {
         let r2 = self.config.map_radius_m.powi(2);
         let mut nearest = Nearest::<MAX_STOP_LINES>::new();
         for (li, line) in self.map.stop_lines.iter().enumerate() {
@@ -359,14 +409,14 @@ impl<'a> Harmonizer<'a> {
         for (slot, &(li, _)) in nearest.sorted().iter().enumerate() {
             let line = &self.map.stop_lines[li as usize];
             let (lx, ly) = pose.to_local(line.center[0], line.center[1]);
-            let dir = line.heading_rad - pose.heading_rad;
+            let (sin, cos) = pose.relative_direction(line.direction);
             let state = self.signal_state(line, t_s);
             let token = &mut out.stop_lines[slot];
             token[..5].copy_from_slice(&[
                 (lx / scale) as f32,
                 (ly / scale) as f32,
-                dir.sin() as f32,
-                dir.cos() as f32,
+                sin as f32,
+                cos as f32,
                 (line.length_m / scale) as f32,
             ]);
             let idx = SIGNAL_STATES.iter().position(|s| *s == state).expect("state listed");
@@ -376,13 +426,13 @@ impl<'a> Harmonizer<'a> {
     }
 
     /// The canonical state of `group` (a map group index) at `t_s`, as labelled.
+    #[inline]
     fn labelled_state(&self, group: usize, t_s: f64) -> CanonicalSignal {
-        let Some(log) = self.signal_logs[group].map(|i| &self.recording.signals[i]) else {
-            return CanonicalSignal::Unknown;
-        };
-        log.raw_state_at(t_s)
-            .map(|raw| self.recording.signal_mapping.canonical(&log.group_id, raw))
-            .unwrap_or(CanonicalSignal::Unknown)
+        let timeline = &self.timelines[group];
+        match timeline.partition_point(|(t, _)| *t <= t_s) {
+            0 => CanonicalSignal::Unknown,
+            i => timeline[i - 1].1,
+        }
     }
 
     fn signal_state(&self, line: &map::PreparedStopLine, t_s: f64) -> CanonicalSignal {
@@ -461,8 +511,10 @@ fn track_kinematics(samples: &[crate::data::Sample]) -> Vec<Kinematics> {
                 });
             let heading = s.heading_rad.or(derived.map(|d| d.0));
             let speed = s.speed_mps.or(derived.map(|d| d.1));
+            let h = heading.unwrap_or(0.0);
             Kinematics {
-                heading_rad: heading.unwrap_or(0.0),
+                heading_rad: h,
+                heading_unit: [h.cos(), h.sin()],
                 heading_valid: heading.is_some(),
                 speed_mps: speed.unwrap_or(0.0),
                 speed_valid: speed.is_some(),
