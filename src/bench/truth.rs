@@ -10,21 +10,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::geometry::Turn;
+
 use crate::data::ImportError;
 use crate::data::Location;
 
 /// File name of the sidecar inside a site directory.
 pub const TRUTH_FILE: &str = "truth.json";
-
-/// Turn type of a movement.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Turn {
-    Left,
-    Through,
-    Right,
-    UTurn,
-}
 
 /// One SUMO lane path (incoming lane → junction-internal lane(s) → outgoing lane) serving a
 /// movement, with how many simulated vehicles drove it.
