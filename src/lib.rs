@@ -8,4 +8,5 @@ pub mod bench;
 pub mod data;
 pub mod geometry;
 pub mod harmonize;
+pub mod model;
 pub mod server;

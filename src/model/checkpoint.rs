@@ -1,0 +1,83 @@
+//! Checkpoints: `<name>.safetensors` (the [`VarMap`]) + `<name>.json` (preset, config and the
+//! caller's metadata). Both are written to a temporary file in the same directory and renamed
+//! into place, the weights first, so a reader never sees a half-written checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use super::ModelConfig;
+use super::phaseshift::PhaseShift;
+
+/// The JSON half of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Preset the config started from (`paper`, `cpu`, `tiny` or a custom label).
+    pub preset: String,
+    /// The exact architecture.
+    pub config: ModelConfig,
+    /// The crate version that wrote it.
+    pub code_version: String,
+    /// Seconds since the Unix epoch at writing.
+    pub created_unix_s: u64,
+    /// Everything the training side records (regime, sites, window counts, metrics, seed).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+impl CheckpointMeta {
+    /// Metadata stamped now with this crate's version.
+    pub fn new(preset: &str, config: &ModelConfig, extra: serde_json::Value) -> Self {
+        let created_unix_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        CheckpointMeta {
+            preset: preset.to_string(),
+            config: config.clone(),
+            code_version: env!("CARGO_PKG_VERSION").to_string(),
+            created_unix_s,
+            extra,
+        }
+    }
+}
+
+/// The two files of checkpoint `base` (a path without extension).
+pub fn checkpoint_paths(base: &Path) -> (PathBuf, PathBuf) {
+    (base.with_extension("safetensors"), base.with_extension("json"))
+}
+
+fn temporary(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Writes `varmap` and `meta` as checkpoint `base`, atomically (temp file + rename each).
+pub fn save_checkpoint(base: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> anyhow::Result<()> {
+    let (weights, json) = checkpoint_paths(base);
+    if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp = temporary(&weights);
+    varmap.save(&tmp)?;
+    std::fs::rename(&tmp, &weights)?;
+    let tmp = temporary(&json);
+    std::fs::write(&tmp, serde_json::to_vec_pretty(meta)?)?;
+    std::fs::rename(&tmp, &json)?;
+    Ok(())
+}
+
+/// Reads checkpoint `base`: the model built from its config, its weights and metadata.
+pub fn load_checkpoint(
+    base: &Path,
+    dtype: DType,
+    device: &Device,
+) -> anyhow::Result<(PhaseShift, VarMap, CheckpointMeta)> {
+    let (weights, json) = checkpoint_paths(base);
+    let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json)?)?;
+    let (model, mut varmap) = PhaseShift::init(&meta.config, 0, dtype, device)?;
+    varmap.load(&weights)?;
+    Ok((model, varmap, meta))
+}

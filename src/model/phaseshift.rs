@@ -1,0 +1,418 @@
+//! The network: tokenizers, additive token composition, the NeighborAttention spatial encoder,
+//! the temporal cross-attention decoder with the relative-position embedding, the GMM head.
+//!
+//! Notation follows the paper: token = φ_kin(descriptor) + φ_pose(Δx, Δy, sin Δψ, cos Δψ)
+//! (+ φ_sig(signal) for stop lines); e_t = SpatialEncoder(φ_kin(ego), tokens_t);
+//! h_t = TemporalDecoder(e_t, {e_τ + RPE(pose_τ | pose_t, τ − t)}); GMM(h_t).
+//!
+//! candle 0.11's fused `softmax_last_dim` and `ops::layer_norm` record no backward pass, so
+//! this file composes softmax and layer norm from differentiable primitives.
+
+use candle_core::{D, DType, Device, Result, Tensor, Var};
+use candle_nn::{Linear, Module, VarBuilder, VarMap, linear};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::harmonize::{AGENT_FEATURES, LANE_TOKEN, POSE_FEATURES, SIGNAL_STATES, STOP_TOKEN};
+
+use super::ModelConfig;
+use super::batch::{Batch, RPE_FEATURES, SceneTensors};
+use super::gmm::Gmm;
+
+/// Negative slope of every LeakyReLU.
+const LEAKY_SLOPE: f64 = 0.01;
+/// Layer-norm epsilon.
+const NORM_EPS: f64 = 1e-5;
+
+/// Whether a forward pass trains (dropout drawn from the given generator) or evaluates.
+pub enum Mode<'a> {
+    /// No dropout.
+    Eval,
+    /// Dropout masks drawn from this generator (deterministic for a seed).
+    Train(&'a mut ChaCha8Rng),
+}
+
+impl Mode<'_> {
+    /// Inverted dropout of `xs` with probability `p`.
+    fn dropout(&mut self, xs: Tensor, p: f32) -> Result<Tensor> {
+        match self {
+            Mode::Train(rng) if p > 0.0 => {
+                let n = xs.elem_count();
+                let keep = 1.0 / (1.0 - p);
+                let mask: Vec<f32> = (0..n).map(|_| if rng.random::<f32>() < p { 0.0 } else { keep }).collect();
+                let mask = Tensor::from_vec(mask, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
+                xs * mask
+            }
+            _ => Ok(xs),
+        }
+    }
+}
+
+/// A linear layer applied over the last dimension of a tensor of any rank.
+fn apply(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
+    let dims = xs.dims();
+    let (last, lead) = dims.split_last().expect("rank ≥ 1");
+    let flat = xs.reshape((lead.iter().product::<usize>(), *last))?;
+    let out = layer.forward(&flat)?;
+    let mut shape = lead.to_vec();
+    shape.push(out.dim(1)?);
+    out.reshape(shape)
+}
+
+/// Softmax over `dim`, differentiable.
+fn softmax(xs: &Tensor, dim: usize) -> Result<Tensor> {
+    let max = xs.max_keepdim(dim)?.detach();
+    let num = xs.broadcast_sub(&max)?.exp()?;
+    num.broadcast_div(&num.sum_keepdim(dim)?)
+}
+
+/// Layer normalisation over the last dimension, differentiable.
+#[derive(Debug, Clone)]
+struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    fn load(vb: VarBuilder, d: usize) -> Result<Self> {
+        Ok(Norm {
+            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, NORM_EPS as f32)
+    }
+}
+
+/// Linear → LeakyReLU → Dropout into d_model.
+#[derive(Debug, Clone)]
+pub struct Tokenizer {
+    linear: Linear,
+    dropout: f32,
+}
+
+impl Tokenizer {
+    /// `inputs` features into `cfg.d_model`.
+    pub fn load(vb: VarBuilder, inputs: usize, cfg: &ModelConfig) -> Result<Self> {
+        Ok(Tokenizer { linear: linear(inputs, cfg.d_model, vb)?, dropout: cfg.dropout })
+    }
+
+    /// φ(x) over the last dimension.
+    pub fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let h = candle_nn::ops::leaky_relu(&apply(&self.linear, xs)?, LEAKY_SLOPE)?;
+        mode.dropout(h, self.dropout)
+    }
+}
+
+/// Multi-head attention of one query per row over that row's keys/values.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    /// d_model → d_model projections, `heads` heads.
+    pub fn load(vb: VarBuilder, d: usize, heads: usize) -> Result<Self> {
+        Ok(Attention {
+            q: linear(d, d, vb.pp("q"))?,
+            k: linear(d, d, vb.pp("k"))?,
+            v: linear(d, d, vb.pp("v"))?,
+            o: linear(d, d, vb.pp("o"))?,
+            heads,
+        })
+    }
+
+    /// softmax(q kᵀ / √d_h + bias) v per head. `query` (M, d), `kv` (M, S, d), `bias` (M, S).
+    pub fn forward(&self, query: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let (m, s, d) = kv.dims3()?;
+        let (h, dh) = (self.heads, d / self.heads);
+        let q = self.q.forward(query)?.reshape((m, 1, h, dh))?;
+        let k = apply(&self.k, kv)?.reshape((m, s, h, dh))?;
+        let v = apply(&self.v, kv)?.reshape((m, s, h, dh))?;
+        let scores = (k.broadcast_mul(&q)?.sum(D::Minus1)? / (dh as f64).sqrt())?; // (M, S, h)
+        let scores = scores.broadcast_add(&bias.unsqueeze(2)?)?;
+        let p = softmax(&scores, 1)?.unsqueeze(3)?; // (M, S, h, 1)
+        let out = v.broadcast_mul(&p)?.sum(1)?.reshape((m, d))?;
+        self.o.forward(&out)
+    }
+}
+
+/// One cross-attention layer: x ← LN(x + Dropout(Attn(x, kv))); x ← LN(x + Dropout(FFN(x))).
+/// The spatial encoder's NeighborAttention layers and the temporal decoder's layers share it.
+#[derive(Debug, Clone)]
+pub struct CrossAttentionLayer {
+    attention: Attention,
+    norm1: Norm,
+    ffn: Option<(Linear, Linear)>,
+    norm2: Norm,
+    dropout: f32,
+}
+
+impl CrossAttentionLayer {
+    /// A layer of `heads` heads.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig, heads: usize) -> Result<Self> {
+        let d = cfg.d_model;
+        let ffn = if cfg.ffn_mult == 0 {
+            None
+        } else {
+            let hidden = cfg.ffn_mult * d;
+            Some((linear(d, hidden, vb.pp("ffn_in"))?, linear(hidden, d, vb.pp("ffn_out"))?))
+        };
+        Ok(CrossAttentionLayer {
+            attention: Attention::load(vb.pp("attention"), d, heads)?,
+            norm1: Norm::load(vb.pp("norm1"), d)?,
+            ffn,
+            norm2: Norm::load(vb.pp("norm2"), d)?,
+            dropout: cfg.dropout,
+        })
+    }
+
+    /// `x` (M, d) attends over `kv` (M, S, d) with additive `bias` (M, S).
+    pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let a = mode.dropout(self.attention.forward(x, kv, bias)?, self.dropout)?;
+        let x = self.norm1.forward(&(x + a)?)?;
+        let Some((fin, fout)) = &self.ffn else { return Ok(x) };
+        let f = fout.forward(&candle_nn::ops::leaky_relu(&fin.forward(&x)?, LEAKY_SLOPE)?)?;
+        let f = mode.dropout(f, self.dropout)?;
+        self.norm2.forward(&(x + f)?)
+    }
+}
+
+/// Stage 1: tokenizers, additive composition and stacked NeighborAttention layers → one ego
+/// embedding per scene-step.
+#[derive(Debug, Clone)]
+pub struct SpatialEncoder {
+    /// φ_kin of every actor (ego, neighbours, pedestrians): shared across contexts.
+    agent: Tokenizer,
+    /// φ_kin of lane segments (length, turn class).
+    lane: Tokenizer,
+    /// φ_kin of stop lines (length).
+    stop: Tokenizer,
+    /// φ_sig of stop lines (canonical state one-hot).
+    signal: Tokenizer,
+    /// Type-specific φ_pose.
+    pose_neighbor: Tokenizer,
+    pose_pedestrian: Tokenizer,
+    pose_lane: Tokenizer,
+    pose_stop: Tokenizer,
+    layers: Vec<CrossAttentionLayer>,
+}
+
+impl SpatialEncoder {
+    /// The encoder of `cfg`.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let lane_desc = LANE_TOKEN - POSE_FEATURES;
+        let stop_desc = STOP_TOKEN - POSE_FEATURES - SIGNAL_STATES.len();
+        let layers = (0..cfg.spatial_layers)
+            .map(|i| CrossAttentionLayer::load(vb.pp(format!("layer{i}")), cfg, cfg.spatial_heads))
+            .collect::<Result<_>>()?;
+        Ok(SpatialEncoder {
+            agent: Tokenizer::load(vb.pp("phi_agent"), AGENT_FEATURES, cfg)?,
+            lane: Tokenizer::load(vb.pp("phi_lane"), lane_desc, cfg)?,
+            stop: Tokenizer::load(vb.pp("phi_stop"), stop_desc, cfg)?,
+            signal: Tokenizer::load(vb.pp("phi_sig"), SIGNAL_STATES.len(), cfg)?,
+            pose_neighbor: Tokenizer::load(vb.pp("pose_neighbor"), POSE_FEATURES, cfg)?,
+            pose_pedestrian: Tokenizer::load(vb.pp("pose_pedestrian"), POSE_FEATURES, cfg)?,
+            pose_lane: Tokenizer::load(vb.pp("pose_lane"), POSE_FEATURES, cfg)?,
+            pose_stop: Tokenizer::load(vb.pp("pose_stop"), POSE_FEATURES, cfg)?,
+            layers,
+        })
+    }
+
+    /// e = NeighborAttention^L(φ_kin(ego), [φ_kin(ego); tokens]) for M scene-steps → (M, d).
+    /// The ego's own token is always a key, so a scene with no other token is well defined.
+    pub fn forward(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<Tensor> {
+        let split = |x: &Tensor, at: usize, len: usize| x.narrow(D::Minus1, at, len)?.contiguous();
+        let p = POSE_FEATURES;
+        let actor = |x: &Tensor, pose: &Tokenizer, mode: &mut Mode| -> Result<Tensor> {
+            self.agent.forward(&split(x, p, AGENT_FEATURES)?, mode)? + pose.forward(&split(x, 0, p)?, mode)?
+        };
+        let ego = self.agent.forward(&scene.ego, mode)?;
+        let neighbors = actor(&scene.neighbors, &self.pose_neighbor, mode)?;
+        let pedestrians = actor(&scene.pedestrians, &self.pose_pedestrian, mode)?;
+        let lane_desc = LANE_TOKEN - p;
+        let lanes = (self.lane.forward(&split(&scene.lanes, p, lane_desc)?, mode)?
+            + self.pose_lane.forward(&split(&scene.lanes, 0, p)?, mode)?)?;
+        let stop_desc = STOP_TOKEN - p - SIGNAL_STATES.len();
+        let stops = ((self.stop.forward(&split(&scene.stop_lines, p, stop_desc)?, mode)?
+            + self.pose_stop.forward(&split(&scene.stop_lines, 0, p)?, mode)?)?
+            + self.signal.forward(&split(&scene.stop_lines, p + stop_desc, SIGNAL_STATES.len())?, mode)?)?;
+        let kv = Tensor::cat(&[&ego.unsqueeze(1)?, &neighbors, &pedestrians, &lanes, &stops], 1)?;
+        let mut x = ego;
+        for layer in &self.layers {
+            x = layer.forward(&x, &kv, &scene.key_bias, mode)?;
+        }
+        Ok(x)
+    }
+}
+
+/// Stage 2: the latest embedding queries the history embeddings, to which the learned
+/// relative-position embedding RPE(Δx, Δy, sin Δθ, cos Δθ, Δt) is added (so it enters both
+/// keys and values).
+#[derive(Debug, Clone)]
+pub struct TemporalDecoder {
+    rpe_in: Linear,
+    rpe_out: Linear,
+    layers: Vec<CrossAttentionLayer>,
+}
+
+impl TemporalDecoder {
+    /// The decoder of `cfg`.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let d = cfg.d_model;
+        let layers = (0..cfg.temporal_layers)
+            .map(|i| CrossAttentionLayer::load(vb.pp(format!("layer{i}")), cfg, cfg.temporal_heads))
+            .collect::<Result<_>>()?;
+        Ok(TemporalDecoder {
+            rpe_in: linear(RPE_FEATURES, d, vb.pp("rpe_in"))?,
+            rpe_out: linear(d, d, vb.pp("rpe_out"))?,
+            layers,
+        })
+    }
+
+    /// RPE^{t,τ} for (Q, W, RPE_FEATURES) relative poses → (Q, W, d).
+    pub fn rpe(&self, relative: &Tensor) -> Result<Tensor> {
+        let h = candle_nn::ops::leaky_relu(&apply(&self.rpe_in, relative)?, LEAKY_SLOPE)?;
+        apply(&self.rpe_out, &h)
+    }
+
+    /// `query` (Q, d) = e_t; `history` (Q, W, d) = e_τ newest first; `relative` (Q, W, 5);
+    /// `bias` (Q, W) → h_t (Q, d).
+    pub fn forward(
+        &self,
+        query: &Tensor,
+        history: &Tensor,
+        relative: &Tensor,
+        bias: &Tensor,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let kv = (history + self.rpe(relative)?)?;
+        let mut x = query.clone();
+        for layer in &self.layers {
+            x = layer.forward(&x, &kv, bias, mode)?;
+        }
+        Ok(x)
+    }
+}
+
+/// The GMM head: a separate mixture-logit layer, and per mode a mean (μx, μy) and diagonal
+/// log-scales (log σx, log σy) of the next displacement in the current ego frame, metres.
+#[derive(Debug, Clone)]
+pub struct GmmHead {
+    logits: Linear,
+    params: Linear,
+    mixtures: usize,
+    log_sigma_range: (f64, f64),
+}
+
+impl GmmHead {
+    /// K = `cfg.mixtures` modes.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(GmmHead {
+            logits: linear(cfg.d_model, cfg.mixtures, vb.pp("logits"))?,
+            params: linear(cfg.d_model, 4 * cfg.mixtures, vb.pp("params"))?,
+            mixtures: cfg.mixtures,
+            log_sigma_range: cfg.log_sigma_range,
+        })
+    }
+
+    /// The mixture of every row of `h` (Q, d).
+    pub fn forward(&self, h: &Tensor) -> Result<Gmm> {
+        let q = h.dim(0)?;
+        let logits = self.logits.forward(h)?;
+        let params = self.params.forward(h)?.reshape((q, self.mixtures, 4))?;
+        let mu = params.narrow(2, 0, 2)?;
+        let (lo, hi) = self.log_sigma_range;
+        let log_sigma = params.narrow(2, 2, 2)?.clamp(lo, hi)?;
+        Ok(Gmm { logits, mu, log_sigma })
+    }
+}
+
+/// The PhaseShift backbone.
+#[derive(Debug, Clone)]
+pub struct PhaseShift {
+    /// Its configuration.
+    pub config: ModelConfig,
+    /// Stage 1.
+    pub spatial: SpatialEncoder,
+    /// Stage 2.
+    pub temporal: TemporalDecoder,
+    /// The output distribution.
+    pub head: GmmHead,
+    device: Device,
+    dtype: DType,
+}
+
+impl PhaseShift {
+    /// The backbone of `cfg` with its weights under `vb`.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        cfg.validate()?;
+        Ok(PhaseShift {
+            config: cfg.clone(),
+            spatial: SpatialEncoder::load(vb.pp("spatial"), cfg)?,
+            temporal: TemporalDecoder::load(vb.pp("temporal"), cfg)?,
+            head: GmmHead::load(vb.pp("head"), cfg)?,
+            device: vb.device().clone(),
+            dtype: vb.dtype(),
+        })
+    }
+
+    /// A freshly initialised backbone and the [`VarMap`] holding its weights. The
+    /// initialisation is deterministic for `seed` (candle's CPU generator cannot be seeded):
+    /// every linear weight and bias is drawn from U(−1/√fan_in, 1/√fan_in) in name order,
+    /// layer norms start at (1, 0).
+    pub fn init(cfg: &ModelConfig, seed: u64, dtype: DType, device: &Device) -> Result<(Self, VarMap)> {
+        let varmap = VarMap::new();
+        let model = Self::load(VarBuilder::from_varmap(&varmap, dtype, device), cfg)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let vars = varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = vars.keys().collect();
+        names.sort();
+        let fan_in = |name: &str| -> usize {
+            let weight = name.rsplit_once('.').map(|(p, _)| format!("{p}.weight")).unwrap_or_default();
+            vars.get(&weight).and_then(|w| w.dims().get(1).copied()).unwrap_or(1)
+        };
+        for name in names {
+            if name.contains(".norm") {
+                continue;
+            }
+            let var: &Var = &vars[name];
+            let bound = 1.0 / (fan_in(name) as f64).sqrt();
+            let values: Vec<f64> = (0..var.elem_count()).map(|_| rng.random_range(-bound..bound)).collect();
+            var.set(&Tensor::from_vec(values, var.shape(), device)?.to_dtype(dtype)?)?;
+        }
+        drop(vars);
+        Ok((model, varmap))
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The weights' dtype.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// Teacher-forced forward pass: the predicted mixture of every query of `batch`.
+    pub fn forward(&self, batch: &Batch, mode: &mut Mode) -> Result<Gmm> {
+        let e = self.spatial.forward(&batch.scene, mode)?;
+        let (bq, w) = batch.key_bias.dims2()?;
+        let query = e.index_select(&batch.query_index, 0)?;
+        let history = e.index_select(&batch.key_index, 0)?.reshape((bq, w, self.config.d_model))?;
+        let h = self.temporal.forward(&query, &history, &batch.relative, &batch.key_bias, mode)?;
+        self.head.forward(&h)
+    }
+
+    /// The masked GMM NLL of `batch`'s targets (mean over valid targets, nats).
+    pub fn loss(&self, batch: &Batch, mode: &mut Mode) -> Result<Tensor> {
+        self.forward(batch, mode)?.nll(&batch.targets, &batch.target_mask)
+    }
+}

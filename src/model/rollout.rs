@@ -1,0 +1,212 @@
+//! Seeded autoregressive rollout of N samples per scenario, batched together.
+//!
+//! At every step each sample's mixture is evaluated, a mode is drawn and then a displacement
+//! from its Gaussian (so the mode may switch between steps); the generated state is fed back:
+//! the new ego pose asks the [`SceneSource`] for the replayed context at that pose and step,
+//! the ego descriptor takes the generated speed and yaw rate, and the relative poses of the
+//! history are recomputed from the generated states. Embeddings of past steps are cached (a
+//! step's spatial embedding does not depend on other steps), so each step encodes one new
+//! scene per sample.
+
+use std::collections::VecDeque;
+
+use candle_core::{Result, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::data::AgentClass;
+use crate::harmonize::{Pose, SceneTokens, wrap_angle};
+
+use super::batch::{MASKED, RPE_FEATURES, SceneTensors, relative_pose};
+use super::gmm::HostMixture;
+use super::phaseshift::{Mode, PhaseShift};
+
+/// One scenario: the ego's observed history, oldest first; the last element is the current
+/// state the rollout starts from. Only the last T_h steps are used.
+#[derive(Debug, Clone, Copy)]
+pub struct Scenario<'a> {
+    /// Observed tokens.
+    pub tokens: &'a [SceneTokens],
+    /// Observed poses, site frame.
+    pub poses: &'a [Pose],
+    /// Absolute step of the last observed element.
+    pub step: i64,
+}
+
+/// Supplies the replayed scene (neighbours, pedestrians, map, signals) around a generated ego
+/// pose at an absolute step. The rollout overwrites `out.ego` afterwards.
+pub trait SceneSource {
+    /// Writes the tokens of `scenario` around `pose` at `step` into `out`.
+    fn scene(&mut self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens);
+}
+
+impl<F: FnMut(usize, Pose, i64, &mut SceneTokens)> SceneSource for F {
+    fn scene(&mut self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens) {
+        self(scenario, pose, step, out)
+    }
+}
+
+/// How to roll out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutConfig {
+    /// Samples N per scenario.
+    pub samples: usize,
+    /// Generated steps H.
+    pub horizon: usize,
+    /// Seed of the sampling generator: the same seed gives the same trajectories.
+    pub seed: u64,
+    /// Divides the generated speed in the ego descriptor (the harmonizer's speed scale).
+    pub speed_scale_mps: f64,
+    /// Below this displacement the heading is kept instead of following the step's direction.
+    pub min_heading_step_m: f64,
+    /// Keep every step's mixtures (for likelihoods).
+    pub record_mixtures: bool,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        RolloutConfig {
+            samples: 6,
+            horizon: 100,
+            seed: 0,
+            speed_scale_mps: 20.0,
+            min_heading_step_m: 0.05,
+            record_mixtures: false,
+        }
+    }
+}
+
+/// The generated trajectories.
+#[derive(Debug, Clone)]
+pub struct Rollouts {
+    /// Samples per scenario.
+    pub samples: usize,
+    /// `trajectories[scenario][sample][k]`: the pose after generated step k + 1.
+    pub trajectories: Vec<Vec<Vec<Pose>>>,
+    /// Per generated step, when recorded: the mixture each row sampled from, row =
+    /// scenario × samples + sample, displacement in the frame of that row's previous pose.
+    pub mixtures: Vec<HostMixture>,
+}
+
+/// Index of the speed and yaw-rate fields of an agent descriptor.
+const SPEED: usize = AgentClass::ALL.len();
+
+/// Rolls every scenario out `cfg.samples` times for `cfg.horizon` steps.
+pub fn rollout<S: SceneSource + ?Sized>(
+    model: &PhaseShift,
+    scenarios: &[Scenario<'_>],
+    cfg: &RolloutConfig,
+    source: &mut S,
+) -> Result<Rollouts> {
+    let mcfg = &model.config;
+    let (w, d, n) = (mcfg.history_steps, mcfg.d_model, cfg.samples);
+    let rows = scenarios.len() * n;
+    let mut out = Rollouts {
+        samples: n,
+        trajectories: vec![vec![Vec::with_capacity(cfg.horizon); n]; scenarios.len()],
+        mixtures: Vec::new(),
+    };
+    if rows == 0 || cfg.horizon == 0 {
+        return Ok(out);
+    }
+    for s in scenarios {
+        if s.tokens.is_empty() || s.tokens.len() != s.poses.len() {
+            candle_core::bail!("a scenario needs as many tokens as poses, at least one");
+        }
+    }
+    let (device, dtype) = (model.device().clone(), model.dtype());
+    let mut mode = Mode::Eval;
+
+    // Encode each scenario's observed history once.
+    let used: Vec<&[SceneTokens]> = scenarios.iter().map(|s| &s.tokens[s.tokens.len().saturating_sub(w)..]).collect();
+    let scene = SceneTensors::new(used.iter().flat_map(|t| t.iter()).collect::<Vec<_>>().into_iter(), dtype, &device)?;
+    let emb = model.spatial.forward(&scene, &mut mode)?.detach();
+    let mut offsets = Vec::with_capacity(scenarios.len());
+    let mut acc = 0u32;
+    for t in &used {
+        offsets.push(acc);
+        acc += t.len() as u32;
+    }
+    let mut index = Vec::with_capacity(rows * w);
+    let mut bias = vec![MASKED; rows * w];
+    let mut poses: Vec<VecDeque<Pose>> = Vec::with_capacity(rows);
+    let mut egos = Vec::with_capacity(rows);
+    for (si, s) in scenarios.iter().enumerate() {
+        let len = used[si].len();
+        let p0 = s.poses.len() - len;
+        for _ in 0..n {
+            let r = poses.len();
+            for back in 0..w {
+                index.push(if back < len { offsets[si] + (len - 1 - back) as u32 } else { offsets[si] });
+                if back < len {
+                    bias[r * w + back] = 0.0;
+                }
+            }
+            poses.push(s.poses[p0..].iter().rev().copied().collect());
+            egos.push(s.tokens[s.tokens.len() - 1].ego);
+        }
+    }
+    let mut history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut buffer = vec![SceneTokens::default(); rows];
+    let mut relative = vec![0f32; rows * w * RPE_FEATURES];
+    for k in 0..cfg.horizon {
+        for (r, p) in poses.iter().enumerate() {
+            let query = p[0];
+            for (back, key) in p.iter().enumerate().take(w) {
+                let at = (r * w + back) * RPE_FEATURES;
+                relative[at..at + RPE_FEATURES].copy_from_slice(&relative_pose(&query, key, back, mcfg));
+            }
+        }
+        let rel = Tensor::from_slice(&relative, (rows, w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
+        let key_bias = Tensor::from_slice(&bias, (rows, w), &device)?.to_dtype(dtype)?;
+        let query = history.narrow(1, 0, 1)?.squeeze(1)?;
+        let h = model.temporal.forward(&query, &history, &rel, &key_bias, &mut mode)?;
+        let mixture = model.head.forward(&h)?.to_host()?;
+        for r in 0..rows {
+            let (_, disp) = mixture.sample(r, &mut rng);
+            let prev = poses[r][0];
+            let (sin, cos) = prev.heading_rad.sin_cos();
+            let step_len = disp[0].hypot(disp[1]);
+            let heading = if step_len > cfg.min_heading_step_m {
+                wrap_angle(prev.heading_rad + disp[1].atan2(disp[0]))
+            } else {
+                prev.heading_rad
+            };
+            let next = Pose {
+                x_m: prev.x_m + cos * disp[0] - sin * disp[1],
+                y_m: prev.y_m + sin * disp[0] + cos * disp[1],
+                heading_rad: heading,
+            };
+            let ego = &mut egos[r];
+            ego[SPEED] = (step_len / mcfg.dt_s / cfg.speed_scale_mps) as f32;
+            ego[SPEED + 1] = (wrap_angle(heading - prev.heading_rad) / mcfg.dt_s) as f32;
+            ego[SPEED + 2] = 1.0;
+            ego[SPEED + 3] = 1.0;
+            poses[r].push_front(next);
+            poses[r].truncate(w);
+            out.trajectories[r / n][r % n].push(next);
+        }
+        if cfg.record_mixtures {
+            out.mixtures.push(mixture);
+        }
+        if k + 1 == cfg.horizon {
+            break;
+        }
+        for (r, tokens) in buffer.iter_mut().enumerate() {
+            let si = r / n;
+            let step = scenarios[si].step + k as i64 + 1;
+            tokens.ego = egos[r];
+            source.scene(si, poses[r][0], step, tokens);
+            tokens.ego = egos[r];
+        }
+        let scene = SceneTensors::new(buffer.iter(), dtype, &device)?;
+        let e = model.spatial.forward(&scene, &mut mode)?.detach();
+        history = Tensor::cat(&[&e.unsqueeze(1)?, &history.narrow(1, 0, w - 1)?], 1)?;
+        for r in 0..rows {
+            bias.copy_within(r * w..r * w + w - 1, r * w + 1);
+            bias[r * w] = 0.0;
+        }
+    }
+    Ok(out)
+}
