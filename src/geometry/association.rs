@@ -12,7 +12,8 @@ use crate::data::{CanonicalSignal, Recording};
 const NEAR_LINE_M: f64 = 3.0;
 
 /// How well `group` explains a movement: the share of line crossings under green or yellow
-/// plus the mean share of its queue heads' stopped time under red.
+/// plus the mean share of its queue heads' stopped time under red, plus the share of heads
+/// released by a green onset.
 fn score(recording: &Recording, group: &str, passes: &[f64], held: &[(f64, f64)]) -> f64 {
     let ok = passes
         .iter()
@@ -29,7 +30,26 @@ fn score(recording: &Recording, group: &str, passes: &[f64], held: &[(f64, f64)]
     } else {
         held.iter().map(|&(t0, t1)| red_share(recording, group, t0, t1)).sum::<f64>() / held.len() as f64
     };
-    pass + hold
+    // A held queue is released by its own group's green: the head moves off within a few
+    // seconds of a green onset.
+    let release = if held.is_empty() {
+        0.0
+    } else {
+        held.iter().filter(|&&(_, t1)| green_onset_near(recording, group, t1)).count() as f64 / held.len() as f64
+    };
+    pass + hold + release
+}
+
+/// Whether `group` turned green in `[t - 6 s, t + 1 s]`.
+fn green_onset_near(recording: &Recording, group: &str, t: f64) -> bool {
+    let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return false };
+    let mapping = &recording.signal_mapping;
+    let lo = log.changes.partition_point(|c| c.t_s < t - 6.0);
+    (lo..log.changes.len()).take_while(|&i| log.changes[i].t_s <= t + 1.0).any(|i| {
+        let now = mapping.canonical(group, &log.changes[i].raw_state).is_green();
+        let before = i > 0 && mapping.canonical(group, &log.changes[i - 1].raw_state).is_green();
+        now && !before
+    })
 }
 
 /// Share of `[t0, t1]` during which `group` shows red, sampled every 0.5 s.
@@ -44,8 +64,29 @@ fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
     red as f64 / (n + 1) as f64
 }
 
+/// Share of `group`'s green changes that are protected greens.
+fn protected_share(recording: &Recording, group: &str) -> f64 {
+    let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return 0.0 };
+    let states: Vec<CanonicalSignal> =
+        log.changes.iter().map(|c| recording.signal_mapping.canonical(group, &c.raw_state)).collect();
+    let greens = states.iter().filter(|s| s.is_green()).count();
+    if greens == 0 {
+        return 0.0;
+    }
+    states.iter().filter(|s| **s == CanonicalSignal::ProtectedGreen).count() as f64 / greens as f64
+}
+
+/// Scores closer than this to a movement's best are ties: groups the data cannot tell apart.
+const TIE: f64 = 0.05;
+
 /// Infers each movement's signal group (`None` without a stop estimate or without signals) and
 /// refines each stop estimate to the queue heads that its group's red held.
+///
+/// Each movement scores every group from its own queue and crossings. Groups with identical
+/// timing tie; ties are broken by two priors: a signal head faces one approach (a group already
+/// holding movements of another entry zone is avoided, one holding this zone's is preferred),
+/// and an approach whose vehicles yield past the stop line is served by a permissive green,
+/// any other by a protected one.
 pub fn associate(
     recording: &Recording,
     grouping: &Grouping,
@@ -54,15 +95,17 @@ pub fn associate(
     stops: &mut [Option<StopEstimate>],
 ) -> Vec<Option<String>> {
     let groups: Vec<&str> = recording.signals.iter().map(|l| l.group_id.as_str()).collect();
-    movements
+    if groups.is_empty() {
+        return vec![None; movements.len()];
+    }
+    let protected: Vec<f64> = groups.iter().map(|g| protected_share(recording, g)).collect();
+    // Scores per movement (None without a stop estimate).
+    let scores: Vec<Option<Vec<f64>>> = movements
         .iter()
         .zip(members)
-        .zip(stops.iter_mut())
+        .zip(stops.iter())
         .map(|((m, idx), stop)| {
-            let stop = stop.as_mut()?;
-            if groups.is_empty() {
-                return None;
-            }
+            let stop = stop.as_ref()?;
             let cum = path::cumulative(&m.polyline);
             let passes: Vec<f64> = spread(idx, 80)
                 .iter()
@@ -88,22 +131,64 @@ pub fn associate(
                 .filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M)
                 .map(|h| (h.t0, h.t1))
                 .collect();
-            let best = groups
-                .iter()
-                .map(|g| (score(recording, g, &passes, &held), *g))
-                .max_by(|a, b| a.0.total_cmp(&b.0).then_with(|| b.1.cmp(a.1)))?;
-            let group = best.1.to_string();
-            let mut red_held: Vec<f64> = stop
-                .heads
-                .iter()
-                .filter(|h| (h.s - stop.s).abs() <= 6.0 && red_share(recording, &group, h.t0, h.t1) >= 0.5)
-                .map(|h| h.s)
-                .collect();
-            if !red_held.is_empty() {
-                red_held.sort_by(f64::total_cmp);
-                stop.s = red_held[red_held.len() / 2];
-            }
-            Some(group)
+            Some(groups.iter().map(|g| score(recording, g, &passes, &held)).collect())
         })
-        .collect()
+        .collect();
+    // Approaches whose vehicles wait past their stop line (yielding inside the junction) are
+    // served by permissive greens; the others by protected ones.
+    let mut yielding: std::collections::BTreeSet<&str> = std::collections::BTreeSet::new();
+    for (m, stop) in movements.iter().zip(stops.iter()) {
+        if let Some(stop) = stop
+            && stop.heads.iter().filter(|h| h.s > stop.s + 4.0).count() >= 2
+        {
+            yielding.insert(m.entry_zone.as_str());
+        }
+    }
+    // Most decisive movements first (largest support).
+    let mut order: Vec<usize> = (0..movements.len()).filter(|&i| scores[i].is_some()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(movements[i].support));
+    let mut owner: Vec<Option<String>> = vec![None; groups.len()];
+    let mut out: Vec<Option<String>> = vec![None; movements.len()];
+    for i in order {
+        let sc = scores[i].as_ref().unwrap();
+        let best = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let zone = &movements[i].entry_zone;
+        let permissive = yielding.contains(zone.as_str());
+        let pick = (0..groups.len())
+            .filter(|&g| sc[g] >= best - TIE)
+            .max_by(|&a, &b| {
+                let rank = |g: usize| {
+                    let own = match &owner[g] {
+                        Some(z) if z == zone => 2,
+                        None => 1,
+                        Some(_) => 0,
+                    };
+                    let share = (protected[g] * 10.0).round() as i64;
+                    let prot = if permissive { -share } else { share };
+                    (own, prot)
+                };
+                rank(a).cmp(&rank(b)).then_with(|| sc[a].total_cmp(&sc[b])).then_with(|| groups[b].cmp(groups[a]))
+            })
+            .unwrap();
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            let list: Vec<String> = groups.iter().zip(sc).map(|(g, v)| format!("{g}:{v:.2}")).collect();
+            tracing::debug!("association {} ({zone}) -> {} | {}", movements[i].id, groups[pick], list.join(" "));
+        }
+        owner[pick].get_or_insert_with(|| zone.clone());
+        out[i] = Some(groups[pick].to_string());
+    }
+    for (i, stop) in stops.iter_mut().enumerate() {
+        let (Some(stop), Some(group)) = (stop.as_mut(), out[i].as_deref()) else { continue };
+        let mut red_held: Vec<f64> = stop
+            .heads
+            .iter()
+            .filter(|h| (h.s - stop.s).abs() <= 6.0 && red_share(recording, group, h.t0, h.t1) >= 0.5)
+            .map(|h| h.s)
+            .collect();
+        if !red_held.is_empty() {
+            red_held.sort_by(f64::total_cmp);
+            stop.s = red_held[red_held.len() / 2];
+        }
+    }
+    out
 }

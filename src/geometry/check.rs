@@ -44,8 +44,15 @@ pub struct SiteCheck {
     pub lateral_error_p95_m: f64,
     /// Median stop-line error over truth stop points of matched movements, metres.
     pub stop_line_error_median_m: f64,
-    /// Share of matched movements whose inferred signal group governs them in truth.
+    /// Share of matched movements whose inferred signal group governs them in truth, or shows
+    /// the same canonical state as a group that does at least 99 % of the interval (groups the
+    /// data cannot tell apart).
     pub signal_association_accuracy: f64,
+    /// Share of matched movements whose inferred group label is exactly one that governs them.
+    pub signal_association_exact: f64,
+    /// Median signed stop-line error along the movement (positive: the induced line lies beyond
+    /// the truth stop point in the driving direction), metres.
+    pub stop_line_signed_median_m: f64,
     /// Induced movements matched to a truth movement.
     pub movements_matched: usize,
     /// Matched movements whose turn type agrees with the truth.
@@ -249,6 +256,8 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
     let mut stop_errors = Vec::new();
     let mut without_line = 0;
     let mut assoc_ok = 0;
+    let mut assoc_exact = 0;
+    let mut signed = Vec::new();
     let mut turn_ok = 0;
     let mut truth_groups: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
     for (g, ids) in &truth.signal_groups {
@@ -266,18 +275,32 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
         let line = geometry.stop_lines.iter().find(|l| l.movement_ids.contains(&m.id));
         for sp in &tm.stop_points {
             match line {
-                Some(l) => stop_errors.push(path::segment_distance(*sp, l.segment[0], l.segment[1])),
+                Some(l) => {
+                    stop_errors.push(path::segment_distance(*sp, l.segment[0], l.segment[1]));
+                    let cum = path::cumulative(&m.polyline);
+                    let mid = [(l.segment[0][0] + l.segment[1][0]) / 2.0, (l.segment[0][1] + l.segment[1][1]) / 2.0];
+                    let s_line = path::project(&m.polyline, &cum, mid).0;
+                    let s_truth = path::project(&m.polyline, &cum, *sp).0;
+                    signed.push(s_line - s_truth);
+                }
                 None => without_line += 1,
             }
         }
         let inferred = geometry.signal_group_of(&m.id);
         let governs = truth_groups.get(tm.id.as_str());
-        let ok = match (inferred, governs) {
+        let exact = match (inferred, governs) {
             (Some(g), Some(gs)) => gs.contains(&g),
             (None, None) => true,
             _ => false,
         };
-        if ok {
+        let equivalent = match (inferred, governs) {
+            (Some(g), Some(gs)) => gs.iter().any(|t| same_states(recording, g, t)),
+            _ => false,
+        };
+        if exact {
+            assoc_exact += 1;
+        }
+        if exact || equivalent {
             assoc_ok += 1;
         }
     }
@@ -292,6 +315,8 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
         lateral_error_p95_m: quantile(&lateral, 0.95),
         stop_line_error_median_m: quantile(&stop_errors, 0.5),
         signal_association_accuracy: share(assoc_ok),
+        signal_association_exact: share(assoc_exact),
+        stop_line_signed_median_m: quantile(&signed, 0.5),
         movements_matched: pairs.len(),
         turn_accuracy: share(turn_ok),
         missing: (0..truth.movements.len())
@@ -311,6 +336,21 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
     };
     row.misses = misses(&row);
     row
+}
+
+/// Whether groups `a` and `b` show the same canonical state for at least 99 % of the
+/// recording (sampled every second).
+pub fn same_states(recording: &Recording, a: &str, b: &str) -> bool {
+    if a == b {
+        return true;
+    }
+    let Some((t0, t1)) = recording.time_span_s() else { return false };
+    let n = ((t1 - t0).max(0.0) as usize).max(1);
+    let agree = (0..n).filter(|k| {
+        let t = t0 + *k as f64;
+        recording.signal_at(a, t) == recording.signal_at(b, t)
+    });
+    agree.count() as f64 >= 0.99 * n as f64
 }
 
 /// The targets a row misses.
@@ -374,4 +414,31 @@ pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>])
         }
     }
     counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Developer aid: `GEO_DIR=/tmp/bench cargo test --release --lib whole_recording -- --ignored
+    /// --nocapture` checks induction on whole recordings (not only their geometry interval).
+    #[test]
+    #[ignore]
+    fn whole_recording_check() {
+        let Ok(dir) = std::env::var("GEO_DIR") else { return };
+        for d in site_dirs(Path::new(&dir)).unwrap() {
+            let rec = store::read_dir(&d).unwrap();
+            let truth = SiteTruth::read(&d).unwrap();
+            let g = induce(&rec, &InduceConfig::default());
+            let row = check_site(&rec, &g, &truth);
+            println!("{}", serde_json::to_string_pretty(&row).unwrap());
+            for m in &g.movements {
+                println!("{} {:?} support {} group {:?}", m.id, m.turn, m.support, g.signal_group_of(&m.id));
+            }
+            for l in &g.stop_lines {
+                println!("stop line {:?} {:?} {:?}", l.segment, l.movement_ids, l.signal_group);
+            }
+            println!("truth groups {:?}", truth.signal_groups);
+        }
+    }
 }

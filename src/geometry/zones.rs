@@ -17,6 +17,7 @@ pub struct Region {
     /// Estimated centre of the observed region (site frame).
     pub center: P,
     r_max: Vec<f64>,
+    radius: f64,
 }
 
 impl Region {
@@ -52,7 +53,10 @@ impl Region {
             let r = raw[(b + 1) % BINS];
             r_max[b] = raw[b].max(l.min(r));
         }
-        Region { center, r_max }
+        let mut sorted: Vec<f64> = r_max.iter().copied().filter(|r| *r > 0.0).collect();
+        sorted.sort_by(f64::total_cmp);
+        let radius = if sorted.is_empty() { 0.0 } else { sorted[(sorted.len() * 9 / 10).min(sorted.len() - 1)] };
+        Region { center, r_max, radius }
     }
 
     /// The edge distance in the direction of `p`.
@@ -62,18 +66,16 @@ impl Region {
     }
 
     /// Whether `p` lies within `margin_m` of the observed edge.
+    /// Only directions in which the observed region reaches at least 80 % of its overall radius
+    /// have an edge that roads cross; between the legs the farthest sample is near the junction.
     pub fn at_edge(&self, p: P, margin_m: f64) -> bool {
-        dist(p, self.center) >= self.edge_radius(p) - margin_m
+        let edge = self.edge_radius(p);
+        edge >= 0.8 * self.radius && dist(p, self.center) >= edge - margin_m
     }
 
-    /// The overall radius (median edge distance over directions with samples).
+    /// The overall radius (the 90th percentile of the per-direction edge distance).
     pub fn radius(&self) -> f64 {
-        let mut r: Vec<f64> = self.r_max.iter().copied().filter(|r| *r > 0.0).collect();
-        if r.is_empty() {
-            return 0.0;
-        }
-        r.sort_by(f64::total_cmp);
-        r[r.len() / 2]
+        self.radius
     }
 }
 
@@ -173,16 +175,22 @@ pub fn zone_box(center: P, points: &[P], margin_m: f64) -> Vec<P> {
     let a = sy.atan2(sx);
     let u = [a.cos(), a.sin()];
     let v = [-a.sin(), a.cos()];
-    let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    // Robust extent: the 3rd to 97th percentile of the points along and across the leg.
+    let mut us = Vec::with_capacity(points.len());
+    let mut vs = Vec::with_capacity(points.len());
     for p in points {
         let d = [p[0] - center[0], p[1] - center[1]];
-        let pu = d[0] * u[0] + d[1] * u[1];
-        let pv = d[0] * v[0] + d[1] * v[1];
-        u0 = u0.min(pu);
-        u1 = u1.max(pu);
-        v0 = v0.min(pv);
-        v1 = v1.max(pv);
+        us.push(d[0] * u[0] + d[1] * u[1]);
+        vs.push(d[0] * v[0] + d[1] * v[1]);
     }
+    let range = |x: &mut Vec<f64>| {
+        x.sort_by(f64::total_cmp);
+        let n = x.len();
+        let lo = if n >= 30 { x[n * 3 / 100] } else { x[0] };
+        let hi = if n >= 30 { x[n - 1 - n * 3 / 100] } else { x[n - 1] };
+        (lo, hi)
+    };
+    let ((u0, u1), (v0, v1)) = (range(&mut us), range(&mut vs));
     let (u0, u1, v0, v1) = (u0 - margin_m, u1 + margin_m, v0 - margin_m, v1 + margin_m);
     let at = |pu: f64, pv: f64| {
         [center[0] + pu * u[0] + pv * v[0], center[1] + pu * u[1] + pv * v[1]]
