@@ -4,6 +4,7 @@
 //! Nothing here is needed at serve time.
 
 pub mod generate;
+pub mod sensing;
 pub mod sites;
 pub mod stats;
 pub mod truth;

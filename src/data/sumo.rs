@@ -271,29 +271,31 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
     let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
     let builder =
         ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ImportError::unreadable(&name, e))?;
-    let wanted = [
-        "timestep_time",
-        "vehicle_id",
-        "vehicle_x",
-        "vehicle_y",
-        "vehicle_angle",
-        "vehicle_type",
-        "vehicle_speed",
-        "vehicle_lane",
-    ];
-    let required = &wanted[..6];
+    // SUMO names the flat columns after the first element it wrote: `vehicle_*` normally,
+    // `person_*` when a person came first; either way every road user is in them.
     let schema = builder.parquet_schema();
+    let names: Vec<String> = schema.columns().iter().map(|c| c.path().string()).collect();
+    let prefix = ["vehicle", "person"]
+        .into_iter()
+        .find(|p| names.iter().any(|n| *n == format!("{p}_id")))
+        .ok_or_else(|| {
+            ImportError::invalid(
+                Location::file(&name),
+                "missing column vehicle_id (or person_id): is this SUMO FCD parquet output?",
+            )
+        })?;
+    let col_name = |field: &str| {
+        if field == "timestep_time" { field.to_string() } else { format!("{prefix}_{field}") }
+    };
+    let wanted = ["timestep_time", "id", "x", "y", "angle", "type", "speed", "lane"].map(col_name);
     let mut leaves = Vec::new();
-    let mut present = Vec::new();
-    for (i, col) in schema.columns().iter().enumerate() {
-        let col_name = col.path().string();
-        if wanted.contains(&col_name.as_str()) {
+    for (i, n) in names.iter().enumerate() {
+        if wanted.contains(n) {
             leaves.push(i);
-            present.push(col_name);
         }
     }
-    for r in required {
-        if !present.iter().any(|p| p == r) {
+    for r in &wanted[..6] {
+        if !names.contains(r) {
             return Err(ImportError::invalid(
                 Location::file(&name),
                 format!("missing column {r} (is this SUMO FCD parquet output?)"),
@@ -328,14 +330,15 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
             }
         };
         let missing = |n: &str| ImportError::invalid(Location::file(&name), format!("missing column {n}"));
-        let t = float("timestep_time")?.ok_or_else(|| missing("timestep_time"))?;
-        let ids = text("vehicle_id")?.ok_or_else(|| missing("vehicle_id"))?;
-        let x = float("vehicle_x")?.ok_or_else(|| missing("vehicle_x"))?;
-        let y = float("vehicle_y")?.ok_or_else(|| missing("vehicle_y"))?;
-        let angle = float("vehicle_angle")?.ok_or_else(|| missing("vehicle_angle"))?;
-        let types = text("vehicle_type")?.ok_or_else(|| missing("vehicle_type"))?;
-        let speed = float("vehicle_speed")?;
-        let lane = text("vehicle_lane")?;
+        let [c_t, c_id, c_x, c_y, c_angle, c_type, c_speed, c_lane] = &wanted;
+        let t = float(c_t)?.ok_or_else(|| missing(c_t))?;
+        let ids = text(c_id)?.ok_or_else(|| missing(c_id))?;
+        let x = float(c_x)?.ok_or_else(|| missing(c_x))?;
+        let y = float(c_y)?.ok_or_else(|| missing(c_y))?;
+        let angle = float(c_angle)?.ok_or_else(|| missing(c_angle))?;
+        let types = text(c_type)?.ok_or_else(|| missing(c_type))?;
+        let speed = float(c_speed)?;
+        let lane = text(c_lane)?;
         for i in 0..batch.num_rows() {
             let file_row = row_base + i;
             // A time step without road users is one row with a null id.
@@ -786,6 +789,14 @@ mod tests {
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect()
+    }
+
+    /// When a person is the first road user SUMO writes, the columns are `person_*`.
+    #[test]
+    fn person_first_parquet_reads_the_same_way() {
+        let data = read_fcd_parquet_data(&fixture("fcd_person_first.parquet"), &fixture_classes()).unwrap();
+        assert!(data.tracks.iter().any(|t| t.class == AgentClass::Pedestrian));
+        assert!(data.tracks.iter().any(|t| t.class == AgentClass::Car));
     }
 
     #[test]

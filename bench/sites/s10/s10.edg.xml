@@ -1,0 +1,13 @@
+<!-- written by bench/sites/make_defs.py -->
+<edges>
+    <edge id="N_in" from="fN" to="C" numLanes="2" speed="11.1" sidewalkWidth="2.5"/>
+    <edge id="N_out" from="C" to="fN" numLanes="2" speed="11.1" sidewalkWidth="2.5"/>
+    <edge id="E_up" from="fE" to="bE" numLanes="2" speed="13.9" sidewalkWidth="2.5"/>
+    <edge id="E_in" from="bE" to="C" numLanes="3" speed="13.9" sidewalkWidth="2.5"/>
+    <edge id="E_out" from="C" to="fE" numLanes="2" speed="13.9" sidewalkWidth="2.5"/>
+    <edge id="S_in" from="fS" to="C" numLanes="2" speed="11.1" sidewalkWidth="2.5"/>
+    <edge id="S_out" from="C" to="fS" numLanes="2" speed="11.1" sidewalkWidth="2.5"/>
+    <edge id="W_up" from="fW" to="bW" numLanes="2" speed="13.9" sidewalkWidth="2.5"/>
+    <edge id="W_in" from="bW" to="C" numLanes="3" speed="13.9" sidewalkWidth="2.5"/>
+    <edge id="W_out" from="C" to="fW" numLanes="2" speed="13.9" sidewalkWidth="2.5"/>
+</edges>

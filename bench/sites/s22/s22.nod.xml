@@ -1,0 +1,13 @@
+<!-- written by bench/sites/make_defs.py -->
+<nodes>
+    <node id="C" x="0.00" y="0.00" type="traffic_light" tl="C"/>
+    <node id="fN" x="0.00" y="200.00" type="priority"/>
+    <node id="bN" x="0.00" y="85.00" type="priority"/>
+    <node id="fS" x="-0.00" y="-200.00" type="priority"/>
+    <node id="bS" x="-0.00" y="-85.00" type="priority"/>
+    <node id="fE" x="200.00" y="0.00" type="priority"/>
+    <node id="bE" x="85.00" y="0.00" type="priority"/>
+    <node id="fW" x="-200.00" y="0.00" type="priority"/>
+    <node id="bW" x="-85.00" y="0.00" type="priority"/>
+    <node id="fX" x="141.42" y="-141.42" type="priority"/>
+</nodes>

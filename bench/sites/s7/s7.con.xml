@@ -1,0 +1,23 @@
+<!-- written by bench/sites/make_defs.py -->
+<connections>
+    <connection from="N_in" to="W_out" fromLane="1" toLane="1"/>
+    <connection from="N_in" to="S_out" fromLane="1" toLane="1"/>
+    <connection from="N_in" to="S_out" fromLane="2" toLane="2"/>
+    <connection from="N_in" to="E_out" fromLane="3" toLane="2"/>
+    <connection from="N_in" to="N_out" fromLane="3" toLane="2"/>
+    <connection from="E_in" to="N_out" fromLane="1" toLane="1"/>
+    <connection from="E_in" to="W_out" fromLane="1" toLane="1"/>
+    <connection from="E_in" to="W_out" fromLane="2" toLane="2"/>
+    <connection from="E_in" to="S_out" fromLane="3" toLane="2"/>
+    <connection from="E_in" to="E_out" fromLane="3" toLane="2"/>
+    <connection from="S_in" to="E_out" fromLane="1" toLane="1"/>
+    <connection from="S_in" to="N_out" fromLane="1" toLane="1"/>
+    <connection from="S_in" to="N_out" fromLane="2" toLane="2"/>
+    <connection from="S_in" to="W_out" fromLane="3" toLane="2"/>
+    <connection from="S_in" to="S_out" fromLane="3" toLane="2"/>
+    <connection from="W_in" to="S_out" fromLane="1" toLane="1"/>
+    <connection from="W_in" to="E_out" fromLane="1" toLane="1"/>
+    <connection from="W_in" to="E_out" fromLane="2" toLane="2"/>
+    <connection from="W_in" to="N_out" fromLane="3" toLane="2"/>
+    <connection from="W_in" to="W_out" fromLane="3" toLane="2"/>
+</connections>

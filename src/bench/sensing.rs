@@ -1,0 +1,282 @@
+//! The roadside-sensing layer: what a fixed camera with a tracker delivers instead of SUMO's
+//! ground truth.
+//!
+//! Applied per simulated road user: only samples inside a circular field of view are kept;
+//! positions get temporally correlated (AR(1)) noise; some detections are missed (gaps); some
+//! tracks are picked up late or lost early (they start or end inside the view); some vehicles
+//! are fragmented into two ids; heading is derived from the noisy positions (never SUMO's
+//! angle) and speed is derived or dropped. Everything is drawn from the caller's seeded RNG, so
+//! a seed reproduces the same recording.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::data::{AgentClass, DT_S, Sample};
+
+/// Sensing parameters of one site.
+#[derive(Debug, Clone, Copy)]
+pub struct SensingParams {
+    /// Field-of-view centre, SUMO frame, m.
+    pub center: [f64; 2],
+    /// Field-of-view radius, m.
+    pub radius_m: f64,
+    /// Position noise σ for vehicles, m (pedestrians get 60 %).
+    pub noise_sigma_m: f64,
+    /// Correlation time of the noise, s.
+    pub noise_tau_s: f64,
+    /// Probability per sample of starting a missed-detection gap.
+    pub miss_rate: f64,
+    /// Longest missed-detection gap, samples.
+    pub max_miss_len: usize,
+    /// Probability that a track is picked up late.
+    pub late_start_prob: f64,
+    /// Probability that a track is lost early.
+    pub early_end_prob: f64,
+    /// Probability that a vehicle track is split into two ids.
+    pub fragment_prob: f64,
+    /// Whether speed is reported.
+    pub reports_speed: bool,
+    /// Rotation applied to SUMO's frame, rad.
+    pub rotation_rad: f64,
+    /// Offset added after the rotation, m.
+    pub offset_m: [f64; 2],
+}
+
+impl SensingParams {
+    /// SUMO frame → site frame.
+    pub fn to_site(&self, p: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.rotation_rad.sin_cos();
+        [c * p[0] - s * p[1] + self.offset_m[0], s * p[0] + c * p[1] + self.offset_m[1]]
+    }
+}
+
+/// One sample of simulated truth: time (recording clock, s) and SUMO-frame position.
+#[derive(Debug, Clone, Copy)]
+pub struct TruthSample {
+    /// Time, s.
+    pub t_s: f64,
+    /// Position, m, SUMO frame.
+    pub p: [f64; 2],
+}
+
+/// Shortest sensed track kept, samples.
+pub const MIN_TRACK_SAMPLES: usize = 10;
+
+/// Senses one simulated road user: returns zero or more tracks (samples in the site frame).
+pub fn sense_track(
+    class: AgentClass,
+    truth: &[TruthSample],
+    params: &SensingParams,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Vec<Sample>> {
+    // 1. Field of view: contiguous runs of in-view, consecutive-step samples.
+    let inside = |p: [f64; 2]| {
+        let (dx, dy) = (p[0] - params.center[0], p[1] - params.center[1]);
+        dx * dx + dy * dy <= params.radius_m * params.radius_m
+    };
+    let mut runs: Vec<Vec<TruthSample>> = Vec::new();
+    let mut current: Vec<TruthSample> = Vec::new();
+    for s in truth {
+        let contiguous = current.last().is_some_and(|l| ((s.t_s - l.t_s) / DT_S).round() as i64 == 1);
+        if inside(s.p) && (current.is_empty() || contiguous) {
+            current.push(*s);
+        } else {
+            if current.len() >= MIN_TRACK_SAMPLES {
+                runs.push(std::mem::take(&mut current));
+            }
+            current.clear();
+            if inside(s.p) {
+                current.push(*s);
+            }
+        }
+    }
+    if current.len() >= MIN_TRACK_SAMPLES {
+        runs.push(current);
+    }
+
+    let mut out = Vec::new();
+    for mut run in runs {
+        // 2. Late pick-up and early loss.
+        if rng.random_bool(params.late_start_prob) {
+            let k = rng.random_range(10..40usize);
+            if run.len() > k + 3 * MIN_TRACK_SAMPLES {
+                run.drain(..k);
+            }
+        }
+        if rng.random_bool(params.early_end_prob) {
+            let k = rng.random_range(10..40usize);
+            if run.len() > k + 3 * MIN_TRACK_SAMPLES {
+                run.truncate(run.len() - k);
+            }
+        }
+        // 3. Fragmentation: one vehicle, two ids, a short gap between them.
+        let mut pieces = vec![run];
+        if class.is_vehicle() && pieces[0].len() >= 80 && rng.random_bool(params.fragment_prob) {
+            let run = pieces.pop().expect("one piece");
+            let n = run.len();
+            let cut = rng.random_range(n * 3 / 10..n * 7 / 10);
+            let gap = rng.random_range(3..10usize);
+            pieces.push(run[..cut].to_vec());
+            pieces.push(run[(cut + gap).min(n)..].to_vec());
+        }
+        for piece in pieces {
+            if piece.len() >= MIN_TRACK_SAMPLES {
+                out.push(observe(class, &piece, params, rng));
+            }
+        }
+    }
+    out
+}
+
+/// Noise, misses, frame change, derived heading and speed for one contiguous piece.
+fn observe(
+    class: AgentClass,
+    piece: &[TruthSample],
+    params: &SensingParams,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Sample> {
+    let sigma = if class.is_vehicle() { params.noise_sigma_m } else { 0.6 * params.noise_sigma_m };
+    let rho = (-DT_S / params.noise_tau_s).exp();
+    let std_normal = Normal::new(0.0, 1.0).expect("valid normal");
+    let innovation = sigma * (1.0 - rho * rho).sqrt();
+    let mut e = [sigma * std_normal.sample(rng), sigma * std_normal.sample(rng)];
+    let mut observed: Vec<(f64, [f64; 2])> = Vec::with_capacity(piece.len());
+    let mut miss_left = 0usize;
+    let last = piece.len() - 1;
+    for (i, s) in piece.iter().enumerate() {
+        e[0] = rho * e[0] + innovation * std_normal.sample(rng);
+        e[1] = rho * e[1] + innovation * std_normal.sample(rng);
+        if i > 0 && i < last {
+            if miss_left > 0 {
+                miss_left -= 1;
+                continue;
+            }
+            if rng.random_bool(params.miss_rate) {
+                miss_left = rng.random_range(1..=params.max_miss_len) - 1;
+                continue;
+            }
+        }
+        let p = params.to_site([s.p[0] + e[0], s.p[1] + e[1]]);
+        observed.push((s.t_s, p));
+    }
+    derive_kinematics(class, &observed, params.reports_speed)
+}
+
+/// Heading (and speed) from positions: central differences over about ±0.5 s; while the road
+/// user barely moves, the last heading is kept.
+fn derive_kinematics(class: AgentClass, observed: &[(f64, [f64; 2])], reports_speed: bool) -> Vec<Sample> {
+    let half_window = 0.5;
+    let min_disp = if class.is_vehicle() { 1.0 } else { 0.5 };
+    let n = observed.len();
+    let mut headings: Vec<Option<f64>> = vec![None; n];
+    let mut speeds: Vec<Option<f64>> = vec![None; n];
+    let (mut lo, mut hi) = (0usize, 0usize);
+    for i in 0..n {
+        let t = observed[i].0;
+        while observed[lo].0 < t - half_window - 1e-9 {
+            lo += 1;
+        }
+        hi = hi.max(i);
+        while hi + 1 < n && observed[hi + 1].0 <= t + half_window + 1e-9 {
+            hi += 1;
+        }
+        let (a, b) = (observed[lo], observed[hi]);
+        let dt = b.0 - a.0;
+        if dt <= 0.0 {
+            continue;
+        }
+        let (dx, dy) = (b.1[0] - a.1[0], b.1[1] - a.1[1]);
+        let d = dx.hypot(dy);
+        speeds[i] = Some(d / dt);
+        if d >= min_disp {
+            headings[i] = Some(dy.atan2(dx));
+        }
+    }
+    // Carry headings forward through stops, then back-fill the start.
+    let mut last: Option<f64> = None;
+    for h in headings.iter_mut() {
+        match h {
+            Some(v) => last = Some(*v),
+            None => *h = last,
+        }
+    }
+    if let Some(first) = headings.iter().flatten().next().copied() {
+        for h in headings.iter_mut() {
+            if h.is_some() {
+                break;
+            }
+            *h = Some(first);
+        }
+    }
+    observed
+        .iter()
+        .zip(headings.into_iter().zip(speeds))
+        .map(|(&(t, p), (h, v))| Sample {
+            t_s: t,
+            x_m: p[0],
+            y_m: p[1],
+            heading_rad: h,
+            speed_mps: if reports_speed { v } else { None },
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn params() -> SensingParams {
+        SensingParams {
+            center: [0.0, 0.0],
+            radius_m: 50.0,
+            noise_sigma_m: 0.3,
+            noise_tau_s: 0.8,
+            miss_rate: 0.01,
+            max_miss_len: 8,
+            late_start_prob: 0.0,
+            early_end_prob: 0.0,
+            fragment_prob: 0.0,
+            reports_speed: true,
+            rotation_rad: 1.0,
+            offset_m: [3000.0, -2000.0],
+        }
+    }
+
+    #[test]
+    fn straight_drive_is_clipped_noisy_and_headed() {
+        // 10 m/s eastwards from x = -100 to x = 100 along y = 0.
+        let truth: Vec<TruthSample> =
+            (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-100.0 + i as f64, 0.0] }).collect();
+        let p = params();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let tracks = sense_track(AgentClass::Car, &truth, &p, &mut rng);
+        assert_eq!(tracks.len(), 1);
+        let t = &tracks[0];
+        assert!(t.len() < 101 && t.len() > 70, "{}", t.len());
+        for s in t {
+            let back = [s.x_m - 3000.0, s.y_m + 2000.0];
+            assert!(back[0].hypot(back[1]) < 52.0);
+            let h = s.heading_rad.unwrap();
+            assert!((h - 1.0).abs() < 0.1, "{h}");
+            assert!((s.speed_mps.unwrap() - 10.0).abs() < 1.5);
+        }
+        // the first and last in-view samples are kept
+        assert!((t[0].t_s - 5.0).abs() < 1e-9);
+        // strictly increasing time with gaps allowed
+        assert!(t.windows(2).all(|w| w[1].t_s > w[0].t_s));
+    }
+
+    #[test]
+    fn fragmentation_gives_two_pieces() {
+        let truth: Vec<TruthSample> =
+            (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-40.0 + i as f64 * 0.4, 1.0] }).collect();
+        let mut p = params();
+        p.fragment_prob = 1.0;
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        assert_eq!(sense_track(AgentClass::Car, &truth, &p, &mut rng).len(), 2);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        assert_eq!(sense_track(AgentClass::Pedestrian, &truth, &p, &mut rng).len(), 1);
+    }
+}
