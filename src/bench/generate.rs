@@ -488,56 +488,6 @@ fn program_link_logs(phases: &[Phase]) -> Vec<SignalLog> {
     logs
 }
 
-/// Cycle mean, CoV and mean green split as `bench stats` measures them (reference group = the
-/// one with the longest median interval between green onsets).
-pub fn measure_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> (f64, f64, f64) {
-    let greens: Vec<Vec<(f64, f64)>> = signals
-        .iter()
-        .map(|log| {
-            let mut v = Vec::new();
-            let mut open: Option<f64> = None;
-            for c in &log.changes {
-                let g = mapping.canonical(&log.group_id, &c.raw_state).is_green();
-                match (g, open) {
-                    (true, None) => open = Some(c.t_s),
-                    (false, Some(s)) => {
-                        v.push((s, c.t_s));
-                        open = None;
-                    }
-                    _ => {}
-                }
-            }
-            if let (Some(s), Some(last)) = (open, log.changes.last()) {
-                v.push((s, last.t_s.max(s)));
-            }
-            v
-        })
-        .filter(|g: &Vec<(f64, f64)>| !g.is_empty())
-        .collect();
-    let median_gap = |g: &Vec<(f64, f64)>| {
-        let mut d: Vec<f64> = g.windows(2).map(|w| w[1].0 - w[0].0).collect();
-        d.sort_by(f64::total_cmp);
-        d[d.len() / 2]
-    };
-    let Some(reference) = greens.iter().filter(|g| g.len() >= 3).max_by(|a, b| median_gap(a).total_cmp(&median_gap(b)))
-    else {
-        return (0.0, 0.0, 0.0);
-    };
-    let cycles: Vec<(f64, f64)> = reference.windows(2).map(|w| (w[0].0, w[1].0)).collect();
-    let lengths: Vec<f64> = cycles.iter().map(|(a, b)| b - a).collect();
-    let mean = lengths.iter().sum::<f64>() / lengths.len() as f64;
-    let var = lengths.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / lengths.len() as f64;
-    let (mut sum, mut n) = (0.0, 0usize);
-    for g in &greens {
-        for &(c0, c1) in &cycles {
-            let green: f64 = g.iter().map(|&(a, b)| (b.min(c1) - a.max(c0)).max(0.0)).sum();
-            sum += green / (c1 - c0);
-            n += 1;
-        }
-    }
-    (mean, var.sqrt() / mean, sum / n as f64)
-}
-
 // ---------------------------------------------------------------------------------------------
 // Signal heads and labels.
 
@@ -815,7 +765,8 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
         let cycles: Vec<f64> = z.iter().map(|v| (mean_c * (1.0 + amp * v)).clamp(min_c, 2.5 * mean_c)).collect();
         program = build_program(spec, &states, &net, &cycles);
         let logs = head_logs(spec.labels, &heads, &program_link_logs(&program), start, end);
-        let (m, cov, _) = measure_cycles(&logs, &mapping);
+        let measured = super::stats::signal_cycles(&logs, &mapping);
+        let (m, cov) = (measured.mean_s, measured.cov);
         let measured_cycles = ((end - start) / spec.cycle_s) as usize;
         tracing::debug!(site = spec.id, mean_c, amp, measured_mean = m, measured_cov = cov, "signal plan tuning");
         if m <= 0.0 || measured_cycles < 8 {
@@ -1051,18 +1002,4 @@ mod tests {
         assert!(matches!(generate(&opts(&["s7"], f64::NAN)), Err(BenchError::InvalidOptions(_))));
     }
 
-    #[test]
-    fn measured_cycle_of_a_fixed_plan() {
-        let mk = |id: &str, ch: &[(f64, &str)]| SignalLog {
-            group_id: id.into(),
-            changes: ch.iter().map(|(t, s)| SignalChange { t_s: *t, raw_state: s.to_string() }).collect(),
-        };
-        let mut a = Vec::new();
-        for k in 0..5 {
-            let c = 100.0 * k as f64;
-            a.extend([(c, "G"), (c + 40.0, "y"), (c + 44.0, "r")]);
-        }
-        let (m, cov, split) = measure_cycles(&[mk("A", &a)], &SignalMapping::sumo_letters());
-        assert!((m - 100.0).abs() < 1e-9 && cov.abs() < 1e-9 && (split - 0.4).abs() < 1e-9);
-    }
 }

@@ -269,8 +269,3 @@ pub fn four_leg(seed: u64, minutes: f64, rotation: f64, offset: P, rare: (usize,
     };
     Fixture { recording, truth }
 }
-
-/// Complete-track counts per truth movement id.
-pub fn movement_counts(f: &Fixture) -> BTreeMap<String, usize> {
-    f.truth.movements.iter().map(|m| (m.id.clone(), m.lanes[0].vehicles)).collect()
-}
