@@ -6,7 +6,10 @@
 
 pub mod bench;
 pub mod data;
+pub mod eval;
+pub mod experiment;
 pub mod geometry;
 pub mod harmonize;
 pub mod model;
 pub mod server;
+pub mod train;

@@ -33,6 +33,108 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Train one run of a regime (resumable).
+    Train(TrainArgs),
+    /// Evaluate one (method, site, horizon) cell on the test split.
+    Eval(EvalArgs),
+    /// Run the whole protocol and write the report.
+    Experiment(ExperimentArgs),
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Model preset (`paper`, `cpu`, `tiny`); ignored when `--init` gives a checkpoint.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Benchmark directory (one recording per site).
+    #[arg(long)]
+    data: PathBuf,
+    /// `local`, `pooled`, `zero_shot`, `fine_tuned` or `scratch`.
+    #[arg(long)]
+    regime: String,
+    /// Target site (every regime but `pooled`).
+    #[arg(long)]
+    site: Option<String>,
+    /// Training windows per source site.
+    #[arg(long, default_value_t = 2000)]
+    windows: usize,
+    /// Validation windows per site.
+    #[arg(long, default_value_t = 300)]
+    validation: usize,
+    /// Initial checkpoint (`fine_tuned`: the zero-shot checkpoint), path without extension.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Upper bound on epochs.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory of the checkpoint and the run state.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue an interrupted run from its last epoch.
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Checkpoint path without extension (`model` only).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// `model`, `idm` or `cv`.
+    #[arg(long, default_value = "model")]
+    method: String,
+    /// Benchmark directory.
+    #[arg(long)]
+    data: PathBuf,
+    /// Site id.
+    #[arg(long)]
+    site: String,
+    /// Horizon, seconds (2, 5 or 10 in the paper).
+    #[arg(long, default_value_t = 10.0)]
+    horizon_s: f64,
+    /// Test scenarios.
+    #[arg(long, default_value_t = 1000)]
+    scenarios: usize,
+    /// Seed of scenarios and rollouts.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct ExperimentArgs {
+    /// Model preset; `cpu` uses the CPU budget, anything else the paper's.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Benchmark directory.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Only these sites.
+    #[arg(long, value_delimiter = ',')]
+    sites: Option<Vec<String>>,
+    /// Training windows per site (overrides the budget).
+    #[arg(long)]
+    windows: Option<usize>,
+    /// Upper bound on pre-training epochs (overrides the budget).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Test scenarios per site and horizon.
+    #[arg(long)]
+    scenarios: Option<usize>,
+    /// Global seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Reuse finished runs and continue interrupted ones.
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(Subcommand)]
@@ -129,6 +231,9 @@ fn main() -> anyhow::Result<()> {
                 phaseshift::geometry::cli::Action::Render { dir, site, out }
             }
         })?,
+        Command::Train(args) => train(args)?,
+        Command::Eval(args) => eval(args)?,
+        Command::Experiment(args) => experiment(args)?,
         Command::Bench { command } => match command {
             BenchCommand::Generate { out, sites, minutes, seed } => {
                 let sites = match sites {
@@ -167,6 +272,121 @@ fn main() -> anyhow::Result<()> {
             }
         },
     }
+    Ok(())
+}
+
+fn train(args: TrainArgs) -> anyhow::Result<()> {
+    use phaseshift::data::partition::Split;
+    use phaseshift::data::windows::TRAIN_FUTURE_STEPS;
+    use phaseshift::train::dataset::{draw_tokenized, load_sites};
+    use phaseshift::train::regimes::{Budget, Corpus, Regime, RunSpec, SiteWindows, execute};
+    let regime: Regime = serde_json::from_value(serde_json::json!(args.regime))
+        .with_context(|| format!("unknown regime {}", args.regime))?;
+    let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset)
+        .with_context(|| format!("unknown preset {}", args.preset))?;
+    let sites = load_sites(&args.data, None)?;
+    let ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
+    let target = args.site.clone();
+    if regime != Regime::Pooled && target.as_ref().is_none_or(|t| !ids.contains(t)) {
+        anyhow::bail!("--site must name one of {ids:?} for regime {}", regime.as_str());
+    }
+    let sources: Vec<String> = match regime {
+        Regime::Pooled => ids.clone(),
+        Regime::ZeroShot => ids.iter().filter(|s| Some(*s) != target.as_ref()).cloned().collect(),
+        _ => vec![target.clone().expect("checked")],
+    };
+    let budget = Budget::cpu();
+    let mut train = if regime == Regime::FineTuned { budget.fine_tune } else { budget.pretrain };
+    train.seed = args.seed;
+    if let Some(e) = args.epochs {
+        train.max_epochs = e;
+    }
+    let validation_sites = match &target {
+        Some(t) if regime != Regime::Pooled => vec![t.clone()],
+        _ => ids.clone(),
+    };
+    let spec = RunSpec {
+        name: format!("{}{}", regime.as_str(), target.as_ref().map(|t| format!("-{t}")).unwrap_or_default()),
+        regime,
+        target_site: target,
+        train_counts: sources.iter().map(|s| (s.clone(), args.windows)).collect(),
+        validation_sites: validation_sites.clone(),
+        init_from: args.init.as_ref().map(|p| p.display().to_string()),
+        train,
+    };
+    let corpus = Corpus {
+        sites: sites
+            .iter()
+            .filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id))
+            .map(|s| SiteWindows {
+                site_id: s.site_id.clone(),
+                train: if sources.contains(&s.site_id) {
+                    draw_tokenized(&s.harmonizer(Split::Train), &s.pool(Split::Train, TRAIN_FUTURE_STEPS, args.seed), args.windows, TRAIN_FUTURE_STEPS)
+                } else {
+                    Vec::new()
+                },
+                validation: draw_tokenized(&s.harmonizer(Split::Validation), &s.pool(Split::Validation, TRAIN_FUTURE_STEPS, args.seed), args.validation, TRAIN_FUTURE_STEPS),
+            })
+            .collect(),
+    };
+    let result = execute(&spec, &corpus, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
+    println!("{}", serde_json::to_string_pretty(&result)?);
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    use phaseshift::eval::{SAMPLES, ScenarioSet, coverage, evaluate_model, summarize};
+    let site = phaseshift::train::dataset::SiteData::load(&args.data.join(&args.site))?;
+    let horizon_steps = (args.horizon_s / phaseshift::data::DT_S).round() as usize;
+    anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
+    let set = ScenarioSet::draw(&site, horizon_steps, args.scenarios, args.seed);
+    let metrics = match args.method.as_str() {
+        "model" => {
+            let base = args.checkpoint.context("--checkpoint is required for --method model")?;
+            let (model, _, _) = phaseshift::model::load_checkpoint(&base, candle_core::DType::F32, &candle_core::Device::Cpu)?;
+            let results = evaluate_model(&model, &set, SAMPLES, args.seed, 32)?;
+            summarize(&results, Some(coverage(&model, &set.windows, 200, args.seed)?), args.seed)
+        }
+        other => anyhow::bail!("unknown --method {other} (model, idm, cv)"),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&metrics)?);
+    } else {
+        println!(
+            "{} {} {} s: minADE {:.3} m, minFDE {:.3} m, NLL {:?} over {} scenarios",
+            args.site, args.method, args.horizon_s, metrics.min_ade, metrics.min_fde, metrics.nll, metrics.scenarios
+        );
+    }
+    Ok(())
+}
+
+fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
+    use phaseshift::train::regimes::Budget;
+    let mut budget = if args.preset == "cpu" { Budget::cpu() } else { Budget::paper() };
+    if let Some(w) = args.windows {
+        budget.windows_per_site = w;
+    }
+    if let Some(e) = args.epochs {
+        budget.pretrain.max_epochs = e;
+    }
+    budget.pretrain.seed = args.seed;
+    budget.fine_tune.seed = args.seed;
+    let cfg = phaseshift::experiment::ExperimentConfig {
+        preset: args.preset.clone(),
+        data_dir: args.data,
+        out_dir: args.out.clone(),
+        sites: args.sites,
+        budget,
+        scenarios_per_site: args.scenarios.unwrap_or(if args.preset == "cpu" { 50 } else { 1000 }),
+        horizons_steps: phaseshift::data::windows::EVAL_HORIZON_STEPS.to_vec(),
+        seed: args.seed,
+        resume: args.resume,
+    };
+    let report = phaseshift::experiment::run(&cfg)?;
+    for t in &report.targets {
+        println!("{}: {:.3} (threshold {:.2}) {}", t.name, t.value, t.threshold, if t.met { "met" } else { "missed" });
+    }
+    println!("report: {}", args.out.join("report.md").display());
     Ok(())
 }
 

@@ -17,6 +17,7 @@
 pub mod batch;
 pub mod checkpoint;
 pub mod gmm;
+mod ops;
 pub mod phaseshift;
 pub mod rollout;
 

@@ -101,7 +101,7 @@ impl Tokenizer {
 
     /// φ(x) over the last dimension.
     pub fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let h = candle_nn::ops::leaky_relu(&apply(&self.linear, xs)?, LEAKY_SLOPE)?;
+        let h = super::ops::leaky_relu(&apply(&self.linear, xs)?, LEAKY_SLOPE)?;
         mode.dropout(h, self.dropout)
     }
 }
@@ -129,16 +129,27 @@ impl Attention {
     }
 
     /// softmax(q kᵀ / √d_h + bias) v per head. `query` (M, d), `kv` (M, S, d), `bias` (M, S).
+    ///
+    /// With k = W_k x + b_k and v = W_v x + b_v, the key and value projections are folded
+    /// into the query and the output instead of applied to every key slot:
+    /// q_h·k_s = (q_h W_k,h)·x_s + q_h·b_k,h, whose second term is constant over s and cancels in
+    /// the softmax; Σ_s p_s v_s = W_v,h (Σ_s p_s x_s) + b_v,h since Σ_s p_s = 1. The result is
+    /// the same attention, computed with batched products over (M, h, d) instead of
+    /// elementwise work over (M, S, d) per projection.
     pub fn forward(&self, query: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let (m, s, d) = kv.dims3()?;
+        let (m, _, d) = kv.dims3()?;
         let (h, dh) = (self.heads, d / self.heads);
-        let q = self.q.forward(query)?.reshape((m, 1, h, dh))?;
-        let k = apply(&self.k, kv)?.reshape((m, s, h, dh))?;
-        let v = apply(&self.v, kv)?.reshape((m, s, h, dh))?;
-        let scores = (k.broadcast_mul(&q)?.sum(D::Minus1)? / (dh as f64).sqrt())?; // (M, S, h)
-        let scores = scores.broadcast_add(&bias.unsqueeze(2)?)?;
-        let p = softmax(&scores, 1)?.unsqueeze(3)?; // (M, S, h, 1)
-        let out = v.broadcast_mul(&p)?.sum(1)?.reshape((m, d))?;
+        let per_head = |w: &Tensor| w.reshape((h, dh, d)); // rows of W grouped by head
+        let q = self.q.forward(query)?.reshape((m, h, dh))?.transpose(0, 1)?.contiguous()?; // (h, M, dh)
+        let q_folded = q.matmul(&per_head(self.k.weight())?)?.transpose(0, 1)?.contiguous()?; // (M, h, d)
+        let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? / (dh as f64).sqrt())?; // (M, h, S)
+        let p = softmax(&scores.broadcast_add(&bias.unsqueeze(1)?)?, 2)?;
+        let context = p.matmul(kv)?.transpose(0, 1)?.contiguous()?; // (h, M, d)
+        let out = context.matmul(&per_head(self.v.weight())?.transpose(1, 2)?)?; // (h, M, dh)
+        let mut out = out.transpose(0, 1)?.reshape((m, d))?;
+        if let Some(b) = self.v.bias() {
+            out = out.broadcast_add(b)?;
+        }
         self.o.forward(&out)
     }
 }
@@ -178,7 +189,7 @@ impl CrossAttentionLayer {
         let a = mode.dropout(self.attention.forward(x, kv, bias)?, self.dropout)?;
         let x = self.norm1.forward(&(x + a)?)?;
         let Some((fin, fout)) = &self.ffn else { return Ok(x) };
-        let f = fout.forward(&candle_nn::ops::leaky_relu(&fin.forward(&x)?, LEAKY_SLOPE)?)?;
+        let f = fout.forward(&super::ops::leaky_relu(&fin.forward(&x)?, LEAKY_SLOPE)?)?;
         let f = mode.dropout(f, self.dropout)?;
         self.norm2.forward(&(x + f)?)
     }
@@ -278,7 +289,7 @@ impl TemporalDecoder {
 
     /// RPE^{t,τ} for (Q, W, RPE_FEATURES) relative poses → (Q, W, d).
     pub fn rpe(&self, relative: &Tensor) -> Result<Tensor> {
-        let h = candle_nn::ops::leaky_relu(&apply(&self.rpe_in, relative)?, LEAKY_SLOPE)?;
+        let h = super::ops::leaky_relu(&apply(&self.rpe_in, relative)?, LEAKY_SLOPE)?;
         apply(&self.rpe_out, &h)
     }
 

@@ -349,6 +349,8 @@ fn tiny_model_learns_the_synthetic_site() {
     let steps = 300;
     let batch_size = 16;
     let mut cursor = order.len();
+    // Selection by validation NLL every 25 updates, as every regime of the paper selects.
+    let mut trained = untrained;
     for step in 0..steps {
         if cursor + batch_size > order.len() {
             use rand::seq::SliceRandom;
@@ -358,12 +360,15 @@ fn tiny_model_learns_the_synthetic_site() {
         let picked: Vec<Window> = order[cursor..cursor + batch_size].iter().map(|&i| train[i].view()).collect();
         cursor += batch_size;
         let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();
-        // Linear warm-up over the first 30 steps.
-        opt.set_learning_rate(3e-3 * ((step + 1) as f64 / 30.0).min(1.0));
+        // The transformer warm-up–decay schedule, 30 warm-up updates.
+        let s = (step + 1) as f64;
+        opt.set_learning_rate(3e-3 * (s / 30.0).min((30.0 / s).sqrt()));
         let loss = model.loss(&b, &mut Mode::Train(&mut rng)).unwrap();
         opt.backward_step(&loss).unwrap();
+        if (step + 1) % 25 == 0 {
+            trained = trained.min(scalar(&model.loss(&val_batch, &mut Mode::Eval).unwrap()));
+        }
     }
-    let trained = scalar(&model.loss(&val_batch, &mut Mode::Eval).unwrap());
     let gaussian = single_gaussian_nll(&targets(&train, cfg.history_steps), &targets(&val, cfg.history_steps));
     eprintln!("validation NLL: untrained {untrained:.3}, single Gaussian {gaussian:.3}, trained {trained:.3}");
     assert!(trained < untrained, "trained {trained} vs untrained {untrained}");
@@ -431,4 +436,103 @@ fn cpu_rollout_timing() {
     let secs = t0.elapsed().as_secs_f64() / runs as f64;
     let flops = cfg.rollout_flops(6, 100);
     eprintln!("cpu preset rollout N=6 H=100: {:.3} GFLOP forward, {:.1} ms wall ({:.2} GFLOP/s)", flops / 1e9, secs * 1e3, flops / secs / 1e9);
+}
+
+/// Wall time of the pieces of one `cpu`-preset training update, batch 64 windows of 40 steps
+/// (not a test of behaviour: run with `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn cpu_train_step_timing() {
+    let s = site(9);
+    let h = Harmonizer::new(&s.recording, &s.map, HarmonizeConfig::default());
+    let cfg = ModelConfig::cpu();
+    let ws: Vec<_> = windows(&h, &s.recording, 40, 7, |_| true).into_iter().take(64).collect();
+    let (model, _) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for round in 0..3 {
+        let t0 = std::time::Instant::now();
+        let b = batch(&ws, &cfg, DType::F32);
+        let t1 = std::time::Instant::now();
+        let e = model.spatial.forward(&b.scene, &mut Mode::Train(&mut rng)).unwrap();
+        let t2 = std::time::Instant::now();
+        let loss = model.loss(&b, &mut Mode::Train(&mut rng)).unwrap();
+        let t3 = std::time::Instant::now();
+        let _ = loss.backward().unwrap();
+        let t4 = std::time::Instant::now();
+        let _ = model.loss(&b, &mut Mode::Eval).unwrap();
+        let t5 = std::time::Instant::now();
+        let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+        eprintln!(
+            "round {round}: batch {:.0} ms, spatial fwd {:.0} ms (M={}), loss fwd {:.0} ms, backward {:.0} ms, eval fwd {:.0} ms",
+            ms(t0, t1), ms(t1, t2), e.dims()[0], ms(t2, t3), ms(t3, t4), ms(t4, t5)
+        );
+    }
+}
+
+/// The folded attention equals the textbook one (project every key and value, then
+/// softmax(q kᵀ/√d_h + bias) v per head), forward and backward, in f32 and f64.
+#[test]
+fn folded_attention_equals_projected_attention() {
+    for dtype in [DType::F64, DType::F32] {
+        folded_attention_case(dtype);
+    }
+}
+
+fn folded_attention_case(dtype: DType) {
+    use candle_nn::{Module, VarBuilder};
+    let (m, s, d, heads) = (5, 7, 8, 2);
+    let varmap = candle_nn::VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, dtype, &Device::Cpu);
+    let attention = super::phaseshift::Attention::load(vb.pp("a"), d, heads).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let random = |shape: &[usize], rng: &mut ChaCha8Rng| {
+        let n = shape.iter().product();
+        let values: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(values, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    };
+    for var in varmap.all_vars() {
+        var.set(&(random(var.dims(), &mut rng) * 0.5).unwrap()).unwrap();
+    }
+    let query = candle_core::Var::from_tensor(&random(&[m, d], &mut rng)).unwrap();
+    let kv = candle_core::Var::from_tensor(&random(&[m, s, d], &mut rng)).unwrap();
+    let weights = random(&[m, d], &mut rng);
+    let mut bias = vec![0.0f64; m * s];
+    bias[3] = -1e9;
+    bias[s + 1] = -1e9;
+    let bias = Tensor::from_vec(bias, (m, s), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+    let got = attention.forward(query.as_tensor(), kv.as_tensor(), &bias).unwrap();
+
+    let vars = varmap.data().lock().unwrap();
+    let lin = |name: &str| {
+        candle_nn::Linear::new(vars[&format!("a.{name}.weight")].as_tensor().clone(), Some(vars[&format!("a.{name}.bias")].as_tensor().clone()))
+    };
+    let (q, k, v, o) = (lin("q"), lin("k"), lin("v"), lin("o"));
+    let dh = d / heads;
+    let flat = kv.as_tensor().reshape((m * s, d)).unwrap();
+    let qp = q.forward(query.as_tensor()).unwrap().reshape((m, 1, heads, dh)).unwrap();
+    let kp = k.forward(&flat).unwrap().reshape((m, s, heads, dh)).unwrap();
+    let vp = v.forward(&flat).unwrap().reshape((m, s, heads, dh)).unwrap();
+    let scores = (kp.broadcast_mul(&qp).unwrap().sum(3).unwrap() / (dh as f64).sqrt()).unwrap();
+    let scores = scores.broadcast_add(&bias.unsqueeze(2).unwrap()).unwrap();
+    let p = candle_nn::ops::softmax(&scores, 1).unwrap().unsqueeze(3).unwrap();
+    let reference = vp.broadcast_mul(&p).unwrap().sum(1).unwrap().reshape((m, d)).unwrap();
+    let want = o.forward(&reference).unwrap();
+    let tol = if dtype == DType::F32 { 1e-4 } else { 1e-10 };
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        let a: Vec<f64> = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f64> = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < tol * (1.0 + y.abs()), "{dtype:?} {what}: folded {x} vs projected {y}");
+        }
+    };
+    close(&got, &want, "output");
+    let g_got = (&got * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+    let g_want = (&want * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+    for (name, t) in [("query", query.as_tensor()), ("kv", kv.as_tensor())] {
+        close(g_got.get(t).unwrap(), g_want.get(t).unwrap(), name);
+    }
+    for name in ["q.weight", "k.weight", "v.weight", "v.bias", "o.weight"] {
+        let t = vars[&format!("a.{name}")].as_tensor();
+        close(g_got.get(t).unwrap(), g_want.get(t).unwrap(), name);
+    }
 }

@@ -1,0 +1,257 @@
+//! Evaluation (paper §"Evaluation"): minADE and minFDE over N sampled rollouts, the test NLL of
+//! the ground-truth displacements with the sampled state fed back, and beyond the paper top-1 and
+//! expected ADE, the calibration of the predicted one-step distribution (coverage of its 50 % and
+//! 90 % highest-density regions) and bootstrap 95 % intervals over scenarios.
+//!
+//! Scenarios are test windows with a valid history and future at the horizon, drawn as a prefix
+//! of the site's balanced test pool under a fixed seed, so every method sees the same ones. Each
+//! horizon is a separate rollout.
+
+pub mod report;
+
+use candle_core::{DType, Device};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::data::partition::Split;
+use crate::harmonize::Pose;
+use crate::model::batch::displacement;
+use crate::model::{Batch, PhaseShift, RolloutConfig, Scenario, rollout};
+use crate::train::dataset::{SiteData, TokenWindow, draw_tokenized};
+
+/// Rollout samples per scenario (the paper's N).
+pub const SAMPLES: usize = 6;
+
+/// One scenario's outcome under one method.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioResult {
+    /// Average displacement error of each sample, metres.
+    pub ade_m: Vec<f64>,
+    /// Final displacement error of each sample, metres.
+    pub fde_m: Vec<f64>,
+    /// Log-likelihood of each sample's own trajectory under the model (None for baselines).
+    pub sample_log_lik: Option<Vec<f64>>,
+    /// Mean NLL of the ground-truth displacements with each sample's state fed back, over
+    /// samples and steps (None for baselines).
+    pub nll: Option<f64>,
+}
+
+impl ScenarioResult {
+    /// Errors of `trajectories` (each `horizon` poses) against the ground truth.
+    pub fn from_trajectories(trajectories: &[Vec<Pose>], truth: &[Pose]) -> Self {
+        let (mut ade_m, mut fde_m) = (Vec::new(), Vec::new());
+        for t in trajectories {
+            let errors: Vec<f64> =
+                t.iter().zip(truth).map(|(p, g)| (p.x_m - g.x_m).hypot(p.y_m - g.y_m)).collect();
+            ade_m.push(errors.iter().sum::<f64>() / errors.len().max(1) as f64);
+            fde_m.push(errors.last().copied().unwrap_or(f64::NAN));
+        }
+        ScenarioResult { ade_m, fde_m, sample_log_lik: None, nll: None }
+    }
+
+    fn min_ade(&self) -> f64 {
+        self.ade_m.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+
+    fn min_fde(&self) -> f64 {
+        self.fde_m.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+
+    /// ADE and FDE of the most likely sample (the first, when there are no likelihoods).
+    fn top1(&self) -> (f64, f64) {
+        let best = match &self.sample_log_lik {
+            Some(ll) => ll.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, _)| i).unwrap_or(0),
+            None => 0,
+        };
+        (self.ade_m[best], self.fde_m[best])
+    }
+}
+
+/// A bootstrap 95 % interval of a mean.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    /// 2.5th percentile.
+    pub lo: f64,
+    /// 97.5th percentile.
+    pub hi: f64,
+}
+
+/// Percentile bootstrap (1,000 resamples, seeded) of the mean of `values`.
+pub fn bootstrap_mean(values: &[f64], seed: u64) -> Interval {
+    if values.is_empty() {
+        return Interval { lo: f64::NAN, hi: f64::NAN };
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = values.len();
+    let mut means: Vec<f64> = (0..1000)
+        .map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    Interval { lo: means[24], hi: means[974] }
+}
+
+/// The metrics of one (site, method, horizon) cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellMetrics {
+    /// Scenarios evaluated.
+    pub scenarios: usize,
+    /// Mean over scenarios of the best sample's ADE, metres.
+    pub min_ade: f64,
+    /// Mean over scenarios of the best sample's FDE, metres.
+    pub min_fde: f64,
+    /// ADE of the most likely sample, metres.
+    pub top1_ade: f64,
+    /// FDE of the most likely sample, metres.
+    pub top1_fde: f64,
+    /// Mean ADE over all samples, metres.
+    pub expected_ade: f64,
+    /// Test NLL, nats (learned models only).
+    pub nll: Option<f64>,
+    /// Bootstrap interval of `min_ade`.
+    pub min_ade_ci: Interval,
+    /// Bootstrap interval of `min_fde`.
+    pub min_fde_ci: Interval,
+    /// Share of ground-truth next displacements inside the predicted 50 % region.
+    pub coverage_50: Option<f64>,
+    /// … inside the 90 % region.
+    pub coverage_90: Option<f64>,
+}
+
+/// Aggregates scenario results (with `coverage` when measured) into a cell.
+pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed: u64) -> CellMetrics {
+    let n = results.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&ScenarioResult) -> f64| results.iter().map(f).sum::<f64>() / n;
+    let min_ades: Vec<f64> = results.iter().map(ScenarioResult::min_ade).collect();
+    let min_fdes: Vec<f64> = results.iter().map(ScenarioResult::min_fde).collect();
+    let nlls: Option<Vec<f64>> = results.iter().map(|r| r.nll).collect();
+    CellMetrics {
+        scenarios: results.len(),
+        min_ade: min_ades.iter().sum::<f64>() / n,
+        min_fde: min_fdes.iter().sum::<f64>() / n,
+        top1_ade: mean(&|r| r.top1().0),
+        top1_fde: mean(&|r| r.top1().1),
+        expected_ade: mean(&|r| r.ade_m.iter().sum::<f64>() / r.ade_m.len().max(1) as f64),
+        nll: nlls.filter(|v| !v.is_empty()).map(|v| v.iter().sum::<f64>() / v.len() as f64),
+        min_ade_ci: bootstrap_mean(&min_ades, seed),
+        min_fde_ci: bootstrap_mean(&min_fdes, seed ^ 1),
+        coverage_50: coverage.map(|c| c.0),
+        coverage_90: coverage.map(|c| c.1),
+    }
+}
+
+/// A site's fixed test scenarios at one horizon.
+pub struct ScenarioSet<'a> {
+    /// The site.
+    pub site: &'a SiteData,
+    /// Generated steps.
+    pub horizon_steps: usize,
+    /// Windows of history + `horizon_steps` future, tokenized throughout.
+    pub windows: Vec<TokenWindow>,
+}
+
+impl<'a> ScenarioSet<'a> {
+    /// The first `count` tokenizable test windows of `site` at `horizon_steps` under `seed`.
+    pub fn draw(site: &'a SiteData, horizon_steps: usize, count: usize, seed: u64) -> Self {
+        let pool = site.pool(Split::Test, horizon_steps, seed);
+        let windows = draw_tokenized(&site.harmonizer(Split::Test), &pool, count, horizon_steps);
+        ScenarioSet { site, horizon_steps, windows }
+    }
+
+    /// Ground-truth future poses of scenario `i`.
+    pub fn truth(&self, i: usize) -> &[Pose] {
+        &self.windows[i].poses[crate::data::windows::HISTORY_STEPS..]
+    }
+}
+
+/// Rolls `model` out `samples` times on every scenario, `chunk` scenarios per batched rollout,
+/// with the context replayed from the test recording; seeded per chunk.
+pub fn evaluate_model(
+    model: &PhaseShift,
+    set: &ScenarioSet<'_>,
+    samples: usize,
+    seed: u64,
+    chunk: usize,
+) -> candle_core::Result<Vec<ScenarioResult>> {
+    let harmonizer = set.site.harmonizer(Split::Test);
+    let recording = set.site.recording(Split::Test);
+    let mut out = Vec::with_capacity(set.windows.len());
+    for (ci, windows) in set.windows.chunks(chunk.max(1)).enumerate() {
+        let scenarios: Vec<Scenario> = windows
+            .iter()
+            .map(|w| {
+                let (tokens, poses) = w.history();
+                let anchor = &recording.tracks[w.window.track as usize].samples[w.window.anchor as usize];
+                Scenario { tokens, poses, step: anchor.step() }
+            })
+            .collect();
+        let tracks: Vec<usize> = windows.iter().map(|w| w.window.track as usize).collect();
+        let cfg = RolloutConfig {
+            samples,
+            horizon: set.horizon_steps,
+            seed: seed ^ (ci as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            record_mixtures: true,
+            ..RolloutConfig::default()
+        };
+        let mut source = |si: usize, pose: Pose, step: i64, out: &mut crate::harmonize::SceneTokens| {
+            harmonizer.tokens_at_pose(pose, step, Some(tracks[si]), out)
+        };
+        let rolled = rollout(model, &scenarios, &cfg, &mut source)?;
+        for (si, w) in windows.iter().enumerate() {
+            let truth = &w.poses[crate::data::windows::HISTORY_STEPS..];
+            let last_observed = w.poses[crate::data::windows::HISTORY_STEPS - 1];
+            let trajectories = &rolled.trajectories[si];
+            let mut result = ScenarioResult::from_trajectories(trajectories, truth);
+            let (mut nll_sum, mut lik) = (0.0, vec![0.0; samples]);
+            for (k, mixture) in rolled.mixtures.iter().enumerate() {
+                let gt_prev = if k == 0 { last_observed } else { truth[k - 1] };
+                let gt = displacement(&gt_prev, &truth[k]);
+                for (s, ll) in lik.iter_mut().enumerate() {
+                    let row = si * samples + s;
+                    let prev = if k == 0 { last_observed } else { trajectories[s][k - 1] };
+                    let own = displacement(&prev, &trajectories[s][k]);
+                    *ll += mixture.log_prob(row, [own[0] as f64, own[1] as f64]);
+                    nll_sum -= mixture.log_prob(row, [gt[0] as f64, gt[1] as f64]);
+                }
+            }
+            result.nll = Some(nll_sum / (samples * rolled.mixtures.len()).max(1) as f64);
+            result.sample_log_lik = Some(lik);
+            out.push(result);
+        }
+    }
+    Ok(out)
+}
+
+/// Coverage of the model's one-step predicted distribution on teacher-forced `windows`: for each
+/// query, the share of `draws` mixture samples denser than the ground truth is its
+/// highest-density level; returns the shares of levels below 0.5 and 0.9 (a calibrated model
+/// gives 0.5 and 0.9).
+pub fn coverage(model: &PhaseShift, windows: &[TokenWindow], draws: usize, seed: u64) -> candle_core::Result<(f64, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut inside50, mut inside90, mut total) = (0usize, 0usize, 0usize);
+    for chunk in windows.chunks(64) {
+        let views: Vec<_> = chunk.iter().map(TokenWindow::view).collect();
+        let batch = Batch::new(&views, &model.config, DType::F32, &Device::Cpu)?;
+        let mixture = model.forward(&batch, &mut crate::model::Mode::Eval)?.to_host()?;
+        let targets = batch.targets.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+        let mask = batch.target_mask.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        for (row, target) in targets.iter().enumerate() {
+            if mask[row] == 0.0 {
+                continue;
+            }
+            let truth = mixture.log_prob(row, [target[0], target[1]]);
+            let denser = (0..draws)
+                .filter(|_| {
+                    let (_, x) = mixture.sample(row, &mut rng);
+                    mixture.log_prob(row, x) > truth
+                })
+                .count();
+            let level = denser as f64 / draws as f64;
+            inside50 += usize::from(level <= 0.5);
+            inside90 += usize::from(level <= 0.9);
+            total += 1;
+        }
+    }
+    let t = total.max(1) as f64;
+    Ok((inside50 as f64 / t, inside90 as f64 / t))
+}

@@ -1,0 +1,231 @@
+//! `phaseshift experiment`: the whole protocol — every regime's training runs, the composition
+//! sweep, the baselines and the evaluation of every (site, method, horizon) cell — then
+//! `report.md`, `report.json` and the heatmap. Resumable: a finished run's checkpoint is reused
+//! and an interrupted one continues from its last epoch.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{DType, Device};
+use serde::{Deserialize, Serialize};
+
+use crate::data::partition::Split;
+use crate::data::windows::TRAIN_FUTURE_STEPS;
+use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
+use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_model, summarize};
+use crate::model::{ModelConfig, load_checkpoint};
+use crate::train::dataset::{SiteData, draw_tokenized, load_sites};
+use crate::train::regimes::{Budget, Corpus, Regime, RunResult, SiteWindows, execute, protocol};
+use crate::train::FitOutcome;
+
+/// Everything an experiment needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExperimentConfig {
+    /// Model preset name.
+    pub preset: String,
+    /// Benchmark directory (one recording per site).
+    pub data_dir: PathBuf,
+    /// Output directory: checkpoints, run states, report.
+    pub out_dir: PathBuf,
+    /// Only these sites (default: all under `data_dir`).
+    pub sites: Option<Vec<String>>,
+    /// Window counts and optimisation.
+    pub budget: Budget,
+    /// Test scenarios per site and horizon (the paper: 1,000).
+    pub scenarios_per_site: usize,
+    /// Evaluation horizons, steps.
+    pub horizons_steps: Vec<usize>,
+    /// Global seed of sampling, scenarios and rollouts.
+    pub seed: u64,
+    /// Reuse finished runs and continue interrupted ones.
+    pub resume: bool,
+}
+
+/// Scenarios per batched rollout.
+const ROLLOUT_CHUNK: usize = 32;
+/// Mixture draws per query of the coverage estimate.
+const COVERAGE_DRAWS: usize = 200;
+
+/// The learned methods of the main table and the run that serves each at `site`.
+fn learned_methods(site: &str) -> [(&'static str, String); 5] {
+    [
+        ("local", format!("local-{site}")),
+        ("scratch", format!("scratch-{site}")),
+        ("zero_shot", format!("zero_shot-{site}")),
+        ("fine_tuned", format!("fine_tuned-{site}")),
+        ("pooled", "pooled".to_string()),
+    ]
+}
+
+/// Runs the protocol and writes the report; returns it.
+pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    let model_cfg = ModelConfig::preset(&cfg.preset).with_context(|| format!("unknown preset {}", cfg.preset))?;
+    std::fs::create_dir_all(&cfg.out_dir)?;
+    let sites = load_sites(&cfg.data_dir, cfg.sites.as_deref())?;
+    let site_ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
+    tracing::info!(sites = ?site_ids, seconds = started.elapsed().as_secs_f64(), "sites loaded");
+
+    let b = &cfg.budget;
+    let corpus = Corpus {
+        sites: sites
+            .iter()
+            .map(|s| {
+                let train_h = s.harmonizer(Split::Train);
+                let val_h = s.harmonizer(Split::Validation);
+                let need = b.windows_per_site.max(b.fine_tune_windows);
+                let train = draw_tokenized(&train_h, &s.pool(Split::Train, TRAIN_FUTURE_STEPS, cfg.seed), need, TRAIN_FUTURE_STEPS);
+                let validation = draw_tokenized(
+                    &val_h,
+                    &s.pool(Split::Validation, TRAIN_FUTURE_STEPS, cfg.seed),
+                    b.validation_per_site,
+                    TRAIN_FUTURE_STEPS,
+                );
+                SiteWindows { site_id: s.site_id.clone(), train, validation }
+            })
+            .collect(),
+    };
+    tracing::info!(seconds = started.elapsed().as_secs_f64(), "windows tokenized");
+
+    let checkpoints = cfg.out_dir.join("checkpoints");
+    let mut results: BTreeMap<String, RunResult> = BTreeMap::new();
+    for spec in protocol(&site_ids, b)? {
+        let base = checkpoints.join(&spec.name);
+        let state = checkpoints.join("runs").join(&spec.name).join("state.json");
+        if cfg.resume && base.with_extension("json").exists() && state.exists() {
+            let outcome: FitOutcome = serde_json::from_slice(&std::fs::read(&state)?)?;
+            tracing::info!(run = %spec.name, "reusing the finished run");
+            results.insert(spec.name.clone(), RunResult { spec, checkpoint: base, outcome, seconds: f64::NAN });
+            continue;
+        }
+        let init = spec.init_from.as_ref().map(|n| checkpoints.join(n));
+        let result = execute(&spec, &corpus, &cfg.preset, &model_cfg, init.as_deref(), &checkpoints, cfg.resume, &mut |_| true)?;
+        tracing::info!(
+            run = %spec.name,
+            seconds = result.seconds,
+            best_epoch = result.outcome.best_epoch,
+            val_nll = result.outcome.best_val_nll,
+            "run finished"
+        );
+        results.insert(spec.name.clone(), result);
+    }
+    drop(corpus);
+
+    let mut report = Report {
+        setup: serde_json::json!({
+            "preset": cfg.preset,
+            "model": model_cfg,
+            "budget": cfg.budget,
+            "scenarios_per_site": cfg.scenarios_per_site,
+            "horizons_steps": cfg.horizons_steps,
+            "samples": SAMPLES,
+            "seed": cfg.seed,
+            "data_dir": cfg.data_dir,
+            "code_version": env!("CARGO_PKG_VERSION"),
+        }),
+        main: Vec::new(),
+        sweep: Vec::new(),
+        runs: results
+            .values()
+            .map(|r| RunRow {
+                name: r.spec.name.clone(),
+                windows: r.spec.train_counts.values().sum(),
+                epochs: r.outcome.history.len(),
+                best_epoch: r.outcome.best_epoch,
+                val_nll_initial: r.outcome.initial_val_nll,
+                val_nll: r.outcome.best_val_nll,
+                seconds: r.seconds,
+                windows_per_s: mean(r.outcome.history.iter().map(|e| e.windows_per_s)),
+            })
+            .collect(),
+        targets: Vec::new(),
+    };
+    for site in &sites {
+        evaluate_site(cfg, site, &checkpoints, &results, &mut report)?;
+        tracing::info!(site = %site.site_id, seconds = started.elapsed().as_secs_f64(), "site evaluated");
+    }
+    report.check_targets();
+    report.setup["wall_s"] = serde_json::json!(started.elapsed().as_secs_f64());
+    write_report(&report, &cfg.out_dir)?;
+    Ok(report)
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+/// Evaluates every method (and the sweep, at the sweep site) at every horizon of one site.
+fn evaluate_site(
+    cfg: &ExperimentConfig,
+    site: &SiteData,
+    checkpoints: &Path,
+    results: &BTreeMap<String, RunResult>,
+    report: &mut Report,
+) -> anyhow::Result<()> {
+    let id = &site.site_id;
+    let mut sweep_runs: Vec<&RunResult> = results
+        .values()
+        .filter(|r| r.spec.regime == Regime::Mixture && r.spec.target_site.as_deref() == Some(id.as_str()))
+        .collect();
+    if id == &cfg.budget.sweep_site {
+        if let Some(local) = results.get(&format!("local-{id}")) {
+            sweep_runs.insert(0, local);
+        }
+    }
+    for &h in &cfg.horizons_steps {
+        let set = ScenarioSet::draw(site, h, cfg.scenarios_per_site, cfg.seed);
+        let horizon_s = h as f64 * crate::data::DT_S;
+        let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+        for (method, run) in learned_methods(id) {
+            if !results.contains_key(&run) {
+                continue;
+            }
+            let (model, _, _) = load_checkpoint(&checkpoints.join(&run), DType::F32, &Device::Cpu)?;
+            let scenario_results = evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?;
+            let cov = if h == cfg.horizons_steps[0] {
+                Some(coverage(&model, &set.windows, COVERAGE_DRAWS, seed)?)
+            } else {
+                None
+            };
+            let metrics = summarize(&scenario_results, cov, seed);
+            report.main.push(MainRow {
+                site: id.clone(),
+                method: method.to_string(),
+                horizon_s,
+                nll: metrics.nll,
+                min_ade: metrics.min_ade,
+                min_fde: metrics.min_fde,
+                metrics,
+            });
+        }
+        for run in &sweep_runs {
+            let (model, _, _) = load_checkpoint(&run.checkpoint, DType::F32, &Device::Cpu)?;
+            let scenario_results = evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?;
+            report.sweep.push(SweepRow {
+                counts: run.spec.train_counts.clone(),
+                horizon_s,
+                metrics: summarize(&scenario_results, None, seed),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Writes `report.json`, `report.md` and `heatmap.png` into `dir`, each atomically.
+pub fn write_report(report: &Report, dir: &Path) -> anyhow::Result<()> {
+    let write = |name: &str, bytes: &[u8]| -> anyhow::Result<()> {
+        let tmp = dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, bytes)?;
+        std::fs::rename(&tmp, dir.join(name))?;
+        Ok(())
+    };
+    write("report.json", &serde_json::to_vec_pretty(report)?)?;
+    write("report.md", report.to_markdown("heatmap.png").as_bytes())?;
+    let tmp = dir.join(".heatmap.tmp.png");
+    report.draw_heatmap(&tmp)?;
+    std::fs::rename(&tmp, dir.join("heatmap.png"))?;
+    Ok(())
+}

@@ -1,0 +1,148 @@
+//! A site prepared for training and evaluation: its recording partitioned chronologically, its
+//! geometry (induced from the geometry-building interval, or uploaded), its scene map, and
+//! tokenized windows drawn from each split.
+
+use std::path::Path;
+
+use anyhow::Context;
+use rayon::prelude::*;
+
+use crate::data::partition::{Partitions, PartitionSpec, Split, partition};
+use crate::data::windows::{BalancedPool, HISTORY_STEPS, Window, eligible_windows};
+use crate::data::{Recording, store};
+use crate::geometry::{InduceConfig, SiteGeometry, induce};
+use crate::harmonize::map::SceneMap;
+use crate::harmonize::{HarmonizeConfig, Harmonizer, Pose, SceneTokens};
+use crate::model;
+
+/// One site: partitions, geometry and map.
+pub struct SiteData {
+    /// The site id.
+    pub site_id: String,
+    /// Geometry, train, validation and test parts.
+    pub parts: Partitions,
+    /// The site geometry the map is built from.
+    pub geometry: SiteGeometry,
+    /// The harmonizer's map.
+    pub map: SceneMap,
+    /// The harmonizer's radii and scales.
+    pub harmonize: HarmonizeConfig,
+}
+
+impl SiteData {
+    /// Partitions `recording` with the default 10 % geometry + 80/10/10 split and builds the map
+    /// from `geometry`, or from geometry induced on the geometry-building interval when `None`.
+    pub fn new(recording: &Recording, geometry: Option<SiteGeometry>) -> SiteData {
+        let parts = partition(recording, &PartitionSpec::default());
+        let geometry = geometry
+            .unwrap_or_else(|| induce(&parts.get(Split::Geometry).recording, &InduceConfig::default()));
+        let harmonize = HarmonizeConfig::default();
+        let map = SceneMap::from_geometry(&geometry, harmonize.map_radius_m);
+        SiteData { site_id: recording.site_id.clone(), parts, geometry, map, harmonize }
+    }
+
+    /// Reads a recording directory (`tracks.parquet` + `recording.json`) and prepares it.
+    pub fn load(dir: &Path) -> anyhow::Result<SiteData> {
+        let recording = store::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+        Ok(SiteData::new(&recording, None))
+    }
+
+    /// The recording of one split.
+    pub fn recording(&self, split: Split) -> &Recording {
+        &self.parts.get(split).recording
+    }
+
+    /// A harmonizer over one split's recording.
+    pub fn harmonizer(&self, split: Split) -> Harmonizer<'_> {
+        Harmonizer::new(self.recording(split), &self.map, self.harmonize)
+    }
+
+    /// The balanced pool of `split`'s windows with `future_steps` valid future steps, permuted
+    /// with this site's seed under `global_seed`.
+    pub fn pool(&self, split: Split, future_steps: usize, global_seed: u64) -> BalancedPool {
+        BalancedPool::new(&self.site_id, eligible_windows(self.recording(split), future_steps), global_seed)
+    }
+}
+
+/// Reads every site directory under `dir` (those holding a recording), sorted by site id;
+/// `only` restricts the set.
+pub fn load_sites(dir: &Path, only: Option<&[String]>) -> anyhow::Result<Vec<SiteData>> {
+    let mut dirs = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else { continue };
+        if path.join(store::META_FILE).exists() && only.is_none_or(|o| o.contains(&name)) {
+            dirs.push(path);
+        }
+    }
+    dirs.sort();
+    if dirs.is_empty() {
+        anyhow::bail!("no site recordings under {}", dir.display());
+    }
+    dirs.par_iter().map(|d| SiteData::load(d)).collect()
+}
+
+/// A window with its tokens and poses materialised: `HISTORY_STEPS + future` poses and one
+/// fewer tokens (the last pose is only a target).
+#[derive(Debug, Clone)]
+pub struct TokenWindow {
+    /// The window in its split's recording.
+    pub window: Window,
+    /// Tokens of every step but the last.
+    pub tokens: Vec<SceneTokens>,
+    /// The ego's pose at every step, site frame.
+    pub poses: Vec<Pose>,
+}
+
+impl TokenWindow {
+    /// The model's view of it (teacher forcing).
+    pub fn view(&self) -> model::Window<'_> {
+        model::Window { tokens: &self.tokens, poses: &self.poses, valid: None }
+    }
+
+    /// Tokens and poses of the observed history only (a rollout's starting point).
+    pub fn history(&self) -> (&[SceneTokens], &[Pose]) {
+        (&self.tokens[..HISTORY_STEPS], &self.poses[..HISTORY_STEPS])
+    }
+}
+
+/// Tokenizes `windows` of `harmonizer`'s recording with `future_steps` future steps, in
+/// parallel; a window with an unknown ego heading anywhere is skipped (no frame can be built),
+/// so the result may be shorter than the input.
+pub fn tokenize(harmonizer: &Harmonizer<'_>, windows: &[Window], future_steps: usize) -> Vec<TokenWindow> {
+    let len = HISTORY_STEPS + future_steps;
+    windows
+        .par_iter()
+        .filter_map(|w| {
+            let first = w.history().start;
+            let track = w.track as usize;
+            let poses: Option<Vec<Pose>> = (first..first + len).map(|s| harmonizer.pose(track, s)).collect();
+            let tokens: Option<Vec<SceneTokens>> =
+                (first..first + len - 1).map(|s| harmonizer.tokens(track, s)).collect();
+            Some(TokenWindow { window: *w, tokens: tokens?, poses: poses? })
+        })
+        .collect()
+}
+
+/// The first `n` windows of `pool` that tokenize, in pool order (so draws stay nested: a
+/// smaller draw is a prefix of a larger one).
+pub fn draw_tokenized(
+    harmonizer: &Harmonizer<'_>,
+    pool: &BalancedPool,
+    n: usize,
+    future_steps: usize,
+) -> Vec<TokenWindow> {
+    let mut out = Vec::with_capacity(n);
+    let all = pool.draw(pool.len()).expect("a pool can always give its whole length");
+    let mut cursor = 0;
+    while out.len() < n && cursor < all.len() {
+        let need = n - out.len();
+        // Over-ask a little: a few windows fail for unknown headings.
+        let chunk = &all[cursor..(cursor + need + need / 8 + 8).min(all.len())];
+        cursor += chunk.len();
+        let mut got = tokenize(harmonizer, chunk, future_steps);
+        got.truncate(need);
+        out.extend(got);
+    }
+    out
+}

@@ -1,0 +1,321 @@
+//! The regimes of the paper and the composition sweep, as run specifications over a corpus of
+//! tokenized windows.
+//!
+//! * **Local** (per site): from scratch on the target's training windows; target validation.
+//! * **Pooled**: one model over every site's windows; balanced all-site validation.
+//! * **Zero-Shot** (leave-one-site-out): the other sites' windows; the target's validation
+//!   split only selects the checkpoint.
+//! * **Fine-Tuned**: from the Zero-Shot checkpoint, the fine-tune table, 1,000 target windows.
+//! * **Scratch** (beyond the paper): the same 1,000 target windows from random weights with the
+//!   pre-training table, so that the value of pretrained initialisation is isolated.
+//! * **Mixture**: a fixed budget split over sites (80/5/5/5/5 …), nested prefix draws.
+//!
+//! Every draw is a prefix of the site's balanced pool, so smaller draws nest in larger ones.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use serde::{Deserialize, Serialize};
+
+use super::dataset::TokenWindow;
+use super::{FitOutcome, Progress, TrainConfig, fit};
+use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
+
+/// Which regime a run belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Regime {
+    /// Per-site, from scratch.
+    Local,
+    /// All sites.
+    Pooled,
+    /// Leave the target out.
+    ZeroShot,
+    /// Zero-Shot, then the target's fine-tune windows.
+    FineTuned,
+    /// The fine-tune windows from scratch.
+    Scratch,
+    /// A fixed-budget site mixture of the sweep.
+    Mixture,
+}
+
+impl Regime {
+    /// The snake-case name used in checkpoints and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Regime::Local => "local",
+            Regime::Pooled => "pooled",
+            Regime::ZeroShot => "zero_shot",
+            Regime::FineTuned => "fine_tuned",
+            Regime::Scratch => "scratch",
+            Regime::Mixture => "mixture",
+        }
+    }
+}
+
+/// One training run of the protocol.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSpec {
+    /// Unique name, also the checkpoint's file name (`local-s7`, `pooled`, …).
+    pub name: String,
+    /// Its regime.
+    pub regime: Regime,
+    /// The site it serves (none for Pooled).
+    pub target_site: Option<String>,
+    /// Training windows per site (prefixes of each site's pool).
+    pub train_counts: BTreeMap<String, usize>,
+    /// Sites whose validation windows select the checkpoint (balanced when several).
+    pub validation_sites: Vec<String>,
+    /// The run whose selected checkpoint initialises this one (Fine-Tuned), by name.
+    pub init_from: Option<String>,
+    /// Optimisation.
+    pub train: TrainConfig,
+}
+
+/// Window counts and optimisation of a whole protocol.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Budget {
+    /// Training windows per site (the paper: 100,000).
+    pub windows_per_site: usize,
+    /// Target windows of Fine-Tuned and Scratch (the paper: 1,000).
+    pub fine_tune_windows: usize,
+    /// Validation windows per site (the paper: 12,000).
+    pub validation_per_site: usize,
+    /// Pre-training optimisation (Local, Pooled, Zero-Shot, Scratch, mixtures).
+    pub pretrain: TrainConfig,
+    /// Fine-tuning optimisation.
+    pub fine_tune: TrainConfig,
+    /// The site of the composition sweep and its target shares (the paper: s7; 100, 80, 60,
+    /// 40, 20 per cent).
+    pub sweep_site: String,
+    /// Target shares of the sweep; the rest is split evenly over the other sites.
+    pub sweep_target_shares: Vec<f64>,
+}
+
+impl Budget {
+    /// The paper's protocol: 100,000 training windows per site, 1,000 fine-tune windows, 12,000
+    /// validation windows, the Appendix tables; the sweep at s7.
+    pub fn paper() -> Self {
+        Budget {
+            windows_per_site: 100_000,
+            fine_tune_windows: 1_000,
+            validation_per_site: 12_000,
+            pretrain: TrainConfig::pretrain(),
+            fine_tune: TrainConfig::fine_tune(),
+            sweep_site: "s7".into(),
+            sweep_target_shares: vec![1.0, 0.8, 0.6, 0.4, 0.2],
+        }
+    }
+
+    /// Scaled so that the whole protocol with the `cpu` preset fits about an hour on two
+    /// shared cores, where training measured about 5 windows/s while other builds ran: 200
+    /// training windows per site, 100 fine-tune windows (the paper's 1 % of the local budget
+    /// would be 2), 50 validation windows per site, 2 pre-training epochs at batch 32 with 10
+    /// warm-up updates; the fine-tune table's rate and batch, 4 epochs.
+    pub fn cpu() -> Self {
+        let paper = Self::paper();
+        Budget {
+            windows_per_site: 200,
+            fine_tune_windows: 100,
+            validation_per_site: 50,
+            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 2, patience_epochs: 2, ..paper.pretrain },
+            fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, ..paper.fine_tune },
+            ..paper
+        }
+    }
+}
+
+/// The shares of a sweep mixture: `target_share` at the target, the rest evenly elsewhere.
+pub fn sweep_shares(sites: &[String], target: &str, target_share: f64) -> BTreeMap<String, f64> {
+    let others = sites.iter().filter(|s| s.as_str() != target).count().max(1) as f64;
+    sites
+        .iter()
+        .map(|s| (s.clone(), if s == target { target_share } else { (1.0 - target_share) / others }))
+        .filter(|(_, share)| *share > 0.0)
+        .collect()
+}
+
+/// The whole protocol over `sites`, in an order where every run's initialisation precedes it:
+/// Local per site, Pooled, Zero-Shot per site, Fine-Tuned and Scratch per site, then the sweep
+/// mixtures (the 100 % mixture is Local at the sweep site and is not repeated).
+pub fn protocol(sites: &[String], budget: &Budget) -> anyhow::Result<Vec<RunSpec>> {
+    let w = budget.windows_per_site;
+    let only = |site: &str, n: usize| BTreeMap::from([(site.to_string(), n)]);
+    let mut runs = Vec::new();
+    for s in sites {
+        runs.push(RunSpec {
+            name: format!("local-{s}"),
+            regime: Regime::Local,
+            target_site: Some(s.clone()),
+            train_counts: only(s, w),
+            validation_sites: vec![s.clone()],
+            init_from: None,
+            train: budget.pretrain.clone(),
+        });
+    }
+    runs.push(RunSpec {
+        name: "pooled".into(),
+        regime: Regime::Pooled,
+        target_site: None,
+        train_counts: sites.iter().map(|s| (s.clone(), w)).collect(),
+        validation_sites: sites.to_vec(),
+        init_from: None,
+        train: budget.pretrain.clone(),
+    });
+    for s in sites {
+        runs.push(RunSpec {
+            name: format!("zero_shot-{s}"),
+            regime: Regime::ZeroShot,
+            target_site: Some(s.clone()),
+            train_counts: sites.iter().filter(|o| *o != s).map(|o| (o.clone(), w)).collect(),
+            validation_sites: vec![s.clone()],
+            init_from: None,
+            train: budget.pretrain.clone(),
+        });
+    }
+    for s in sites {
+        for (regime, init_from, train) in [
+            (Regime::FineTuned, Some(format!("zero_shot-{s}")), budget.fine_tune.clone()),
+            (Regime::Scratch, None, budget.pretrain.clone()),
+        ] {
+            runs.push(RunSpec {
+                name: format!("{}-{s}", regime.as_str()),
+                regime,
+                target_site: Some(s.clone()),
+                train_counts: only(s, budget.fine_tune_windows),
+                validation_sites: vec![s.clone()],
+                init_from,
+                train,
+            });
+        }
+    }
+    if sites.contains(&budget.sweep_site) {
+        for &share in &budget.sweep_target_shares {
+            if share >= 1.0 {
+                continue;
+            }
+            let mixture = crate::data::windows::Mixture {
+                budget: w,
+                shares: sweep_shares(sites, &budget.sweep_site, share),
+            };
+            runs.push(RunSpec {
+                name: format!("mixture-{}-{:.0}", budget.sweep_site, share * 100.0),
+                regime: Regime::Mixture,
+                target_site: Some(budget.sweep_site.clone()),
+                train_counts: mixture.counts()?,
+                validation_sites: vec![budget.sweep_site.clone()],
+                init_from: None,
+                train: budget.pretrain.clone(),
+            });
+        }
+    }
+    Ok(runs)
+}
+
+/// Tokenized training and validation windows of one site.
+pub struct SiteWindows {
+    /// The site.
+    pub site_id: String,
+    /// Training windows in pool order (draws are prefixes).
+    pub train: Vec<TokenWindow>,
+    /// Validation windows in pool order.
+    pub validation: Vec<TokenWindow>,
+}
+
+/// Every site's windows.
+pub struct Corpus {
+    /// One entry per site.
+    pub sites: Vec<SiteWindows>,
+}
+
+impl Corpus {
+    fn site(&self, id: &str) -> anyhow::Result<&SiteWindows> {
+        self.sites.iter().find(|s| s.site_id == id).ok_or_else(|| anyhow::anyhow!("no windows for site {id}"))
+    }
+
+    /// The training windows of `spec`: each site's prefix.
+    pub fn train_windows(&self, spec: &RunSpec) -> anyhow::Result<Vec<&TokenWindow>> {
+        let mut out = Vec::new();
+        for (site, &n) in &spec.train_counts {
+            let s = self.site(site)?;
+            if s.train.len() < n {
+                anyhow::bail!("{}: {n} training windows of {site} requested, {} tokenized", spec.name, s.train.len());
+            }
+            out.extend(s.train[..n].iter());
+        }
+        Ok(out)
+    }
+
+    /// The validation windows of `spec`: every validation site's windows (balanced: equal
+    /// counts per site).
+    pub fn validation_windows(&self, spec: &RunSpec) -> anyhow::Result<Vec<&TokenWindow>> {
+        let sites = spec.validation_sites.iter().map(|s| self.site(s)).collect::<anyhow::Result<Vec<_>>>()?;
+        let n = sites.iter().map(|s| s.validation.len()).min().unwrap_or(0);
+        Ok(sites.iter().flat_map(|s| s.validation[..n].iter()).collect())
+    }
+}
+
+/// What one executed run left behind.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunResult {
+    /// The specification.
+    pub spec: RunSpec,
+    /// Checkpoint base path (without extension).
+    pub checkpoint: PathBuf,
+    /// The optimisation record.
+    pub outcome: FitOutcome,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// Executes `spec` on `corpus`, initialised from the checkpoint `init` when given (else fresh
+/// weights of `model_cfg` seeded by the run's seed), and writes the selected weights as the
+/// checkpoint `out_dir/<name>` with the run's metadata. The run's resumable state lives in
+/// `out_dir/runs/<name>/`.
+pub fn execute(
+    spec: &RunSpec,
+    corpus: &Corpus,
+    preset: &str,
+    model_cfg: &ModelConfig,
+    init: Option<&Path>,
+    out_dir: &Path,
+    resume: bool,
+    observer: &mut dyn FnMut(&Progress) -> bool,
+) -> anyhow::Result<RunResult> {
+    let started = std::time::Instant::now();
+    let (model, varmap, cfg, preset) = match init {
+        Some(base) => {
+            let (m, v, meta) = load_checkpoint(base, DType::F32, &Device::Cpu)?;
+            (m, v, meta.config.clone(), meta.preset)
+        }
+        None => {
+            let (m, v) = PhaseShift::init(model_cfg, spec.train.seed, DType::F32, &Device::Cpu)?;
+            (m, v, model_cfg.clone(), preset.to_string())
+        }
+    };
+    let train = corpus.train_windows(spec)?;
+    let validation = corpus.validation_windows(spec)?;
+    let run_dir = out_dir.join("runs").join(&spec.name);
+    tracing::info!(run = %spec.name, train = train.len(), validation = validation.len(), "training");
+    let outcome = fit(&model, &varmap, &train, &validation, &spec.train, Some(&run_dir), resume, observer)?;
+    let checkpoint = out_dir.join(&spec.name);
+    let meta = CheckpointMeta::new(
+        &preset,
+        &cfg,
+        serde_json::json!({
+            "regime": spec.regime.as_str(),
+            "target_site": spec.target_site,
+            "source_sites": spec.train_counts.keys().collect::<Vec<_>>(),
+            "window_counts": spec.train_counts,
+            "validation_sites": spec.validation_sites,
+            "init_from": spec.init_from,
+            "val_nll": outcome.best_val_nll,
+            "best_epoch": outcome.best_epoch,
+            "epochs": outcome.history.len(),
+            "train": spec.train,
+        }),
+    );
+    save_checkpoint(&checkpoint, &varmap, &meta)?;
+    Ok(RunResult { spec: spec.clone(), checkpoint, outcome, seconds: started.elapsed().as_secs_f64() })
+}
