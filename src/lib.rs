@@ -4,6 +4,7 @@
 //! windows) → geometry → harmonize → model → eval; [`bench`] builds the SUMO benchmark that
 //! stands in for field data, and [`server`] is the thin HTTP adapter over the library.
 
+pub mod baselines;
 pub mod bench;
 pub mod data;
 pub mod geometry;

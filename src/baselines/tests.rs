@@ -1,0 +1,271 @@
+//! Baseline behaviour on small synthetic worlds: a straight or curved lane, one signalised stop
+//! line, and tracks written sample by sample.
+
+use super::idm::{self, IdmParams, Leader};
+use super::*;
+use crate::data::{AgentClass, SignalChange, SignalLog, SignalMapping, Track};
+use crate::geometry::{Movement, StopLine, Turn};
+use crate::harmonize::HarmonizeConfig;
+use crate::harmonize::map::SceneMap;
+
+/// Half a car's length: gaps are measured from centres.
+const CAR_HALF_M: f64 = 2.5;
+
+fn movement(id: &str, polyline: Vec<P>) -> Movement {
+    Movement {
+        id: id.into(),
+        entry_zone: format!("{id}.in"),
+        exit_zone: format!("{id}.out"),
+        turn: Turn::Through,
+        polyline,
+        support: 10,
+    }
+}
+
+/// A site with the given movements and, optionally, a stop line across x = `stop_x` held by
+/// signal group "1" for the first movement.
+fn geometry(movements: Vec<Movement>, stop_x: Option<f64>) -> SiteGeometry {
+    let stop_lines = stop_x
+        .map(|x| StopLine {
+            segment: [[x, -4.0], [x, 4.0]],
+            movement_ids: vec![movements[0].id.clone()],
+            signal_group: Some("1".into()),
+        })
+        .into_iter()
+        .collect();
+    SiteGeometry {
+        site_id: "synthetic".into(),
+        zones: vec![],
+        movements,
+        stop_lines,
+        signal_mapping: SignalMapping::sumo_letters(),
+    }
+}
+
+fn straight_site(stop_x: Option<f64>) -> SiteGeometry {
+    geometry(vec![movement("W-E", vec![[-400.0, 0.0], [0.0, 0.0], [400.0, 0.0]])], stop_x)
+}
+
+/// A car observed at steps `first_step..first_step + positions.len()` at `(x, y)` with the
+/// given speeds, heading along its displacement.
+fn car(id: &str, first_step: i64, positions: &[P], speeds_mps: &[f64]) -> Track {
+    let samples = positions
+        .iter()
+        .zip(speeds_mps)
+        .enumerate()
+        .map(|(i, (p, v))| {
+            let (a, b) = if i + 1 < positions.len() { (*p, positions[i + 1]) } else { (positions[i - 1], *p) };
+            Sample {
+                t_s: (first_step + i as i64) as f64 * DT_S,
+                x_m: p[0],
+                y_m: p[1],
+                heading_rad: Some(path::heading(a, b)),
+                speed_mps: Some(*v),
+            }
+        })
+        .collect();
+    Track { id: id.into(), class: AgentClass::Car, samples }
+}
+
+/// A car driving along +x: position `x_at(t)` and speed `v_at(t)` at steps `0..steps`.
+fn car_along_x(id: &str, steps: usize, x_at: impl Fn(f64) -> f64, v_at: impl Fn(f64) -> f64) -> Track {
+    let t = |i: usize| i as f64 * DT_S;
+    let positions: Vec<P> = (0..steps).map(|i| [x_at(t(i)), 0.0]).collect();
+    let speeds: Vec<f64> = (0..steps).map(|i| v_at(t(i))).collect();
+    car(id, 0, &positions, &speeds)
+}
+
+fn signal(changes: &[(f64, &str)]) -> Vec<SignalLog> {
+    vec![SignalLog {
+        group_id: "1".into(),
+        changes: changes.iter().map(|(t, s)| SignalChange { t_s: *t, raw_state: s.to_string() }).collect(),
+    }]
+}
+
+fn recording(tracks: Vec<Track>, signals: Vec<SignalLog>) -> Recording {
+    Recording { site_id: "synthetic".into(), tracks, signals, signal_mapping: SignalMapping::sumo_letters() }
+}
+
+/// The scene of track 0 anchored at its sample 19, with `context_steps` of context.
+fn scene(recording: &Recording, geometry: &SiteGeometry, context_steps: usize) -> Scene {
+    let map = SceneMap::from_geometry(geometry, 15.0);
+    let harmonizer = Harmonizer::new(recording, &map, HarmonizeConfig::default());
+    Scene::with_context_steps(recording, geometry, &harmonizer, 0, HISTORY_STEPS - 1, context_steps)
+        .expect("scene builds")
+}
+
+#[test]
+fn idm_stops_behind_a_red_line_and_goes_on_green() {
+    let geometry = straight_site(Some(0.0));
+    let ego = car_along_x("ego", 20, |t| -80.0 + 12.0 * t, |_| 12.0);
+    let params = IdmParams::default();
+
+    let red = recording(vec![ego.clone()], signal(&[(0.0, "r")]));
+    let s = scene(&red, &geometry, 300);
+    assert_eq!(s.signal(0), Some(CanonicalSignal::Red));
+    let poses = idm::predict(&s, &params, 300);
+    for p in &poses {
+        assert!(p.x_m + CAR_HALF_M <= 0.0, "front crossed the red line at x = {}", p.x_m);
+    }
+    let last = poses[poses.len() - 1];
+    let before = poses[poses.len() - 2];
+    assert!((last.x_m - before.x_m).abs() < 1e-3, "still moving after 30 s");
+    let gap_m = -(last.x_m + CAR_HALF_M);
+    assert!(gap_m > 0.5 && gap_m < params.s0_m + 1.0, "rests {gap_m} m before the line");
+
+    // Red until 12 s, then green: the same car waits, then crosses.
+    let turns_green = recording(vec![ego], signal(&[(0.0, "r"), (12.0, "G")]));
+    let s = scene(&turns_green, &geometry, 300);
+    let poses = idm::predict(&s, &params, 300);
+    let crossing = poses.iter().position(|p| p.x_m + CAR_HALF_M > 0.0).expect("crosses on green");
+    let crossing_t_s = (s.anchor_step + 1 + crossing as i64) as f64 * DT_S;
+    assert!(crossing_t_s > 12.0, "crossed at {crossing_t_s} s, before the green");
+}
+
+#[test]
+fn idm_follows_a_leader_at_a_positive_gap_and_matches_its_speed() {
+    let geometry = straight_site(None);
+    let ego = car_along_x("ego", 20, |t| -60.0 + 12.0 * t, |_| 12.0);
+    let leader = car_along_x("leader", 420, |t| -30.0 + 8.0 * t, |_| 8.0);
+    let rec = recording(vec![ego, leader.clone()], vec![]);
+    let s = scene(&rec, &geometry, 400);
+    let params = IdmParams::default();
+    let poses = idm::predict(&s, &params, 400);
+    for (k, p) in poses.iter().enumerate() {
+        let lead_x = leader.samples[s.anchor + 1 + k].x_m;
+        let gap_m = lead_x - p.x_m - 2.0 * CAR_HALF_M;
+        assert!(gap_m > 0.5, "gap {gap_m} m at step {k}");
+    }
+    let n = poses.len();
+    let speed_mps = (poses[n - 1].x_m - poses[n - 2].x_m) / DT_S;
+    assert!((speed_mps - 8.0).abs() < 0.1, "speed {speed_mps} m/s after 40 s");
+    let gap_m = leader.samples[s.anchor + n].x_m - poses[n - 1].x_m - 2.0 * CAR_HALF_M;
+    let equilibrium_m = params.s0_m + 8.0 * params.t_headway_s;
+    assert!((gap_m - equilibrium_m).abs() < 1.5, "gap {gap_m} m, equilibrium {equilibrium_m} m");
+}
+
+#[test]
+fn idm_leader_is_the_nearer_of_cone_vehicle_and_red_line_and_ignores_oncoming_traffic() {
+    let geometry = straight_site(Some(0.0));
+    let ego = car_along_x("ego", 20, |t| -60.0 + 10.0 * t, |_| 10.0);
+    // Ahead in the lane at x ≈ -20, an oncoming car at 1 m offset, and one outside the cone.
+    let ahead = car("ahead", 0, &vec![[-20.0, 0.0]; 40], &[0.0; 40]);
+    let oncoming: Vec<P> = (0..40).map(|i| [-35.0 - 0.5 * i as f64, 1.0]).collect();
+    let oncoming = car("oncoming", 0, &oncoming, &[5.0; 40]);
+    let beside = car("beside", 0, &vec![[-30.0, 15.0]; 40], &[0.0; 40]);
+    let rec = recording(vec![ego, ahead, oncoming, beside], signal(&[(0.0, "G"), (1.95, "r")]));
+    let s = scene(&rec, &geometry, 20);
+    let at = s.current().pose;
+    let ego_s = s.start_s_m;
+    let l = idm::leader(&s, 0, ego_s, &at).expect("a leader");
+    let expected_gap = (-20.0 - at.x_m) - 2.0 * CAR_HALF_M;
+    assert!((l.gap_m - expected_gap).abs() < 1e-9 && l.speed_mps == 0.0, "{l:?}");
+    // Without the stopped car, the red line (nearer than nothing) binds.
+    let rec = recording(
+        vec![rec.tracks[0].clone(), rec.tracks[2].clone(), rec.tracks[3].clone()],
+        signal(&[(0.0, "r")]),
+    );
+    let s = scene(&rec, &geometry, 20);
+    let l = idm::leader(&s, 0, ego_s, &at).expect("the red line");
+    assert!((l.gap_m - (0.0 - at.x_m - CAR_HALF_M)).abs() < 1e-9, "{l:?}");
+    // On green nothing binds: the oncoming car and the car beside are not leaders.
+    let rec = recording(rec.tracks.clone(), signal(&[(0.0, "G")]));
+    let s = scene(&rec, &geometry, 20);
+    assert_eq!(idm::leader(&s, 0, ego_s, &at), None);
+    let free = idm::acceleration(&IdmParams::default(), 10.0, None);
+    let behind = idm::acceleration(&IdmParams::default(), 10.0, Some(Leader { gap_m: 5.0, speed_mps: 0.0 }));
+    assert!(free > 0.0 && behind == -idm::MAX_DECELERATION_MPS2, "{free} {behind}");
+}
+
+#[test]
+fn cv_extrapolates_a_constant_acceleration_exactly_on_a_straight_lane() {
+    let geometry = straight_site(None);
+    // v(t) = 3.15 + 1.5 t over the history, so 6 m/s at the anchor (t = 1.9 s).
+    let x = |t: f64| -50.0 + 3.15 * t + 0.75 * t * t;
+    let ego = car_along_x("ego", 20, x, |t| 3.15 + 1.5 * t);
+    let rec = recording(vec![ego], vec![]);
+    let s = scene(&rec, &geometry, 0);
+    let (speed, accel) = cv::fit(&s);
+    assert!((speed - 6.0).abs() < 1e-9 && (accel - 1.5).abs() < 1e-9, "{speed} {accel}");
+    let poses = cv::predict(&s, 50);
+    assert_eq!(poses.len(), 50);
+    for (k, p) in poses.iter().enumerate() {
+        let t = 1.9 + (k + 1) as f64 * DT_S;
+        assert!((p.x_m - x(t)).abs() < 1e-9, "step {k}: {} vs {}", p.x_m, x(t));
+        assert!(p.y_m.abs() < 1e-12 && p.heading_rad.abs() < 1e-12);
+    }
+
+    // Decelerating at 2 m/s² from 5 m/s: it stops after 6.25 m and never backs up.
+    let ego = car_along_x("ego", 20, |t| -50.0 + 8.8 * t - t * t, |t| 8.8 - 2.0 * t);
+    let rec = recording(vec![ego], vec![]);
+    let s = scene(&rec, &geometry, 0);
+    let start = s.current().pose.x_m;
+    let poses = cv::predict(&s, 50);
+    assert!(poses.windows(2).all(|w| w[1].x_m >= w[0].x_m), "moved backwards");
+    assert!((poses[49].x_m - (start + 6.25)).abs() < 1e-9, "{}", poses[49].x_m - start);
+}
+
+#[test]
+fn predictions_stay_on_the_movement_polyline_with_the_lane_heading() {
+    // A quarter circle of radius 30 m (counter-clockwise), then straight on.
+    let mut arc: Vec<P> = (0..=30)
+        .map(|i| {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::FRAC_PI_2 * i as f64 / 30.0;
+            [30.0 * a.cos(), 30.0 + 30.0 * a.sin()]
+        })
+        .collect();
+    arc.insert(0, [-60.0, 0.0]);
+    arc.push([30.0, 120.0]);
+    let geometry = geometry(vec![movement("S-N", arc)], Some(-10.0));
+    // The ego drives 1.5 m right of the path at 10 m/s on the straight approach.
+    let ego = car_along_x("ego", 20, |t| -40.0 + 10.0 * t, |_| 10.0);
+    let ego = Track {
+        samples: ego.samples.into_iter().map(|s| Sample { y_m: -1.5, ..s }).collect(),
+        ..ego
+    };
+    let rec = recording(vec![ego], signal(&[(0.0, "G")]));
+    let s = scene(&rec, &geometry, 100);
+    let predictions = [cv::predict(&s, 100), idm::predict(&s, &IdmParams::default(), 100)];
+    for poses in predictions {
+        assert_eq!(poses.len(), 100);
+        assert!(poses.last().unwrap().y_m > 10.0, "went round the bend");
+        for p in &poses {
+            let (s_m, dist_m) = s.lane.project([p.x_m, p.y_m]);
+            assert!(dist_m < 1e-9, "{dist_m} m off the polyline");
+            // The heading is the direction of a segment at that arc length.
+            let tangent = s.lane.pose_at(s_m).heading_rad;
+            let d = crate::harmonize::wrap_angle(p.heading_rad - tangent).abs();
+            assert!(d < std::f64::consts::PI / 30.0 + 1e-9, "heading off the lane by {d} rad");
+        }
+    }
+}
+
+#[test]
+fn tracks_take_the_movement_they_follow_and_bad_anchors_are_named() {
+    let through = movement("W-E", vec![[-100.0, 0.0], [100.0, 0.0]]);
+    let right = movement("W-S", vec![[-100.0, 0.0], [0.0, 0.0], [0.0, -100.0]]);
+    let geometry = geometry(vec![through, right], None);
+    let right_turner: Vec<P> =
+        (0..150).map(|i| if i < 80 { [-80.0 + i as f64, 0.3] } else { [0.3, -(i as f64 - 80.0)] }).collect();
+    let rec = recording(vec![car("r", 0, &right_turner, &[10.0; 150])], vec![]);
+    assert_eq!(scene(&rec, &geometry, 10).movement_id, "W-S");
+    let straight: Vec<P> = (0..150).map(|i| [-80.0 + i as f64, -0.4]).collect();
+    let rec = recording(vec![car("t", 0, &straight, &[10.0; 150])], vec![]);
+    assert_eq!(scene(&rec, &geometry, 10).movement_id, "W-E");
+
+    let map = SceneMap::from_geometry(&geometry, 15.0);
+    let backwards: Vec<P> = straight.iter().rev().copied().collect();
+    let rec = recording(vec![car("b", 0, &backwards, &[10.0; 150])], vec![]);
+    let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
+    let err = Scene::new(&rec, &geometry, &h, 0, 30).unwrap_err();
+    assert!(matches!(err, SceneError::NoMovement { .. }), "{err}");
+    let err = Scene::new(&rec, &geometry, &h, 0, 5).unwrap_err();
+    assert!(err.to_string().starts_with("anchor:"), "{err}");
+    let err = Scene::new(&rec, &geometry, &h, 3, 30).unwrap_err();
+    assert!(err.to_string().starts_with("track:"), "{err}");
+    let mut gappy = rec.tracks[0].clone();
+    gappy.samples.remove(20);
+    let rec = recording(vec![gappy], vec![]);
+    let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
+    assert!(matches!(Scene::new(&rec, &geometry, &h, 0, 30), Err(SceneError::HistoryGap { .. })));
+}
