@@ -28,7 +28,7 @@ use crate::harmonize::Pose;
 use super::{Scene, travel};
 
 /// IDM's acceleration exponent δ.
-pub const DELTA: f64 = 4.0;
+pub const DELTA: i32 = 4;
 /// Half the aperture of the forward cone in which a leader is searched, degrees (30° cone).
 pub const CONE_HALF_ANGLE_DEG: f64 = 15.0;
 /// Farthest a cone leader may be, metres (beyond, its interaction term is negligible).
@@ -107,7 +107,7 @@ pub struct Leader {
 /// IDM's acceleration at `speed_mps` behind `leader` (free flow without one), capped below at
 /// −[`MAX_DECELERATION_MPS2`].
 pub fn acceleration(params: &IdmParams, speed_mps: f64, leader: Option<Leader>) -> f64 {
-    let free = 1.0 - (speed_mps / params.v0_mps).powf(DELTA);
+    let free = 1.0 - (speed_mps / params.v0_mps).powi(DELTA);
     let interaction = leader.map_or(0.0, |l| {
         let approach_mps = speed_mps - l.speed_mps;
         let desired_m = params.s0_m
@@ -129,20 +129,21 @@ pub fn leader(scene: &Scene, k: usize, s_m: f64, pose: &Pose) -> Option<Leader> 
         _ => None,
     };
     let (sin, cos) = pose.heading_rad.sin_cos();
-    let cos_cone = CONE_HALF_ANGLE_DEG.to_radians().cos();
+    let cos2_cone = CONE_HALF_ANGLE_DEG.to_radians().cos().powi(2);
     let mut best = stop;
     for n in scene.neighbors(k) {
         let (dx, dy) = (n.x_m - pose.x_m, n.y_m - pose.y_m);
-        let dist_m = dx.hypot(dy);
+        let dist2 = dx * dx + dy * dy;
         let ahead_m = dx * cos + dy * sin;
-        if dist_m > CONE_RANGE_M || dist_m <= 0.0 || ahead_m < cos_cone * dist_m {
+        // Inside the cone: ahead, and the angle to the heading at most the half aperture.
+        if dist2 > CONE_RANGE_M * CONE_RANGE_M || ahead_m <= 0.0 || ahead_m * ahead_m < cos2_cone * dist2 {
             continue;
         }
         let along = (n.heading_rad - pose.heading_rad).cos();
         if along <= 0.0 {
             continue;
         }
-        let gap_m = dist_m - scene.ego_half_length_m - n.half_length_m;
+        let gap_m = dist2.sqrt() - scene.ego_half_length_m - n.half_length_m;
         if best.is_none_or(|b| gap_m < b.gap_m) {
             best = Some(Leader { gap_m, speed_mps: n.speed_mps * along });
         }

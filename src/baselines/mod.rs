@@ -140,7 +140,7 @@ pub struct EgoState {
     pub t_s: f64,
     /// Logged pose (site frame).
     pub pose: Pose,
-    /// Logged speed, or the displacement to the adjacent step over [`DT_S`].
+    /// Logged speed, or the 0.5-s backward displacement over its time (see [`SPEED_BASELINE_STEPS`]).
     pub speed_mps: f64,
 }
 
@@ -306,34 +306,42 @@ impl Scene {
     }
 }
 
-/// The sample pair `(i - 1, i)` or `(i, i + 1)` (preferring the earlier) that spans one 10-Hz
-/// step: what a speed or heading is derived from when the source gives none.
-fn adjacent_pair(samples: &[Sample], i: usize) -> Option<(&Sample, &Sample)> {
-    let adjacent = |a: usize, b: usize| samples[b].step() - samples[a].step() == 1;
-    if i > 0 && adjacent(i - 1, i) {
-        Some((&samples[i - 1], &samples[i]))
-    } else if i + 1 < samples.len() && adjacent(i, i + 1) {
-        Some((&samples[i], &samples[i + 1]))
-    } else {
-        None
-    }
-}
+/// Steps over which a missing speed is derived from positions: a backward difference over
+/// 0.5 s (never using later samples, so an ego's anchor speed sees no future), which averages
+/// out most of the position noise a one-step difference would turn into speed noise.
+pub const SPEED_BASELINE_STEPS: usize = 5;
 
-/// The logged speed of sample `i`, or the displacement to an adjacent 10-Hz step over [`DT_S`].
+/// The logged speed of sample `i`, or the displacement from the earliest sample up to
+/// [`SPEED_BASELINE_STEPS`] back in the same gap-free run, over the time between them; from
+/// the next sample when `i` starts a run.
 fn speed_mps(samples: &[Sample], i: usize) -> Option<f64> {
     samples[i].speed_mps.or_else(|| {
-        let (a, b) = adjacent_pair(samples, i)?;
-        Some((b.x_m - a.x_m).hypot(b.y_m - a.y_m) / DT_S)
+        let (a, b) = difference_pair(samples, i, SPEED_BASELINE_STEPS)?;
+        Some((b.x_m - a.x_m).hypot(b.y_m - a.y_m) / (b.t_s - a.t_s))
     })
 }
 
-/// The logged heading of sample `i`, or the direction to an adjacent 10-Hz step.
+/// The logged heading of sample `i`, or the direction of the one-step displacement to it (or
+/// from it, at the start of a run).
 fn heading_rad(samples: &[Sample], i: usize) -> Option<f64> {
     samples[i].heading_rad.or_else(|| {
-        let (a, b) = adjacent_pair(samples, i)?;
+        let (a, b) = difference_pair(samples, i, 1)?;
         let (pa, pb) = ([a.x_m, a.y_m], [b.x_m, b.y_m]);
         (path::dist(pa, pb) > 1e-6).then(|| path::heading(pa, pb))
     })
+}
+
+/// The earliest sample at most `steps` steps before `i` in its gap-free run, paired with `i`;
+/// `(i, i + 1)` when `i` is the first of its run; `None` for an isolated sample.
+fn difference_pair(samples: &[Sample], i: usize, steps: usize) -> Option<(&Sample, &Sample)> {
+    let contiguous = |a: usize| samples[i].step() - samples[a].step() == (i - a) as i64;
+    match (i.saturating_sub(steps)..i).find(|&a| contiguous(a)) {
+        Some(a) => Some((&samples[a], &samples[i])),
+        None => {
+            let next = samples.get(i + 1).filter(|n| n.step() == samples[i].step() + 1)?;
+            Some((&samples[i], next))
+        }
+    }
 }
 
 /// The movement whose polyline best matches the whole track (see the module documentation).
