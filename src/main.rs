@@ -28,6 +28,11 @@ enum Command {
         #[command(subcommand)]
         command: GeometryCommand,
     },
+    /// The least-squares and IDM baselines: per-site IDM calibration.
+    Baselines {
+        #[command(subcommand)]
+        command: phaseshift::baselines::cli::Command,
+    },
     /// The SUMO multi-intersection benchmark.
     Bench {
         #[command(subcommand)]
@@ -129,6 +134,7 @@ fn main() -> anyhow::Result<()> {
                 phaseshift::geometry::cli::Action::Render { dir, site, out }
             }
         })?,
+        Command::Baselines { command } => phaseshift::baselines::cli::run(command)?,
         Command::Bench { command } => match command {
             BenchCommand::Generate { out, sites, minutes, seed } => {
                 let sites = match sites {

@@ -47,8 +47,11 @@
 //! position is its own nearest point on the polyline and the heading is the lane tangent there.
 //! Past the polyline's last vertex the lane continues straight along its last segment.
 
+pub mod calibrate;
+pub mod cli;
 pub mod cv;
 pub mod idm;
+mod mcmc;
 
 use crate::data::windows::HISTORY_STEPS;
 use crate::data::{CanonicalSignal, DT_S, Recording, Sample};

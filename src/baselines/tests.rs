@@ -1,6 +1,11 @@
 //! Baseline behaviour on small synthetic worlds: a straight or curved lane, one signalised stop
 //! line, and tracks written sample by sample.
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::calibrate::{CalibrationConfig, calibrate};
 use super::idm::{self, IdmParams, Leader};
 use super::*;
 use crate::data::{AgentClass, SignalChange, SignalLog, SignalMapping, Track};
@@ -268,4 +273,105 @@ fn tracks_take_the_movement_they_follow_and_bad_anchors_are_named() {
     let rec = recording(vec![gappy], vec![]);
     let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
     assert!(matches!(Scene::new(&rec, &geometry, &h, 0, 30), Err(SceneError::HistoryGap { .. })));
+}
+
+/// A single-lane approach to a signal (30 s green, 3 s yellow, 27 s red) driven for `minutes`
+/// by cars that follow IDM with `truth` — the same leader rule as the baseline: the nearest car
+/// ahead within the cone range, or the stop line while it is not green. Positions are logged
+/// with `noise_m` of Gaussian noise.
+fn idm_world(truth: &IdmParams, minutes: f64, noise_m: f64, seed: u64) -> (Recording, SiteGeometry) {
+    let geometry = geometry(vec![movement("W-E", vec![[-250.0, 0.0], [0.0, 0.0], [250.0, 0.0]])], Some(0.0));
+    let cycle = |t: f64| match t % 60.0 {
+        x if x < 30.0 => "G",
+        x if x < 33.0 => "y",
+        _ => "r",
+    };
+    let changes: Vec<(f64, &str)> =
+        (0..(minutes as usize)).flat_map(|m| [(60.0 * m as f64, "G"), (60.0 * m as f64 + 30.0, "y"), (60.0 * m as f64 + 33.0, "r")]).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, noise_m).expect("noise");
+    // (id, x, speed, samples)
+    let mut active: Vec<(usize, f64, f64, Vec<Sample>)> = Vec::new();
+    let mut done: Vec<Track> = Vec::new();
+    let mut next_spawn_step = 0i64;
+    let mut spawned = 0;
+    let steps = (minutes * 60.0 / DT_S) as i64;
+    for step in 0..steps {
+        let t_s = step as f64 * DT_S;
+        if step >= next_spawn_step && active.last().is_none_or(|c| c.1 > -250.0 + 25.0) {
+            active.push((spawned, -250.0, rng.random_range(7.0..13.0), Vec::new()));
+            spawned += 1;
+            next_spawn_step = step + rng.random_range(30..120);
+        }
+        let red = cycle(t_s) != "G";
+        let accels: Vec<f64> = (0..active.len())
+            .map(|i| {
+                let (x, v) = (active[i].1, active[i].2);
+                let car_gap = active
+                    .iter()
+                    .filter(|c| c.1 > x && c.1 - x <= idm::CONE_RANGE_M)
+                    .map(|c| (c.1 - x - 2.0 * CAR_HALF_M, c.2))
+                    .min_by(|a, b| a.0.total_cmp(&b.0));
+                let line_gap = (red && x + CAR_HALF_M < 0.0).then_some((-(x + CAR_HALF_M), 0.0));
+                let leader = [car_gap, line_gap]
+                    .into_iter()
+                    .flatten()
+                    .min_by(|a, b| a.0.total_cmp(&b.0))
+                    .map(|(gap_m, speed_mps)| Leader { gap_m, speed_mps });
+                idm::acceleration(truth, v, leader)
+            })
+            .collect();
+        for (c, accel) in active.iter_mut().zip(accels) {
+            c.3.push(Sample {
+                t_s,
+                x_m: c.1 + noise.sample(&mut rng),
+                y_m: 0.0,
+                heading_rad: Some(0.0),
+                speed_mps: Some(c.2),
+            });
+            let (ds, v) = travel(c.2, accel, DT_S);
+            c.1 += ds;
+            c.2 = v;
+        }
+        let (gone, kept): (Vec<_>, Vec<_>) = active.into_iter().partition(|c| c.1 > 250.0);
+        active = kept;
+        done.extend(gone.into_iter().map(|c| Track { id: c.0.to_string(), class: AgentClass::Car, samples: c.3 }));
+    }
+    done.extend(active.into_iter().map(|c| Track { id: c.0.to_string(), class: AgentClass::Car, samples: c.3 }));
+    (recording(done, signal(&changes)), geometry)
+}
+
+#[test]
+fn calibration_recovers_the_parameters_that_simulated_the_trajectories() {
+    let truth = IdmParams { v0_mps: 16.0, s0_m: 3.0, t_headway_s: 1.0, a_mps2: 1.1, b_mps2: 2.5 };
+    let (rec, geometry) = idm_world(&truth, 20.0, 0.3, 11);
+    let config = CalibrationConfig { windows: 120, warmup_iterations: 3000, ..CalibrationConfig::default() };
+    let cal = calibrate(&rec, &geometry, &config).expect("calibrates");
+    let got = cal.posterior_mean.to_array();
+    for ((name, want), got) in IdmParams::NAMES.iter().zip(truth.to_array()).zip(got) {
+        assert!((got / want - 1.0).abs() < 0.1, "{name}: posterior mean {got}, truth {want}");
+    }
+    for p in &cal.diagnostics.parameters {
+        assert!(p.r_hat < 1.1 && p.ess > 50.0, "{}: R-hat {}, ESS {}", p.name, p.r_hat, p.ess);
+    }
+    // The residual carries the noise of the observed position and of the start position.
+    let expected_m = 0.3 * std::f64::consts::SQRT_2;
+    assert!((cal.noise_sd_m / expected_m - 1.0).abs() < 0.15, "residual scale {} m", cal.noise_sd_m);
+}
+
+#[test]
+fn seeded_calibration_is_reproducible() {
+    let (rec, geometry) = idm_world(&IdmParams::default(), 6.0, 0.1, 5);
+    let config = CalibrationConfig {
+        windows: 40,
+        warmup_iterations: 200,
+        sample_iterations: 200,
+        ..CalibrationConfig::default()
+    };
+    let a = calibrate(&rec, &geometry, &config).expect("calibrates");
+    assert_eq!(calibrate(&rec, &geometry, &config).expect("calibrates"), a);
+    let other = calibrate(&rec, &geometry, &CalibrationConfig { seed: 8, ..config }).expect("calibrates");
+    assert_ne!(other.posterior_mean, a.posterior_mean);
+    let err = calibrate(&rec, &geometry, &CalibrationConfig { chains: 1, ..config }).unwrap_err();
+    assert!(err.to_string().starts_with("chains:"), "{err}");
 }
