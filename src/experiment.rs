@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 use crate::data::partition::Split;
 use crate::data::windows::TRAIN_FUTURE_STEPS;
 use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
-use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_model, summarize};
+use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
+use crate::baselines::{cv, idm};
+use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
 use crate::model::{ModelConfig, load_checkpoint};
 use crate::train::dataset::{SiteData, draw_tokenized, load_sites};
 use crate::train::regimes::{Budget, Corpus, Regime, RunResult, SiteWindows, execute, protocol};
@@ -142,10 +144,16 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
             .collect(),
         targets: Vec::new(),
     };
+    let mut calibrations = Vec::new();
     for site in &sites {
-        evaluate_site(cfg, site, &checkpoints, &results, &mut report)?;
+        let calibration = calibrate(site.recording(Split::Train), &site.geometry, &CalibrationConfig { seed: cfg.seed, ..CalibrationConfig::default() })
+            .with_context(|| format!("calibrating IDM at {}", site.site_id))?;
+        tracing::info!(site = %site.site_id, params = ?calibration.posterior_mean, "IDM calibrated");
+        evaluate_site(cfg, site, &calibration, &checkpoints, &results, &mut report)?;
+        calibrations.push(calibration);
         tracing::info!(site = %site.site_id, seconds = started.elapsed().as_secs_f64(), "site evaluated");
     }
+    report.setup["idm_calibration"] = serde_json::to_value(&calibrations)?;
     report.check_targets();
     report.setup["wall_s"] = serde_json::json!(started.elapsed().as_secs_f64());
     write_report(&report, &cfg.out_dir)?;
@@ -161,6 +169,7 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
 fn evaluate_site(
     cfg: &ExperimentConfig,
     site: &SiteData,
+    calibration: &Calibration,
     checkpoints: &Path,
     results: &BTreeMap<String, RunResult>,
     report: &mut Report,
@@ -179,6 +188,22 @@ fn evaluate_site(
         let set = ScenarioSet::draw(site, h, cfg.scenarios_per_site, cfg.seed);
         let horizon_s = h as f64 * crate::data::DT_S;
         let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+        let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] = [
+            ("cv", Box::new(cv::predict)),
+            ("idm", Box::new(|scene, steps| idm::predict(scene, &calibration.posterior_mean, steps))),
+        ];
+        for (method, predict) in &baselines {
+            let metrics = summarize(&evaluate_baseline(&set, predict), None, seed);
+            report.main.push(MainRow {
+                site: id.clone(),
+                method: method.to_string(),
+                horizon_s,
+                nll: None,
+                min_ade: metrics.min_ade,
+                min_fde: metrics.min_fde,
+                metrics,
+            });
+        }
         for (method, run) in learned_methods(id) {
             if !results.contains_key(&run) {
                 continue;

@@ -28,6 +28,11 @@ enum Command {
         #[command(subcommand)]
         command: GeometryCommand,
     },
+    /// The least-squares and IDM baselines: per-site IDM calibration.
+    Baselines {
+        #[command(subcommand)]
+        command: phaseshift::baselines::cli::Command,
+    },
     /// The SUMO multi-intersection benchmark.
     Bench {
         #[command(subcommand)]
@@ -234,6 +239,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => train(args)?,
         Command::Eval(args) => eval(args)?,
         Command::Experiment(args) => experiment(args)?,
+        Command::Baselines { command } => phaseshift::baselines::cli::run(command)?,
         Command::Bench { command } => match command {
             BenchCommand::Generate { out, sites, minutes, seed } => {
                 let sites = match sites {
@@ -335,7 +341,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    use phaseshift::eval::{SAMPLES, ScenarioSet, coverage, evaluate_model, summarize};
+    use phaseshift::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
     let site = phaseshift::train::dataset::SiteData::load(&args.data.join(&args.site))?;
     let horizon_steps = (args.horizon_s / phaseshift::data::DT_S).round() as usize;
     anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
@@ -346,6 +352,14 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
             let (model, _, _) = phaseshift::model::load_checkpoint(&base, candle_core::DType::F32, &candle_core::Device::Cpu)?;
             let results = evaluate_model(&model, &set, SAMPLES, args.seed, 32)?;
             summarize(&results, Some(coverage(&model, &set.windows, 200, args.seed)?), args.seed)
+        }
+        "cv" => summarize(&evaluate_baseline(&set, phaseshift::baselines::cv::predict), None, args.seed),
+        "idm" => {
+            use phaseshift::baselines::calibrate::{CalibrationConfig, calibrate};
+            let config = CalibrationConfig { seed: args.seed, ..CalibrationConfig::default() };
+            let calibration = calibrate(site.recording(phaseshift::data::partition::Split::Train), &site.geometry, &config)?;
+            let params = calibration.posterior_mean;
+            summarize(&evaluate_baseline(&set, |scene, steps| phaseshift::baselines::idm::predict(scene, &params, steps)), None, args.seed)
         }
         other => anyhow::bail!("unknown --method {other} (model, idm, cv)"),
     };

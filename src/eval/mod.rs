@@ -14,6 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::Scene;
 use crate::data::partition::Split;
 use crate::harmonize::Pose;
 use crate::model::batch::displacement;
@@ -140,7 +141,9 @@ pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed:
     }
 }
 
-/// A site's fixed test scenarios at one horizon.
+/// A site's fixed test scenarios at one horizon: the first `count` test windows (balanced
+/// order under the seed) that tokenize throughout and give a baseline [`Scene`] (the ego lies on
+/// a movement), so that every method, learned or not, is scored on the same scenarios.
 pub struct ScenarioSet<'a> {
     /// The site.
     pub site: &'a SiteData,
@@ -148,20 +151,53 @@ pub struct ScenarioSet<'a> {
     pub horizon_steps: usize,
     /// Windows of history + `horizon_steps` future, tokenized throughout.
     pub windows: Vec<TokenWindow>,
+    /// The baselines' view of each window.
+    pub scenes: Vec<Scene>,
 }
 
 impl<'a> ScenarioSet<'a> {
-    /// The first `count` tokenizable test windows of `site` at `horizon_steps` under `seed`.
+    /// Draws the set of `count` scenarios of `site` at `horizon_steps` under `seed`.
     pub fn draw(site: &'a SiteData, horizon_steps: usize, count: usize, seed: u64) -> Self {
         let pool = site.pool(Split::Test, horizon_steps, seed);
-        let windows = draw_tokenized(&site.harmonizer(Split::Test), &pool, count, horizon_steps);
-        ScenarioSet { site, horizon_steps, windows }
+        let harmonizer = site.harmonizer(Split::Test);
+        let recording = site.recording(Split::Test);
+        let (mut windows, mut scenes) = (Vec::with_capacity(count), Vec::with_capacity(count));
+        let mut asked = count;
+        while windows.len() < count {
+            let drawn = draw_tokenized(&harmonizer, &pool, asked, horizon_steps);
+            let exhausted = drawn.len() < asked;
+            windows.clear();
+            scenes.clear();
+            for w in drawn {
+                let (track, anchor) = (w.window.track as usize, w.window.anchor as usize);
+                if let Ok(scene) = Scene::new(recording, &site.geometry, &harmonizer, track, anchor) {
+                    windows.push(w);
+                    scenes.push(scene);
+                }
+            }
+            if exhausted {
+                break;
+            }
+            asked *= 2;
+        }
+        windows.truncate(count);
+        scenes.truncate(count);
+        ScenarioSet { site, horizon_steps, windows, scenes }
     }
 
     /// Ground-truth future poses of scenario `i`.
     pub fn truth(&self, i: usize) -> &[Pose] {
         &self.windows[i].poses[crate::data::windows::HISTORY_STEPS..]
     }
+}
+
+/// A deterministic baseline on every scenario: one trajectory each.
+pub fn evaluate_baseline(set: &ScenarioSet<'_>, predict: impl Fn(&Scene, usize) -> Vec<Pose>) -> Vec<ScenarioResult> {
+    set.scenes
+        .iter()
+        .enumerate()
+        .map(|(i, scene)| ScenarioResult::from_trajectories(&[predict(scene, set.horizon_steps)], set.truth(i)))
+        .collect()
 }
 
 /// Rolls `model` out `samples` times on every scenario, `chunk` scenarios per batched rollout,
