@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use super::sensing::{SensingParams, TruthSample, sense_track};
+use super::sensing::{SensingParams, TruthSample, box_centre, sense_track};
 use super::sites::{self, IdStyle, Labels, Region, Release, SiteSpec};
 use super::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn};
 use crate::data::sumo::{ClassMap, read_fcd_parquet_data, read_tls_states};
@@ -617,51 +617,69 @@ fn head_logs(labels: Labels, heads: &[HeadDef], links: &[SignalLog], start: f64,
 // ---------------------------------------------------------------------------------------------
 // Demand.
 
-fn vtypes(region: Region) -> (String, ClassMap) {
-    let (xml, classes): (&str, &[(&str, AgentClass)]) = match region {
-        Region::R1 => (
-            r#"    <vType id="r1_car" vClass="passenger" carFollowModel="Krauss" accel="2.6" decel="4.5" emergencyDecel="9" sigma="0.5" tau="1.0" minGap="2.5" length="4.6" speedFactor="normc(1.0,0.1,0.6,1.5)" jmTimegapMinor="1.2" impatience="0.2" lcStrategic="1.0" lcCooperative="1.0"/>
-    <vType id="r1_truck" vClass="truck" carFollowModel="Krauss" accel="1.3" decel="4.0" emergencyDecel="7" sigma="0.5" tau="1.4" minGap="3.0" length="10.5" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8" impatience="0.1"/>
-    <vType id="r1_bus" vClass="bus" carFollowModel="Krauss" accel="1.2" decel="4.0" emergencyDecel="7" sigma="0.4" tau="1.5" minGap="3.0" length="12.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8"/>
-    <vType id="r1_moto" vClass="motorcycle" carFollowModel="Krauss" accel="4.0" decel="6.0" emergencyDecel="9" sigma="0.6" tau="0.8" minGap="1.5" length="2.2" speedFactor="normc(1.05,0.1,0.6,1.5)" jmTimegapMinor="0.9" impatience="0.4"/>
-    <vTypeDistribution id="r1_mix" vTypes="r1_car r1_truck r1_bus r1_moto" probabilities="0.90 0.05 0.02 0.03"/>
-    <vType id="r1_ped" vClass="pedestrian" speedFactor="normc(1.0,0.12,0.6,1.5)"/>
-"#,
-            &[
-                ("r1_car", AgentClass::Car),
-                ("r1_truck", AgentClass::Truck),
-                ("r1_bus", AgentClass::Bus),
-                ("r1_moto", AgentClass::Motorcycle),
-                ("r1_ped", AgentClass::Pedestrian),
-            ],
-        ),
-        Region::R2 => (
-            r#"    <vType id="r2_car" vClass="passenger" carFollowModel="W99" cc1="0.9" cc2="6.0" cc3="-8.0" cc4="-0.35" cc5="0.35" cc6="11.44" cc7="0.25" cc8="3.0" cc9="1.5" accel="3.0" decel="5.0" emergencyDecel="9" minGap="2.0" length="4.8" speedFactor="normc(1.12,0.12,0.6,1.6)" jmTimegapMinor="0.7" impatience="0.6" lcAssertive="1.5" lcSpeedGain="1.5"/>
-    <vType id="r2_truck" vClass="truck" carFollowModel="W99" cc1="1.4" cc2="8.0" accel="1.4" decel="4.0" emergencyDecel="7" minGap="3.0" length="12.0" speedFactor="normc(0.95,0.06,0.6,1.2)" jmTimegapMinor="1.4" impatience="0.3"/>
-    <vType id="r2_bus" vClass="bus" carFollowModel="W99" cc1="1.5" cc2="8.0" accel="1.2" decel="4.0" emergencyDecel="7" minGap="3.0" length="12.5" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.5"/>
-    <vType id="r2_moto" vClass="motorcycle" carFollowModel="W99" cc1="0.7" cc2="4.0" accel="4.5" decel="6.5" emergencyDecel="9" minGap="1.5" length="2.2" speedFactor="normc(1.2,0.12,0.6,1.7)" jmTimegapMinor="0.6" impatience="0.7"/>
-    <vTypeDistribution id="r2_mix" vTypes="r2_car r2_truck r2_bus r2_moto" probabilities="0.84 0.09 0.03 0.04"/>
-    <vType id="r2_ped" vClass="pedestrian" speedFactor="normc(1.05,0.15,0.6,1.6)"/>
-"#,
-            &[
-                ("r2_car", AgentClass::Car),
-                ("r2_truck", AgentClass::Truck),
-                ("r2_bus", AgentClass::Bus),
-                ("r2_moto", AgentClass::Motorcycle),
-                ("r2_ped", AgentClass::Pedestrian),
-            ],
-        ),
-    };
-    (xml.to_string(), classes.iter().map(|(k, v)| (k.to_string(), *v)).collect())
+/// One simulated vehicle or pedestrian type: SUMO id, class, body length (m, `None` for
+/// pedestrians, whose SUMO position is their centre) and the remaining SUMO attributes.
+struct VType {
+    id: &'static str,
+    class: AgentClass,
+    length_m: Option<f64>,
+    attrs: &'static str,
 }
 
-fn routes_xml(spec: &SiteSpec, end_s: f64, def_dir: &Path) -> Result<(String, ClassMap), BenchError> {
+/// The demand's road-user types of a region, each class once (so a sensed track's class names
+/// its body length), and the vehicle mix.
+fn vtype_table(region: Region) -> (&'static [VType], &'static str) {
+    use AgentClass::*;
+    match region {
+        Region::R1 => (
+            &[
+                VType { id: "r1_car", class: Car, length_m: Some(4.6), attrs: r#"vClass="passenger" carFollowModel="Krauss" accel="2.6" decel="4.5" emergencyDecel="9" sigma="0.5" tau="1.0" minGap="2.5" speedFactor="normc(1.0,0.1,0.6,1.5)" jmTimegapMinor="1.2" impatience="0.2" lcStrategic="1.0" lcCooperative="1.0""# },
+                VType { id: "r1_truck", class: Truck, length_m: Some(10.5), attrs: r#"vClass="truck" carFollowModel="Krauss" accel="1.3" decel="4.0" emergencyDecel="7" sigma="0.5" tau="1.4" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8" impatience="0.1""# },
+                VType { id: "r1_bus", class: Bus, length_m: Some(12.0), attrs: r#"vClass="bus" carFollowModel="Krauss" accel="1.2" decel="4.0" emergencyDecel="7" sigma="0.4" tau="1.5" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8""# },
+                VType { id: "r1_moto", class: Motorcycle, length_m: Some(2.2), attrs: r#"vClass="motorcycle" carFollowModel="Krauss" accel="4.0" decel="6.0" emergencyDecel="9" sigma="0.6" tau="0.8" minGap="1.5" speedFactor="normc(1.05,0.1,0.6,1.5)" jmTimegapMinor="0.9" impatience="0.4""# },
+                VType { id: "r1_ped", class: Pedestrian, length_m: None, attrs: r#"vClass="pedestrian" speedFactor="normc(1.0,0.12,0.6,1.5)""# },
+            ],
+            r#"<vTypeDistribution id="r1_mix" vTypes="r1_car r1_truck r1_bus r1_moto" probabilities="0.90 0.05 0.02 0.03"/>"#,
+        ),
+        Region::R2 => (
+            &[
+                VType { id: "r2_car", class: Car, length_m: Some(4.8), attrs: r#"vClass="passenger" carFollowModel="W99" cc1="0.9" cc2="6.0" cc3="-8.0" cc4="-0.35" cc5="0.35" cc6="11.44" cc7="0.25" cc8="3.0" cc9="1.5" accel="3.0" decel="5.0" emergencyDecel="9" minGap="2.0" speedFactor="normc(1.12,0.12,0.6,1.6)" jmTimegapMinor="0.7" impatience="0.6" lcAssertive="1.5" lcSpeedGain="1.5""# },
+                VType { id: "r2_truck", class: Truck, length_m: Some(12.0), attrs: r#"vClass="truck" carFollowModel="W99" cc1="1.4" cc2="8.0" accel="1.4" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.95,0.06,0.6,1.2)" jmTimegapMinor="1.4" impatience="0.3""# },
+                VType { id: "r2_bus", class: Bus, length_m: Some(12.5), attrs: r#"vClass="bus" carFollowModel="W99" cc1="1.5" cc2="8.0" accel="1.2" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.5""# },
+                VType { id: "r2_moto", class: Motorcycle, length_m: Some(2.2), attrs: r#"vClass="motorcycle" carFollowModel="W99" cc1="0.7" cc2="4.0" accel="4.5" decel="6.5" emergencyDecel="9" minGap="1.5" speedFactor="normc(1.2,0.12,0.6,1.7)" jmTimegapMinor="0.6" impatience="0.7""# },
+                VType { id: "r2_ped", class: Pedestrian, length_m: None, attrs: r#"vClass="pedestrian" speedFactor="normc(1.05,0.15,0.6,1.6)""# },
+            ],
+            r#"<vTypeDistribution id="r2_mix" vTypes="r2_car r2_truck r2_bus r2_moto" probabilities="0.84 0.09 0.03 0.04"/>"#,
+        ),
+    }
+}
+
+/// The SUMO vType XML, the type → class map and the class → body length of a region.
+fn vtypes(region: Region) -> (String, ClassMap, BTreeMap<AgentClass, f64>) {
+    let (table, mix) = vtype_table(region);
+    let mut xml = String::new();
+    for v in table {
+        let length = v.length_m.map(|l| format!(r#" length="{l}""#)).unwrap_or_default();
+        let _ = writeln!(xml, r#"    <vType id="{}" {}{length}/>"#, v.id, v.attrs);
+    }
+    let _ = writeln!(xml, "    {mix}");
+    let classes = table.iter().map(|v| (v.id.to_string(), v.class)).collect();
+    let lengths = table.iter().filter_map(|v| Some((v.class, v.length_m?))).collect();
+    (xml, classes, lengths)
+}
+
+/// The demand file of a site, its type → class map and its class → body length.
+fn routes_xml(
+    spec: &SiteSpec,
+    end_s: f64,
+    def_dir: &Path,
+) -> Result<(String, ClassMap, BTreeMap<AgentClass, f64>), BenchError> {
     let edg_path = def_dir.join(format!("{}.edg.xml", spec.id));
     let edges = std::fs::read_to_string(&edg_path).map_err(|e| io_err(&edg_path, e))?;
     let entry_edge = |leg: &str| {
         if edges.contains(&format!("id=\"{leg}_up\"")) { format!("{leg}_up") } else { format!("{leg}_in") }
     };
-    let (types, classes) = vtypes(spec.region);
+    let (types, classes, lengths) = vtypes(spec.region);
     let region = if spec.region == Region::R1 { "r1" } else { "r2" };
     let mut x = String::from("<routes>\n");
     x.push_str(&types);
@@ -681,7 +699,7 @@ fn routes_xml(spec: &SiteSpec, end_s: f64, def_dir: &Path) -> Result<(String, Cl
         );
     }
     x.push_str("</routes>\n");
-    Ok((x, classes))
+    Ok((x, classes, lengths))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -778,7 +796,7 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
         }
     }
     write_file(&sumo_dir.join("signals.add.xml"), &tl_logic_xml(&program, "bench", true))?;
-    let (routes, classes) = routes_xml(spec, end, &def)?;
+    let (routes, classes, lengths) = routes_xml(spec, end, &def)?;
     write_file(&sumo_dir.join("demand.rou.xml"), &routes)?;
     bar.inc(1);
 
@@ -827,11 +845,15 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
     // (start time, sumo id, piece) of every sensed piece, in SUMO's order first.
     let mut pieces: Vec<(f64, String, AgentClass, Vec<crate::data::Sample>)> = Vec::new();
     for track in &fcd.tracks {
+        let length_m = lengths.get(&track.class).copied().unwrap_or(0.0);
         let truth: Vec<TruthSample> = track
             .samples
             .iter()
             .filter(|s| s.t_s >= start - 1e-9 && s.t_s < end - 1e-9)
-            .map(|s| TruthSample { t_s: ((s.t_s - start) / DT_S).round() * DT_S, p: [s.x_m, s.y_m] })
+            .map(|s| TruthSample {
+                t_s: ((s.t_s - start) / DT_S).round() * DT_S,
+                p: box_centre([s.x_m, s.y_m], s.heading_rad, length_m),
+            })
             .collect();
         for piece in sense_track(track.class, &truth, &params, &mut rng) {
             pieces.push((piece[0].t_s, track.id.clone(), track.class, piece));

@@ -51,13 +51,29 @@ impl SensingParams {
     }
 }
 
-/// One sample of simulated truth: time (recording clock, s) and SUMO-frame position.
+/// One sample of simulated truth: time (recording clock, s) and the road user's box centre in
+/// the SUMO frame (see [`box_centre`]).
 #[derive(Debug, Clone, Copy)]
 pub struct TruthSample {
     /// Time, s.
     pub t_s: f64,
-    /// Position, m, SUMO frame.
+    /// Box centre, m, SUMO frame.
     pub p: [f64; 2],
+}
+
+/// The centre of a road user's box from SUMO's reported position, which for vehicles is the
+/// middle of the front bumper: half the body length back along the heading. A camera tracker
+/// reports box centres, so that is what sensing starts from. Without a heading (or with a zero
+/// length, as for pedestrians, whose SUMO position is already their centre) the position is
+/// returned unchanged.
+pub fn box_centre(front_m: [f64; 2], heading_rad: Option<f64>, length_m: f64) -> [f64; 2] {
+    match heading_rad {
+        Some(h) if length_m > 0.0 => {
+            let (s, c) = h.sin_cos();
+            [front_m[0] - 0.5 * length_m * c, front_m[1] - 0.5 * length_m * s]
+        }
+        _ => front_m,
+    }
 }
 
 /// Shortest sensed track kept, samples.
@@ -266,6 +282,18 @@ mod tests {
         assert!((t[0].t_s - 5.0).abs() < 1e-9);
         // strictly increasing time with gaps allowed
         assert!(t.windows(2).all(|w| w[1].t_s > w[0].t_s));
+    }
+
+    #[test]
+    fn box_centre_is_half_a_length_behind_the_front_bumper() {
+        // Heading north (π/2): the centre lies 2.3 m south of the bumper.
+        let c = box_centre([10.0, 20.0], Some(std::f64::consts::FRAC_PI_2), 4.6);
+        assert!((c[0] - 10.0).abs() < 1e-12 && (c[1] - 17.7).abs() < 1e-12, "{c:?}");
+        // Heading west: 6 m east of the bumper.
+        let c = box_centre([0.0, 0.0], Some(std::f64::consts::PI), 12.0);
+        assert!((c[0] - 6.0).abs() < 1e-12 && c[1].abs() < 1e-12, "{c:?}");
+        assert_eq!(box_centre([1.0, 2.0], None, 4.6), [1.0, 2.0]);
+        assert_eq!(box_centre([1.0, 2.0], Some(0.3), 0.0), [1.0, 2.0]);
     }
 
     #[test]
