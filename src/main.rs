@@ -62,6 +62,10 @@ enum BenchCommand {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// Also print a digest of every token (an untimed second pass), to show that a change
+        /// leaves the tokens bit-for-bit unchanged.
+        #[arg(long)]
+        digest: bool,
     },
     /// Print the paper's site table measured from generated recordings.
     Stats {
@@ -142,17 +146,22 @@ fn main() -> anyhow::Result<()> {
                     seed,
                 })?;
             }
-            BenchCommand::Harmonize { dir, sites, json } => {
-                let rows = harmonize_throughput(&dir, sites.as_deref())?;
+            BenchCommand::Harmonize { dir, sites, json, digest } => {
+                let rows = harmonize_throughput(&dir, sites.as_deref(), digest)?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "sites": rows }))?);
                 } else {
-                    println!("| site | scene-steps | seconds | scene-steps/s (1 core) | mean tokens |");
-                    println!("| --- | ---: | ---: | ---: | ---: |");
+                    println!("| site | scene-steps | seconds | scene-steps/s (1 core) | mean tokens | digest |");
+                    println!("| --- | ---: | ---: | ---: | ---: | --- |");
                     for r in &rows {
                         println!(
-                            "| {} | {} | {:.2} | {:.0} | {:.1} |",
-                            r.site, r.scene_steps, r.seconds, r.scene_steps_per_s, r.mean_tokens
+                            "| {} | {} | {:.2} | {:.0} | {:.1} | {} |",
+                            r.site,
+                            r.scene_steps,
+                            r.seconds,
+                            r.scene_steps_per_s,
+                            r.mean_tokens,
+                            r.tokens_digest.as_deref().unwrap_or("-")
                         );
                     }
                 }
@@ -171,10 +180,11 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// Induces each site's geometry from its geometry-building interval, then times the harmonizer
-/// over the whole recording on this thread.
+/// over the whole recording on this thread (and, with `digest`, digests its tokens).
 fn harmonize_throughput(
     dir: &std::path::Path,
     sites: Option<&[String]>,
+    digest: bool,
 ) -> anyhow::Result<Vec<phaseshift::harmonize::throughput::Throughput>> {
     use phaseshift::data::partition::{PartitionSpec, Split, partition};
     let mut rows = Vec::new();
@@ -195,7 +205,11 @@ fn harmonize_throughput(
             &phaseshift::geometry::InduceConfig::default(),
         );
         let map = phaseshift::harmonize::map::SceneMap::from_geometry(&geometry, phaseshift::harmonize::HarmonizeConfig::default().map_radius_m);
-        rows.push(phaseshift::harmonize::throughput::measure(&recording, &map));
+        let mut row = phaseshift::harmonize::throughput::measure(&recording, &map);
+        if digest {
+            row.tokens_digest = Some(phaseshift::harmonize::throughput::digest(&recording, &map));
+        }
+        rows.push(row);
     }
     rows.sort_by(|a, b| a.site.cmp(&b.site));
     Ok(rows)

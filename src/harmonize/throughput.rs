@@ -1,11 +1,13 @@
-//! `phaseshift bench harmonize`: how many scene-steps one core tokenizes per second.
+//! `phaseshift bench harmonize`: how many scene-steps one core tokenizes per second, and a
+//! digest of every token so that a change to the hot path can be shown to leave the tokens
+//! bit-for-bit unchanged.
 
 use std::time::Instant;
 
 use serde::Serialize;
 
 use super::map::SceneMap;
-use super::{HarmonizeConfig, Harmonizer};
+use super::{HarmonizeConfig, Harmonizer, SceneTokens};
 use crate::data::Recording;
 
 /// The throughput of one site.
@@ -21,6 +23,50 @@ pub struct Throughput {
     pub scene_steps_per_s: f64,
     /// Mean valid tokens per scene-step (neighbours + pedestrians + lane segments + stop lines).
     pub mean_tokens: f64,
+    /// [`digest`] of the same scene-steps, when asked for (an untimed second pass).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tokens_digest: Option<String>,
+}
+
+/// Calls `f` with the tokens of every vehicle sample of `recording` that has a known heading,
+/// in track and sample order, reusing one buffer.
+fn for_each_scene_step(harmonizer: &Harmonizer<'_>, recording: &Recording, mut f: impl FnMut(&SceneTokens)) {
+    let mut t = SceneTokens::default();
+    for (ti, track) in recording.tracks.iter().enumerate() {
+        if !track.class.is_vehicle() {
+            continue;
+        }
+        for si in 0..track.samples.len() {
+            if harmonizer.tokens_into(ti, si, &mut t) {
+                f(&t);
+            }
+        }
+    }
+}
+
+/// FNV-1a (64 bit) over the bits of every feature and mask of every scene-step that
+/// [`measure`] times, as 16 hex digits: equal digests mean (up to a 2^-64 collision) equal
+/// tokens.
+pub fn digest(recording: &Recording, map: &SceneMap) -> String {
+    let harmonizer = Harmonizer::new(recording, map, HarmonizeConfig::default());
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for_each_scene_step(&harmonizer, recording, |t| {
+        let features = t.ego.iter().chain(t.neighbors.iter().flatten()).chain(t.pedestrians.iter().flatten());
+        let features = features.chain(t.lanes.iter().flatten().flatten()).chain(t.stop_lines.iter().flatten());
+        for v in features {
+            eat(&v.to_bits().to_le_bytes());
+        }
+        let masks = t.neighbor_mask.iter().chain(&t.pedestrian_mask).chain(t.lane_mask.iter().flatten());
+        for &m in masks.chain(&t.stop_line_mask) {
+            eat(&[u8::from(m)]);
+        }
+    });
+    format!("{h:016x}")
 }
 
 /// Tokenizes every vehicle sample of `recording` once on the calling thread and times it
@@ -29,21 +75,13 @@ pub fn measure(recording: &Recording, map: &SceneMap) -> Throughput {
     let harmonizer = Harmonizer::new(recording, map, HarmonizeConfig::default());
     let start = Instant::now();
     let (mut steps, mut tokens) = (0usize, 0usize);
-    let mut t = super::SceneTokens::default();
-    for (ti, track) in recording.tracks.iter().enumerate() {
-        if !track.class.is_vehicle() {
-            continue;
-        }
-        for si in 0..track.samples.len() {
-            if harmonizer.tokens_into(ti, si, &mut t) {
-                steps += 1;
-                tokens += t.neighbor_mask.iter().filter(|m| **m).count()
-                    + t.pedestrian_mask.iter().filter(|m| **m).count()
-                    + t.lane_mask.iter().flatten().filter(|m| **m).count()
-                    + t.stop_line_mask.iter().filter(|m| **m).count();
-            }
-        }
-    }
+    for_each_scene_step(&harmonizer, recording, |t| {
+        steps += 1;
+        tokens += t.neighbor_mask.iter().filter(|m| **m).count()
+            + t.pedestrian_mask.iter().filter(|m| **m).count()
+            + t.lane_mask.iter().flatten().filter(|m| **m).count()
+            + t.stop_line_mask.iter().filter(|m| **m).count();
+    });
     let seconds = start.elapsed().as_secs_f64();
     Throughput {
         site: recording.site_id.clone(),
@@ -51,5 +89,6 @@ pub fn measure(recording: &Recording, map: &SceneMap) -> Throughput {
         seconds,
         scene_steps_per_s: steps as f64 / seconds.max(1e-9),
         mean_tokens: tokens as f64 / steps.max(1) as f64,
+        tokens_digest: None,
     }
 }
