@@ -151,14 +151,15 @@ fn main() -> anyhow::Result<()> {
                 if json {
                     println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "sites": rows }))?);
                 } else {
-                    println!("| site | scene-steps | seconds | scene-steps/s (1 core) | mean tokens | digest |");
-                    println!("| --- | ---: | ---: | ---: | ---: | --- |");
+                    println!("| site | scene-steps | wall s | CPU s | scene-steps/s (1 core) | mean tokens | digest |");
+                    println!("| --- | ---: | ---: | ---: | ---: | ---: | --- |");
                     for r in &rows {
                         println!(
-                            "| {} | {} | {:.2} | {:.0} | {:.1} | {} |",
+                            "| {} | {} | {:.2} | {:.2} | {:.0} | {:.1} | {} |",
                             r.site,
                             r.scene_steps,
                             r.seconds,
+                            r.cpu_seconds,
                             r.scene_steps_per_s,
                             r.mean_tokens,
                             r.tokens_digest.as_deref().unwrap_or("-")

@@ -77,7 +77,10 @@ pub const VECTORS_PER_POLYLINE: usize = 3;
 pub const SEGMENT_LENGTH_M: f64 = 2.0;
 
 /// A uniform grid over the map: each cell lists the chunks that may lie within the map radius
-/// of any point in the cell, so a query scans a handful of chunks instead of all of them.
+/// of some point in the cell, so a query scans a handful of chunks instead of all of them.
+/// Each entry carries a copy of its chunk's centre and reach (the radius test reads one compact
+/// array), and each cell's entries are ordered by distance from the cell's centre, so a
+/// nearest-N query meets the chunks it keeps first.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct ChunkGrid {
     origin: [f64; 2],
@@ -86,7 +89,18 @@ pub(crate) struct ChunkGrid {
     ny: usize,
     /// `offsets[c]..offsets[c+1]` indexes `items` for cell `c` (row-major).
     offsets: Vec<u32>,
-    items: Vec<u32>,
+    items: Vec<GridItem>,
+}
+
+/// One chunk listed in a grid cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct GridItem {
+    /// Index into the map's chunks.
+    pub chunk: u32,
+    /// The chunk's centre (a copy of [`LaneChunk::center`]).
+    pub center: [f64; 2],
+    /// The chunk's reach (a copy of [`LaneChunk::reach_m`]).
+    pub reach_m: f64,
 }
 
 impl ChunkGrid {
@@ -115,23 +129,40 @@ impl ChunkGrid {
             let cy1 = (((b[3] - lo[1]) / cell_m).floor() as usize).min(ny - 1);
             for cy in cy0..=cy1 {
                 for cx in cx0..=cx1 {
-                    cells[cy * nx + cx].push(i as u32);
+                    // A chunk further than radius + reach from the whole cell (with a margin
+                    // far above rounding) is outside the radius of every point in it.
+                    let (x0, y0) = (lo[0] + cx as f64 * cell_m, lo[1] + cy as f64 * cell_m);
+                    let gap_x = (x0 - c.center[0]).max(c.center[0] - (x0 + cell_m)).max(0.0);
+                    let gap_y = (y0 - c.center[1]).max(c.center[1] - (y0 + cell_m)).max(0.0);
+                    if gap_x.hypot(gap_y) <= radius_m + c.reach_m + 1e-6 {
+                        cells[cy * nx + cx].push(i as u32);
+                    }
                 }
             }
         }
         let mut offsets = Vec::with_capacity(cells.len() + 1);
         offsets.push(0u32);
         let mut items = Vec::new();
-        for cell in cells {
-            items.extend(cell);
+        for (c, mut cell) in cells.into_iter().enumerate() {
+            let mid = [lo[0] + ((c % nx) as f64 + 0.5) * cell_m, lo[1] + ((c / nx) as f64 + 0.5) * cell_m];
+            let d2 = |i: u32| {
+                let p = chunks[i as usize].center;
+                (p[0] - mid[0]).powi(2) + (p[1] - mid[1]).powi(2)
+            };
+            cell.sort_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)));
+            items.extend(cell.into_iter().map(|i| {
+                let chunk = &chunks[i as usize];
+                GridItem { chunk: i, center: chunk.center, reach_m: chunk.reach_m }
+            }));
             offsets.push(items.len() as u32);
         }
         ChunkGrid { origin: lo, cell_m, nx, ny, offsets, items }
     }
 
-    /// Chunks that may lie within the radius of `p` (a superset; callers test distance).
+    /// Chunks that may lie within the radius of `p` (a superset; callers test distance),
+    /// nearest to the cell's centre first.
     #[inline]
-    pub(crate) fn candidates(&self, p: [f64; 2]) -> &[u32] {
+    pub(crate) fn candidates(&self, p: [f64; 2]) -> &[GridItem] {
         let fx = (p[0] - self.origin[0]) / self.cell_m;
         let fy = (p[1] - self.origin[1]) / self.cell_m;
         if !(fx >= 0.0 && fy >= 0.0) || fx as usize >= self.nx || fy as usize >= self.ny {

@@ -187,8 +187,12 @@ pub struct Harmonizer<'a> {
     first_step: i64,
     /// `frame_offsets[k]..frame_offsets[k+1]` indexes `frame_members` for step `first_step + k`.
     frame_offsets: Vec<u32>,
-    /// (track, sample) pairs present at each step.
+    /// (track, sample) pairs present at each step; within a step, sorted by x so that a radius
+    /// query scans only its x-window.
     frame_members: Vec<(u32, u32)>,
+    /// Site-frame position of each frame member (parallel to `frame_members`), metres: the
+    /// radius test reads this contiguous array instead of every member's sample.
+    frame_xy: Vec<[f64; 2]>,
     /// `timelines[g]`: the labelled canonical states of map group `g`, as (from time, state)
     /// in increasing time; empty when the group is not logged.
     timelines: Vec<Vec<(f64, CanonicalSignal)>>,
@@ -218,6 +222,15 @@ impl<'a> Harmonizer<'a> {
                 cursor[k] += 1;
             }
         }
+        let xy = |&(ti, si): &(u32, u32)| {
+            let s = &recording.tracks[ti as usize].samples[si as usize];
+            [s.x_m, s.y_m]
+        };
+        for k in 0..frames {
+            let members = &mut frame_members[counts[k] as usize..counts[k + 1] as usize];
+            members.sort_unstable_by(|a, b| xy(a)[0].total_cmp(&xy(b)[0]).then(a.cmp(b)));
+        }
+        let frame_xy = frame_members.iter().map(xy).collect();
         let timelines = map
             .groups
             .iter()
@@ -244,6 +257,7 @@ impl<'a> Harmonizer<'a> {
             first_step,
             frame_offsets: counts,
             frame_members,
+            frame_xy,
             timelines,
         }
     }
@@ -300,48 +314,68 @@ impl<'a> Harmonizer<'a> {
         self.write_stop_lines(out, frame, t_s);
     }
 
-    fn frame(&self, step: i64) -> &[(u32, u32)] {
+    /// The members of step `step` and their positions, sorted by x.
+    fn frame(&self, step: i64) -> (&[(u32, u32)], &[[f64; 2]]) {
         let k = step - self.first_step;
         if k < 0 || k as usize + 1 >= self.frame_offsets.len() {
-            return &[];
+            return (&[], &[]);
         }
-        let (a, b) = (self.frame_offsets[k as usize], self.frame_offsets[k as usize + 1]);
-        &self.frame_members[a as usize..b as usize]
+        let (a, b) = (self.frame_offsets[k as usize] as usize, self.frame_offsets[k as usize + 1] as usize);
+        (&self.frame_members[a..b], &self.frame_xy[a..b])
     }
 
     fn write_agents(&self, out: &mut SceneTokens, pose: EgoFrame, step: i64, ego: Option<usize>) {
-        let r2 = self.config.neighbor_radius_m.powi(2);
+        let radius = self.config.neighbor_radius_m;
+        let r2 = radius.powi(2);
         let mut vehicles = Nearest::<MAX_NEIGHBORS>::new();
         let mut pedestrians = Nearest::<MAX_PEDESTRIANS>::new();
-        for &(ti, si) in self.frame(step) {
+        let (members, xy) = self.frame(step);
+        // The x-window is a millimetre wider than the radius, so rounding at its edges can only
+        // let in members that the exact distance test below then decides on.
+        let (x_lo, x_hi) = (pose.x_m - radius - 1e-3, pose.x_m + radius + 1e-3);
+        let first = xy.partition_point(|p| p[0] < x_lo);
+        // Items are (track, member index): a track is in a step once, so ties still order by
+        // track, and the member index finds the position again without the sample.
+        for (k, (&(ti, _), p)) in members.iter().zip(xy).enumerate().skip(first) {
+            if p[0] > x_hi {
+                break;
+            }
             if Some(ti as usize) == ego {
                 continue;
             }
-            let s = &self.recording.tracks[ti as usize].samples[si as usize];
-            let d2 = (s.x_m - pose.x_m).powi(2) + (s.y_m - pose.y_m).powi(2);
+            let d2 = (p[0] - pose.x_m).powi(2) + (p[1] - pose.y_m).powi(2);
             if d2 > r2 {
                 continue;
             }
             if self.recording.tracks[ti as usize].class.is_vehicle() {
-                vehicles.offer(d2, (ti, si));
+                vehicles.offer(d2, (ti, k as u32));
             } else {
-                pedestrians.offer(d2, (ti, si));
+                pedestrians.offer(d2, (ti, k as u32));
             }
         }
-        for (slot, &(ti, si)) in vehicles.sorted().iter().enumerate() {
-            self.write_agent(&mut out.neighbors[slot], pose, ti as usize, si as usize);
+        for (slot, &(ti, k)) in vehicles.sorted().iter().enumerate() {
+            let (sample, p) = (members[k as usize].1 as usize, xy[k as usize]);
+            self.write_agent(&mut out.neighbors[slot], pose, ti as usize, sample, p);
             out.neighbor_mask[slot] = true;
         }
-        for (slot, &(ti, si)) in pedestrians.sorted().iter().enumerate() {
-            self.write_agent(&mut out.pedestrians[slot], pose, ti as usize, si as usize);
+        for (slot, &(ti, k)) in pedestrians.sorted().iter().enumerate() {
+            let (sample, p) = (members[k as usize].1 as usize, xy[k as usize]);
+            self.write_agent(&mut out.pedestrians[slot], pose, ti as usize, sample, p);
             out.pedestrian_mask[slot] = true;
         }
     }
 
-    fn write_agent(&self, token: &mut [f32; NEIGHBOR_TOKEN], pose: EgoFrame, track: usize, sample: usize) {
-        let s = &self.recording.tracks[track].samples[sample];
+    /// The token of `track` at `sample`, whose position is `p`.
+    fn write_agent(
+        &self,
+        token: &mut [f32; NEIGHBOR_TOKEN],
+        pose: EgoFrame,
+        track: usize,
+        sample: usize,
+        p: [f64; 2],
+    ) {
         let k = self.kinematics[track][sample];
-        let (lx, ly) = pose.to_local(s.x_m, s.y_m);
+        let (lx, ly) = pose.to_local(p[0], p[1]);
         let scale = self.config.position_scale_m;
         let (sin, cos) = if k.heading_valid { pose.relative_direction(k.heading_unit) } else { (0.0, 0.0) };
         token[..POSE_FEATURES].copy_from_slice(&[(lx / scale) as f32, (ly / scale) as f32, sin as f32, cos as f32]);
@@ -356,15 +390,16 @@ impl<'a> Harmonizer<'a> {
         let here = [pose.x_m, pose.y_m];
         let mut nearest = Nearest::<MAX_POLYLINES>::new();
         debug_assert!(radius <= self.map.radius_m, "the map's grid was built for a smaller radius");
-        for &ci in self.map.grid.candidates(here) {
-            let chunk = &self.map.chunks[ci as usize];
-            let (cx, cy) = (chunk.center[0] - pose.x_m, chunk.center[1] - pose.y_m);
+        for item in self.map.grid.candidates(here) {
+            let ci = item.chunk;
+            let (cx, cy) = (item.center[0] - pose.x_m, item.center[1] - pose.y_m);
             let c2 = cx * cx + cy * cy;
-            let (outer, inner) = (radius + chunk.reach_m, radius - chunk.reach_m);
-            if c2 > outer * outer {
+            let (outer, inner) = (radius + item.reach_m, radius - item.reach_m);
+            if c2 > outer * outer || nearest.rejects(c2, (ci, 0)) {
                 continue;
             }
             // Wholly inside the radius needs no segment distances; straddling it does.
+            let chunk = &self.map.chunks[ci as usize];
             let inside = (inner > 0.0 && c2 <= inner * inner)
                 || (0..chunk.segments)
                     .any(|k| map::dist2_to_segment(here, chunk.points[k], chunk.points[k + 1]) <= r2);
@@ -554,13 +589,14 @@ impl<const N: usize> Nearest<N> {
 
     /// Offers `item` at distance `key`. Keys are compared on a 1 µm (or 1e-12 m²) grid so
     /// that entities at the same distance up to rounding — the shared approach of two movements
-    /// — are ordered by index, not by floating-point noise.
+    /// — are ordered by index, not by floating-point noise. The kept set is the `N` smallest
+    /// (key, item) pairs whatever the order of the offers.
     #[inline]
     fn offer(&mut self, key: f64, item: (u32, u32)) {
-        let key = (key * 1e6).round();
-        if self.len == N && key >= self.keys[N - 1] {
+        if self.rejects(key, item) {
             return;
         }
+        let key = round_key(key * 1e6);
         let mut i = if self.len < N { self.len } else { N - 1 };
         while i > 0 && (self.keys[i - 1] > key || (self.keys[i - 1] == key && self.items[i - 1] > item)) {
             self.keys[i] = self.keys[i - 1];
@@ -572,8 +608,33 @@ impl<const N: usize> Nearest<N> {
         self.len = (self.len + 1).min(N);
     }
 
+    /// Whether [`Nearest::offer`] would leave the set unchanged: it is full and (key, item)
+    /// is not below its largest pair. Most far entities are turned away before rounding.
+    #[inline]
+    fn rejects(&self, key: f64, item: (u32, u32)) -> bool {
+        if self.len < N {
+            return false;
+        }
+        let scaled = key * 1e6;
+        // Keys are whole numbers: above `last + 0.5`, `scaled` rounds to more than `last`.
+        let last = self.keys[N - 1];
+        scaled > last + 0.5 || (round_key(scaled), item) >= (last, self.items[N - 1])
+    }
+
     fn sorted(&self) -> &[(u32, u32)] {
         &self.items[..self.len]
+    }
+}
+
+/// `x.round()` (half away from zero), without the library call for the keys `Nearest` sees:
+/// positive and below 2^52, where truncation through `i64` and the fraction are exact.
+#[inline]
+fn round_key(x: f64) -> f64 {
+    if x.is_sign_positive() && x < 4.5e15 {
+        let t = (x as i64) as f64;
+        if x - t >= 0.5 { t + 1.0 } else { t }
+    } else {
+        x.round()
     }
 }
 
@@ -588,6 +649,38 @@ mod tests {
             n.offer(k, (v, 0));
         }
         assert_eq!(n.sorted(), &[(1, 0), (2, 0), (3, 0)]);
+    }
+
+    #[test]
+    fn nearest_keeps_the_smallest_pairs_whatever_the_offer_order() {
+        // Equal keys are ordered by item, also when the equal key arrives at a full set.
+        let offers = [(2.0, 7), (1.0, 1), (2.0, 3), (2.0, 5), (3.0, 0)];
+        let mut forward = Nearest::<3>::new();
+        let mut backward = Nearest::<3>::new();
+        for &(k, v) in &offers {
+            forward.offer(k, (v, 0));
+        }
+        for &(k, v) in offers.iter().rev() {
+            backward.offer(k, (v, 0));
+        }
+        assert_eq!(forward.sorted(), &[(1, 0), (3, 0), (5, 0)]);
+        assert_eq!(backward.sorted(), forward.sorted());
+    }
+
+    #[test]
+    fn round_key_is_round() {
+        let xs = [0.0, 0.49999999999999994, 0.5, 1.5, 2.5, 1e6 + 0.5, 123456789.4999, 4.4e15 + 0.5, 5e15, -0.0, -0.5, -2.5, f64::NAN];
+        for x in xs {
+            assert_eq!(round_key(x).to_bits(), x.round().to_bits(), "{x}");
+        }
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..100_000 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let x = (rng >> 11) as f64 / (1u64 << 53) as f64 * 3e8;
+            assert_eq!(round_key(x).to_bits(), x.round().to_bits(), "{x}");
+        }
     }
 
     #[test]

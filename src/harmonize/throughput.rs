@@ -19,13 +19,25 @@ pub struct Throughput {
     pub scene_steps: usize,
     /// Wall time of the timed pass, seconds.
     pub seconds: f64,
-    /// Scene-steps per second on one core.
+    /// Time the timed pass's thread spent on a core, seconds (Linux: from
+    /// `/proc/thread-self/schedstat`; elsewhere the wall time). On a shared machine the wall
+    /// time also counts the waits for a core.
+    pub cpu_seconds: f64,
+    /// Scene-steps per second on one core (per `cpu_seconds`).
     pub scene_steps_per_s: f64,
     /// Mean valid tokens per scene-step (neighbours + pedestrians + lane segments + stop lines).
     pub mean_tokens: f64,
     /// [`digest`] of the same scene-steps, when asked for (an untimed second pass).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tokens_digest: Option<String>,
+}
+
+/// Time the calling thread has run on a core, seconds: the first field of
+/// `/proc/thread-self/schedstat` (nanoseconds); `None` where that file does not exist.
+fn thread_cpu_s() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
 }
 
 /// Calls `f` with the tokens of every vehicle sample of `recording` that has a known heading,
@@ -74,6 +86,7 @@ pub fn digest(recording: &Recording, map: &SceneMap) -> String {
 pub fn measure(recording: &Recording, map: &SceneMap) -> Throughput {
     let harmonizer = Harmonizer::new(recording, map, HarmonizeConfig::default());
     let start = Instant::now();
+    let cpu_start = thread_cpu_s();
     let (mut steps, mut tokens) = (0usize, 0usize);
     for_each_scene_step(&harmonizer, recording, |t| {
         steps += 1;
@@ -83,11 +96,16 @@ pub fn measure(recording: &Recording, map: &SceneMap) -> Throughput {
             + t.stop_line_mask.iter().filter(|m| **m).count();
     });
     let seconds = start.elapsed().as_secs_f64();
+    let cpu_seconds = match (cpu_start, thread_cpu_s()) {
+        (Some(a), Some(b)) => b - a,
+        _ => seconds,
+    };
     Throughput {
         site: recording.site_id.clone(),
         scene_steps: steps,
         seconds,
-        scene_steps_per_s: steps as f64 / seconds.max(1e-9),
+        cpu_seconds,
+        scene_steps_per_s: steps as f64 / cpu_seconds.max(1e-9),
         mean_tokens: tokens as f64 / steps.max(1) as f64,
         tokens_digest: None,
     }
