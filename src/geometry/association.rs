@@ -4,12 +4,10 @@
 
 use super::induce::{Grouping, spread};
 use super::path;
-use super::stop_lines::StopEstimate;
-use super::Movement;
+use super::stop_lines::{NEAR_LINE_M, StopEstimate};
+use super::{Movement, Turn, movements_conflict};
 use crate::data::{CanonicalSignal, Recording};
-
-/// Heads within this distance of a movement's stop line count as held by it, metres.
-const NEAR_LINE_M: f64 = 3.0;
+use std::collections::BTreeSet;
 
 /// How well `group` explains a movement: the share of line crossings under green or yellow
 /// plus the mean share of its queue heads' stopped time under red, plus the share of heads
@@ -79,14 +77,52 @@ fn protected_share(recording: &Recording, group: &str) -> f64 {
 /// Scores closer than this to a movement's best are ties: groups the data cannot tell apart.
 const TIE: f64 = 0.05;
 
+/// The groups a movement's scores cannot tell apart from its best.
+fn tied(scores: &[f64]) -> impl Iterator<Item = usize> + '_ {
+    let best = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (0..scores.len()).filter(move |&g| scores[g] >= best - TIE)
+}
+
+/// Entry zones whose green must be permissive: a movement of the zone conflicts with one of
+/// another zone that outranks it and is green at the same time (their best groups overlap).
+/// U-turns are left out: they yield to everything wherever they are allowed, under protected
+/// and permissive greens alike. So are movements whose scores tie every group (no evidence of
+/// when they are green).
+fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) -> BTreeSet<&'m str> {
+    fn informative(sc: &Option<Vec<f64>>) -> Option<&Vec<f64>> {
+        sc.as_ref().filter(|sc| tied(sc).count() < sc.len())
+    }
+    let mut out = BTreeSet::new();
+    for (i, m) in movements.iter().enumerate() {
+        let Some(mine) = informative(&scores[i]) else { continue };
+        if m.turn == Turn::UTurn {
+            continue;
+        }
+        let my_groups: Vec<usize> = tied(mine).collect();
+        let yields = movements.iter().zip(scores).any(|(o, theirs)| {
+            let Some(theirs) = informative(theirs) else { return false };
+            o.turn.priority() > m.turn.priority()
+                && tied(theirs).any(|g| my_groups.contains(&g))
+                && movements_conflict(
+                    (&m.entry_zone, &m.exit_zone, &m.polyline),
+                    (&o.entry_zone, &o.exit_zone, &o.polyline),
+                )
+        });
+        if yields {
+            out.insert(m.entry_zone.as_str());
+        }
+    }
+    out
+}
+
 /// Infers each movement's signal group (`None` without a stop estimate or without signals) and
 /// refines each stop estimate to the queue heads that its group's red held.
 ///
 /// Each movement scores every group from its own queue and crossings. Groups with identical
 /// timing tie; ties are broken by two priors: a signal head faces one approach (a group already
 /// holding movements of another entry zone is avoided, one holding this zone's is preferred),
-/// and an approach whose vehicles yield past the stop line is served by a permissive green,
-/// any other by a protected one.
+/// and an approach with a movement that must yield to a conflicting movement green at the same
+/// time ([`permissive_zones`]) is served by a permissive green, any other by a protected one.
 pub fn associate(
     recording: &Recording,
     grouping: &Grouping,
@@ -134,16 +170,7 @@ pub fn associate(
             Some(groups.iter().map(|g| score(recording, g, &passes, &held)).collect())
         })
         .collect();
-    // Approaches whose vehicles wait past their stop line (yielding inside the junction) are
-    // served by permissive greens; the others by protected ones.
-    let mut yielding: std::collections::BTreeSet<&str> = std::collections::BTreeSet::new();
-    for (m, stop) in movements.iter().zip(stops.iter()) {
-        if let Some(stop) = stop
-            && stop.heads.iter().filter(|h| h.s > stop.s + 4.0).count() >= 2
-        {
-            yielding.insert(m.entry_zone.as_str());
-        }
-    }
+    let yielding = permissive_zones(movements, &scores);
     // Most decisive movements first (largest support).
     let mut order: Vec<usize> = (0..movements.len()).filter(|&i| scores[i].is_some()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(movements[i].support));
@@ -151,11 +178,9 @@ pub fn associate(
     let mut out: Vec<Option<String>> = vec![None; movements.len()];
     for i in order {
         let sc = scores[i].as_ref().unwrap();
-        let best = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let zone = &movements[i].entry_zone;
         let permissive = yielding.contains(zone.as_str());
-        let pick = (0..groups.len())
-            .filter(|&g| sc[g] >= best - TIE)
+        let pick = tied(sc)
             .max_by(|&a, &b| {
                 let rank = |g: usize| {
                     let own = match &owner[g] {

@@ -376,8 +376,8 @@ pub fn misses(row: &SiteCheck) -> Vec<String> {
 }
 
 /// Complete lane-vehicle tracks per truth movement, assigned by truth path alone (both ends
-/// within 10 m of the field-of-view edge, mean distance from the path under 2.5 m, in its
-/// direction): what "enough support" is judged by, independently of the induction.
+/// within 10 m of the field-of-view edge, travelling more than 10 m from its start, mean
+/// distance from the path under 2.5 m, in its direction): what "enough support" is judged by, independently of the induction.
 pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>]) -> Vec<usize> {
     let fov = &truth.field_of_view;
     let cums: Vec<Vec<f64>> = paths.iter().map(|p| path::cumulative(p)).collect();
@@ -388,7 +388,10 @@ pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>])
             continue;
         }
         let (Some(a), Some(b)) = (track.samples.first(), track.samples.last()) else { continue };
-        if !at_edge(a.x_m, a.y_m) || !at_edge(b.x_m, b.y_m) || path::dist([a.x_m, a.y_m], [b.x_m, b.y_m]) < 10.0 {
+        if !at_edge(a.x_m, a.y_m)
+            || !at_edge(b.x_m, b.y_m)
+            || !path::travels_beyond(track.samples.iter().map(|s| [s.x_m, s.y_m]), 10.0)
+        {
             continue;
         }
         let pts: Vec<P> = track.samples.iter().step_by(5).map(|s| [s.x_m, s.y_m]).collect();

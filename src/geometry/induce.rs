@@ -163,7 +163,7 @@ pub fn group(recording: &Recording, cfg: &InduceConfig) -> Grouping {
         endpoints.push(*p.pts.last().unwrap());
     }
     let region = Region::estimate(&samples, &endpoints);
-    let moved = |p: &Prepared| path::dist(p.pts[0], *p.pts.last().unwrap()) > 10.0;
+    let moved = |p: &Prepared| path::travels_beyond(p.pts.iter().copied(), 10.0);
     let zones = match &cfg.zones {
         Some(z) => z.clone(),
         None => {
@@ -261,6 +261,7 @@ pub fn induce(recording: &Recording, cfg: &InduceConfig) -> SiteGeometry {
     }
     dedupe_ids(&mut movements);
     let mut stops = stop_lines::stop_estimates(&grouping, &movements, &members, cfg);
+    stop_lines::align_to_approaches(&movements, &mut stops);
     let groups = association::associate(recording, &grouping, &movements, &members, &mut stops);
     let stop_lines = stop_lines::build(&movements, &stops, &groups);
     SiteGeometry {

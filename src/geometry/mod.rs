@@ -50,6 +50,17 @@ impl Turn {
         }
     }
 
+    /// Right of way when two movements conflict: a through movement outranks a right turn,
+    /// which outranks a left turn, which outranks a U-turn.
+    pub fn priority(self) -> u8 {
+        match self {
+            Turn::Through => 3,
+            Turn::Right => 2,
+            Turn::Left => 1,
+            Turn::UTurn => 0,
+        }
+    }
+
     /// Classifies a heading change (radians, counter-clockwise positive, in (-π, π]).
     pub fn from_heading_change(delta_rad: f64, same_leg: bool) -> Turn {
         let deg = delta_rad.to_degrees();
@@ -63,6 +74,19 @@ impl Turn {
             Turn::Through
         }
     }
+}
+
+/// Whether two movements, given as (entry zone, exit zone, path), conflict: movements from the
+/// same entry zone diverge and do not; movements to the same exit zone merge and do; others do
+/// where their paths cross.
+pub fn movements_conflict(a: (&str, &str, &[[f64; 2]]), b: (&str, &str, &[[f64; 2]])) -> bool {
+    if a.0 == b.0 {
+        return false;
+    }
+    if a.1 == b.1 {
+        return true;
+    }
+    a.2.windows(2).any(|s| b.2.windows(2).any(|t| path::segments_cross(s[0], s[1], t[0], t[1])))
 }
 
 /// Whether a zone is where tracks enter or leave the observed region.

@@ -9,6 +9,23 @@ pub fn dist(a: P, b: P) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
+/// Whether some point of `points` lies more than `d_m` from the first one: the track went
+/// somewhere. (Its end-to-end distance would not do: a U-turn ends a few metres from its start.)
+pub fn travels_beyond(mut points: impl Iterator<Item = P>, d_m: f64) -> bool {
+    let Some(first) = points.next() else { return false };
+    points.any(|q| dist(first, q) > d_m)
+}
+
+/// Whether segments p1–p2 and q1–q2 cross properly (touching does not count).
+pub fn segments_cross(p1: P, p2: P, q1: P, q2: P) -> bool {
+    let orient = |a: P, b: P, c: P| (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+    let d1 = orient(q1, q2, p1);
+    let d2 = orient(q1, q2, p2);
+    let d3 = orient(p1, p2, q1);
+    let d4 = orient(p1, p2, q2);
+    (d1 * d2 < 0.0) && (d3 * d4 < 0.0)
+}
+
 /// Even-odd point-in-polygon test.
 pub fn point_in_polygon(p: P, poly: &[P]) -> bool {
     let mut inside = false;

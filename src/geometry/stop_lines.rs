@@ -140,6 +140,76 @@ pub fn stop_estimates(
         .collect()
 }
 
+/// Queue heads within this distance of a movement's stop estimate count as held there, metres.
+pub const NEAR_LINE_M: f64 = 3.0;
+
+/// A movement's own estimate lying more than this beyond its approach's line is a yield point
+/// inside the junction, not a stop line, metres.
+const DEEP_M: f64 = 4.0;
+
+/// The crossing of an approach's line with a movement's path is searched this far to either
+/// side of the line's reference point, metres (a wide approach with dual turn lanes).
+const APPROACH_HALF_WIDTH_M: f64 = 15.0;
+
+/// Puts every movement of an entry zone on its approach's stop line.
+///
+/// An approach's line is taken from its movement whose queue heads are most often held at its
+/// own estimate (at a signalized approach, the through movement stopped by red): the point and
+/// the driving direction there. A movement whose own estimate lies deeper than that line —
+/// left-turners waiting for a gap inside the junction — and a movement with no queue of its own
+/// get the arc length where their path crosses it instead. Heads are kept, so a yield stop
+/// stays visible as a head beyond the line.
+pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstimate>]) {
+    let held = |stop: &StopEstimate| stop.heads.iter().filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M).count();
+    let mut zones: Vec<&str> = movements.iter().map(|m| m.entry_zone.as_str()).collect();
+    zones.sort_unstable();
+    zones.dedup();
+    for zone in zones {
+        let members: Vec<usize> = (0..movements.len()).filter(|&i| movements[i].entry_zone == zone).collect();
+        let Some(reference) = members
+            .iter()
+            .filter_map(|&i| Some((held(stops[i].as_ref()?), i)))
+            .max_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)))
+            .map(|(_, i)| i)
+        else {
+            continue;
+        };
+        let poly = &movements[reference].polyline;
+        let cum = path::cumulative(poly);
+        let s_ref = stops[reference].as_ref().expect("reference has an estimate").s;
+        let (at, along) = (path::point_at(poly, &cum, s_ref), path::tangent_at(poly, &cum, s_ref, 3.0));
+        for &i in &members {
+            let Some(s_line) = crossing_s(&movements[i].polyline, at, along) else { continue };
+            match &mut stops[i] {
+                Some(stop) if stop.s > s_line + DEEP_M => stop.s = s_line,
+                Some(_) => {}
+                None => stops[i] = Some(StopEstimate { s: s_line, heads: Vec::new() }),
+            }
+        }
+    }
+}
+
+/// Arc length at which `poly` first crosses, in direction `along`, the line through `at`
+/// perpendicular to `along`, within [`APPROACH_HALF_WIDTH_M`] of `at`.
+fn crossing_s(poly: &[P], at: P, along: P) -> Option<f64> {
+    let f = |q: P| (q[0] - at[0]) * along[0] + (q[1] - at[1]) * along[1];
+    let lateral = |q: P| ((q[0] - at[0]) * along[1] - (q[1] - at[1]) * along[0]).abs();
+    let mut s = 0.0;
+    for w in poly.windows(2) {
+        let (fa, fb) = (f(w[0]), f(w[1]));
+        let len = path::dist(w[0], w[1]);
+        if fa <= 0.0 && fb > 0.0 {
+            let u = fa / (fa - fb);
+            let q = [w[0][0] + u * (w[1][0] - w[0][0]), w[0][1] + u * (w[1][1] - w[0][1])];
+            if lateral(q) <= APPROACH_HALF_WIDTH_M {
+                return Some(s + u * len);
+            }
+        }
+        s += len;
+    }
+    None
+}
+
 /// The centre of the densest cluster of `values` (1-m histogram smoothed over ±2 m, then the
 /// median of the values within 2.5 m of its peak).
 pub fn densest(values: &[f64]) -> Option<f64> {

@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::{Turn, movements_conflict};
+
 /// Turn classes in the model's one-hot order.
 pub const TURN_CLASSES: usize = 4;
 
@@ -188,15 +190,12 @@ pub struct SceneMap {
     pub radius_m: f64,
 }
 
-/// Priority when two movements conflict: a through movement outranks a right turn, which
-/// outranks a left turn, which outranks a U-turn (index order 1, 2, 0, 3).
+/// The turn of each turn class index, in the model's one-hot order.
+const TURN_ORDER: [Turn; TURN_CLASSES] = [Turn::Left, Turn::Through, Turn::Right, Turn::UTurn];
+
+/// Priority of a turn class index when two movements conflict ([`Turn::priority`]).
 fn priority(turn_index: usize) -> u8 {
-    match turn_index {
-        1 => 3,
-        2 => 2,
-        0 => 1,
-        _ => 0,
-    }
+    TURN_ORDER.get(turn_index).map_or(0, |t| t.priority())
 }
 
 impl SceneMap {
@@ -263,25 +262,9 @@ impl SceneMap {
     }
 }
 
-/// Two movements conflict when their paths cross or merge: movements from the same entry zone
-/// diverge and do not conflict; movements to the same exit zone merge and do.
+/// Two movements conflict when their paths cross or merge ([`movements_conflict`]).
 fn conflict(a: &MapMovement, b: &MapMovement) -> bool {
-    if a.entry_zone == b.entry_zone {
-        return false;
-    }
-    if a.exit_zone == b.exit_zone {
-        return true;
-    }
-    a.polyline.windows(2).any(|s| b.polyline.windows(2).any(|t| segments_cross(s[0], s[1], t[0], t[1])))
-}
-
-fn segments_cross(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> bool {
-    let orient = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
-    let d1 = orient(q1, q2, p1);
-    let d2 = orient(q1, q2, p2);
-    let d3 = orient(p1, p2, q1);
-    let d4 = orient(p1, p2, q2);
-    (d1 * d2 < 0.0) && (d3 * d4 < 0.0)
+    movements_conflict((&a.entry_zone, &a.exit_zone, &a.polyline), (&b.entry_zone, &b.exit_zone, &b.polyline))
 }
 
 /// Direction of the polyline segment nearest to `p`.
@@ -414,7 +397,6 @@ impl SceneMap {
     /// The harmonizer's map of an induced or uploaded site geometry. A stop line without a
     /// known signal group still becomes a token, with an unknown signal state.
     pub fn from_geometry(geometry: &crate::geometry::SiteGeometry, radius_m: f64) -> SceneMap {
-        use crate::geometry::Turn;
         let movements: Vec<MapMovement> = geometry
             .movements
             .iter()
@@ -422,12 +404,7 @@ impl SceneMap {
                 id: m.id.clone(),
                 entry_zone: m.entry_zone.clone(),
                 exit_zone: m.exit_zone.clone(),
-                turn_index: match m.turn {
-                    Turn::Left => 0,
-                    Turn::Through => 1,
-                    Turn::Right => 2,
-                    Turn::UTurn => 3,
-                },
+                turn_index: TURN_ORDER.iter().position(|t| *t == m.turn).expect("every turn is listed"),
                 polyline: m.polyline.clone(),
             })
             .collect();
