@@ -87,7 +87,7 @@ enum GeometryCommand {
         #[arg(long)]
         json: bool,
         /// Minimum complete tracks for a movement.
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = phaseshift::geometry::InduceConfig::default().min_support)]
         min_support: usize,
     },
     /// Lateral error and movement recall against tracks per movement, per site.

@@ -16,7 +16,9 @@ use crate::data::{AgentClass, Recording, Track};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct InduceConfig {
-    /// A movement needs at least this many complete tracks to be kept.
+    /// A movement needs at least this many complete tracks to be kept (default 1, the paper's
+    /// "a single trajectory belonging to the movement class"; `geometry curve` measures what
+    /// more tracks buy).
     pub min_support: usize,
     /// Uploaded zones to group by instead of the induced ones.
     pub zones: Option<Vec<Zone>>,
@@ -43,7 +45,7 @@ pub struct InduceConfig {
 impl Default for InduceConfig {
     fn default() -> Self {
         InduceConfig {
-            min_support: 3,
+            min_support: 1,
             zones: None,
             edge_margin_m: 8.0,
             zone_gap_m: 6.0,
@@ -298,7 +300,7 @@ mod tests {
     #[test]
     fn induction_on_a_synthetic_fixture_recovers_every_supported_movement() {
         let fx = four_leg(11, 12.0, 0.7, [3512.0, -1877.0], (3, 0), 2);
-        let geometry = induce(&fx.recording, &InduceConfig::default());
+        let geometry = induce(&fx.recording, &InduceConfig { min_support: 3, ..InduceConfig::default() });
         geometry.validate().expect("induced geometry is valid");
         let check = check_site(&fx.recording, &geometry, &fx.truth);
         eprintln!("{}", serde_json::to_string_pretty(&check).unwrap());

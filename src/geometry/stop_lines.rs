@@ -140,6 +140,10 @@ pub fn stop_estimates(
         .collect()
 }
 
+/// A movement that crosses no line of its entry zone joins the nearest one within this
+/// distance of its path, metres.
+pub const NEAREST_LINE_M: f64 = 10.0;
+
 /// Queue heads within this distance of a movement's stop estimate count as held there, metres.
 pub const NEAR_LINE_M: f64 = 3.0;
 
@@ -238,7 +242,8 @@ pub fn densest(values: &[f64]) -> Option<f64> {
 /// Builds the stop lines: movements with a stop estimate are grouped by (entry zone, signal
 /// group); each group's line crosses its members' stop points, perpendicular to their mean
 /// direction, wide enough to span them plus half a lane. A movement with no queue of its own
-/// joins the line of its entry zone that its path crosses.
+/// joins the line of its entry zone that its path crosses, or else the nearest one within
+/// [`NEAREST_LINE_M`].
 pub fn build(
     movements: &[Movement],
     stops: &[Option<StopEstimate>],
@@ -287,14 +292,20 @@ pub fn build(
         if stops[i].is_some() {
             continue;
         }
+        // A line the path crosses first (nearest crossing to its centre), else the nearest
+        // line of the zone within a lane group's reach.
         let crossing = lines
             .iter_mut()
             .filter(|(entry, _)| *entry == m.entry_zone)
             .filter_map(|(_, line)| {
-                let off = crossing_offset(&m.polyline, line.segment)?;
-                Some((off, line))
+                if let Some(off) = crossing_offset(&m.polyline, line.segment) {
+                    return Some(((0, off), line));
+                }
+                let [a, b] = line.segment;
+                let gap = path::distance_to(&m.polyline, [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0]);
+                (gap <= NEAREST_LINE_M).then_some(((1, gap), line))
             })
-            .min_by(|a, b| a.0.total_cmp(&b.0));
+            .min_by(|a, b| a.0.0.cmp(&b.0.0).then(a.0.1.total_cmp(&b.0.1)));
         if let Some((_, line)) = crossing {
             line.movement_ids.push(m.id.clone());
         }
