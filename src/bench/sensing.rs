@@ -1,7 +1,8 @@
 //! The roadside-sensing layer: what a fixed camera with a tracker delivers instead of SUMO's
 //! ground truth.
 //!
-//! Applied per simulated road user: only samples inside a circular field of view are kept;
+//! Applied per simulated road user, starting from its box centre ([`box_centre`]; SUMO reports
+//! vehicles' front bumpers): only samples inside a circular field of view are kept;
 //! positions get temporally correlated (AR(1)) noise; some detections are missed (gaps); some
 //! tracks are picked up late or lost early (they start or end inside the view); some vehicles
 //! are fragmented into two ids; heading is derived from the noisy positions (never SUMO's
