@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::{Turn, movements_conflict};
+
 /// Turn classes in the model's one-hot order.
 pub const TURN_CLASSES: usize = 4;
 
@@ -77,7 +79,10 @@ pub const VECTORS_PER_POLYLINE: usize = 3;
 pub const SEGMENT_LENGTH_M: f64 = 2.0;
 
 /// A uniform grid over the map: each cell lists the chunks that may lie within the map radius
-/// of any point in the cell, so a query scans a handful of chunks instead of all of them.
+/// of some point in the cell, so a query scans a handful of chunks instead of all of them.
+/// Each entry carries a copy of its chunk's centre and reach (the radius test reads one compact
+/// array), and each cell's entries are ordered by distance from the cell's centre, so a
+/// nearest-N query meets the chunks it keeps first.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct ChunkGrid {
     origin: [f64; 2],
@@ -86,7 +91,18 @@ pub(crate) struct ChunkGrid {
     ny: usize,
     /// `offsets[c]..offsets[c+1]` indexes `items` for cell `c` (row-major).
     offsets: Vec<u32>,
-    items: Vec<u32>,
+    items: Vec<GridItem>,
+}
+
+/// One chunk listed in a grid cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct GridItem {
+    /// Index into the map's chunks.
+    pub chunk: u32,
+    /// The chunk's centre (a copy of [`LaneChunk::center`]).
+    pub center: [f64; 2],
+    /// The chunk's reach (a copy of [`LaneChunk::reach_m`]).
+    pub reach_m: f64,
 }
 
 impl ChunkGrid {
@@ -115,23 +131,40 @@ impl ChunkGrid {
             let cy1 = (((b[3] - lo[1]) / cell_m).floor() as usize).min(ny - 1);
             for cy in cy0..=cy1 {
                 for cx in cx0..=cx1 {
-                    cells[cy * nx + cx].push(i as u32);
+                    // A chunk further than radius + reach from the whole cell (with a margin
+                    // far above rounding) is outside the radius of every point in it.
+                    let (x0, y0) = (lo[0] + cx as f64 * cell_m, lo[1] + cy as f64 * cell_m);
+                    let gap_x = (x0 - c.center[0]).max(c.center[0] - (x0 + cell_m)).max(0.0);
+                    let gap_y = (y0 - c.center[1]).max(c.center[1] - (y0 + cell_m)).max(0.0);
+                    if gap_x.hypot(gap_y) <= radius_m + c.reach_m + 1e-6 {
+                        cells[cy * nx + cx].push(i as u32);
+                    }
                 }
             }
         }
         let mut offsets = Vec::with_capacity(cells.len() + 1);
         offsets.push(0u32);
         let mut items = Vec::new();
-        for cell in cells {
-            items.extend(cell);
+        for (c, mut cell) in cells.into_iter().enumerate() {
+            let mid = [lo[0] + ((c % nx) as f64 + 0.5) * cell_m, lo[1] + ((c / nx) as f64 + 0.5) * cell_m];
+            let d2 = |i: u32| {
+                let p = chunks[i as usize].center;
+                (p[0] - mid[0]).powi(2) + (p[1] - mid[1]).powi(2)
+            };
+            cell.sort_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)));
+            items.extend(cell.into_iter().map(|i| {
+                let chunk = &chunks[i as usize];
+                GridItem { chunk: i, center: chunk.center, reach_m: chunk.reach_m }
+            }));
             offsets.push(items.len() as u32);
         }
         ChunkGrid { origin: lo, cell_m, nx, ny, offsets, items }
     }
 
-    /// Chunks that may lie within the radius of `p` (a superset; callers test distance).
+    /// Chunks that may lie within the radius of `p` (a superset; callers test distance),
+    /// nearest to the cell's centre first.
     #[inline]
-    pub(crate) fn candidates(&self, p: [f64; 2]) -> &[u32] {
+    pub(crate) fn candidates(&self, p: [f64; 2]) -> &[GridItem] {
         let fx = (p[0] - self.origin[0]) / self.cell_m;
         let fy = (p[1] - self.origin[1]) / self.cell_m;
         if !(fx >= 0.0 && fy >= 0.0) || fx as usize >= self.nx || fy as usize >= self.ny {
@@ -157,15 +190,12 @@ pub struct SceneMap {
     pub radius_m: f64,
 }
 
-/// Priority when two movements conflict: a through movement outranks a right turn, which
-/// outranks a left turn, which outranks a U-turn (index order 1, 2, 0, 3).
+/// The turn of each turn class index, in the model's one-hot order.
+const TURN_ORDER: [Turn; TURN_CLASSES] = [Turn::Left, Turn::Through, Turn::Right, Turn::UTurn];
+
+/// Priority of a turn class index when two movements conflict ([`Turn::priority`]).
 fn priority(turn_index: usize) -> u8 {
-    match turn_index {
-        1 => 3,
-        2 => 2,
-        0 => 1,
-        _ => 0,
-    }
+    TURN_ORDER.get(turn_index).map_or(0, |t| t.priority())
 }
 
 impl SceneMap {
@@ -232,25 +262,9 @@ impl SceneMap {
     }
 }
 
-/// Two movements conflict when their paths cross or merge: movements from the same entry zone
-/// diverge and do not conflict; movements to the same exit zone merge and do.
+/// Two movements conflict when their paths cross or merge ([`movements_conflict`]).
 fn conflict(a: &MapMovement, b: &MapMovement) -> bool {
-    if a.entry_zone == b.entry_zone {
-        return false;
-    }
-    if a.exit_zone == b.exit_zone {
-        return true;
-    }
-    a.polyline.windows(2).any(|s| b.polyline.windows(2).any(|t| segments_cross(s[0], s[1], t[0], t[1])))
-}
-
-fn segments_cross(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> bool {
-    let orient = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
-    let d1 = orient(q1, q2, p1);
-    let d2 = orient(q1, q2, p2);
-    let d3 = orient(p1, p2, q1);
-    let d4 = orient(p1, p2, q2);
-    (d1 * d2 < 0.0) && (d3 * d4 < 0.0)
+    movements_conflict((&a.entry_zone, &a.exit_zone, &a.polyline), (&b.entry_zone, &b.exit_zone, &b.polyline))
 }
 
 /// Direction of the polyline segment nearest to `p`.
@@ -383,7 +397,6 @@ impl SceneMap {
     /// The harmonizer's map of an induced or uploaded site geometry. A stop line without a
     /// known signal group still becomes a token, with an unknown signal state.
     pub fn from_geometry(geometry: &crate::geometry::SiteGeometry, radius_m: f64) -> SceneMap {
-        use crate::geometry::Turn;
         let movements: Vec<MapMovement> = geometry
             .movements
             .iter()
@@ -391,12 +404,7 @@ impl SceneMap {
                 id: m.id.clone(),
                 entry_zone: m.entry_zone.clone(),
                 exit_zone: m.exit_zone.clone(),
-                turn_index: match m.turn {
-                    Turn::Left => 0,
-                    Turn::Through => 1,
-                    Turn::Right => 2,
-                    Turn::UTurn => 3,
-                },
+                turn_index: TURN_ORDER.iter().position(|t| *t == m.turn).expect("every turn is listed"),
                 polyline: m.polyline.clone(),
             })
             .collect();
