@@ -58,6 +58,31 @@ fn along(path: &[[f64; 2]], s: f64) -> Option<(f64, f64, f64)> {
 struct Site {
     recording: Recording,
     map: SceneMap,
+    movements: Vec<MapMovement>,
+    stops: Vec<MapStopLine>,
+}
+
+impl Site {
+    /// The whole site (tracks, headings, lanes, stop lines) rotated by `angle` and moved by
+    /// `offset`.
+    fn moved(&self, angle: f64, offset: [f64; 2]) -> Site {
+        let (sin, cos) = angle.sin_cos();
+        let tf = |p: [f64; 2]| [cos * p[0] - sin * p[1] + offset[0], sin * p[0] + cos * p[1] + offset[1]];
+        let mut recording = self.recording.clone();
+        for s in recording.tracks.iter_mut().flat_map(|t| t.samples.iter_mut()) {
+            [s.x_m, s.y_m] = tf([s.x_m, s.y_m]);
+            s.heading_rad = s.heading_rad.map(|h| h + angle);
+        }
+        let movements: Vec<MapMovement> = self
+            .movements
+            .iter()
+            .map(|m| MapMovement { polyline: m.polyline.iter().map(|&p| tf(p)).collect(), ..m.clone() })
+            .collect();
+        let stops: Vec<MapStopLine> =
+            self.stops.iter().map(|l| MapStopLine { segment: l.segment.map(tf), ..l.clone() }).collect();
+        let map = SceneMap::new(&movements, &stops, 15.0);
+        Site { recording, map, movements, stops }
+    }
 }
 
 fn site(seed: u64) -> Site {
@@ -112,7 +137,7 @@ fn site(seed: u64) -> Site {
         signal_mapping: SignalMapping::sind_codes(),
     };
     let map = SceneMap::new(&movements, &stops, 15.0);
-    Site { recording, map }
+    Site { recording, map, movements, stops }
 }
 
 /// Owned windows of `len` steps: (track, first sample, tokens, poses).
@@ -281,6 +306,34 @@ fn rollouts(model: &PhaseShift, h: &Harmonizer, ws: &[OwnedWindow], seed: u64, h
     };
     let cfg = RolloutConfig { samples: 3, horizon, seed, record_mixtures: true, ..RolloutConfig::default() };
     rollout(model, &scenarios, &cfg, &mut source).unwrap()
+}
+
+/// Rigidly moving the whole site moves the predicted trajectories with it: the same seed draws
+/// the same samples, so each rolled-out pose is the moved original.
+#[test]
+fn rollouts_move_with_the_site_invariance() {
+    let s = site(13);
+    let h = Harmonizer::new(&s.recording, &s.map, HarmonizeConfig::default());
+    let cfg = ModelConfig::tiny();
+    let (model, _) = PhaseShift::init(&cfg, 2, DType::F32, &Device::Cpu).unwrap();
+    let ws: Vec<_> = windows(&h, &s.recording, cfg.history_steps, 60, |_| true).into_iter().take(3).collect();
+    let (angle, offset) = (2.1f64, [3_400.0, -1_250.0]);
+    let moved = s.moved(angle, offset);
+    let hm = Harmonizer::new(&moved.recording, &moved.map, HarmonizeConfig::default());
+    let wm: Vec<_> = windows(&hm, &moved.recording, cfg.history_steps, 60, |_| true).into_iter().take(3).collect();
+    let a = rollouts(&model, &h, &ws, 9, 10);
+    let b = rollouts(&model, &hm, &wm, 9, 10);
+    let (sin, cos) = angle.sin_cos();
+    let mut compared = 0;
+    for (ta, tb) in a.trajectories.iter().flatten().zip(b.trajectories.iter().flatten()) {
+        for (p, q) in ta.iter().zip(tb) {
+            let want = [cos * p.x_m - sin * p.y_m + offset[0], sin * p.x_m + cos * p.y_m + offset[1]];
+            assert!((want[0] - q.x_m).hypot(want[1] - q.y_m) < 1e-3, "moved {want:?} vs rolled out in the moved site {q:?}");
+            assert!(crate::harmonize::wrap_angle(p.heading_rad + angle - q.heading_rad).abs() < 1e-3);
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 3 * 3 * 10);
 }
 
 #[test]
