@@ -216,6 +216,14 @@ enum GeometryCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Induce each site's geometry from its geometry-building interval and write it as JSON.
+    Induce {
+        /// Directory written by `bench generate`.
+        dir: PathBuf,
+        /// Output directory (`<site>.json` per site).
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -239,6 +247,7 @@ fn main() -> anyhow::Result<()> {
             GeometryCommand::Render { dir, site, out } => {
                 phaseshift::geometry::cli::Action::Render { dir, site, out }
             }
+            GeometryCommand::Induce { dir, out } => phaseshift::geometry::cli::Action::Induce { dir, out },
         })?,
         Command::Train(args) => train(args)?,
         Command::Eval(args) => eval(args)?,

@@ -16,6 +16,9 @@ pub enum Action {
     Curve { dir: PathBuf, json: bool },
     /// `geometry render DIR --site S --out PNG`.
     Render { dir: PathBuf, site: String, out: PathBuf },
+    /// `geometry induce DIR --out OUT`: each site's geometry as `OUT/<site>.json`, the form
+    /// `POST /v1/sites` accepts and `models/sites/` ships.
+    Induce { dir: PathBuf, out: PathBuf },
 }
 
 /// Runs one action, printing to stdout.
@@ -46,6 +49,16 @@ pub fn run(action: Action) -> anyhow::Result<()> {
             let geometry = induce(&part, &InduceConfig::default());
             render::render(&part, &geometry, truth.as_ref(), &out, (1400, 1400))?;
             eprintln!("wrote {}", out.display());
+        }
+        Action::Induce { dir, out } => {
+            std::fs::create_dir_all(&out)?;
+            for site_dir in check::site_dirs(&dir)? {
+                let recording = store::read_dir(&site_dir)?;
+                let geometry = induce(&check::geometry_interval(&recording), &InduceConfig::default());
+                let path = out.join(format!("{}.json", geometry.site_id));
+                store::write_atomically(&path, |f| serde_json::to_writer_pretty(f, &geometry).map_err(|e| e.to_string()))?;
+                eprintln!("wrote {} ({} movements, {} stop lines)", path.display(), geometry.movements.len(), geometry.stop_lines.len());
+            }
         }
     }
     Ok(())
