@@ -30,6 +30,12 @@ pub enum Command {
         /// Seed of the window subsample and the chains.
         #[arg(long, default_value_t = CalibrationConfig::default().seed)]
         seed: u64,
+        /// Adaptation iterations per chain.
+        #[arg(long, default_value_t = CalibrationConfig::default().warmup_iterations)]
+        warmup: usize,
+        /// Kept iterations per chain.
+        #[arg(long, default_value_t = CalibrationConfig::default().sample_iterations)]
+        samples: usize,
         /// Also score CV and the calibrated IDM on this many test windows per horizon.
         #[arg(long, default_value_t = 0)]
         test_scenarios: usize,
@@ -38,6 +44,9 @@ pub enum Command {
         json: bool,
     },
 }
+
+/// Split R-hat above which the table warns that the chains have not converged.
+const R_HAT_WARNING: f64 = 1.05;
 
 /// Mean displacement errors of one method at one horizon.
 #[derive(Debug, Clone, Serialize)]
@@ -61,7 +70,7 @@ struct Report {
 
 /// Runs one subcommand, printing to stdout.
 pub fn run(command: Command) -> anyhow::Result<()> {
-    let Command::Calibrate { data, site, seed, test_scenarios, json } = command;
+    let Command::Calibrate { data, site, seed, warmup, samples, test_scenarios, json } = command;
     let site_dir = data.join(&site);
     let started = Instant::now();
     let recording = store::read_dir(&site_dir).with_context(|| format!("reading {}", site_dir.display()))?;
@@ -70,7 +79,12 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     let started = Instant::now();
     let geometry = induce(&parts.get(Split::Geometry).recording, &InduceConfig::default());
     let geometry_s = started.elapsed().as_secs_f64();
-    let config = CalibrationConfig { seed, ..CalibrationConfig::default() };
+    let config = CalibrationConfig {
+        seed,
+        warmup_iterations: warmup,
+        sample_iterations: samples,
+        ..CalibrationConfig::default()
+    };
     let started = Instant::now();
     let calibration = calibrate(&parts.get(Split::Train).recording, &geometry, &config)?;
     let calibrate_s = started.elapsed().as_secs_f64();
@@ -152,6 +166,14 @@ fn to_markdown(report: &Report) -> String {
     }
     let rates: Vec<String> = d.acceptance_rate.iter().map(|a| format!("{a:.3}")).collect();
     s += &format!("\nacceptance rate per chain: {}\n", rates.join(", "));
+    let unconverged: Vec<&str> =
+        d.parameters.iter().filter(|p| p.r_hat > R_HAT_WARNING).map(|p| p.name.as_str()).collect();
+    if !unconverged.is_empty() {
+        s += &format!(
+            "\nwarning: split R-hat above {R_HAT_WARNING} for {}: the chains disagree; rerun with a longer --warmup and --samples\n",
+            unconverged.join(", ")
+        );
+    }
     if !report.test.is_empty() {
         s += "\n| method | horizon (s) | scenarios | ADE (m) | FDE (m) |\n| --- | ---: | ---: | ---: | ---: |\n";
         for t in &report.test {

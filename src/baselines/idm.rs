@@ -121,6 +121,12 @@ pub fn acceleration(params: &IdmParams, speed_mps: f64, leader: Option<Leader>) 
 
 /// The binding leader of the ego at arc length `s_m` (pose `pose`), `k` steps after the anchor.
 pub fn leader(scene: &Scene, k: usize, s_m: f64, pose: &Pose) -> Option<Leader> {
+    let (sin, cos) = pose.heading_rad.sin_cos();
+    leader_along(scene, k, s_m, pose, [cos, sin])
+}
+
+/// [`leader`] with the unit vector `unit` of the ego heading given.
+fn leader_along(scene: &Scene, k: usize, s_m: f64, pose: &Pose, unit: [f64; 2]) -> Option<Leader> {
     let front_m = s_m + scene.ego_half_length_m;
     let stop = match (scene.stop_line_s_m, scene.signal(k)) {
         (Some(line_m), Some(CanonicalSignal::Red | CanonicalSignal::Yellow)) if front_m < line_m => {
@@ -128,22 +134,28 @@ pub fn leader(scene: &Scene, k: usize, s_m: f64, pose: &Pose) -> Option<Leader> 
         }
         _ => None,
     };
-    let (sin, cos) = pose.heading_rad.sin_cos();
+    let [cos, sin] = unit;
     let cos2_cone = CONE_HALF_ANGLE_DEG.to_radians().cos().powi(2);
+    let origin = scene.current().pose;
+    let (ex, ey) = ((pose.x_m - origin.x_m) as f32, (pose.y_m - origin.y_m) as f32);
+    let (sin32, cos32, cos2_cone32) = (sin as f32, cos as f32, cos2_cone as f32);
+    let range2 = (CONE_RANGE_M * CONE_RANGE_M) as f32;
+    let (neighbors, offsets) = scene.neighbors_relative(k);
     let mut best = stop;
-    for n in scene.neighbors(k) {
-        let (dx, dy) = (n.x_m - pose.x_m, n.y_m - pose.y_m);
+    for (n, o) in neighbors.iter().zip(offsets) {
+        let (dx, dy) = (o[0] - ex, o[1] - ey);
         let dist2 = dx * dx + dy * dy;
-        let ahead_m = dx * cos + dy * sin;
+        let ahead_m = dx * cos32 + dy * sin32;
         // Inside the cone: ahead, and the angle to the heading at most the half aperture.
-        if dist2 > CONE_RANGE_M * CONE_RANGE_M || ahead_m <= 0.0 || ahead_m * ahead_m < cos2_cone * dist2 {
+        if dist2 > range2 || ahead_m <= 0.0 || ahead_m * ahead_m < cos2_cone32 * dist2 {
             continue;
         }
-        let along = (n.heading_rad - pose.heading_rad).cos();
+        let along = n.heading_unit[0] * cos + n.heading_unit[1] * sin;
         if along <= 0.0 {
             continue;
         }
-        let gap_m = dist2.sqrt() - scene.ego_half_length_m - n.half_length_m;
+        let (gx, gy) = (n.x_m - pose.x_m, n.y_m - pose.y_m);
+        let gap_m = (gx * gx + gy * gy).sqrt() - scene.ego_half_length_m - n.half_length_m;
         if best.is_none_or(|b| gap_m < b.gap_m) {
             best = Some(Leader { gap_m, speed_mps: n.speed_mps * along });
         }
@@ -158,8 +170,8 @@ pub fn rollout_arc(scene: &Scene, params: &IdmParams, horizon_steps: usize, out:
     let mut s_m = scene.start_s_m;
     let mut speed_mps = scene.current().speed_mps.max(0.0);
     for k in 0..horizon_steps {
-        let pose = scene.lane.pose_at(s_m);
-        let accel = acceleration(params, speed_mps, leader(scene, k, s_m, &pose));
+        let (pose, unit) = scene.lane.pose_and_unit_at(s_m);
+        let accel = acceleration(params, speed_mps, leader_along(scene, k, s_m, &pose, unit));
         let (ds_m, next_mps) = travel(speed_mps, accel, DT_S);
         s_m += ds_m;
         speed_mps = next_mps;

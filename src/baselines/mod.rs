@@ -95,13 +95,28 @@ pub enum SceneError {
 pub struct Lane {
     points: Vec<P>,
     cum_m: Vec<f64>,
+    /// Unit direction of each segment.
+    units: Vec<P>,
+    /// Heading of each segment, radians.
+    headings_rad: Vec<f64>,
 }
 
 impl Lane {
     /// The lane along `polyline`; `None` for fewer than two points or zero length.
     pub fn new(polyline: &[P]) -> Option<Lane> {
         let cum_m = path::cumulative(polyline);
-        (polyline.len() >= 2 && *cum_m.last()? > 0.0).then(|| Lane { points: polyline.to_vec(), cum_m })
+        if polyline.len() < 2 || *cum_m.last()? <= 0.0 {
+            return None;
+        }
+        let units = polyline
+            .windows(2)
+            .map(|w| {
+                let d = path::dist(w[0], w[1]).max(1e-12);
+                [(w[1][0] - w[0][0]) / d, (w[1][1] - w[0][1]) / d]
+            })
+            .collect();
+        let headings_rad = polyline.windows(2).map(|w| path::heading(w[0], w[1])).collect();
+        Some(Lane { points: polyline.to_vec(), cum_m, units, headings_rad })
     }
 
     /// The polyline's vertices, metres, site frame.
@@ -123,16 +138,18 @@ impl Lane {
     /// The pose at arc length `s_m`: the polyline point and the tangent of its segment. Past the
     /// last vertex (or before the first) the lane continues straight along its end segment.
     pub fn pose_at(&self, s_m: f64) -> Pose {
+        self.pose_and_unit_at(s_m).0
+    }
+
+    /// [`Lane::pose_at`] with the unit vector of the heading.
+    pub(crate) fn pose_and_unit_at(&self, s_m: f64) -> (Pose, P) {
         let n = self.points.len();
         let i = self.cum_m.partition_point(|&c| c <= s_m).clamp(1, n - 1);
-        let (a, b) = (self.points[i - 1], self.points[i]);
-        let seg_m = self.cum_m[i] - self.cum_m[i - 1];
-        let f = if seg_m > 0.0 { (s_m - self.cum_m[i - 1]) / seg_m } else { 0.0 };
-        Pose {
-            x_m: a[0] + f * (b[0] - a[0]),
-            y_m: a[1] + f * (b[1] - a[1]),
-            heading_rad: path::heading(a, b),
-        }
+        let a = self.points[i - 1];
+        let u = self.units[i - 1];
+        let along_m = s_m - self.cum_m[i - 1];
+        let pose = Pose { x_m: a[0] + along_m * u[0], y_m: a[1] + along_m * u[1], heading_rad: self.headings_rad[i - 1] };
+        (pose, u)
     }
 }
 
@@ -156,6 +173,8 @@ pub struct Neighbor {
     pub y_m: f64,
     /// Heading, radians.
     pub heading_rad: f64,
+    /// Unit vector of the heading (cos, sin).
+    pub heading_unit: [f64; 2],
     /// Speed, metres per second.
     pub speed_mps: f64,
     /// Half its nominal length (from its class), metres.
@@ -191,6 +210,10 @@ pub struct Scene {
     /// `neighbors[offsets[k]..offsets[k + 1]]` are the vehicles logged at step `anchor_step + k`.
     neighbor_offsets: Vec<usize>,
     neighbors: Vec<Neighbor>,
+    /// The neighbours' positions relative to the anchor position, metres, as `f32`: the only
+    /// field the cone test reads for every vehicle, kept compact so IDM's inner loop (run
+    /// thousands of times per window by the calibration) streams 8 bytes a vehicle, not 40.
+    neighbor_offsets_m: Vec<[f32; 2]>,
 }
 
 impl Scene {
@@ -262,6 +285,9 @@ impl Scene {
         }
 
         let (neighbor_offsets, neighbors) = replayed_vehicles(recording, track, anchor_step, context_steps);
+        let origin = history.last().expect("a history").pose;
+        let neighbor_offsets_m =
+            neighbors.iter().map(|n| [(n.x_m - origin.x_m) as f32, (n.y_m - origin.y_m) as f32]).collect();
         Ok(Scene {
             track,
             anchor,
@@ -276,6 +302,7 @@ impl Scene {
             context_steps,
             neighbor_offsets,
             neighbors,
+            neighbor_offsets_m,
         })
     }
 
@@ -300,6 +327,15 @@ impl Scene {
         match (self.neighbor_offsets.get(k), self.neighbor_offsets.get(k + 1)) {
             (Some(&a), Some(&b)) => &self.neighbors[a..b],
             _ => &[],
+        }
+    }
+
+    /// The vehicles logged `k` steps after the anchor with their positions relative to the
+    /// anchor position (`f32`, metres); empty past the context.
+    pub(crate) fn neighbors_relative(&self, k: usize) -> (&[Neighbor], &[[f32; 2]]) {
+        match (self.neighbor_offsets.get(k), self.neighbor_offsets.get(k + 1)) {
+            (Some(&a), Some(&b)) => (&self.neighbors[a..b], &self.neighbor_offsets_m[a..b]),
+            _ => (&[], &[]),
         }
     }
 
@@ -409,6 +445,7 @@ fn replayed_vehicles(
                 x_m: s.x_m,
                 y_m: s.y_m,
                 heading_rad: heading,
+                heading_unit: [heading.cos(), heading.sin()],
                 speed_mps: speed_mps(&track.samples, i).unwrap_or(0.0),
                 half_length_m: half_length_m(track.class),
             });
