@@ -53,8 +53,13 @@ pub struct RolloutConfig {
     pub samples: usize,
     /// Generated steps H.
     pub horizon: usize,
-    /// Seed of the sampling generator: the same seed gives the same trajectories.
+    /// Seed of the sampling generators: the same seed gives the same trajectories. Scenario i
+    /// draws from its own ChaCha8 stream i of this seed unless `scenario_seeds` names one.
     pub seed: u64,
+    /// Per-scenario seeds overriding `seed` (scenario i uses stream 0 of `scenario_seeds[i]`):
+    /// a scenario's samples then do not depend on which other scenarios share its rollout, so
+    /// a batched rollout equals the scenario's rollout alone.
+    pub scenario_seeds: Vec<u64>,
     /// Divides the generated speed in the ego descriptor (the harmonizer's speed scale).
     pub speed_scale_mps: f64,
     /// Below this displacement the heading is kept instead of following the step's direction.
@@ -69,6 +74,7 @@ impl Default for RolloutConfig {
             samples: 6,
             horizon: 100,
             seed: 0,
+            scenario_seeds: Vec::new(),
             speed_scale_mps: 20.0,
             min_heading_step_m: 0.05,
             record_mixtures: false,
@@ -147,7 +153,16 @@ pub fn rollout<S: SceneSource + ?Sized>(
         }
     }
     let mut history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut rngs: Vec<ChaCha8Rng> = (0..scenarios.len())
+        .map(|i| match cfg.scenario_seeds.get(i) {
+            Some(&seed) => ChaCha8Rng::seed_from_u64(seed),
+            None => {
+                let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+                rng.set_stream(i as u64);
+                rng
+            }
+        })
+        .collect();
     let mut buffer = vec![SceneTokens::default(); rows];
     let mut relative = vec![0f32; rows * w * RPE_FEATURES];
     for k in 0..cfg.horizon {
@@ -164,7 +179,7 @@ pub fn rollout<S: SceneSource + ?Sized>(
         let h = model.temporal.forward(&query, &history, &rel, &key_bias, &mut mode)?;
         let mixture = model.head.forward(&h)?.to_host()?;
         for r in 0..rows {
-            let (_, disp) = mixture.sample(r, &mut rng);
+            let (_, disp) = mixture.sample(r, &mut rngs[r / n]);
             let prev = poses[r][0];
             let (sin, cos) = prev.heading_rad.sin_cos();
             let step_len = disp[0].hypot(disp[1]);
