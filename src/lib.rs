@@ -9,4 +9,6 @@ pub mod data;
 pub mod geometry;
 pub mod harmonize;
 pub mod model;
+pub mod predict;
+pub mod registry;
 pub mod server;

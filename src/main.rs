@@ -18,11 +18,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the HTTP service.
-    Serve {
-        /// Address to listen on.
-        #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
-        addr: SocketAddr,
-    },
+    Serve(ServeArgs),
+    /// Print the service's OpenAPI document (JSON).
+    Openapi,
     /// Trajectory-induced geometry: check against truth, data curve, pictures.
     Geometry {
         #[command(subcommand)]
@@ -33,6 +31,43 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
+    addr: SocketAddr,
+    /// Registry directory (SQLite database and checkpoint files).
+    #[arg(long, default_value = "data", env = "PHASESHIFT_DATA_DIR")]
+    data_dir: PathBuf,
+    /// Shipped checkpoints and site geometries, imported on start.
+    #[arg(long, default_value = "models", env = "PHASESHIFT_MODELS_DIR")]
+    models_dir: PathBuf,
+    /// Comma-separated API keys accepted on mutating routes (none: mutations are refused).
+    #[arg(long, env = "PHASESHIFT_API_KEYS", value_delimiter = ',', hide_env_values = true)]
+    api_keys: Vec<String>,
+    /// Background job workers.
+    #[arg(long, default_value_t = 1)]
+    job_workers: usize,
+    /// Most targets rolled out together in one batch.
+    #[arg(long, default_value_t = 32)]
+    max_batch_targets: usize,
+    /// Longest wait for more requests to batch with, milliseconds.
+    #[arg(long, default_value_t = 5)]
+    max_wait_ms: u64,
+    /// Requests queued per checkpoint before 503.
+    #[arg(long, default_value_t = 64)]
+    queue_capacity: usize,
+    /// Deadline of one prediction, milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    predict_deadline_ms: u64,
+    /// Routing objective: nll, min_ade or min_fde.
+    #[arg(long, default_value = "nll")]
+    objective: String,
+    /// Domain-diagnosis threshold on pooled − best objective.
+    #[arg(long, default_value_t = 0.5)]
+    domain_threshold: f64,
 }
 
 #[derive(Subcommand)]
@@ -116,10 +151,21 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Serve { addr } => {
+        Command::Serve(args) => {
+            let mut config = phaseshift::server::ServeConfig::new(args.addr, args.data_dir);
+            config.models_dir = args.models_dir;
+            config.api_keys = args.api_keys.into_iter().map(|k| k.trim().to_string()).filter(|k| !k.is_empty()).collect();
+            config.job_workers = args.job_workers;
+            config.batch.max_batch_targets = args.max_batch_targets.max(1);
+            config.batch.max_wait = std::time::Duration::from_millis(args.max_wait_ms);
+            config.batch.queue_capacity = args.queue_capacity.max(1);
+            config.predict_deadline = std::time::Duration::from_millis(args.predict_deadline_ms);
+            config.policy.objective = args.objective.parse().map_err(anyhow::Error::msg)?;
+            config.policy.domain_threshold = args.domain_threshold;
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(phaseshift::server::serve(addr)).context("serving")?;
+            runtime.block_on(phaseshift::server::serve(config)).context("serving")?;
         }
+        Command::Openapi => print!("{}", phaseshift::server::openapi::spec_json()),
         Command::Geometry { command } => phaseshift::geometry::cli::run(match command {
             GeometryCommand::Check { dir, json, min_support } => {
                 phaseshift::geometry::cli::Action::Check { dir, json, min_support }

@@ -18,7 +18,7 @@ pub mod stop_lines;
 pub mod zones;
 
 #[cfg(test)]
-pub(crate) mod fixture;
+pub mod fixture;
 
 use std::collections::HashSet;
 

@@ -1,12 +1,79 @@
-//! The HTTP service: a thin axum adapter over the library.
+//! The HTTP service: a thin axum adapter over the library (registry, routing, predict, jobs).
+//!
+//! * [`routes`]: the handlers, utoipa-annotated; [`openapi`]: the spec and the docs page;
+//! * [`error`]: the `{error: {code, message, field}}` shape and the strict JSON extractor;
+//! * [`auth`]: API keys on every mutating route (401 missing, 403 wrong);
+//! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads.
 
+pub mod auth;
+pub mod batcher;
+pub mod error;
+pub mod openapi;
+pub mod routes;
+pub mod upload;
+
+use std::collections::HashMap;
 use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
 
-use axum::{Json, Router, routing::get};
+use axum::Router;
+use axum::extract::{MatchedPath, Request, State};
+use axum::middleware::Next;
+use axum::response::Response;
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::harmonize::map::SceneMap;
+use crate::registry::jobs::{JobRunner, JobStore};
+use crate::registry::work::{self, Work};
+use crate::registry::{Registry, RoutingPolicy};
+use batcher::{BatchConfig, Batcher};
+
+/// Everything `serve` is configured with.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Address to listen on.
+    pub addr: SocketAddr,
+    /// The registry's directory.
+    pub data_dir: PathBuf,
+    /// Shipped checkpoints and site geometries imported on start.
+    pub models_dir: PathBuf,
+    /// Accepted API keys for mutating routes; none disables mutations.
+    pub api_keys: Vec<String>,
+    /// The batching queue.
+    pub batch: BatchConfig,
+    /// The routing policy.
+    pub policy: RoutingPolicy,
+    /// Job workers.
+    pub job_workers: usize,
+    /// Deadline of one prediction, queue wait included.
+    pub predict_deadline: Duration,
+    /// Limit of any request.
+    pub request_timeout: Duration,
+}
+
+impl ServeConfig {
+    /// Defaults for `addr` and `data_dir` (models under `models/`, no keys).
+    pub fn new(addr: SocketAddr, data_dir: PathBuf) -> Self {
+        ServeConfig {
+            addr,
+            data_dir,
+            models_dir: PathBuf::from("models"),
+            api_keys: Vec::new(),
+            batch: BatchConfig::default(),
+            policy: RoutingPolicy::default(),
+            job_workers: 1,
+            predict_deadline: Duration::from_secs(10),
+            request_timeout: Duration::from_secs(30),
+        }
+    }
+}
 
 /// Liveness answer of `GET /health`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct Health {
     /// Always `"ok"` while the process serves requests.
     pub status: &'static str,
@@ -14,20 +81,117 @@ pub struct Health {
     pub version: &'static str,
 }
 
-async fn health() -> Json<Health> {
-    Json(Health { status: "ok", version: env!("CARGO_PKG_VERSION") })
+/// The shared state of the handlers.
+pub struct AppState {
+    /// The registry.
+    pub registry: Registry,
+    /// The job pool.
+    pub jobs: JobRunner,
+    /// Accepted API keys.
+    pub api_keys: Vec<String>,
+    /// Routing policy.
+    pub policy: RoutingPolicy,
+    /// Batching queue sizes.
+    pub batch: BatchConfig,
+    /// Prediction deadline.
+    pub predict_deadline: Duration,
+    /// Loaded checkpoints' queues.
+    pub models: tokio::sync::Mutex<HashMap<String, Arc<Batcher>>>,
+    /// Site maps by site id, with the site's `updated_unix_s` they were built from.
+    pub maps: Mutex<HashMap<String, (i64, Arc<SceneMap>)>>,
+    /// The Prometheus recorder.
+    pub metrics: PrometheusHandle,
 }
 
-/// The service's routes.
-pub fn router() -> Router {
-    Router::new().route("/health", get(health))
+/// The process-wide Prometheus recorder (installed once).
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let seconds = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
+            let builder = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &seconds)
+                .and_then(|b| b.set_buckets_for_metric(Matcher::Prefix("phaseshift_predict_batch".into()), &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]));
+            match builder.and_then(|b| b.install_recorder()) {
+                Ok(handle) => handle,
+                Err(e) => {
+                    tracing::warn!(error = %e, "metrics recorder not installed; /metrics is local only");
+                    PrometheusBuilder::new().build_recorder().handle()
+                }
+            }
+        })
+        .clone()
 }
 
-/// Serves [`router`] on `addr` until SIGINT or SIGTERM, then drains in-flight requests.
-pub async fn serve(addr: SocketAddr) -> std::io::Result<()> {
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    tracing::info!(addr = %listener.local_addr()?, "serving");
-    axum::serve(listener, router()).with_graceful_shutdown(shutdown_signal()).await
+/// Opens the registry, imports the shipped models, recovers and starts the job pool: the state
+/// the router serves.
+pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> {
+    let registry = Registry::open(&config.data_dir).await?;
+    let imported = registry.import_shipped(&config.models_dir).await?;
+    if !imported.checkpoints.is_empty() || !imported.sites.is_empty() {
+        tracing::info!(checkpoints = ?imported.checkpoints, sites = ?imported.sites, "imported shipped models");
+        for site in &imported.sites {
+            registry.reroute(site, &config.policy).await?;
+        }
+    }
+    let work = Arc::new(Work { registry: registry.clone(), policy: config.policy.clone() });
+    let jobs = JobRunner::start(JobStore::new(registry.clone()), config.job_workers, work::body(work)).await?;
+    if config.api_keys.is_empty() {
+        tracing::warn!("no API keys configured (PHASESHIFT_API_KEYS): mutating routes answer 401");
+    }
+    Ok(Arc::new(AppState {
+        registry,
+        jobs,
+        api_keys: config.api_keys.clone(),
+        policy: config.policy.clone(),
+        batch: config.batch,
+        predict_deadline: config.predict_deadline,
+        models: tokio::sync::Mutex::new(HashMap::new()),
+        maps: Mutex::new(HashMap::new()),
+        metrics: metrics_handle(),
+    }))
+}
+
+/// Counts and times every request by matched route and status.
+async fn track_metrics(req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let started = Instant::now();
+    let response = next.run(req).await;
+    let status = response.status().as_u16().to_string();
+    metrics::counter!("phaseshift_http_requests_total", "route" => route.clone(), "method" => method.clone(), "status" => status)
+        .increment(1);
+    metrics::histogram!("phaseshift_http_request_duration_seconds", "route" => route, "method" => method)
+        .record(started.elapsed().as_secs_f64());
+    response
+}
+
+/// The service's routes over `state`, with limits, timeouts and metrics.
+pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
+    routes::routes()
+        .merge(openapi::docs())
+        .fallback(routes::not_found)
+        .layer(axum::middleware::from_fn(track_metrics))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(axum::http::StatusCode::REQUEST_TIMEOUT, request_timeout))
+        .with_state(state)
+}
+
+/// Serves the service on `config.addr` until SIGINT or SIGTERM, then drains in-flight requests.
+pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
+    let state = build_state(&config).await?;
+    let listener = tokio::net::TcpListener::bind(config.addr).await?;
+    tracing::info!(addr = %listener.local_addr()?, data_dir = %config.data_dir.display(), "serving");
+    axum::serve(listener, router(state, config.request_timeout)).with_graceful_shutdown(shutdown_signal()).await?;
+    Ok(())
+}
+
+/// Gauges of job states, refreshed on each scrape.
+async fn refresh_job_gauges(State(state): State<Arc<AppState>>) {
+    if let Ok(counts) = state.jobs.store().counts().await {
+        for s in crate::registry::JobState::ALL {
+            metrics::gauge!("phaseshift_jobs", "state" => s.as_str()).set(*counts.get(&s).unwrap_or(&0) as f64);
+        }
+    }
 }
 
 async fn shutdown_signal() {
@@ -49,5 +213,5 @@ async fn shutdown_signal() {
         _ = ctrl_c => {},
         _ = terminate => {},
     }
-    tracing::info!("shutting down");
+    tracing::info!("shutting down: draining in-flight requests");
 }

@@ -1,0 +1,672 @@
+//! The persistent registry: sites, checkpoints, evaluations, routing decisions and jobs in an
+//! embedded SQLite database under the data directory, with checkpoint weights as immutable files
+//! beside it (`checkpoints/<id>.safetensors` + `.json`, written atomically).
+//!
+//! Layout of a data directory:
+//!
+//! ```text
+//! registry.db                 SQLite (sqlx, migrations in migrations/)
+//! checkpoints/<id>.{safetensors,json}
+//! recordings/<site>.json      tracks a site was registered with (JSON recording form)
+//! uploads/<job>/...           files a job reads (SUMO/SinD uploads)
+//! ```
+//!
+//! [`Registry::import_shipped`] copies a shipped `models/` directory in on first start and is a
+//! no-op for what is already registered.
+
+pub mod jobs;
+pub mod routing;
+pub mod work;
+
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use sqlx::migrate::{Migration, MigrationType, Migrator};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use utoipa::ToSchema;
+
+use crate::data::Recording;
+use crate::geometry::SiteGeometry;
+use crate::model::CheckpointMeta;
+
+pub use jobs::{JobKind, JobRecord, JobState};
+pub use routing::{Candidate, Decision, Objective, RoutingPolicy};
+
+/// Errors of the registry.
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    /// The database failed.
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    /// A migration failed.
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A file could not be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// Stored or shipped content is malformed.
+    #[error("{0}")]
+    Corrupt(String),
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> RegistryError {
+    RegistryError::Io { path: path.display().to_string(), message: e.to_string() }
+}
+
+/// Seconds since the Unix epoch now.
+pub fn now_unix_s() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
+}
+
+/// Writes `bytes` to `path` through a temporary sibling, fsync and rename.
+pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
+    use std::io::Write;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    }
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let mut file = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
+    file.write_all(bytes).and_then(|()| file.sync_all()).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
+/// The training regime a checkpoint came from (the paper's regimes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Regime {
+    /// Trained on every site.
+    Pooled,
+    /// Trained on every site but `target_site` (leave-one-site-out).
+    ZeroShot,
+    /// A zero-shot backbone fine-tuned on `target_site`.
+    FineTuned,
+    /// Trained on `target_site` only.
+    Local,
+    /// Trained from scratch on a fine-tuning budget of `target_site`.
+    Scratch,
+}
+
+impl Regime {
+    /// The snake-case name stored in the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Regime::Pooled => "pooled",
+            Regime::ZeroShot => "zero_shot",
+            Regime::FineTuned => "fine_tuned",
+            Regime::Local => "local",
+            Regime::Scratch => "scratch",
+        }
+    }
+}
+
+impl FromStr for Regime {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.to_string()))
+            .map_err(|_| format!("unknown regime {s:?} (pooled, zero_shot, fine_tuned, local, scratch)"))
+    }
+}
+
+/// What a checkpoint's metadata `extra` carries (the training side's contract).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CheckpointExtra {
+    /// The regime; required.
+    pub regime: Option<Regime>,
+    /// The site it was trained, held out or fine-tuned for.
+    #[serde(default)]
+    pub target_site: Option<String>,
+    /// Sites whose windows it was trained on.
+    #[serde(default)]
+    pub source_sites: Vec<String>,
+    /// Training windows per site.
+    #[serde(default)]
+    pub window_counts: BTreeMap<String, u64>,
+    /// Validation NLL of checkpoint selection.
+    #[serde(default)]
+    pub val_nll: Option<f64>,
+    /// Validation metrics per horizon (steps, as a string key) → metric name → value, on the
+    /// target site's validation split when `target_site` is set, else on the pooled split.
+    #[serde(default)]
+    pub val_metrics: BTreeMap<String, BTreeMap<String, f64>>,
+}
+
+/// A registered checkpoint: its metadata summary and where its files are.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct CheckpointRecord {
+    /// Identifier (the shipped file name without extension, or a generated one).
+    pub id: String,
+    /// Preset name of its architecture.
+    pub preset: String,
+    /// Training regime.
+    pub regime: Regime,
+    /// The site it is specialised for, if any.
+    pub target_site: Option<String>,
+    /// Sites it was trained on.
+    pub source_sites: Vec<String>,
+    /// Training windows per site.
+    pub window_counts: BTreeMap<String, u64>,
+    /// Validation NLL of checkpoint selection.
+    pub val_nll: Option<f64>,
+    /// Validation metrics per horizon (steps) → metric → value.
+    pub val_metrics: BTreeMap<String, BTreeMap<String, f64>>,
+    /// Crate version that wrote it.
+    pub code_version: String,
+    /// Creation time, seconds since the Unix epoch.
+    pub created_unix_s: i64,
+    /// Everything else the metadata records (architecture, seed, ...).
+    #[schema(value_type = Object)]
+    pub meta: serde_json::Value,
+    /// Path of the checkpoint's files (without extension), relative to the data directory.
+    #[serde(skip)]
+    pub base_path: String,
+}
+
+/// Lifecycle of a site.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SiteStatus {
+    /// Its geometry is known: it can be served.
+    Ready,
+    /// A job is inducing its geometry from uploaded tracks.
+    Inducing,
+    /// Induction failed (see `error`).
+    Failed,
+}
+
+impl SiteStatus {
+    /// The stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SiteStatus::Ready => "ready",
+            SiteStatus::Inducing => "inducing",
+            SiteStatus::Failed => "failed",
+        }
+    }
+    fn parse(s: &str) -> Result<Self, RegistryError> {
+        match s {
+            "ready" => Ok(SiteStatus::Ready),
+            "inducing" => Ok(SiteStatus::Inducing),
+            "failed" => Ok(SiteStatus::Failed),
+            other => Err(RegistryError::Corrupt(format!("unknown site status {other:?}"))),
+        }
+    }
+}
+
+/// A registered site.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SiteRecord {
+    /// Site identifier.
+    pub id: String,
+    /// Lifecycle state.
+    pub status: SiteStatus,
+    /// `uploaded`, `induced` or `shipped`.
+    pub source: String,
+    /// The geometry (movements, stop lines, signal mapping) once known.
+    #[schema(value_type = Option<Object>)]
+    pub geometry: Option<SiteGeometry>,
+    /// Why induction failed.
+    pub error: Option<String>,
+    /// Registration time, seconds since the Unix epoch.
+    pub created_unix_s: i64,
+    /// Last change, seconds since the Unix epoch.
+    pub updated_unix_s: i64,
+    /// Stored recording, relative to the data directory.
+    #[serde(skip)]
+    pub recording_path: Option<String>,
+}
+
+/// Stored validation metrics of one checkpoint at one site and horizon.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Evaluation {
+    /// The checkpoint.
+    pub checkpoint_id: String,
+    /// The site.
+    pub site_id: String,
+    /// Horizon, steps at 10 Hz.
+    pub horizon_steps: u32,
+    /// Metric name → value (`nll`, `min_ade_m`, `min_fde_m`, ...).
+    pub metrics: BTreeMap<String, f64>,
+    /// Validation windows behind the metrics.
+    pub windows: u64,
+    /// `checkpoint_meta` (the checkpoint's own validation) or `evaluate_job`.
+    pub source: String,
+    /// When, seconds since the Unix epoch.
+    pub evaluated_unix_s: i64,
+}
+
+/// What [`Registry::import_shipped`] did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct ImportReport {
+    /// Checkpoints newly registered.
+    pub checkpoints: Vec<String>,
+    /// Sites newly registered.
+    pub sites: Vec<String>,
+}
+
+/// The registry: an SQLite pool and the data directory.
+#[derive(Debug, Clone)]
+pub struct Registry {
+    pool: SqlitePool,
+    dir: PathBuf,
+}
+
+fn migrator() -> Migrator {
+    Migrator::with_migrations(vec![Migration::new(
+        1,
+        Cow::Borrowed("registry"),
+        MigrationType::Simple,
+        sqlx::SqlSafeStr::into_sql_str(include_str!("../../migrations/0001_registry.sql")),
+        false,
+    )])
+}
+
+/// Checks an identifier used in file names and URLs: 1–64 characters of `A-Za-z0-9_.-`, not
+/// starting with a dot.
+pub fn valid_id(id: &str) -> bool {
+    (1..=64).contains(&id.len())
+        && !id.starts_with('.')
+        && id.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
+}
+
+impl Registry {
+    /// Opens (creating if needed) the registry under `dir` and applies pending migrations.
+    pub async fn open(dir: &Path) -> Result<Registry, RegistryError> {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let options = SqliteConnectOptions::new()
+            .filename(dir.join("registry.db"))
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
+        migrator().run(&pool).await?;
+        Ok(Registry { pool, dir: dir.to_path_buf() })
+    }
+
+    /// The data directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Whether the database answers.
+    pub async fn ping(&self) -> bool {
+        sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
+    }
+
+    /// The database pool (for the job store).
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    // ------------------------------------------------------------------ import
+
+    /// Registers every checkpoint (`<name>.safetensors` + `<name>.json`) and site geometry
+    /// (`sites/<id>.json`) of a shipped models directory that is not registered yet. A missing
+    /// directory imports nothing.
+    pub async fn import_shipped(&self, models: &Path) -> Result<ImportReport, RegistryError> {
+        let mut report = ImportReport::default();
+        let sites_dir = models.join("sites");
+        for path in sorted_files(&sites_dir, "json")? {
+            let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
+            let geometry = SiteGeometry::from_json(&bytes)
+                .map_err(|e| RegistryError::Corrupt(format!("{}: {e}", path.display())))?;
+            if self.site(&geometry.site_id).await?.is_none() {
+                self.put_site_geometry(&geometry, "shipped").await?;
+                report.sites.push(geometry.site_id.clone());
+            }
+        }
+        for json in sorted_files(models, "json")? {
+            let Some(name) = json.file_stem().and_then(|s| s.to_str()).map(str::to_string) else { continue };
+            let weights = json.with_extension("safetensors");
+            if !weights.exists() || self.checkpoint(&name).await?.is_some() {
+                continue;
+            }
+            let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json).map_err(|e| io_err(&json, e))?)
+                .map_err(|e| RegistryError::Corrupt(format!("{}: {e}", json.display())))?;
+            let weights_bytes = std::fs::read(&weights).map_err(|e| io_err(&weights, e))?;
+            self.add_checkpoint(&name, &weights_bytes, &meta).await?;
+            report.checkpoints.push(name);
+        }
+        Ok(report)
+    }
+
+    // ------------------------------------------------------------------ checkpoints
+
+    /// Registers checkpoint `id`: writes its two files atomically (weights first) under
+    /// `checkpoints/`, then its row, and records its own validation metrics as evaluations of
+    /// its target site. Refuses an id that exists: checkpoints are immutable.
+    pub async fn add_checkpoint(
+        &self,
+        id: &str,
+        weights: &[u8],
+        meta: &CheckpointMeta,
+    ) -> Result<CheckpointRecord, RegistryError> {
+        if !valid_id(id) {
+            return Err(RegistryError::Corrupt(format!("checkpoint id {id:?} is not a valid identifier")));
+        }
+        let extra: CheckpointExtra = serde_json::from_value(meta.extra.clone())
+            .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: extra: {e}")))?;
+        let regime = extra.regime.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: extra.regime is missing")))?;
+        if self.checkpoint(id).await?.is_some() {
+            return Err(RegistryError::Corrupt(format!("checkpoint {id} exists and is immutable")));
+        }
+        let base = format!("checkpoints/{id}");
+        let (weights_path, json_path) = crate::model::checkpoint::checkpoint_paths(&self.dir.join(&base));
+        write_file_atomically(&weights_path, weights)?;
+        let meta_text = serde_json::to_string_pretty(meta).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+        write_file_atomically(&json_path, meta_text.as_bytes())?;
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO checkpoints (id, preset, regime, target_site, meta_json, base_path, created_unix_s) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(id)
+        .bind(&meta.preset)
+        .bind(regime.as_str())
+        .bind(&extra.target_site)
+        .bind(&meta_text)
+        .bind(&base)
+        .bind(meta.created_unix_s as i64)
+        .execute(&mut *tx)
+        .await?;
+        if let Some(site) = &extra.target_site {
+            for (horizon, metrics) in &extra.val_metrics {
+                let Ok(h) = horizon.parse::<u32>() else { continue };
+                let windows = extra.window_counts.get(site).copied().unwrap_or(0);
+                insert_evaluation(
+                    &mut *tx,
+                    &Evaluation {
+                        checkpoint_id: id.to_string(),
+                        site_id: site.clone(),
+                        horizon_steps: h,
+                        metrics: metrics.clone(),
+                        windows,
+                        source: "checkpoint_meta".into(),
+                        evaluated_unix_s: now_unix_s(),
+                    },
+                )
+                .await?;
+            }
+        }
+        tx.commit().await?;
+        self.checkpoint(id).await?.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id} vanished")))
+    }
+
+    /// Every checkpoint, oldest first.
+    pub async fn checkpoints(&self) -> Result<Vec<CheckpointRecord>, RegistryError> {
+        let rows = sqlx::query("SELECT id, meta_json, base_path FROM checkpoints ORDER BY created_unix_s, id")
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(checkpoint_from_row).collect()
+    }
+
+    /// Checkpoint `id`.
+    pub async fn checkpoint(&self, id: &str) -> Result<Option<CheckpointRecord>, RegistryError> {
+        let row = sqlx::query("SELECT id, meta_json, base_path FROM checkpoints WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(checkpoint_from_row).transpose()
+    }
+
+    /// Absolute path (without extension) of checkpoint `record`'s files.
+    pub fn checkpoint_base(&self, record: &CheckpointRecord) -> PathBuf {
+        self.dir.join(&record.base_path)
+    }
+
+    // ------------------------------------------------------------------ sites
+
+    /// Registers or replaces the geometry of site `geometry.site_id` (status ready).
+    pub async fn put_site_geometry(&self, geometry: &SiteGeometry, source: &str) -> Result<(), RegistryError> {
+        let json = serde_json::to_string(geometry).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+        let now = now_unix_s();
+        sqlx::query(
+            "INSERT INTO sites (id, status, geometry_json, source, created_unix_s, updated_unix_s) VALUES (?, 'ready', ?, ?, ?, ?)
+             ON CONFLICT(id) DO UPDATE SET status = 'ready', geometry_json = excluded.geometry_json,
+             source = excluded.source, error = NULL, updated_unix_s = excluded.updated_unix_s",
+        )
+        .bind(&geometry.site_id)
+        .bind(json)
+        .bind(source)
+        .bind(now)
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Registers site `recording.site_id` as inducing: stores its recording (atomically) for the
+    /// induction job. Returns false, storing nothing, when the site exists.
+    pub async fn add_inducing_site(&self, recording: &Recording) -> Result<bool, RegistryError> {
+        let rel = format!("recordings/{}.json", recording.site_id);
+        let now = now_unix_s();
+        let inserted = sqlx::query(
+            "INSERT INTO sites (id, status, source, recording_path, created_unix_s, updated_unix_s) VALUES (?, 'inducing', 'induced', ?, ?, ?)
+             ON CONFLICT(id) DO NOTHING",
+        )
+        .bind(&recording.site_id)
+        .bind(&rel)
+        .bind(now)
+        .bind(now)
+        .execute(&self.pool)
+        .await?
+        .rows_affected()
+            == 1;
+        if inserted {
+            let text = crate::data::json::to_json_string(recording);
+            if let Err(e) = write_file_atomically(&self.dir.join(&rel), text.as_bytes()) {
+                sqlx::query("DELETE FROM sites WHERE id = ?").bind(&recording.site_id).execute(&self.pool).await?;
+                return Err(e);
+            }
+        }
+        Ok(inserted)
+    }
+
+    /// Marks site `id`'s induction as failed with `error`.
+    pub async fn fail_site(&self, id: &str, error: &str) -> Result<(), RegistryError> {
+        sqlx::query("UPDATE sites SET status = 'failed', error = ?, updated_unix_s = ? WHERE id = ?")
+            .bind(error)
+            .bind(now_unix_s())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// The recording site `id` was registered with, if it has one.
+    pub fn site_recording(&self, site: &SiteRecord) -> Result<Option<Recording>, RegistryError> {
+        let Some(rel) = &site.recording_path else { return Ok(None) };
+        let path = self.dir.join(rel);
+        crate::data::json::from_json_file(&path).map(Some).map_err(|e| RegistryError::Corrupt(e.to_string()))
+    }
+
+    /// Every site, by id.
+    pub async fn sites(&self) -> Result<Vec<SiteRecord>, RegistryError> {
+        let rows = sqlx::query("SELECT * FROM sites ORDER BY id").fetch_all(&self.pool).await?;
+        rows.iter().map(site_from_row).collect()
+    }
+
+    /// Site `id`.
+    pub async fn site(&self, id: &str) -> Result<Option<SiteRecord>, RegistryError> {
+        let row = sqlx::query("SELECT * FROM sites WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        row.as_ref().map(site_from_row).transpose()
+    }
+
+    // ------------------------------------------------------------------ evaluations
+
+    /// Stores (replacing) an evaluation.
+    pub async fn put_evaluation(&self, evaluation: &Evaluation) -> Result<(), RegistryError> {
+        insert_evaluation(&self.pool, evaluation).await
+    }
+
+    /// Every evaluation at `site`.
+    pub async fn evaluations(&self, site: &str) -> Result<Vec<Evaluation>, RegistryError> {
+        let rows = sqlx::query("SELECT * FROM evaluations WHERE site_id = ? ORDER BY checkpoint_id, horizon_steps")
+            .bind(site)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(Evaluation {
+                    checkpoint_id: r.get("checkpoint_id"),
+                    site_id: r.get("site_id"),
+                    horizon_steps: r.get::<i64, _>("horizon_steps") as u32,
+                    metrics: serde_json::from_str(r.get("metrics_json")).map_err(|e| RegistryError::Corrupt(e.to_string()))?,
+                    windows: r.get::<i64, _>("windows") as u64,
+                    source: r.get("source"),
+                    evaluated_unix_s: r.get("evaluated_unix_s"),
+                })
+            })
+            .collect()
+    }
+
+    // ------------------------------------------------------------------ routing
+
+    /// Stores a routing decision.
+    pub async fn put_decision(&self, decision: &Decision) -> Result<(), RegistryError> {
+        let evidence = serde_json::to_string(&decision.candidates).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+        sqlx::query(
+            "INSERT INTO routing_decisions (site_id, horizon_steps, checkpoint_id, objective, reason, domain_flag, evidence_json, decided_unix_s)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&decision.site_id)
+        .bind(decision.horizon_steps as i64)
+        .bind(&decision.checkpoint_id)
+        .bind(decision.objective.as_str())
+        .bind(&decision.reason)
+        .bind(decision.domain_flag)
+        .bind(evidence)
+        .bind(decision.decided_unix_s)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The latest stored decision of `site` per horizon.
+    pub async fn decisions(&self, site: &str) -> Result<Vec<Decision>, RegistryError> {
+        let rows = sqlx::query(
+            "SELECT d.* FROM routing_decisions d JOIN
+               (SELECT horizon_steps, MAX(id) AS id FROM routing_decisions WHERE site_id = ? GROUP BY horizon_steps) latest
+             ON d.id = latest.id ORDER BY d.horizon_steps",
+        )
+        .bind(site)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(Decision {
+                    site_id: r.get("site_id"),
+                    horizon_steps: r.get::<i64, _>("horizon_steps") as u32,
+                    checkpoint_id: r.get("checkpoint_id"),
+                    objective: r.get::<String, _>("objective").parse().map_err(RegistryError::Corrupt)?,
+                    reason: r.get("reason"),
+                    domain_flag: r.get("domain_flag"),
+                    residual: None,
+                    candidates: serde_json::from_str(r.get("evidence_json")).map_err(|e| RegistryError::Corrupt(e.to_string()))?,
+                    decided_unix_s: r.get("decided_unix_s"),
+                })
+                .map(Decision::with_residual)
+            })
+            .collect()
+    }
+
+    /// Recomputes `site`'s routing at every horizon of `policy` from the registered checkpoints
+    /// and stored evaluations, stores the decisions and returns them.
+    pub async fn reroute(&self, site: &str, policy: &RoutingPolicy) -> Result<Vec<Decision>, RegistryError> {
+        let checkpoints = self.checkpoints().await?;
+        let evaluations = self.evaluations(site).await?;
+        let mut out = Vec::new();
+        for &h in &policy.horizons_steps {
+            if let Some(decision) = routing::decide(site, h, &checkpoints, &evaluations, policy, now_unix_s()) {
+                self.put_decision(&decision).await?;
+                out.push(decision);
+            }
+        }
+        Ok(out)
+    }
+}
+
+async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Sqlite>>(
+    executor: E,
+    e: &Evaluation,
+) -> Result<(), RegistryError> {
+    sqlx::query(
+        "INSERT INTO evaluations (checkpoint_id, site_id, horizon_steps, metrics_json, windows, source, evaluated_unix_s)
+         VALUES (?, ?, ?, ?, ?, ?, ?)
+         ON CONFLICT(checkpoint_id, site_id, horizon_steps) DO UPDATE SET metrics_json = excluded.metrics_json,
+         windows = excluded.windows, source = excluded.source, evaluated_unix_s = excluded.evaluated_unix_s",
+    )
+    .bind(&e.checkpoint_id)
+    .bind(&e.site_id)
+    .bind(e.horizon_steps as i64)
+    .bind(serde_json::to_string(&e.metrics).map_err(|e| RegistryError::Corrupt(e.to_string()))?)
+    .bind(e.windows as i64)
+    .bind(&e.source)
+    .bind(e.evaluated_unix_s)
+    .execute(executor)
+    .await?;
+    Ok(())
+}
+
+fn checkpoint_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<CheckpointRecord, RegistryError> {
+    let id: String = row.get("id");
+    let meta: CheckpointMeta = serde_json::from_str(row.get("meta_json"))
+        .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
+    let extra: CheckpointExtra = serde_json::from_value(meta.extra.clone())
+        .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
+    Ok(CheckpointRecord {
+        preset: meta.preset.clone(),
+        regime: extra.regime.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: no regime")))?,
+        target_site: extra.target_site,
+        source_sites: extra.source_sites,
+        window_counts: extra.window_counts,
+        val_nll: extra.val_nll,
+        val_metrics: extra.val_metrics,
+        code_version: meta.code_version.clone(),
+        created_unix_s: meta.created_unix_s as i64,
+        meta: serde_json::to_value(&meta).unwrap_or_default(),
+        base_path: row.get("base_path"),
+        id,
+    })
+}
+
+fn site_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<SiteRecord, RegistryError> {
+    let id: String = row.get("id");
+    let geometry = row
+        .get::<Option<String>, _>("geometry_json")
+        .map(|g| serde_json::from_str(&g).map_err(|e| RegistryError::Corrupt(format!("site {id}: {e}"))))
+        .transpose()?;
+    Ok(SiteRecord {
+        status: SiteStatus::parse(row.get("status"))?,
+        source: row.get("source"),
+        geometry,
+        error: row.get("error"),
+        created_unix_s: row.get("created_unix_s"),
+        updated_unix_s: row.get("updated_unix_s"),
+        recording_path: row.get("recording_path"),
+        id,
+    })
+}
+
+fn sorted_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>, RegistryError> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(Vec::new()) };
+    let mut out: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && p.extension().and_then(|e| e.to_str()) == Some(ext))
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests;

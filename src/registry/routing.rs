@@ -1,0 +1,310 @@
+//! The routing policy (paper: "Specialization signal", "Operational consolidation"): per site
+//! and horizon, choose among the pooled backbone, the leave-this-site-out (zero-shot) model and
+//! the site's fine-tuned specialists by one fixed validation objective, and flag the site for
+//! inspection when the best candidate's residual against the pooled model is large.
+//!
+//! A candidate competes only with validation evidence *at this site and horizon* (an
+//! [`Evaluation`]); without any, the site is served zero-shot by the newest pooled checkpoint.
+
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::{CheckpointRecord, Evaluation, Regime};
+
+/// The validation objective routing minimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// Mean per-step negative log-likelihood (nats); the default.
+    Nll,
+    /// minADE over the samples, metres.
+    MinAde,
+    /// minFDE over the samples, metres.
+    MinFde,
+}
+
+impl Objective {
+    /// The name used in the API and the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Objective::Nll => "nll",
+            Objective::MinAde => "min_ade",
+            Objective::MinFde => "min_fde",
+        }
+    }
+
+    /// The metric key holding this objective in an evaluation (`nll`, `min_ade_m`,
+    /// `min_fde_m`).
+    pub fn metric_key(self) -> &'static str {
+        match self {
+            Objective::Nll => "nll",
+            Objective::MinAde => "min_ade_m",
+            Objective::MinFde => "min_fde_m",
+        }
+    }
+}
+
+impl FromStr for Objective {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nll" => Ok(Objective::Nll),
+            "min_ade" => Ok(Objective::MinAde),
+            "min_fde" => Ok(Objective::MinFde),
+            other => Err(format!("unknown objective {other:?} (nll, min_ade, min_fde)")),
+        }
+    }
+}
+
+/// How to route.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoutingPolicy {
+    /// The objective to minimise.
+    pub objective: Objective,
+    /// Flag the site when pooled − best exceeds this (objective units).
+    pub domain_threshold: f64,
+    /// The horizons (steps) decided separately.
+    pub horizons_steps: Vec<u32>,
+}
+
+impl Default for RoutingPolicy {
+    fn default() -> Self {
+        RoutingPolicy {
+            objective: Objective::Nll,
+            domain_threshold: 0.5,
+            horizons_steps: crate::data::windows::EVAL_HORIZON_STEPS.iter().map(|&h| h as u32).collect(),
+        }
+    }
+}
+
+/// One candidate of a decision with its evidence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Candidate {
+    /// The checkpoint.
+    pub checkpoint_id: String,
+    /// Its regime.
+    pub regime: Regime,
+    /// The objective's value at this site and horizon, when evaluated.
+    pub objective_value: Option<f64>,
+    /// Every stored metric of that evaluation.
+    pub metrics: std::collections::BTreeMap<String, f64>,
+    /// Validation windows behind it.
+    pub windows: u64,
+    /// Training windows per site of the checkpoint.
+    pub window_counts: std::collections::BTreeMap<String, u64>,
+    /// Where the evidence came from (`checkpoint_meta`, `evaluate_job`), if any.
+    pub evidence_source: Option<String>,
+}
+
+/// Which checkpoint serves a site at a horizon, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Decision {
+    /// The site.
+    pub site_id: String,
+    /// Horizon, steps at 10 Hz.
+    pub horizon_steps: u32,
+    /// The serving checkpoint.
+    pub checkpoint_id: String,
+    /// The objective it was chosen by.
+    pub objective: Objective,
+    /// Why, in words.
+    pub reason: String,
+    /// Domain diagnosis: the best candidate beats the pooled model by more than the threshold.
+    pub domain_flag: bool,
+    /// pooled − best objective, when both are evaluated.
+    pub residual: Option<f64>,
+    /// Every candidate with its evidence.
+    pub candidates: Vec<Candidate>,
+    /// When, seconds since the Unix epoch.
+    pub decided_unix_s: i64,
+}
+
+impl Decision {
+    /// Fills `residual` from the stored candidates (pooled − chosen).
+    pub fn with_residual(mut self) -> Self {
+        let value = |c: &Candidate| c.objective_value;
+        let pooled = self.candidates.iter().find(|c| c.regime == Regime::Pooled).and_then(value);
+        let chosen = self.candidates.iter().find(|c| c.checkpoint_id == self.checkpoint_id).and_then(value);
+        self.residual = pooled.zip(chosen).map(|(p, c)| p - c);
+        self
+    }
+}
+
+/// Decides which checkpoint serves `site` at `horizon_steps`. `None` when no checkpoint can
+/// serve it (no pooled checkpoint and no evaluated specialist).
+pub fn decide(
+    site: &str,
+    horizon_steps: u32,
+    checkpoints: &[CheckpointRecord],
+    evaluations: &[Evaluation],
+    policy: &RoutingPolicy,
+    now_unix_s: i64,
+) -> Option<Decision> {
+    let pooled = checkpoints
+        .iter()
+        .filter(|c| c.regime == Regime::Pooled)
+        .max_by(|a, b| (a.created_unix_s, &a.id).cmp(&(b.created_unix_s, &b.id)));
+    let specialists = checkpoints.iter().filter(|c| {
+        matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site)
+    });
+    let candidates: Vec<Candidate> = pooled
+        .into_iter()
+        .chain(specialists)
+        .map(|c| {
+            let eval = evaluations
+                .iter()
+                .find(|e| e.checkpoint_id == c.id && e.site_id == site && e.horizon_steps == horizon_steps);
+            Candidate {
+                checkpoint_id: c.id.clone(),
+                regime: c.regime,
+                objective_value: eval.and_then(|e| e.metrics.get(policy.objective.metric_key()).copied()).filter(|v| v.is_finite()),
+                metrics: eval.map(|e| e.metrics.clone()).unwrap_or_default(),
+                windows: eval.map_or(0, |e| e.windows),
+                window_counts: c.window_counts.clone(),
+                evidence_source: eval.map(|e| e.source.clone()),
+            }
+        })
+        .collect();
+    let best = candidates
+        .iter()
+        .filter_map(|c| c.objective_value.map(|v| (v, c)))
+        .min_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.checkpoint_id.cmp(&b.1.checkpoint_id)));
+    let objective = policy.objective.as_str();
+    let (chosen, reason) = match (best, pooled) {
+        (Some((value, c)), _) => {
+            let evaluated = candidates.iter().filter(|c| c.objective_value.is_some()).count();
+            (
+                c.checkpoint_id.clone(),
+                format!(
+                    "lowest validation {objective} ({value:.4}) among {evaluated} evaluated candidate(s) of {} at {horizon_steps} steps",
+                    candidates.len()
+                ),
+            )
+        }
+        (None, Some(p)) => (
+            p.id.clone(),
+            format!("no validation evidence at this site for {horizon_steps} steps: served zero-shot by the pooled backbone"),
+        ),
+        (None, None) => return None,
+    };
+    let decision = Decision {
+        site_id: site.to_string(),
+        horizon_steps,
+        checkpoint_id: chosen,
+        objective: policy.objective,
+        reason,
+        domain_flag: false,
+        residual: None,
+        candidates,
+        decided_unix_s: now_unix_s,
+    }
+    .with_residual();
+    let domain_flag = decision.residual.is_some_and(|r| r > policy.domain_threshold);
+    let reason = if domain_flag {
+        format!(
+            "{}; domain diagnosis: beats the pooled model by {:.4} > threshold {}",
+            decision.reason,
+            decision.residual.unwrap_or_default(),
+            policy.domain_threshold
+        )
+    } else {
+        decision.reason.clone()
+    };
+    Some(Decision { domain_flag, reason, ..decision })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn ckpt(id: &str, regime: Regime, target: Option<&str>, created: i64) -> CheckpointRecord {
+        CheckpointRecord {
+            id: id.into(),
+            preset: "tiny".into(),
+            regime,
+            target_site: target.map(str::to_string),
+            source_sites: vec![],
+            window_counts: BTreeMap::new(),
+            val_nll: None,
+            val_metrics: BTreeMap::new(),
+            code_version: "0".into(),
+            created_unix_s: created,
+            meta: serde_json::Value::Null,
+            base_path: String::new(),
+        }
+    }
+
+    fn eval(id: &str, site: &str, h: u32, nll: f64) -> Evaluation {
+        Evaluation {
+            checkpoint_id: id.into(),
+            site_id: site.into(),
+            horizon_steps: h,
+            metrics: [("nll".to_string(), nll), ("min_ade_m".to_string(), nll * 0.1)].into(),
+            windows: 100,
+            source: "evaluate_job".into(),
+            evaluated_unix_s: 0,
+        }
+    }
+
+    fn zoo() -> Vec<CheckpointRecord> {
+        vec![
+            ckpt("pool-old", Regime::Pooled, None, 1),
+            ckpt("pool", Regime::Pooled, None, 2),
+            ckpt("loso-a", Regime::ZeroShot, Some("a"), 3),
+            ckpt("ft-a", Regime::FineTuned, Some("a"), 4),
+            ckpt("ft-b", Regime::FineTuned, Some("b"), 5),
+            ckpt("local-a", Regime::Local, Some("a"), 6),
+        ]
+    }
+
+    #[test]
+    fn an_unseen_site_is_served_by_the_newest_pooled_model() {
+        let d = decide("new", 50, &zoo(), &[], &RoutingPolicy::default(), 9).unwrap();
+        assert_eq!(d.checkpoint_id, "pool");
+        assert!(d.reason.contains("zero-shot"), "{}", d.reason);
+        assert!(!d.domain_flag);
+        assert_eq!(d.candidates.len(), 1);
+        assert!(decide("new", 50, &[], &[], &RoutingPolicy::default(), 9).is_none());
+    }
+
+    #[test]
+    fn the_lowest_validation_objective_wins_per_horizon_among_the_sites_candidates() {
+        let evals = vec![
+            eval("pool", "a", 20, 1.0),
+            eval("ft-a", "a", 20, 0.8),
+            eval("loso-a", "a", 20, 1.1),
+            eval("pool", "a", 100, 2.0),
+            eval("ft-a", "a", 100, 2.2),
+            // A better model of another site or regime never competes.
+            eval("ft-b", "a", 20, 0.1),
+            eval("local-a", "a", 20, 0.1),
+        ];
+        let policy = RoutingPolicy::default();
+        let d20 = decide("a", 20, &zoo(), &evals, &policy, 0).unwrap();
+        assert_eq!(d20.checkpoint_id, "ft-a");
+        assert_eq!(d20.candidates.iter().map(|c| c.checkpoint_id.as_str()).collect::<Vec<_>>(), ["pool", "loso-a", "ft-a"]);
+        assert!((d20.residual.unwrap() - 0.2).abs() < 1e-12);
+        assert!(!d20.domain_flag);
+        let d100 = decide("a", 100, &zoo(), &evals, &policy, 0).unwrap();
+        assert_eq!(d100.checkpoint_id, "pool");
+        assert_eq!(d100.residual, Some(0.0));
+        // Another objective picks by its own metric.
+        let ade = RoutingPolicy { objective: Objective::MinAde, ..policy.clone() };
+        assert_eq!(decide("a", 20, &zoo(), &evals, &ade, 0).unwrap().objective, Objective::MinAde);
+    }
+
+    #[test]
+    fn a_large_residual_against_pooled_flags_the_site() {
+        let evals = vec![eval("pool", "a", 50, 3.0), eval("loso-a", "a", 50, 2.9), eval("ft-a", "a", 50, 2.0)];
+        let policy = RoutingPolicy { domain_threshold: 0.5, ..RoutingPolicy::default() };
+        let d = decide("a", 50, &zoo(), &evals, &policy, 0).unwrap();
+        assert_eq!(d.checkpoint_id, "ft-a");
+        assert!(d.domain_flag, "{d:?}");
+        assert!(d.reason.contains("domain diagnosis"));
+        let lax = RoutingPolicy { domain_threshold: 1.5, ..policy };
+        assert!(!decide("a", 50, &zoo(), &evals, &lax, 0).unwrap().domain_flag);
+    }
+}

@@ -1,0 +1,106 @@
+//! Registry tests on a temporary data directory: shipped import and its idempotence, immutable
+//! checkpoints, evaluations from metadata feeding routing, and job recovery after a crash.
+
+use candle_core::{DType, Device};
+
+use super::*;
+use crate::model::{ModelConfig, PhaseShift, save_checkpoint};
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+/// Writes a tiny checkpoint `name` with `extra` into `dir`.
+fn ship(dir: &Path, name: &str, extra: serde_json::Value) {
+    let cfg = ModelConfig::tiny();
+    let (_, varmap) = PhaseShift::init(&cfg, 1, DType::F32, &Device::Cpu).unwrap();
+    save_checkpoint(&dir.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, extra)).unwrap();
+}
+
+fn geometry_json(site: &str) -> String {
+    serde_json::json!({
+        "site_id": site,
+        "movements": [{"id": "m0", "entry_zone": "a", "exit_zone": "b", "turn": "through",
+                       "polyline": [[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]], "support": 5}],
+        "stop_lines": [{"segment": [[5.0, -2.0], [5.0, 2.0]], "movement_ids": ["m0"], "signal_group": "1"}],
+        "signal_mapping": {"default": {"G": "protected_green", "r": "red"}}
+    })
+    .to_string()
+}
+
+#[test]
+fn shipped_models_import_once_and_feed_routing() {
+    let models = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    ship(models.path(), "pooled-v1", serde_json::json!({"regime": "pooled", "target_site": null, "source_sites": ["a", "b"]}));
+    ship(
+        models.path(),
+        "ft-a",
+        serde_json::json!({"regime": "fine_tuned", "target_site": "a", "window_counts": {"a": 1000},
+                           "val_metrics": {"20": {"nll": -1.0}, "100": {"nll": 3.0}}}),
+    );
+    std::fs::create_dir_all(models.path().join("sites")).unwrap();
+    std::fs::write(models.path().join("sites/a.json"), geometry_json("a")).unwrap();
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        let first = reg.import_shipped(models.path()).await.unwrap();
+        assert_eq!(first.checkpoints, ["ft-a", "pooled-v1"]);
+        assert_eq!(first.sites, ["a"]);
+        assert!(data.path().join("checkpoints/ft-a.safetensors").exists());
+        // Later starts (a new pool on the same directory) import nothing.
+        drop(reg);
+        let reg = Registry::open(data.path()).await.unwrap();
+        assert_eq!(reg.import_shipped(models.path()).await.unwrap(), ImportReport::default());
+        assert_eq!(reg.checkpoints().await.unwrap().len(), 2);
+        // Checkpoints are immutable.
+        let weights = std::fs::read(models.path().join("ft-a.safetensors")).unwrap();
+        let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(models.path().join("ft-a.json")).unwrap()).unwrap();
+        assert!(reg.add_checkpoint("ft-a", &weights, &meta).await.is_err());
+        // The fine-tuned model's own validation at site a routes a's 20-step horizon to it; at
+        // 100 steps and at an unseen site the pooled model serves (no pooled evidence at a).
+        let decisions = reg.reroute("a", &RoutingPolicy::default()).await.unwrap();
+        let by_h: Vec<(u32, &str)> = decisions.iter().map(|d| (d.horizon_steps, d.checkpoint_id.as_str())).collect();
+        assert_eq!(by_h, [(20, "ft-a"), (50, "pooled-v1"), (100, "ft-a")]);
+        assert_eq!(reg.decisions("a").await.unwrap(), decisions);
+        let unseen = reg.reroute("zzz", &RoutingPolicy::default()).await.unwrap();
+        assert!(unseen.iter().all(|d| d.checkpoint_id == "pooled-v1"));
+    });
+}
+
+#[test]
+fn a_checkpoint_without_a_regime_is_refused() {
+    let models = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    ship(models.path(), "anonymous", serde_json::json!({"seed": 3}));
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        let err = reg.import_shipped(models.path()).await.unwrap_err();
+        assert!(err.to_string().contains("regime"), "{err}");
+        assert!(reg.checkpoints().await.unwrap().is_empty());
+    });
+}
+
+#[test]
+fn a_running_job_is_never_left_running_after_a_restart() {
+    let data = tempfile::tempdir().unwrap();
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        let store = jobs::JobStore::new(reg.clone());
+        let reroute = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "a"})).await.unwrap();
+        let tune = store.create(JobKind::FineTune, &serde_json::json!({"site_id": "a"})).await.unwrap();
+        let waiting = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "b"})).await.unwrap();
+        // Simulate a crash mid-run: both started, the process died.
+        for id in [&reroute.id, &tune.id] {
+            sqlx::query("UPDATE jobs SET state = 'running', attempts = 1 WHERE id = ?").bind(id).execute(reg.pool()).await.unwrap();
+        }
+        let requeued = store.recover().await.unwrap();
+        assert_eq!(requeued.len(), 2);
+        assert!(requeued.contains(&reroute.id) && requeued.contains(&waiting.id));
+        let tune = store.get(&tune.id).await.unwrap().unwrap();
+        assert_eq!(tune.state, JobState::Failed);
+        assert!(tune.error.unwrap().contains("restart"));
+        let reroute = store.get(&reroute.id).await.unwrap().unwrap();
+        assert_eq!(reroute.state, JobState::Queued);
+        assert!(reroute.error.unwrap().contains("interrupted"));
+    });
+}

@@ -1,0 +1,56 @@
+//! The OpenAPI document (utoipa) served at `/openapi.json`, printed by `phaseshift openapi` and
+//! committed as `openapi/openapi.json`, and the swagger UI at `/docs` (vendored assets: nothing
+//! is downloaded at build or run time).
+
+use std::sync::Arc;
+
+use axum::Router;
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_swagger_ui::SwaggerUi;
+
+use super::AppState;
+use super::routes;
+
+struct Security;
+
+impl Modify for Security {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme("api_key", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
+        components.add_security_scheme("api_key_header", SecurityScheme::ApiKey(ApiKey::Header(ApiKeyValue::new("X-API-Key"))));
+    }
+}
+
+/// The service's OpenAPI document.
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "PhaseShift", description = "Trajectory prediction at signalized intersections: sites, predictions, checkpoints, per-site routing, jobs."),
+    paths(
+        routes::health, routes::ready, routes::metrics_text,
+        routes::register_site, routes::list_sites, routes::get_site, routes::get_routing,
+        routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
+        routes::submit_job, routes::get_job, routes::cancel_job,
+    ),
+    modifiers(&Security),
+    tags(
+        (name = "predict", description = "Sampled futures with likelihoods"),
+        (name = "sites", description = "Intersections and their routing"),
+        (name = "checkpoints", description = "Registered model checkpoints"),
+        (name = "jobs", description = "Background work"),
+        (name = "operations", description = "Health, readiness, metrics"),
+    )
+)]
+pub struct ApiDoc;
+
+/// The document as pretty JSON with a trailing newline (what `phaseshift openapi` prints).
+pub fn spec_json() -> String {
+    let mut s = ApiDoc::openapi().to_pretty_json().expect("the OpenAPI document serialises");
+    s.push('\n');
+    s
+}
+
+/// `/openapi.json` and the docs page at `/docs`.
+pub fn docs() -> Router<Arc<AppState>> {
+    SwaggerUi::new("/docs").url("/openapi.json", ApiDoc::openapi()).into()
+}

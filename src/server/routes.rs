@@ -1,0 +1,470 @@
+//! The handlers: parse and check the request, call the library, shape the answer.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::extract::{Path, Request, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::auth::ApiKey;
+use super::batcher::{BatchError, Batcher};
+use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
+use super::{AppState, Health};
+use crate::data::{ImportError, Recording};
+use crate::geometry::SiteGeometry;
+use crate::harmonize::HarmonizeConfig;
+use crate::harmonize::map::SceneMap;
+use crate::predict::{self, PredictRequest, TargetOutput};
+use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, Objective, Regime, SiteRecord, SiteStatus};
+
+/// Body limits per route.
+pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
+/// Site registration carries tracks (JSON or SUMO/SinD files).
+pub const SITES_BODY_LIMIT: usize = 64 << 20;
+/// Job submissions are small.
+pub const JOBS_BODY_LIMIT: usize = 64 << 10;
+
+type AppResult<T> = Result<T, ApiError>;
+type St = State<Arc<AppState>>;
+
+/// The `/health`, `/ready`, `/metrics` and `/v1` routes.
+pub fn routes() -> Router<Arc<AppState>> {
+    use axum::extract::DefaultBodyLimit;
+    Router::new()
+        .route("/health", get(health))
+        .route("/ready", get(ready))
+        .route("/metrics", get(metrics_text))
+        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(SITES_BODY_LIMIT)))
+        .route("/v1/sites/{id}", get(get_site))
+        .route("/v1/sites/{id}/routing", get(get_routing))
+        .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
+        .route("/v1/checkpoints", get(list_checkpoints))
+        .route("/v1/checkpoints/{id}", get(get_checkpoint))
+        .route("/v1/jobs", post(submit_job).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+}
+
+/// JSON 404 for every unknown path.
+pub async fn not_found(req: Request) -> ApiError {
+    ApiError { field: Some("path".into()), ..ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no route {}", req.uri().path())) }
+}
+
+/// Liveness.
+#[utoipa::path(get, path = "/health", tag = "operations", responses((status = 200, body = Health)))]
+pub async fn health() -> Json<Health> {
+    Json(Health { status: "ok", version: env!("CARGO_PKG_VERSION") })
+}
+
+/// Readiness answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Readiness {
+    /// Whether predictions can be served.
+    pub ready: bool,
+    /// The registry answers.
+    pub registry: bool,
+    /// Registered checkpoints.
+    pub checkpoints: usize,
+    /// Checkpoints loaded for serving.
+    pub loaded_models: usize,
+    /// What is missing, when not ready.
+    pub reasons: Vec<String>,
+}
+
+/// Readiness: the registry answers and a model is loaded (the newest pooled checkpoint is
+/// loaded on the first readiness check).
+#[utoipa::path(get, path = "/ready", tag = "operations", responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
+pub async fn ready(State(state): St) -> Response {
+    let registry_ok = state.registry.ping().await;
+    let checkpoints = state.registry.checkpoints().await.unwrap_or_default();
+    let mut reasons = Vec::new();
+    if !registry_ok {
+        reasons.push("the registry does not answer".to_string());
+    }
+    if checkpoints.is_empty() {
+        reasons.push("no checkpoint is registered (ship one under models/)".to_string());
+    } else if state.models.lock().await.is_empty() {
+        let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
+        if let Err(e) = batcher_for(&state, default).await {
+            reasons.push(format!("checkpoint {} does not load: {}", default.id, e.message));
+        }
+    }
+    let loaded_models = state.models.lock().await.len();
+    let ready = reasons.is_empty() && loaded_models > 0;
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons })).into_response()
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+pub async fn metrics_text(state: St) -> Response {
+    let handle = state.0.metrics.clone();
+    super::refresh_job_gauges(state).await;
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], handle.render()).into_response()
+}
+
+// ---------------------------------------------------------------------- sites
+
+/// `POST /v1/sites` with a JSON body: a geometry, or tracks to induce one from.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RegisterSite {
+    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters).
+    pub site_id: String,
+    /// A `SiteGeometry` (movements, stop lines, signal mapping) to register as is.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub geometry: Option<serde_json::Value>,
+    /// A recording in the JSON form (tracks, signals, signal mapping) to induce the geometry from.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub recording: Option<serde_json::Value>,
+}
+
+/// Answer of a registration.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Registered {
+    /// The site as stored.
+    pub site: SiteRecord,
+    /// The induction job, when the geometry is induced from tracks.
+    pub job: Option<JobRecord>,
+}
+
+fn import_field(prefix: &str, e: &ImportError) -> String {
+    let loc = e.location();
+    match (&loc.track, loc.row) {
+        (Some(t), Some(r)) => format!("{prefix}.tracks[id={t}].samples[{r}]"),
+        (Some(t), None) => format!("{prefix}.tracks[id={t}]"),
+        (None, Some(r)) => format!("{prefix}[row {r}]"),
+        (None, None) => prefix.to_string(),
+    }
+}
+
+fn check_site_id(id: &str, field: &str) -> AppResult<()> {
+    if registry::valid_id(id) {
+        Ok(())
+    } else {
+        Err(ApiError::invalid(field, "must be 1–64 characters of A-Z a-z 0-9 _ . - (not starting with a dot)"))
+    }
+}
+
+/// Registers a site: JSON `{site_id, geometry}` (ready at once) or `{site_id, recording}`
+/// (a job induces the geometry), or a `multipart/form-data` upload of SUMO (`format=sumo`,
+/// files `fcd` and optional `tls`) or SinD (`format=sind`, files `tracks` (repeatable) and
+/// optional `lights`) files with a `site_id` field.
+#[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
+    security(("api_key" = [])),
+    responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
+        (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
+    let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
+    if content_type.starts_with("multipart/form-data") {
+        let recording = super::upload::recording_from_multipart(req, &state).await?;
+        return register_recording(&state, recording).await;
+    }
+    let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
+    check_site_id(&body.site_id, "site_id")?;
+    match (body.geometry, body.recording) {
+        (Some(g), None) => {
+            let mut geometry = SiteGeometry::from_json(g.to_string().as_bytes()).map_err(|e| ApiError::invalid(format!("geometry.{}", e.field), e.message))?;
+            if geometry.site_id != body.site_id {
+                return Err(ApiError::invalid("geometry.site_id", format!("must equal site_id {:?}", body.site_id)));
+            }
+            geometry.site_id = body.site_id.clone();
+            if state.registry.site(&body.site_id).await?.is_some() {
+                return Err(conflict("site_id", format!("site {} is already registered", body.site_id)));
+            }
+            state.registry.put_site_geometry(&geometry, "uploaded").await?;
+            state.registry.reroute(&body.site_id, &state.policy).await?;
+            let site = state.registry.site(&body.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+            Ok((StatusCode::CREATED, Json(Registered { site, job: None })).into_response())
+        }
+        (None, Some(r)) => {
+            let mut recording = crate::data::json::from_json_str("recording", &r.to_string())
+                .map_err(|e| ApiError::invalid(import_field("recording", &e), e.to_string()))?;
+            if recording.site_id != body.site_id {
+                return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
+            }
+            recording.site_id = body.site_id.clone();
+            register_recording(&state, recording).await
+        }
+        (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
+        (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
+    }
+}
+
+fn conflict(field: &str, message: String) -> ApiError {
+    ApiError { field: Some(field.into()), ..ApiError::new(StatusCode::CONFLICT, "conflict", message) }
+}
+
+/// Stores a recording for a new site and queues its induction job.
+pub(super) async fn register_recording(state: &AppState, recording: Recording) -> AppResult<Response> {
+    if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
+        return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to induce movements from"));
+    }
+    if !state.registry.add_inducing_site(&recording).await? {
+        return Err(conflict("site_id", format!("site {} is already registered", recording.site_id)));
+    }
+    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": recording.site_id })).await?;
+    let site = state.registry.site(&recording.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job) })).into_response())
+}
+
+impl<T: serde::de::DeserializeOwned> JsonBody<T> {
+    async fn from_request_checked(req: Request, state: &Arc<AppState>) -> AppResult<Self> {
+        <Self as axum::extract::FromRequest<Arc<AppState>>>::from_request(req, state).await
+    }
+}
+
+/// Every site.
+#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>)))]
+pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
+    Ok(Json(state.registry.sites().await?))
+}
+
+async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+    state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
+}
+
+/// One site.
+#[utoipa::path(get, path = "/v1/sites/{id}", tag = "sites", params(("id" = String, Path, description = "Site id")),
+    responses((status = 200, body = SiteRecord), (status = 404, body = ErrorBody)))]
+pub async fn get_site(State(state): St, Path(id): Path<String>) -> AppResult<Json<SiteRecord>> {
+    Ok(Json(site_or_404(&state, &id, "id").await?))
+}
+
+/// A site's routing.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RoutingView {
+    /// The site.
+    pub site_id: String,
+    /// The objective decisions minimise.
+    pub objective: Objective,
+    /// Residual threshold of the domain diagnosis.
+    pub domain_threshold: f64,
+    /// Whether any horizon's decision flags the site for inspection.
+    pub domain_flag: bool,
+    /// The latest decision per horizon, with evidence.
+    pub decisions: Vec<Decision>,
+}
+
+/// The serving checkpoint per horizon with its evidence and the domain-diagnosis flag.
+#[utoipa::path(get, path = "/v1/sites/{id}/routing", tag = "sites", params(("id" = String, Path, description = "Site id")),
+    responses((status = 200, body = RoutingView), (status = 404, body = ErrorBody)))]
+pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<Json<RoutingView>> {
+    site_or_404(&state, &id, "id").await?;
+    let mut decisions = state.registry.decisions(&id).await?;
+    if decisions.is_empty() {
+        decisions = state.registry.reroute(&id, &state.policy).await?;
+    }
+    Ok(Json(RoutingView {
+        site_id: id,
+        objective: state.policy.objective,
+        domain_threshold: state.policy.domain_threshold,
+        domain_flag: decisions.iter().any(|d| d.domain_flag),
+        decisions,
+    }))
+}
+
+// ---------------------------------------------------------------------- checkpoints
+
+/// Every checkpoint with its metadata and validation metrics.
+#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>)))]
+pub async fn list_checkpoints(State(state): St) -> AppResult<Json<Vec<CheckpointRecord>>> {
+    Ok(Json(state.registry.checkpoints().await?))
+}
+
+/// One checkpoint.
+#[utoipa::path(get, path = "/v1/checkpoints/{id}", tag = "checkpoints", params(("id" = String, Path, description = "Checkpoint id")),
+    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody)))]
+pub async fn get_checkpoint(State(state): St, Path(id): Path<String>) -> AppResult<Json<CheckpointRecord>> {
+    state.registry.checkpoint(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no checkpoint {id:?}")))
+}
+
+// ---------------------------------------------------------------------- jobs
+
+/// `POST /v1/jobs`'s body.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SubmitJob {
+    /// What to do.
+    pub kind: JobKind,
+    /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`.
+    #[schema(value_type = Object)]
+    pub params: serde_json::Value,
+}
+
+/// Submits a job; it runs on the worker pool.
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = SubmitJob, security(("api_key" = [])),
+    responses((status = 202, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
+    if !registry::work::supported(body.kind) {
+        return Err(ApiError::invalid("kind", format!("job kind {} is not available in this build", body.kind.as_str())));
+    }
+    let params: registry::work::SiteParams =
+        serde_json::from_value(body.params.clone()).map_err(|e| ApiError::invalid("params", e.to_string()))?;
+    let site = site_or_404(&state, &params.site_id, "params.site_id").await?;
+    if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
+        return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
+    }
+    let job = state.jobs.submit(body.kind, body.params).await?;
+    Ok((StatusCode::ACCEPTED, Json(job)).into_response())
+}
+
+/// A job's state, progress and result.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
+pub async fn get_job(State(state): St, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
+    state.jobs.store().get(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))
+}
+
+/// Cancels a job (a running one stops at its next checkpoint of work).
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
+    responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+pub async fn cancel_job(State(state): St, _key: ApiKey, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
+    let job = state.jobs.store().get(&id).await?.ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))?;
+    if job.state.is_final() {
+        return Err(conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
+    }
+    Ok(Json(state.jobs.cancel(&id).await?.ok_or_else(|| ApiError::internal("job vanished"))?))
+}
+
+// ---------------------------------------------------------------------- predict
+
+/// Which checkpoint served a prediction, and why.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ServedBy {
+    /// The checkpoint.
+    pub checkpoint_id: String,
+    /// Its regime.
+    pub regime: Regime,
+    /// The routing horizon the decision was made for (the smallest evaluated horizon ≥ the
+    /// request's).
+    pub routed_horizon_steps: u32,
+    /// The routing decision's reason.
+    pub reason: String,
+}
+
+/// `POST /v1/predict`'s answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PredictResponse {
+    /// The site.
+    pub site_id: String,
+    /// Generated steps.
+    pub horizon_steps: u32,
+    /// Samples per target.
+    pub samples: u32,
+    /// The request's seed (drawn when it gave none).
+    pub seed: u64,
+    /// Which checkpoint served, and why.
+    pub served_by: ServedBy,
+    /// One entry per target, in request order.
+    pub targets: Vec<TargetOutput>,
+}
+
+fn routed_horizon(policy: &registry::RoutingPolicy, horizon_steps: u32) -> u32 {
+    let mut hs = policy.horizons_steps.clone();
+    hs.sort_unstable();
+    hs.iter().copied().find(|&h| h >= horizon_steps).or_else(|| hs.last().copied()).unwrap_or(horizon_steps)
+}
+
+async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMap>> {
+    if let Some((updated, map)) = state.maps.lock().expect("map cache").get(&site.id)
+        && *updated == site.updated_unix_s
+    {
+        return Ok(map.clone());
+    }
+    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("ready site without geometry"))?;
+    let map = tokio::task::spawn_blocking(move || Arc::new(SceneMap::from_geometry(&geometry, HarmonizeConfig::default().map_radius_m)))
+        .await
+        .map_err(ApiError::internal)?;
+    state.maps.lock().expect("map cache").insert(site.id.clone(), (site.updated_unix_s, map.clone()));
+    Ok(map)
+}
+
+/// The queue of `checkpoint`, loading its model on a blocking thread the first time.
+async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResult<Arc<Batcher>> {
+    let mut models = state.models.lock().await;
+    if let Some(b) = models.get(&checkpoint.id) {
+        return Ok(b.clone());
+    }
+    let base = state.registry.checkpoint_base(checkpoint);
+    let model = tokio::task::spawn_blocking(move || predict::load_model(&base)).await.map_err(ApiError::internal)?.map_err(|e| {
+        ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
+    })?;
+    let batcher = Arc::new(Batcher::start(&checkpoint.id, model, state.batch).map_err(ApiError::internal)?);
+    models.insert(checkpoint.id.clone(), batcher.clone());
+    Ok(batcher)
+}
+
+/// Samples future trajectories for one or more targets at a site, with each sample's
+/// log-likelihood and, given the observed future, its NLL; routed per site and horizon.
+#[utoipa::path(post, path = "/v1/predict", tag = "predict", request_body = PredictRequest,
+    responses((status = 200, body = PredictResponse), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full or deadline passed; see Retry-After")))]
+pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<PredictResponse>> {
+    let deadline = Instant::now() + state.predict_deadline;
+    let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
+    let site = site_or_404(&state, &request.site_id, "site_id").await?;
+    if site.status != SiteStatus::Ready {
+        return Err(conflict("site_id", format!("site {} is not ready ({})", site.id, site.status.as_str())));
+    }
+    let routed = routed_horizon(&state.policy, request.horizon_steps);
+    let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
+        Some(d) => d,
+        None => state
+            .registry
+            .reroute(&site.id, &state.policy)
+            .await?
+            .into_iter()
+            .find(|d| d.horizon_steps == routed)
+            .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
+    };
+    let checkpoint = state
+        .registry
+        .checkpoint(&decision.checkpoint_id)
+        .await?
+        .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
+    let batcher = batcher_for(&state, &checkpoint).await?;
+    let map = scene_map(&state, &site).await?;
+    let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
+    let history_steps = checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize;
+    let drawn: u64 = rand::random();
+    let (horizon_steps, samples) = (request.horizon_steps, request.samples);
+    let prepared = tokio::task::spawn_blocking(move || predict::prepare(request, map, &mapping, history_steps, drawn))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(|e| ApiError::invalid(e.field, e.message))?;
+    let seed = prepared.seed;
+    let targets = batcher.predict(prepared, deadline).await.map_err(|e| match e {
+        BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
+        BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
+        BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
+    })?;
+    Ok(Json(PredictResponse {
+        site_id: site.id,
+        horizon_steps,
+        samples,
+        seed,
+        served_by: ServedBy {
+            checkpoint_id: checkpoint.id,
+            regime: checkpoint.regime,
+            routed_horizon_steps: routed,
+            reason: decision.reason,
+        },
+        targets,
+    }))
+}
+
+/// Parses a JSON body that is already in memory (multipart fields).
+pub(super) fn parse_field<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> AppResult<T> {
+    parse_json(bytes)
+}
