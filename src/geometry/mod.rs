@@ -17,7 +17,6 @@ pub mod render;
 pub mod stop_lines;
 pub mod zones;
 
-#[cfg(test)]
 pub mod fixture;
 
 use std::collections::HashSet;

@@ -1,0 +1,237 @@
+//! Shared by the service tests: the real binary on a random loopback port, a minimal HTTP/1.1
+//! client over `std::net`, and a tiny checkpoint trained on a recording.
+
+#![allow(dead_code)]
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The API key the tests configure.
+pub const KEY: &str = "test-key-1";
+
+/// A running `phaseshift serve`.
+pub struct Server {
+    pub child: Child,
+    pub addr: SocketAddr,
+    pub data_dir: PathBuf,
+    pub models_dir: PathBuf,
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Server {
+    /// Starts the binary on a free port and waits for `/health`.
+    pub fn start(data_dir: &Path, models_dir: &Path, extra: &[&str]) -> Server {
+        let addr: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
+        let child = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+            .args(["serve", "--addr", &addr.to_string()])
+            .arg("--data-dir")
+            .arg(data_dir)
+            .arg("--models-dir")
+            .arg(models_dir)
+            .args(extra)
+            .env("PHASESHIFT_API_KEYS", format!("{KEY},second-key"))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("the phaseshift binary starts");
+        let server = Server { child, addr, data_dir: data_dir.to_path_buf(), models_dir: models_dir.to_path_buf() };
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(60) {
+            if let Ok(r) = server.try_request("GET", "/health", &[], None) {
+                if r.status == 200 {
+                    return server;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        panic!("the server did not answer /health within 60 s");
+    }
+
+    /// Kills the process with SIGKILL (no shutdown path runs) and reaps it.
+    pub fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// One request; panics on a transport error.
+    pub fn request(&self, method: &str, path: &str, headers: &[(&str, &str)], body: Option<&[u8]>) -> Response {
+        self.try_request(method, path, headers, body).unwrap_or_else(|e| panic!("{method} {path}: {e}"))
+    }
+
+    /// One request.
+    pub fn try_request(&self, method: &str, path: &str, headers: &[(&str, &str)], body: Option<&[u8]>) -> std::io::Result<Response> {
+        http(self.addr, method, path, headers, body)
+    }
+
+    /// GET returning JSON.
+    pub fn get(&self, path: &str) -> Response {
+        self.request("GET", path, &[], None)
+    }
+
+    /// POST of a JSON value with the test key.
+    pub fn post(&self, path: &str, body: &Value) -> Response {
+        let bytes = serde_json::to_vec(body).unwrap();
+        self.request("POST", path, &[("content-type", "application/json"), ("authorization", &format!("Bearer {KEY}"))], Some(&bytes))
+    }
+
+    /// Polls job `id` until it ends; returns its record.
+    pub fn wait_job(&self, id: &str, limit: Duration) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let job = self.get(&format!("/v1/jobs/{id}")).json();
+            let state = job["state"].as_str().unwrap_or("").to_string();
+            if ["succeeded", "failed", "cancelled"].contains(&state.as_str()) {
+                return job;
+            }
+            assert!(t0.elapsed() < limit, "job {id} still {state} after {limit:?}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An HTTP answer.
+#[derive(Debug, Clone)]
+pub struct Response {
+    pub status: u16,
+    pub headers: Vec<(String, String)>,
+    pub body: Vec<u8>,
+}
+
+impl Response {
+    /// The body as JSON (panics with the body when it is not).
+    pub fn json(&self) -> Value {
+        serde_json::from_slice(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
+    }
+
+    /// A header's value.
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers.iter().find(|(k, _)| k.eq_ignore_ascii_case(name)).map(|(_, v)| v.as_str())
+    }
+
+    /// The body as text.
+    pub fn text(&self) -> String {
+        String::from_utf8_lossy(&self.body).into_owned()
+    }
+}
+
+/// A minimal HTTP/1.1 exchange with `Connection: close`.
+pub fn http(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, &str)], body: Option<&[u8]>) -> std::io::Result<Response> {
+    let mut stream = TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
+    stream.set_read_timeout(Some(Duration::from_secs(120)))?;
+    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n");
+    for (k, v) in headers {
+        head.push_str(&format!("{k}: {v}\r\n"));
+    }
+    if let Some(b) = body {
+        head.push_str(&format!("Content-Length: {}\r\n", b.len()));
+    }
+    head.push_str("\r\n");
+    stream.write_all(head.as_bytes())?;
+    if let Some(b) = body {
+        // The server may answer (413) and close before reading a large body.
+        let _ = stream.write_all(b);
+    }
+    let mut raw = Vec::new();
+    let _ = stream.read_to_end(&mut raw);
+    let split = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or_else(|| std::io::Error::other("no HTTP head"))?;
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let mut lines = head.split("\r\n");
+    let status: u16 = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|s| s.parse().ok()).ok_or_else(|| std::io::Error::other("bad status line"))?;
+    let headers: Vec<(String, String)> =
+        lines.filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim().to_string(), v.trim().to_string())).collect();
+    let mut body = raw[split + 4..].to_vec();
+    if headers.iter().any(|(k, v)| k.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked")) {
+        body = dechunk(&body);
+    }
+    Ok(Response { status, headers, body })
+}
+
+fn dechunk(mut data: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    while let Some(eol) = data.windows(2).position(|w| w == b"\r\n") {
+        let size = usize::from_str_radix(String::from_utf8_lossy(&data[..eol]).trim(), 16).unwrap_or(0);
+        if size == 0 {
+            break;
+        }
+        out.extend_from_slice(&data[eol + 2..eol + 2 + size]);
+        data = &data[eol + 2 + size + 2..];
+    }
+    out
+}
+
+/// Trains a `tiny` backbone for `steps` AdamW steps on `recording`'s 28-step windows over
+/// `geometry`'s map and writes it as checkpoint `name` in `dir` with `extra` metadata.
+pub fn train_tiny(
+    recording: &phaseshift::data::Recording,
+    geometry: &phaseshift::geometry::SiteGeometry,
+    steps: usize,
+    dir: &Path,
+    name: &str,
+    extra: Value,
+) {
+    use candle_core::{DType, Device};
+    use candle_nn::{Optimizer, ParamsAdamW};
+    use phaseshift::harmonize::map::SceneMap;
+    use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
+    use phaseshift::model::{Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, Window, save_checkpoint};
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+
+    let cfg = ModelConfig::tiny();
+    let map = SceneMap::from_geometry(geometry, HarmonizeConfig::default().map_radius_m);
+    let h = Harmonizer::new(recording, &map, HarmonizeConfig::default());
+    let len = cfg.history_steps + 8;
+    let mut windows = Vec::new();
+    for (ti, track) in recording.tracks.iter().enumerate() {
+        if !track.class.is_vehicle() {
+            continue;
+        }
+        let mut first = 0;
+        while first + len <= track.samples.len() {
+            let consecutive = track.samples[first + len - 1].step() - track.samples[first].step() == len as i64 - 1;
+            let tokens: Option<Vec<_>> = (first..first + len).map(|s| h.tokens(ti, s)).collect();
+            let poses: Option<Vec<_>> = (first..first + len).map(|s| h.pose(ti, s)).collect();
+            if let (true, Some(t), Some(p)) = (consecutive, tokens, poses) {
+                windows.push((t, p));
+            }
+            first += 5;
+        }
+    }
+    assert!(windows.len() > 100, "only {} training windows", windows.len());
+    let (model, varmap) = PhaseShift::init(&cfg, 1, DType::F32, &Device::Cpu).unwrap();
+    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let mut order: Vec<usize> = (0..windows.len()).collect();
+    let batch_size = 16;
+    let mut cursor = order.len();
+    for step in 0..steps {
+        if cursor + batch_size > order.len() {
+            order.shuffle(&mut rng);
+            cursor = 0;
+        }
+        let picked: Vec<Window> =
+            order[cursor..cursor + batch_size].iter().map(|&i| Window { tokens: &windows[i].0, poses: &windows[i].1, valid: None }).collect();
+        cursor += batch_size;
+        let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();
+        opt.set_learning_rate(3e-3 * ((step + 1) as f64 / 30.0).min(1.0));
+        let loss = model.loss(&b, &mut Mode::Train(&mut rng)).unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    save_checkpoint(&dir.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, extra)).unwrap();
+}

@@ -1,0 +1,190 @@
+//! The service refuses bad input with the right 4xx naming the field and stays healthy; every
+//! mutation needs a key (401 without, 403 with a wrong one); a `kill -9` during a job, then a
+//! restart, keeps sites, checkpoints and the job record, and the job does not stay `running`.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{KEY, Server};
+use serde_json::{Value, json};
+
+const SITE: &str = "lane";
+
+/// A one-movement site along +x with a stop line at x = 30.
+fn geometry() -> Value {
+    json!({
+        "site_id": SITE,
+        "movements": [{"id": "m0", "entry_zone": "w", "exit_zone": "e", "turn": "through",
+                       "polyline": [[-50.0, 0.0], [0.0, 0.0], [50.0, 0.0]], "support": 10}],
+        "stop_lines": [{"segment": [[30.0, -2.0], [30.0, 2.0]], "movement_ids": ["m0"], "signal_group": "1"}],
+        "signal_mapping": {"default": {"G": "protected_green", "r": "red"}}
+    })
+}
+
+fn ship_untrained(models: &std::path::Path) {
+    use candle_core::{DType, Device};
+    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
+    let cfg = ModelConfig::tiny();
+    let (_, varmap) = PhaseShift::init(&cfg, 4, DType::F32, &Device::Cpu).unwrap();
+    save_checkpoint(&models.join("pooled-untrained"), &varmap, &CheckpointMeta::new("tiny", &cfg, json!({"regime": "pooled"}))).unwrap();
+}
+
+fn history(n: usize, t0: f64) -> Vec<Value> {
+    (0..n).map(|k| json!({"t_s": t0 + k as f64 * 0.1, "x_m": -20.0 + 0.8 * k as f64, "y_m": 0.0, "speed_mps": 8.0})).collect()
+}
+
+fn valid() -> Value {
+    json!({
+        "site_id": SITE, "horizon_steps": 10, "samples": 3, "seed": 1,
+        "targets": [{"id": "ego", "class": "car", "history": history(20, 0.0)}],
+        "context": {"tracks": [{"id": "lead", "class": "car", "samples": history(30, 0.0).iter().map(|s| {
+            let mut s = s.clone(); s["x_m"] = json!(s["x_m"].as_f64().unwrap() + 10.0); s }).collect::<Vec<_>>()}],
+            "signals": [{"group_id": "1", "changes": [{"t_s": 0.0, "raw_state": "G"}]}]}
+    })
+}
+
+/// `v` with the value at JSON pointer `pointer` set (an object key is added when missing).
+fn with(mut v: Value, pointer: &str, value: Value) -> Value {
+    let (parent, key) = pointer.rsplit_once('/').unwrap();
+    let slot = v.pointer_mut(parent).unwrap_or_else(|| panic!("no {parent}"));
+    match slot {
+        Value::Object(map) => {
+            map.insert(key.to_string(), value);
+        }
+        other => *other.pointer_mut(&format!("/{key}")).unwrap_or_else(|| panic!("no {pointer}")) = value,
+    }
+    v
+}
+
+#[test]
+fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    ship_untrained(models.path());
+    let server = Server::start(data.path(), models.path(), &[]);
+    let r = server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()}));
+    assert_eq!(r.status, 201, "{}", r.text());
+    let ok = server.post("/v1/predict", &valid());
+    assert_eq!(ok.status, 200, "{}", ok.text());
+    let answer = ok.json();
+    assert_eq!(answer["targets"][0]["samples"].as_array().unwrap().len(), 3);
+    assert_eq!(answer["served_by"]["checkpoint_id"], "pooled-untrained");
+
+    let raw = |path: &str, ct: &str, body: &[u8]| {
+        server.request("POST", path, &[("content-type", ct), ("authorization", &format!("Bearer {KEY}"))], Some(body))
+    };
+    let mut history_gap = history(20, 0.0);
+    history_gap[10]["t_s"] = json!(1.05);
+    let mut decreasing = valid()["context"]["tracks"][0].clone();
+    decreasing["samples"][3]["t_s"] = json!(0.0);
+    let big = vec![b' '; 5 << 20];
+    // (what, answer, expected status, expected field)
+    let cases: Vec<(&str, common::Response, u16, &str)> = vec![
+        ("malformed JSON", raw("/v1/predict", "application/json", b"{\"site_id\": "), 400, "body"),
+        ("NaN literal", raw("/v1/predict", "application/json", br#"{"site_id":"lane","horizon_steps":NaN}"#), 400, "body"),
+        ("wrong content type", raw("/v1/predict", "text/plain", b"{}"), 415, "content-type"),
+        ("missing field", server.post("/v1/predict", &json!({"site_id": SITE, "horizon_steps": 10, "targets": []})), 422, "samples"),
+        ("unknown field", server.post("/v1/predict", &with(valid(), "/seed", json!(1)).as_object().map(|o| {
+            let mut o = o.clone(); o.insert("horizon_s".into(), json!(1)); Value::Object(o) }).unwrap()), 422, "horizon_s"),
+        ("horizon 0", server.post("/v1/predict", &with(valid(), "/horizon_steps", json!(0))), 422, "horizon_steps"),
+        ("horizon beyond 10 s", server.post("/v1/predict", &with(valid(), "/horizon_steps", json!(101))), 422, "horizon_steps"),
+        ("negative horizon", server.post("/v1/predict", &with(valid(), "/horizon_steps", json!(-5))), 422, "horizon_steps"),
+        ("samples 0", server.post("/v1/predict", &with(valid(), "/samples", json!(0))), 422, "samples"),
+        ("samples 65", server.post("/v1/predict", &with(valid(), "/samples", json!(65))), 422, "samples"),
+        ("samples as string", server.post("/v1/predict", &with(valid(), "/samples", json!("3"))), 422, "samples"),
+        ("no targets", server.post("/v1/predict", &with(valid(), "/targets", json!([]))), 422, "targets"),
+        ("short history", server.post("/v1/predict", &with(valid(), "/targets/0/history", json!(history(19, 0.0)))), 422, "targets[0].history"),
+        ("history gap", server.post("/v1/predict", &with(valid(), "/targets/0/history", json!(history_gap))), 422, "targets[0].history[10].t_s"),
+        ("overflowing number", raw("/v1/predict", "application/json", serde_json::to_string(&valid()).unwrap().replace("\"y_m\":0.0", "\"y_m\":1e999").as_bytes()), 400, "body"),
+        ("huge coordinate", server.post("/v1/predict", &with(valid(), "/targets/0/history/3/x_m", json!(1e300))), 422, "targets[0].history[3].x_m"),
+        ("unknown site", server.post("/v1/predict", &with(valid(), "/site_id", json!("nowhere"))), 404, "site_id"),
+        ("unknown class", server.post("/v1/predict", &with(valid(), "/targets/0/class", json!("spaceship"))), 422, "targets[0].class"),
+        ("pedestrian target", server.post("/v1/predict", &with(valid(), "/targets/0/class", json!("pedestrian"))), 422, "targets[0].class"),
+        ("duplicate ids", server.post("/v1/predict", &with(valid(), "/targets/0/id", json!("lead"))), 422, "targets[0].id"),
+        ("future too long", server.post("/v1/predict", &with(valid(), "/targets/0/observed_future", json!(history(11, 2.0)))), 422, "targets[0].observed_future"),
+        ("future not next step", server.post("/v1/predict", &with(valid(), "/targets/0/observed_future", json!(history(5, 2.5)))), 422, "targets[0].observed_future[0].t_s"),
+        ("context time decreasing", server.post("/v1/predict", &with(valid(), "/context/tracks/0", decreasing)), 422, "context.tracks[0].samples[3]"),
+        ("body over the limit", raw("/v1/predict", "application/json", &big), 413, "body"),
+        ("geometry without movements", server.post("/v1/sites", &json!({"site_id": "g2", "geometry": with(with(geometry(), "/movements", json!([])), "/site_id", json!("g2"))})), 422, "geometry.movements"),
+        ("site id with a path", server.post("/v1/sites", &json!({"site_id": "../x", "geometry": geometry()})), 422, "site_id"),
+        ("site already registered", server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()})), 409, "site_id"),
+        ("geometry and recording", server.post("/v1/sites", &json!({"site_id": "g3", "geometry": geometry(), "recording": {}})), 422, "geometry"),
+        ("recording with NaN-free but bad time", server.post("/v1/sites", &json!({"site_id": "g4", "recording": {"site_id": "g4",
+            "tracks": [{"id": "a", "class": "car", "samples": [{"t_s": 1.0, "x_m": 0.0, "y_m": 0.0}, {"t_s": 0.5, "x_m": 1.0, "y_m": 0.0}]}]}})), 422, "recording.tracks[id=a].samples[1]"),
+        ("unknown job kind", server.post("/v1/jobs", &json!({"kind": "mine_bitcoin", "params": {}})), 422, "kind"),
+        ("job for an unknown site", server.post("/v1/jobs", &json!({"kind": "reroute", "params": {"site_id": "nowhere"}})), 404, "params.site_id"),
+        ("unknown job", server.get("/v1/jobs/job-404"), 404, "id"),
+        ("unknown checkpoint", server.get("/v1/checkpoints/nope"), 404, "id"),
+        ("unknown site page", server.get("/v1/sites/nope"), 404, "id"),
+        ("unknown route", server.get("/v2/everything"), 404, "path"),
+    ];
+    assert!(cases.len() >= 20);
+    for (what, r, status, field) in &cases {
+        assert_eq!(r.status, *status, "{what}: {}", r.text());
+        let body = r.json();
+        assert_eq!(body["error"]["field"], *field, "{what}: {body}");
+        assert!(body["error"]["code"].is_string() && body["error"]["message"].is_string(), "{what}: {body}");
+    }
+    // Still healthy, and still serving.
+    assert_eq!(server.get("/health").status, 200);
+    assert_eq!(server.post("/v1/predict", &valid()).status, 200);
+
+    // Mutations: 401 without a key, 403 with a wrong one, accepted with either header.
+    let geometry2 = with(geometry(), "/site_id", json!("k2"));
+    let body = serde_json::to_vec(&json!({"site_id": "k2", "geometry": geometry2})).unwrap();
+    let json_ct = ("content-type", "application/json");
+    for (path, method) in [("/v1/sites", "POST"), ("/v1/jobs", "POST"), ("/v1/jobs/job-x", "DELETE")] {
+        let none = server.request(method, path, &[json_ct], Some(&body));
+        assert_eq!(none.status, 401, "{method} {path}: {}", none.text());
+        assert_eq!(none.json()["error"]["code"], "unauthorized");
+        let wrong = server.request(method, path, &[json_ct, ("authorization", "Bearer not-a-key")], Some(&body));
+        assert_eq!(wrong.status, 403, "{method} {path}: {}", wrong.text());
+        assert_eq!(wrong.json()["error"]["code"], "forbidden");
+    }
+    assert_eq!(server.get("/v1/sites/k2").status, 404, "a refused mutation changed nothing");
+    let accepted = server.request("POST", "/v1/sites", &[json_ct, ("x-api-key", "second-key")], Some(&body));
+    assert_eq!(accepted.status, 201, "{}", accepted.text());
+    // The spec and docs are served.
+    let spec = server.get("/openapi.json").json();
+    assert!(spec["paths"]["/v1/predict"]["post"].is_object());
+    assert_eq!(server.get("/docs/").status, 200);
+}
+
+#[test]
+fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    ship_untrained(models.path());
+    let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
+    recording.site_id = "big".into();
+    let mut server = Server::start(data.path(), models.path(), &[]);
+    assert_eq!(server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()})).status, 201);
+    let r = server.post("/v1/sites", &json!({"site_id": "big", "recording": serde_json::to_value(&recording).unwrap()}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job_id = r.json()["job"]["id"].as_str().unwrap().to_string();
+    let t0 = std::time::Instant::now();
+    loop {
+        let state = server.get(&format!("/v1/jobs/{job_id}")).json()["state"].as_str().unwrap().to_string();
+        if state == "running" {
+            break;
+        }
+        assert_eq!(state, "queued", "the job ended before it could be killed: make the fixture longer");
+        assert!(t0.elapsed() < Duration::from_secs(30));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    server.kill9();
+    let checkpoints_before = std::fs::read_dir(data.path().join("checkpoints")).unwrap().count();
+
+    let server = Server::start(data.path(), models.path(), &[]);
+    assert_eq!(server.get(&format!("/v1/sites/{SITE}")).json()["status"], "ready");
+    assert!(server.get("/v1/sites/big").status == 200);
+    let checkpoints = server.get("/v1/checkpoints").json();
+    assert_eq!(checkpoints.as_array().unwrap().len(), 1);
+    assert_eq!(std::fs::read_dir(data.path().join("checkpoints")).unwrap().count(), checkpoints_before);
+    let job = server.wait_job(&job_id, Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    assert!(job["error"].as_str().unwrap().contains("interrupted"), "{job}");
+    assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
+}
