@@ -188,3 +188,19 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     assert!(job["error"].as_str().unwrap().contains("interrupted"), "{job}");
     assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
 }
+
+/// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models
+/// use) as a pooled model into `$PHASESHIFT_LOADTEST_MODELS`, for `load-tests/run.sh` when no
+/// trained weights are shipped. Latency depends on the architecture, not on the weights.
+#[test]
+#[ignore]
+fn write_load_test_checkpoint() {
+    use candle_core::{DType, Device};
+    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
+    let dir = std::path::PathBuf::from(std::env::var("PHASESHIFT_LOADTEST_MODELS").expect("PHASESHIFT_LOADTEST_MODELS"));
+    let cfg = ModelConfig::cpu();
+    let (_, varmap) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
+    save_checkpoint(&dir.join("pooled-cpu-untrained"), &varmap, &CheckpointMeta::new("cpu", &cfg, json!({"regime": "pooled"}))).unwrap();
+    std::fs::create_dir_all(dir.join("sites")).unwrap();
+    std::fs::write(dir.join("sites/lane.json"), serde_json::to_vec_pretty(&geometry()).unwrap()).unwrap();
+}
