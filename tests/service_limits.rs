@@ -204,3 +204,65 @@ fn write_load_test_checkpoint() {
     std::fs::create_dir_all(dir.join("sites")).unwrap();
     std::fs::write(dir.join("sites/lane.json"), serde_json::to_vec_pretty(&geometry()).unwrap()).unwrap();
 }
+
+/// A `multipart/form-data` body of `(name, file name, bytes)` parts.
+fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
+    let boundary = "phaseshift-test-boundary-7d1f";
+    let mut body = Vec::new();
+    for (name, file, bytes) in parts {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        match file {
+            Some(f) => body.extend_from_slice(
+                format!("Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes(),
+            ),
+            None => body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes()),
+        }
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+#[test]
+fn a_sumo_upload_registers_a_site_and_bad_uploads_name_the_part() {
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    let server = Server::start(data.path(), models.path(), &[]);
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sumo");
+    let fcd = std::fs::read(fixtures.join("fcd.parquet")).unwrap();
+    let tls = std::fs::read(fixtures.join("tls.xml")).unwrap();
+    let key = format!("Bearer {KEY}");
+    let post = |parts: &[(&str, Option<&str>, &[u8])]| {
+        let (ct, body) = multipart(parts);
+        server.request("POST", "/v1/sites", &[("content-type", &ct), ("authorization", &key)], Some(&body))
+    };
+    let r = post(&[("site_id", None, b"sumo-small"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("tls", Some("tls.xml"), &tls)]);
+    assert_eq!(r.status, 202, "{}", r.text());
+    let answer = r.json();
+    assert_eq!(answer["site"]["status"], "inducing");
+    let job = server.wait_job(answer["job"]["id"].as_str().unwrap(), Duration::from_secs(120));
+    // 30 simulated seconds may be too little to induce movements; either way the job ends and
+    // says why, and the site follows it.
+    let site = server.get("/v1/sites/sumo-small").json();
+    match job["state"].as_str().unwrap() {
+        "succeeded" => assert_eq!(site["status"], "ready"),
+        "failed" => {
+            assert_eq!(site["status"], "failed");
+            assert!(site["error"].is_string() && job["error"].is_string());
+        }
+        other => panic!("job ended {other}: {job}"),
+    }
+    let bad = [
+        (post(&[("site_id", None, b"s2"), ("format", None, b"sumo"), ("fcd", Some("fcd.xml"), b"<not-fcd/>")]), 422, "fcd"),
+        (post(&[("site_id", None, b"s3"), ("format", None, b"vissim")]), 422, "format"),
+        (post(&[("site_id", None, b"s4"), ("format", None, b"sumo")]), 422, "fcd"),
+        (post(&[("format", None, b"sind"), ("tracks", Some("t.csv"), b"x")]), 422, "site_id"),
+        (post(&[("site_id", None, b"s5"), ("colour", None, b"red")]), 422, "colour"),
+    ];
+    for (r, status, field) in bad {
+        assert_eq!(r.status, status, "{}", r.text());
+        assert_eq!(r.json()["error"]["field"], field, "{}", r.text());
+    }
+    assert_eq!(server.get("/health").status, 200);
+}
