@@ -179,7 +179,20 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     eprintln!("held-out {served} cases, 2 s: minADE(6) {model_ade:.3} m, constant velocity ADE {cv_ade:.3} m, observed NLL {nll:.3}");
     assert!(model_ade < cv_ade, "minADE {model_ade} vs constant velocity {cv_ade}");
 
-    // 5. Concurrent predicts are batched, and equal the same requests served alone.
+    // 5. An evaluation job scores the checkpoint on the site's tracks; routing then rests on it.
+    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "max_windows": 32}}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["result"]["evaluations"].as_array().unwrap().len(), 3, "{job}");
+    let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
+    for d in routing["decisions"].as_array().unwrap() {
+        assert!(d["reason"].as_str().unwrap().contains("lowest validation nll"), "{d}");
+        assert_eq!(d["candidates"][0]["evidence_source"], "evaluate_job", "{d}");
+        assert!(d["candidates"][0]["objective_value"].as_f64().unwrap().is_finite());
+    }
+
+    // 6. Concurrent predicts are batched, and equal the same requests served alone.
     let before = server.get("/metrics").text();
     let batch: Vec<Value> = cases.iter().take(6).map(|(r, _)| r.clone()).collect();
     let concurrent: Vec<Value> = std::thread::scope(|s| {

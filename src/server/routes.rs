@@ -294,7 +294,8 @@ pub async fn get_checkpoint(State(state): St, Path(id): Path<String>) -> AppResu
 pub struct SubmitJob {
     /// What to do.
     pub kind: JobKind,
-    /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`.
+    /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`;
+    /// `{"site_id", "checkpoint_ids"?, "horizons_steps"?, "max_windows"?}` for `evaluate`.
     #[schema(value_type = Object)]
     pub params: serde_json::Value,
 }
@@ -307,11 +308,30 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
     if !registry::work::supported(body.kind) {
         return Err(ApiError::invalid("kind", format!("job kind {} is not available in this build", body.kind.as_str())));
     }
-    let params: registry::work::SiteParams =
-        serde_json::from_value(body.params.clone()).map_err(|e| ApiError::invalid("params", e.to_string()))?;
-    let site = site_or_404(&state, &params.site_id, "params.site_id").await?;
+    let site_id = match body.kind {
+        JobKind::Evaluate => {
+            let p: registry::work::EvaluateParams = parse_value("params", &body.params)?;
+            for (i, id) in p.checkpoint_ids.iter().enumerate() {
+                if state.registry.checkpoint(id).await?.is_none() {
+                    return Err(ApiError::not_found(format!("params.checkpoint_ids[{i}]"), format!("no checkpoint {id:?}")));
+                }
+            }
+            if let Some(i) = p.horizons_steps.iter().position(|&h| h == 0 || h > predict::MAX_HORIZON_STEPS) {
+                return Err(ApiError::invalid(format!("params.horizons_steps[{i}]"), format!("must be 1–{}", predict::MAX_HORIZON_STEPS)));
+            }
+            if !(1..=1000).contains(&p.max_windows) {
+                return Err(ApiError::invalid("params.max_windows", "must be 1–1000"));
+            }
+            p.site_id
+        }
+        _ => parse_value::<registry::work::SiteParams>("params", &body.params)?.site_id,
+    };
+    let site = site_or_404(&state, &site_id, "params.site_id").await?;
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
         return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
+    }
+    if body.kind == JobKind::Evaluate && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
+        return Err(ApiError::invalid("params.site_id", "evaluation needs a ready site registered with tracks"));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
@@ -462,6 +482,17 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         },
         targets,
     }))
+}
+
+/// Parses a JSON value (job parameters) as `T`, naming the offending field under `prefix`.
+fn parse_value<T: serde::de::DeserializeOwned>(prefix: &str, value: &serde_json::Value) -> AppResult<T> {
+    parse_json(value.to_string().as_bytes()).map_err(|e| ApiError {
+        field: Some(match e.field.as_deref() {
+            None | Some("body") => prefix.to_string(),
+            Some(f) => format!("{prefix}.{f}"),
+        }),
+        ..e
+    })
 }
 
 /// Parses a JSON body that is already in memory (multipart fields).
