@@ -118,7 +118,8 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
         ("evaluate an unknown checkpoint", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "checkpoint_ids": ["nope"]}})), 404, "params.checkpoint_ids[0]"),
         ("evaluate a site without tracks", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE}})), 422, "params.site_id"),
         ("unknown job parameter", server.post("/v1/jobs", &json!({"kind": "reroute", "params": {"site_id": SITE, "colour": 1}})), 422, "params.colour"),
-        ("job kind not in this build", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE}})), 422, "kind"),
+        ("job kind not in this build", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE}})), 422, "kind"),
+        ("fine-tune learning rate", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "learning_rate": -1.0}})), 422, "params.learning_rate"),
         ("unknown job", server.get("/v1/jobs/job-404"), 404, "id"),
         ("unknown checkpoint", server.get("/v1/checkpoints/nope"), 404, "id"),
         ("unknown site page", server.get("/v1/sites/nope"), 404, "id"),
@@ -192,6 +193,39 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     assert_eq!(job["attempts"], 2, "{job}");
     assert!(job["error"].as_str().unwrap().contains("interrupted"), "{job}");
     assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
+
+    // A fine-tune killed mid-run is not resumable: after the restart it is failed, with the
+    // reason, and no half-written checkpoint appears.
+    let mut server = server;
+    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "steps": 100000}}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let tune_id = r.json()["id"].as_str().unwrap().to_string();
+    let t0 = std::time::Instant::now();
+    while server.get(&format!("/v1/jobs/{tune_id}")).json()["progress"].as_f64().unwrap() <= 0.0 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "the fine-tune never progressed");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    server.kill9();
+    let server = Server::start(data.path(), models.path(), &[]);
+    let tune = server.get(&format!("/v1/jobs/{tune_id}")).json();
+    assert_eq!(tune["state"], "failed", "{tune}");
+    assert!(tune["error"].as_str().unwrap().contains("not resumable"), "{tune}");
+    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 1);
+    assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
+
+    // A short fine-tune registers a specialist for the site, which routing then considers.
+    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "steps": 10}}));
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let id = job["result"]["checkpoint_id"].as_str().unwrap();
+    let ckpt = server.get(&format!("/v1/checkpoints/{id}")).json();
+    assert_eq!(ckpt["regime"], "fine_tuned");
+    assert_eq!(ckpt["target_site"], "big");
+    assert_eq!(ckpt["window_counts"]["big"], 64);
+    let routing = server.get("/v1/sites/big/routing").json();
+    for d in routing["decisions"].as_array().unwrap() {
+        assert!(d["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == id), "{d}");
+    }
 }
 
 /// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models

@@ -295,7 +295,8 @@ pub struct SubmitJob {
     /// What to do.
     pub kind: JobKind,
     /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`;
-    /// `{"site_id", "checkpoint_ids"?, "horizons_steps"?, "max_windows"?}` for `evaluate`.
+    /// `{"site_id", "checkpoint_ids"?, "horizons_steps"?, "max_windows"?}` for `evaluate`;
+    /// `{"site_id", "from_checkpoint"?, "windows"?, "steps"?, "learning_rate"?}` for `fine_tune`.
     #[schema(value_type = Object)]
     pub params: serde_json::Value,
 }
@@ -324,14 +325,32 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
             }
             p.site_id
         }
+        JobKind::FineTune => {
+            let p: registry::work::FineTuneParams = parse_value("params", &body.params)?;
+            if let Some(id) = &p.from_checkpoint
+                && state.registry.checkpoint(id).await?.is_none()
+            {
+                return Err(ApiError::not_found("params.from_checkpoint", format!("no checkpoint {id:?}")));
+            }
+            if !(16..=100_000).contains(&p.windows) {
+                return Err(ApiError::invalid("params.windows", "must be 16–100000"));
+            }
+            if !(1..=100_000).contains(&p.steps) {
+                return Err(ApiError::invalid("params.steps", "must be 1–100000"));
+            }
+            if !(p.learning_rate.is_finite() && p.learning_rate > 0.0 && p.learning_rate <= 1.0) {
+                return Err(ApiError::invalid("params.learning_rate", "must be in (0, 1]"));
+            }
+            p.site_id
+        }
         _ => parse_value::<registry::work::SiteParams>("params", &body.params)?.site_id,
     };
     let site = site_or_404(&state, &site_id, "params.site_id").await?;
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
         return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
     }
-    if body.kind == JobKind::Evaluate && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
-        return Err(ApiError::invalid("params.site_id", "evaluation needs a ready site registered with tracks"));
+    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
+        return Err(ApiError::invalid("params.site_id", "this job needs a ready site registered with tracks"));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
