@@ -4,11 +4,15 @@
 //! windows) → geometry → harmonize → model → eval; [`bench`] builds the SUMO benchmark that
 //! stands in for field data, and [`server`] is the thin HTTP adapter over the library.
 
+pub mod baselines;
 pub mod bench;
 pub mod data;
+pub mod eval;
+pub mod experiment;
 pub mod geometry;
 pub mod harmonize;
 pub mod model;
 pub mod predict;
 pub mod registry;
 pub mod server;
+pub mod train;
