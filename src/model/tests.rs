@@ -469,6 +469,7 @@ fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
     }
     // Another order of the batch gives the same trajectories too.
     assert_eq!(run(&[2, 0])[1].len(), batched[0].len());
+}
 
 /// Wall time of the pieces of one `cpu`-preset training update, batch 64 windows of 40 steps
 /// (not a test of behaviour: run with `--ignored --nocapture`).
