@@ -12,5 +12,7 @@ pub mod experiment;
 pub mod geometry;
 pub mod harmonize;
 pub mod model;
+pub mod predict;
+pub mod registry;
 pub mod server;
 pub mod train;

@@ -17,8 +17,7 @@ pub mod render;
 pub mod stop_lines;
 pub mod zones;
 
-#[cfg(test)]
-pub(crate) mod fixture;
+pub mod fixture;
 
 use std::collections::HashSet;
 
