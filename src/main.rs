@@ -138,6 +138,9 @@ struct ExperimentArgs {
     /// Reuse finished runs and continue interrupted ones.
     #[arg(long)]
     resume: bool,
+    /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out`.
+    #[arg(long)]
+    render_only: bool,
 }
 
 #[derive(clap::Args)]
@@ -441,6 +444,12 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
 fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     use phaseshift::train::regimes::Budget;
+    if args.render_only {
+        let path = args.out.join("report.json");
+        let report: phaseshift::eval::report::Report =
+            serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?)?;
+        return phaseshift::experiment::write_report(&report, &args.out);
+    }
     let mut budget = if args.preset == "cpu" { Budget::cpu() } else { Budget::paper() };
     if let Some(w) = args.windows {
         budget.windows_per_site = w;

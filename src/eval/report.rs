@@ -172,7 +172,7 @@ impl Report {
         let horizons = self.horizons();
         let _ = writeln!(md, "# PhaseShift experiment report\n");
         let _ = writeln!(md, "Setup:\n\n```json\n{}\n```\n", serde_json::to_string_pretty(&self.setup).unwrap_or_default());
-        let _ = writeln!(md, "## Main table\n\nNLL in nats; minADE/minFDE in metres over N = 6 rollouts; lower is better. `scratch` is the matched 1,000-window control (beyond the paper).\n");
+        let _ = writeln!(md, "## Main table\n\nNLL in nats; minADE/minFDE in metres over N = 6 rollouts; lower is better. `scratch` is the control beyond the paper: the fine-tune windows trained from random weights.\n");
         let mut header = "| site | method |".to_string();
         let mut rule = "| --- | --- |".to_string();
         for h in &horizons {
@@ -226,8 +226,12 @@ impl Report {
             sweep_rule.push_str(" ---: | ---: |");
         }
         let _ = writeln!(md, "{sweep_header}\n{sweep_rule}");
-        let mut mixes: Vec<&BTreeMap<String, usize>> = self.sweep.iter().map(|r| &r.counts).collect();
-        mixes.dedup();
+        let mut mixes: Vec<&BTreeMap<String, usize>> = Vec::new();
+        for r in &self.sweep {
+            if !mixes.contains(&&r.counts) {
+                mixes.push(&r.counts);
+            }
+        }
         for counts in mixes {
             let label = counts.iter().map(|(s, n)| format!("{s}:{n}")).collect::<Vec<_>>().join(" ");
             let mut line = format!("| {label} |");
