@@ -12,14 +12,13 @@ use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
 use crate::data::partition::Split;
-use crate::data::windows::TRAIN_FUTURE_STEPS;
 use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
 use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
 use crate::model::{ModelConfig, load_checkpoint};
-use crate::train::dataset::{SiteData, draw_tokenized, load_sites};
-use crate::train::regimes::{Budget, Corpus, Regime, RunResult, SiteWindows, execute, protocol};
+use crate::train::dataset::{SiteData, load_sites};
+use crate::train::regimes::{Budget, Corpus, Regime, RunResult, execute, protocol};
 use crate::train::FitOutcome;
 
 /// Everything an experiment needs.
@@ -71,24 +70,8 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
     tracing::info!(sites = ?site_ids, seconds = started.elapsed().as_secs_f64(), "sites loaded");
 
     let b = &cfg.budget;
-    let corpus = Corpus {
-        sites: sites
-            .iter()
-            .map(|s| {
-                let train_h = s.harmonizer(Split::Train);
-                let val_h = s.harmonizer(Split::Validation);
-                let need = b.windows_per_site.max(b.fine_tune_windows);
-                let train = draw_tokenized(&train_h, &s.pool(Split::Train, TRAIN_FUTURE_STEPS, cfg.seed), need, TRAIN_FUTURE_STEPS);
-                let validation = draw_tokenized(
-                    &val_h,
-                    &s.pool(Split::Validation, TRAIN_FUTURE_STEPS, cfg.seed),
-                    b.validation_per_site,
-                    TRAIN_FUTURE_STEPS,
-                );
-                SiteWindows { site_id: s.site_id.clone(), train, validation }
-            })
-            .collect(),
-    };
+    let need = b.windows_per_site.max(b.fine_tune_windows);
+    let corpus = Corpus::draw(&sites, &site_ids, need, b.validation_per_site, cfg.seed);
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "windows tokenized");
 
     let checkpoints = cfg.out_dir.join("checkpoints");

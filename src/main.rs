@@ -350,10 +350,8 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn train(args: TrainArgs) -> anyhow::Result<()> {
-    use phaseshift::data::partition::Split;
-    use phaseshift::data::windows::TRAIN_FUTURE_STEPS;
-    use phaseshift::train::dataset::{draw_tokenized, load_sites};
-    use phaseshift::train::regimes::{Budget, Corpus, Regime, RunSpec, SiteWindows, execute};
+    use phaseshift::train::dataset::load_sites;
+    use phaseshift::train::regimes::{Budget, Corpus, Regime, RunSpec, execute};
     let regime: Regime = serde_json::from_value(serde_json::json!(args.regime))
         .with_context(|| format!("unknown regime {}", args.regime))?;
     let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset)
@@ -388,21 +386,11 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         init_from: args.init.as_ref().map(|p| p.display().to_string()),
         train,
     };
-    let corpus = Corpus {
-        sites: sites
-            .iter()
-            .filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id))
-            .map(|s| SiteWindows {
-                site_id: s.site_id.clone(),
-                train: if sources.contains(&s.site_id) {
-                    draw_tokenized(&s.harmonizer(Split::Train), &s.pool(Split::Train, TRAIN_FUTURE_STEPS, args.seed), args.windows, TRAIN_FUTURE_STEPS)
-                } else {
-                    Vec::new()
-                },
-                validation: draw_tokenized(&s.harmonizer(Split::Validation), &s.pool(Split::Validation, TRAIN_FUTURE_STEPS, args.seed), args.validation, TRAIN_FUTURE_STEPS),
-            })
-            .collect(),
-    };
+    let used: Vec<_> = sites
+        .into_iter()
+        .filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id))
+        .collect();
+    let corpus = Corpus::draw(&used, &sources, args.windows, args.validation, args.seed);
     let result = execute(&spec, &corpus, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
     println!("{}", serde_json::to_string_pretty(&result)?);
     Ok(())

@@ -230,6 +230,34 @@ pub struct Corpus {
 }
 
 impl Corpus {
+    /// Tokenizes, for each of `sites`, the first `train_windows` training windows (none when the
+    /// site is not among `train_sites`) and the first `validation_windows` validation windows of
+    /// its balanced pools under `seed`.
+    pub fn draw(
+        sites: &[super::dataset::SiteData],
+        train_sites: &[String],
+        train_windows: usize,
+        validation_windows: usize,
+        seed: u64,
+    ) -> Corpus {
+        use crate::data::partition::Split;
+        use crate::data::windows::TRAIN_FUTURE_STEPS;
+        use super::dataset::draw_tokenized;
+        let draw = |s: &super::dataset::SiteData, split: Split, n: usize| {
+            draw_tokenized(&s.harmonizer(split), &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS)
+        };
+        Corpus {
+            sites: sites
+                .iter()
+                .map(|s| SiteWindows {
+                    site_id: s.site_id.clone(),
+                    train: if train_sites.contains(&s.site_id) { draw(s, Split::Train, train_windows) } else { Vec::new() },
+                    validation: draw(s, Split::Validation, validation_windows),
+                })
+                .collect(),
+        }
+    }
+
     fn site(&self, id: &str) -> anyhow::Result<&SiteWindows> {
         self.sites.iter().find(|s| s.site_id == id).ok_or_else(|| anyhow::anyhow!("no windows for site {id}"))
     }
