@@ -40,8 +40,12 @@ pub struct PartitionSpec {
 }
 
 impl Default for PartitionSpec {
+    /// 15 % for geometry: at the benchmark's rarest movements (12–50 veh/h) a 9-minute (10 %)
+    /// interval of a 90-minute recording can hold no vehicle of a movement at all (seed 7's s10
+    /// draws its first north-to-west vehicle 11.1 minutes in); 13.5 minutes holds one in every
+    /// generated site, and the paper's one trajectory suffices for induction.
     fn default() -> Self {
-        PartitionSpec { geometry_fraction: 0.1, train: 0.8, validation: 0.1, test: 0.1 }
+        PartitionSpec { geometry_fraction: 0.15, train: 0.8, validation: 0.1, test: 0.1 }
     }
 }
 
@@ -179,7 +183,8 @@ mod tests {
             }],
             signal_mapping: SignalMapping::sumo_letters(),
         };
-        let parts = partition(&recording, &PartitionSpec::default());
+        let spec = PartitionSpec { geometry_fraction: 0.1, ..PartitionSpec::default() };
+        let parts = partition(&recording, &spec);
         assert_eq!(parts.dropped_tracks, 1, "b crosses the geometry/train boundary at 10 s");
         assert_eq!(parts.get(Split::Geometry).recording.tracks[0].id, "a");
         assert_eq!(parts.get(Split::Test).recording.tracks[0].id, "c");
