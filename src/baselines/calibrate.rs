@@ -20,13 +20,15 @@
 //! b 2 m/s², 0.5 · σ 1 m, 1.0. See [`PRIORS`].
 //!
 //! **Sampler.** Adaptive random-walk Metropolis in log-parameter space (six dimensions), four
-//! chains, each started from the best of 64 prior draws, 2,000 adaptation iterations in three
-//! stages with the outlier-chain reset between stages (see `mcmc`), then 1,000 kept
+//! chains, each started from the best of 64 prior draws, 6,000 adaptation iterations in three
+//! stages with the outlier-chain reset between stages (see `mcmc`), then 2,000 kept
 //! iterations each; chains
 //! run in parallel with rayon and each uses its own stream of the seed, so a seed gives the same
 //! draws on any number of threads. Reported: posterior mean, sd and 5/50/95 % quantiles of each
 //! parameter, per-chain acceptance rates, split R-hat and the multi-chain effective sample
-//! size per parameter. At these sizes a site takes a few seconds on two cores.
+//! size per parameter. With the earlier 2,000 + 1,000 the chains had not mixed at s8 (split
+//! R-hat 1.62) and s22 (2.51); with 6,000 + 2,000 every parameter's R-hat is ≤ 1.02 there
+//! (ESS ≥ 210), at 36 s (s8) and 407 s (s22, the densest site) of a loaded 2-core machine.
 
 use serde::{Deserialize, Serialize};
 
@@ -91,8 +93,8 @@ impl Default for CalibrationConfig {
             horizon_steps: 30,
             observation_stride_steps: 5,
             chains: 4,
-            warmup_iterations: 2000,
-            sample_iterations: 1000,
+            warmup_iterations: 6000,
+            sample_iterations: 2000,
         }
     }
 }
