@@ -16,7 +16,8 @@ use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
 use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
-use crate::model::{ModelConfig, load_checkpoint};
+use crate::model::checkpoint::checkpoint_paths;
+use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
 use crate::train::dataset::{SiteData, load_sites};
 use crate::train::regimes::{Budget, Corpus, Regime, RunResult, execute, protocol};
 use crate::train::FitOutcome;
@@ -36,6 +37,9 @@ pub struct ExperimentConfig {
     pub budget: Budget,
     /// Test scenarios per site and horizon (the paper: 1,000).
     pub scenarios_per_site: usize,
+    /// Validation scenarios per site and horizon on which the checkpoints routing chooses among
+    /// are scored for the service (`site_val_metrics` in their metadata).
+    pub validation_scenarios_per_site: usize,
     /// Evaluation horizons, steps.
     pub horizons_steps: Vec<usize>,
     /// Global seed of sampling, scenarios and rollouts.
@@ -97,6 +101,8 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
         results.insert(spec.name.clone(), result);
     }
     drop(corpus);
+    record_routing_evidence(cfg, &sites, &results)?;
+    tracing::info!(seconds = started.elapsed().as_secs_f64(), "routing evidence recorded");
 
     let mut report = Report {
         setup: serde_json::json!({
@@ -104,6 +110,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
             "model": model_cfg,
             "budget": cfg.budget,
             "scenarios_per_site": cfg.scenarios_per_site,
+            "validation_scenarios_per_site": cfg.validation_scenarios_per_site,
             "horizons_steps": cfg.horizons_steps,
             "samples": SAMPLES,
             "seed": cfg.seed,
@@ -143,6 +150,49 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
     Ok(report)
 }
 
+/// Scores the checkpoints the service routes among — pooled at every site, each leave-one-out
+/// and fine-tuned checkpoint at its target — on each site's validation split at every horizon
+/// (never the test split), and records the figures in their metadata as `site_val_metrics`:
+/// site → horizon steps → `{nll, min_ade, min_fde}`.
+fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: &BTreeMap<String, RunResult>) -> anyhow::Result<()> {
+    let routed: Vec<&RunResult> = results
+        .values()
+        .filter(|r| matches!(r.spec.regime, Regime::Pooled | Regime::ZeroShot | Regime::FineTuned))
+        .collect();
+    let mut evidence: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
+    for site in sites {
+        let id = site.site_id.as_str();
+        let scored: Vec<&RunResult> =
+            routed.iter().copied().filter(|r| r.spec.target_site.as_deref().is_none_or(|t| t == id)).collect();
+        let mut per_run: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
+        for &h in &cfg.horizons_steps {
+            let set = ScenarioSet::draw(site, Split::Validation, h, cfg.validation_scenarios_per_site, cfg.seed);
+            let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+            for run in &scored {
+                let (model, _, _) = load_checkpoint(&run.checkpoint, DType::F32, &Device::Cpu)?;
+                let m = summarize(&evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?, None, seed);
+                per_run.entry(run.spec.name.as_str()).or_default().insert(
+                    h.to_string(),
+                    serde_json::json!({ "nll": m.nll, "min_ade": m.min_ade, "min_fde": m.min_fde }),
+                );
+            }
+        }
+        for (run, horizons) in per_run {
+            evidence.entry(run).or_default().insert(id.to_string(), serde_json::Value::Object(horizons));
+        }
+    }
+    for run in routed {
+        let (_, json) = checkpoint_paths(&run.checkpoint);
+        let mut meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json)?)?;
+        let by_site = evidence.remove(run.spec.name.as_str()).unwrap_or_default();
+        meta.extra["site_val_metrics"] = serde_json::Value::Object(by_site);
+        crate::data::store::write_atomically(&json, |f| {
+            serde_json::to_writer_pretty(f, &meta).map_err(|e| e.to_string())
+        })?;
+    }
+    Ok(())
+}
+
 fn mean(values: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 { f64::NAN } else { s / n as f64 }
@@ -168,7 +218,7 @@ fn evaluate_site(
         }
     }
     for &h in &cfg.horizons_steps {
-        let set = ScenarioSet::draw(site, h, cfg.scenarios_per_site, cfg.seed);
+        let set = ScenarioSet::draw(site, Split::Test, h, cfg.scenarios_per_site, cfg.seed);
         let horizon_s = h as f64 * crate::data::DT_S;
         let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
         let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] = [

@@ -132,6 +132,9 @@ struct ExperimentArgs {
     /// Test scenarios per site and horizon.
     #[arg(long)]
     scenarios: Option<usize>,
+    /// Validation scenarios per site and horizon scoring the checkpoints routing chooses among.
+    #[arg(long)]
+    validation_scenarios: Option<usize>,
     /// Global seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -401,7 +404,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let site = phaseshift::train::dataset::SiteData::load(&args.data.join(&args.site))?;
     let horizon_steps = (args.horizon_s / phaseshift::data::DT_S).round() as usize;
     anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
-    let set = ScenarioSet::draw(&site, horizon_steps, args.scenarios, args.seed);
+    let set = ScenarioSet::draw(&site, phaseshift::data::partition::Split::Test, horizon_steps, args.scenarios, args.seed);
     let metrics = match args.method.as_str() {
         "model" => {
             let base = args.checkpoint.context("--checkpoint is required for --method model")?;
@@ -454,6 +457,7 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         sites: args.sites,
         budget,
         scenarios_per_site: args.scenarios.unwrap_or(if args.preset == "cpu" { 50 } else { 1000 }),
+        validation_scenarios_per_site: args.validation_scenarios.unwrap_or(if args.preset == "cpu" { 100 } else { 1000 }),
         horizons_steps: phaseshift::data::windows::EVAL_HORIZON_STEPS.to_vec(),
         seed: args.seed,
         resume: args.resume,

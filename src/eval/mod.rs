@@ -141,12 +141,15 @@ pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed:
     }
 }
 
-/// A site's fixed test scenarios at one horizon: the first `count` test windows (balanced
-/// order under the seed) that tokenize throughout and give a baseline [`Scene`] (the ego lies on
-/// a movement), so that every method, learned or not, is scored on the same scenarios.
+/// A site's fixed scenarios of one split at one horizon: the first `count` windows of the split
+/// (balanced order under the seed) that tokenize throughout and give a baseline [`Scene`] (the
+/// ego lies on a movement), so that every method, learned or not, is scored on the same
+/// scenarios. The test split scores the report; the validation split gives routing its evidence.
 pub struct ScenarioSet<'a> {
     /// The site.
     pub site: &'a SiteData,
+    /// The split the scenarios and their replayed context come from.
+    pub split: Split,
     /// Generated steps.
     pub horizon_steps: usize,
     /// Windows of history + `horizon_steps` future, tokenized throughout.
@@ -156,11 +159,11 @@ pub struct ScenarioSet<'a> {
 }
 
 impl<'a> ScenarioSet<'a> {
-    /// Draws the set of `count` scenarios of `site` at `horizon_steps` under `seed`.
-    pub fn draw(site: &'a SiteData, horizon_steps: usize, count: usize, seed: u64) -> Self {
-        let pool = site.pool(Split::Test, horizon_steps, seed);
-        let harmonizer = site.harmonizer(Split::Test);
-        let recording = site.recording(Split::Test);
+    /// Draws the set of `count` scenarios of `site`'s `split` at `horizon_steps` under `seed`.
+    pub fn draw(site: &'a SiteData, split: Split, horizon_steps: usize, count: usize, seed: u64) -> Self {
+        let pool = site.pool(split, horizon_steps, seed);
+        let harmonizer = site.harmonizer(split);
+        let recording = site.recording(split);
         let (mut windows, mut scenes) = (Vec::with_capacity(count), Vec::with_capacity(count));
         let mut asked = count;
         while windows.len() < count {
@@ -182,7 +185,7 @@ impl<'a> ScenarioSet<'a> {
         }
         windows.truncate(count);
         scenes.truncate(count);
-        ScenarioSet { site, horizon_steps, windows, scenes }
+        ScenarioSet { site, split, horizon_steps, windows, scenes }
     }
 
     /// Ground-truth future poses of scenario `i`.
@@ -201,7 +204,7 @@ pub fn evaluate_baseline(set: &ScenarioSet<'_>, predict: impl Fn(&Scene, usize) 
 }
 
 /// Rolls `model` out `samples` times on every scenario, `chunk` scenarios per batched rollout,
-/// with the context replayed from the test recording; seeded per chunk.
+/// with the context replayed from the set's split of the recording; seeded per chunk.
 pub fn evaluate_model(
     model: &PhaseShift,
     set: &ScenarioSet<'_>,
@@ -209,8 +212,8 @@ pub fn evaluate_model(
     seed: u64,
     chunk: usize,
 ) -> candle_core::Result<Vec<ScenarioResult>> {
-    let harmonizer = set.site.harmonizer(Split::Test);
-    let recording = set.site.recording(Split::Test);
+    let harmonizer = set.site.harmonizer(set.split);
+    let recording = set.site.recording(set.split);
     let mut out = Vec::with_capacity(set.windows.len());
     for (ci, windows) in set.windows.chunks(chunk.max(1)).enumerate() {
         let scenarios: Vec<Scenario> = windows
