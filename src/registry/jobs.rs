@@ -3,9 +3,10 @@
 //!
 //! A job is `queued` → `running` → `succeeded` | `failed` | `cancelled`. Every transition is a
 //! database write, so a crash leaves at most `running` rows behind; [`JobStore::recover`] turns
-//! those into `queued` again (kinds that are idempotent and restartable: geometry induction,
-//! re-routing, evaluation) or `failed` with the reason (kinds whose partial work is lost: the
-//! training kinds) on the next start. Nothing is ever left `running` by a dead process.
+//! those into `queued` again on the next start (every kind can be re-run: most write their
+//! results only at the end, idempotently, and `fine_tune` resumes its training run from the last
+//! completed epoch), or `failed` with the reason once a job has been interrupted
+//! [`MAX_ATTEMPTS`] times. Nothing is ever left `running` by a dead process.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -52,12 +53,17 @@ impl JobKind {
             .map_err(|_| RegistryError::Corrupt(format!("unknown job kind {s:?}")))
     }
 
-    /// Whether a run interrupted by a crash can simply start over: the job writes its results
-    /// only at the end, idempotently.
-    pub fn restartable(self) -> bool {
-        matches!(self, JobKind::InduceGeometry | JobKind::Reroute | JobKind::Evaluate)
+    /// How a run interrupted by a crash continues when it is queued again.
+    pub fn resume_note(self) -> &'static str {
+        match self {
+            JobKind::FineTune => "resumed from its training run's last completed epoch",
+            _ => "restarted from the start (results are written only at the end)",
+        }
     }
 }
+
+/// Runs a job may start before an interruption marks it failed instead of re-queueing it.
+pub const MAX_ATTEMPTS: i64 = 3;
 
 /// Lifecycle state of a job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
@@ -224,26 +230,23 @@ impl JobStore {
         Ok(done.rows_affected() == 1)
     }
 
-    /// After a restart: every `running` job (its process died) becomes `queued` again if its
-    /// kind is restartable, else `failed` with the reason. Returns the ids to run, oldest first.
+    /// After a restart: every `running` job (its process died) becomes `queued` again, or
+    /// `failed` with the reason after [`MAX_ATTEMPTS`] interrupted runs. Returns the ids to run,
+    /// oldest first.
     pub async fn recover(&self) -> Result<Vec<String>, RegistryError> {
         let rows = sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running'").fetch_all(self.registry.pool()).await?;
         for r in &rows {
             let id: String = r.get("id");
             let kind = JobKind::parse(r.get("kind"))?;
             let attempts: i64 = r.get("attempts");
-            if kind.restartable() && attempts < 3 {
+            if attempts < MAX_ATTEMPTS {
                 sqlx::query("UPDATE jobs SET state = 'queued', error = ? WHERE id = ?")
-                    .bind(format!("attempt {attempts} was interrupted by a service restart; resumed from the start"))
+                    .bind(format!("attempt {attempts} was interrupted by a service restart; {}", kind.resume_note()))
                     .bind(&id)
                     .execute(self.registry.pool())
                     .await?;
             } else {
-                let reason = if kind.restartable() {
-                    format!("interrupted by a service restart {attempts} times; giving up")
-                } else {
-                    format!("interrupted by a service restart during attempt {attempts}; a {} job's partial work is not resumable, submit it again", kind.as_str())
-                };
+                let reason = format!("interrupted by a service restart {attempts} times; giving up");
                 self.finish(&id, JobState::Failed, None, Some(&reason)).await?;
             }
         }

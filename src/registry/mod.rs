@@ -29,6 +29,8 @@ use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use utoipa::ToSchema;
 
+use crate::baselines::calibrate::Calibration;
+use crate::baselines::idm::IdmParams;
 use crate::data::Recording;
 use crate::geometry::SiteGeometry;
 use crate::model::CheckpointMeta;
@@ -138,6 +140,35 @@ pub struct CheckpointExtra {
     /// target site's validation split when `target_site` is set, else on the pooled split.
     #[serde(default)]
     pub val_metrics: BTreeMap<String, BTreeMap<String, f64>>,
+    /// Validation metrics at each site's own validation split: site → horizon (steps, as a
+    /// string key) → metric name → value (e.g. every site for a pooled checkpoint). Each entry
+    /// becomes an evaluation of that site with source `checkpoint_meta`; a metric named
+    /// [`SCENARIOS_METRIC`] gives the validation windows behind the others. For the target site
+    /// it overrides `val_metrics`.
+    #[serde(default)]
+    pub site_val_metrics: BTreeMap<String, BTreeMap<String, BTreeMap<String, f64>>>,
+}
+
+/// The metric of a checkpoint's validation metrics that counts the validation windows (scenarios)
+/// behind the others; it is stored as the evaluation's `windows`, not as a metric.
+pub const SCENARIOS_METRIC: &str = "scenarios";
+
+/// An evaluation from a checkpoint's own metadata: `metrics` at `site` and `horizon` (a string
+/// key of steps; `None` when it is not a number), with `fallback_windows` when the metrics do not
+/// count their scenarios.
+fn meta_evaluation(checkpoint_id: &str, site: &str, horizon: &str, metrics: &BTreeMap<String, f64>, fallback_windows: u64) -> Option<Evaluation> {
+    let horizon_steps = horizon.parse::<u32>().ok()?;
+    let mut metrics = metrics.clone();
+    let windows = metrics.remove(SCENARIOS_METRIC).map(|n| n.max(0.0) as u64).unwrap_or(fallback_windows);
+    Some(Evaluation {
+        checkpoint_id: checkpoint_id.to_string(),
+        site_id: site.to_string(),
+        horizon_steps,
+        metrics,
+        windows,
+        source: "checkpoint_meta".into(),
+        evaluated_unix_s: now_unix_s(),
+    })
 }
 
 /// A registered checkpoint: its metadata summary and where its files are.
@@ -220,9 +251,45 @@ pub struct SiteRecord {
     pub created_unix_s: i64,
     /// Last change, seconds since the Unix epoch.
     pub updated_unix_s: i64,
+    /// The latest IDM calibration of the site (a `calibrate_idm` job), if any.
+    pub idm: Option<SiteIdm>,
     /// Stored recording, relative to the data directory.
     #[serde(skip)]
     pub recording_path: Option<String>,
+}
+
+/// A site's stored IDM calibration: the posterior means the IDM baseline uses there and how
+/// well the sampler mixed.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct SiteIdm {
+    /// Posterior means of (v0, s0, T, a, b): `v0_mps`, `s0_m`, `t_headway_s`, `a_mps2`, `b_mps2`.
+    #[schema(value_type = Object)]
+    pub posterior_mean: IdmParams,
+    /// Posterior mean of the residual scale, metres.
+    pub noise_sd_m: f64,
+    /// Largest split R-hat over the sampled parameters (≈ 1 when the chains agree).
+    pub max_r_hat: f64,
+    /// Smallest multi-chain effective sample size over them.
+    pub min_ess: f64,
+    /// The job that ran it.
+    pub job_id: String,
+    /// When, seconds since the Unix epoch.
+    pub calibrated_unix_s: i64,
+}
+
+impl SiteIdm {
+    /// The summary of `calibration`, run by job `job_id` at `calibrated_unix_s`.
+    pub fn new(calibration: &Calibration, job_id: &str, calibrated_unix_s: i64) -> SiteIdm {
+        let params = &calibration.diagnostics.parameters;
+        SiteIdm {
+            posterior_mean: calibration.posterior_mean,
+            noise_sd_m: calibration.noise_sd_m,
+            max_r_hat: params.iter().map(|p| p.r_hat).fold(f64::NAN, f64::max),
+            min_ess: params.iter().map(|p| p.ess).fold(f64::NAN, f64::min),
+            job_id: job_id.to_string(),
+            calibrated_unix_s,
+        }
+    }
 }
 
 /// Stored validation metrics of one checkpoint at one site and horizon.
@@ -261,13 +328,21 @@ pub struct Registry {
 }
 
 fn migrator() -> Migrator {
-    Migrator::with_migrations(vec![Migration::new(
-        1,
-        Cow::Borrowed("registry"),
-        MigrationType::Simple,
-        sqlx::SqlSafeStr::into_sql_str(include_str!("../../migrations/0001_registry.sql")),
-        false,
-    )])
+    let migration = |version: i64, name: &'static str, sql: &'static str| {
+        Migration::new(version, Cow::Borrowed(name), MigrationType::Simple, sqlx::SqlSafeStr::into_sql_str(sql), false)
+    };
+    Migrator::with_migrations(vec![
+        migration(1, "registry", include_str!("../../migrations/0001_registry.sql")),
+        migration(2, "idm_calibrations", include_str!("../../migrations/0002_idm_calibrations.sql")),
+    ])
+}
+
+/// Sites with their IDM calibration (`site_from_row`'s columns), as a literal for `concat!`.
+macro_rules! site_select {
+    () => {
+        "SELECT s.*, c.calibration_json AS idm_json, c.job_id AS idm_job_id, c.calibrated_unix_s AS idm_unix_s
+         FROM sites s LEFT JOIN idm_calibrations c ON c.site_id = s.id"
+    };
 }
 
 /// Checks an identifier used in file names and URLs: 1–64 characters of `A-Za-z0-9_.-`, not
@@ -379,24 +454,15 @@ impl Registry {
         .bind(meta.created_unix_s as i64)
         .execute(&mut *tx)
         .await?;
-        if let Some(site) = &extra.target_site {
-            for (horizon, metrics) in &extra.val_metrics {
-                let Ok(h) = horizon.parse::<u32>() else { continue };
-                let windows = extra.window_counts.get(site).copied().unwrap_or(0);
-                insert_evaluation(
-                    &mut *tx,
-                    &Evaluation {
-                        checkpoint_id: id.to_string(),
-                        site_id: site.clone(),
-                        horizon_steps: h,
-                        metrics: metrics.clone(),
-                        windows,
-                        source: "checkpoint_meta".into(),
-                        evaluated_unix_s: now_unix_s(),
-                    },
-                )
-                .await?;
-            }
+        let own = extra.target_site.iter().flat_map(|site| {
+            let windows = extra.window_counts.get(site).copied().unwrap_or(0);
+            extra.val_metrics.iter().map(move |(h, m)| (site.as_str(), h, m, windows))
+        });
+        let per_site = extra.site_val_metrics.iter().flat_map(|(site, hs)| hs.iter().map(move |(h, m)| (site.as_str(), h, m, 0)));
+        let evaluations: Vec<Evaluation> =
+            own.chain(per_site).filter_map(|(site, horizon, metrics, windows)| meta_evaluation(id, site, horizon, metrics, windows)).collect();
+        for evaluation in &evaluations {
+            insert_evaluation(&mut *tx, evaluation).await?;
         }
         tx.commit().await?;
         self.checkpoint(id).await?.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id} vanished")))
@@ -492,14 +558,33 @@ impl Registry {
 
     /// Every site, by id.
     pub async fn sites(&self) -> Result<Vec<SiteRecord>, RegistryError> {
-        let rows = sqlx::query("SELECT * FROM sites ORDER BY id").fetch_all(&self.pool).await?;
+        let rows = sqlx::query(concat!(site_select!(), " ORDER BY s.id")).fetch_all(&self.pool).await?;
         rows.iter().map(site_from_row).collect()
     }
 
     /// Site `id`.
     pub async fn site(&self, id: &str) -> Result<Option<SiteRecord>, RegistryError> {
-        let row = sqlx::query("SELECT * FROM sites WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        let row = sqlx::query(concat!(site_select!(), " WHERE s.id = ?")).bind(id).fetch_optional(&self.pool).await?;
         row.as_ref().map(site_from_row).transpose()
+    }
+
+    /// Stores (replacing) site `calibration.site_id`'s IDM calibration, run by job `job_id`;
+    /// returns its summary.
+    pub async fn put_idm_calibration(&self, calibration: &Calibration, job_id: &str) -> Result<SiteIdm, RegistryError> {
+        let json = serde_json::to_string(calibration).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+        let now = now_unix_s();
+        sqlx::query(
+            "INSERT INTO idm_calibrations (site_id, calibration_json, job_id, calibrated_unix_s) VALUES (?, ?, ?, ?)
+             ON CONFLICT(site_id) DO UPDATE SET calibration_json = excluded.calibration_json, job_id = excluded.job_id,
+             calibrated_unix_s = excluded.calibrated_unix_s",
+        )
+        .bind(&calibration.site_id)
+        .bind(json)
+        .bind(job_id)
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        Ok(SiteIdm::new(calibration, job_id, now))
     }
 
     // ------------------------------------------------------------------ evaluations
@@ -640,13 +725,23 @@ fn checkpoint_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<CheckpointRecord
     })
 }
 
+
 fn site_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<SiteRecord, RegistryError> {
     let id: String = row.get("id");
     let geometry = row
         .get::<Option<String>, _>("geometry_json")
         .map(|g| serde_json::from_str(&g).map_err(|e| RegistryError::Corrupt(format!("site {id}: {e}"))))
         .transpose()?;
+    let idm = row
+        .get::<Option<String>, _>("idm_json")
+        .map(|c| {
+            let calibration: Calibration =
+                serde_json::from_str(&c).map_err(|e| RegistryError::Corrupt(format!("site {id}: IDM calibration: {e}")))?;
+            Ok::<_, RegistryError>(SiteIdm::new(&calibration, &row.get::<String, _>("idm_job_id"), row.get("idm_unix_s")))
+        })
+        .transpose()?;
     Ok(SiteRecord {
+        idm,
         status: SiteStatus::parse(row.get("status"))?,
         source: row.get("source"),
         geometry,

@@ -68,6 +68,41 @@ fn shipped_models_import_once_and_feed_routing() {
 }
 
 #[test]
+fn per_site_validation_metrics_become_evaluations_of_each_site() {
+    let models = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    ship(
+        models.path(),
+        "pooled-v1",
+        serde_json::json!({"regime": "pooled", "source_sites": ["a", "b"], "site_val_metrics": {
+            "a": {"100": {"nll": 2.0, "min_ade_m": 1.5, "scenarios": 12}},
+            "b": {"20": {"nll": -0.5}, "x": {"nll": 9.0}}}}),
+    );
+    ship(
+        models.path(),
+        "ft-a",
+        serde_json::json!({"regime": "fine_tuned", "target_site": "a", "val_metrics": {"20": {"nll": -1.0}, "100": {"nll": 3.0}}}),
+    );
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        reg.import_shipped(models.path()).await.unwrap();
+        let at_a: Vec<(String, u32)> = reg.evaluations("a").await.unwrap().into_iter().map(|e| (e.checkpoint_id, e.horizon_steps)).collect();
+        assert_eq!(at_a, [("ft-a".to_string(), 20), ("ft-a".to_string(), 100), ("pooled-v1".to_string(), 100)]);
+        let pooled_a = reg.evaluations("a").await.unwrap().into_iter().find(|e| e.checkpoint_id == "pooled-v1").unwrap();
+        assert_eq!(pooled_a.windows, 12, "the scenarios metric counts the windows");
+        assert_eq!(pooled_a.metrics.keys().collect::<Vec<_>>(), ["min_ade_m", "nll"]);
+        assert_eq!(pooled_a.source, "checkpoint_meta");
+        let at_b = reg.evaluations("b").await.unwrap();
+        assert_eq!(at_b.len(), 1, "a horizon that is not a number is skipped");
+        assert_eq!((at_b[0].horizon_steps, at_b[0].windows), (20, 0));
+        // At a's 100-step horizon the pooled model's own evidence now beats the specialist's.
+        let decisions = reg.reroute("a", &RoutingPolicy::default()).await.unwrap();
+        let by_h: Vec<(u32, &str)> = decisions.iter().map(|d| (d.horizon_steps, d.checkpoint_id.as_str())).collect();
+        assert_eq!(by_h, [(20, "ft-a"), (50, "pooled-v1"), (100, "pooled-v1")]);
+    });
+}
+
+#[test]
 fn a_checkpoint_without_a_regime_is_refused() {
     let models = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
@@ -88,19 +123,28 @@ fn a_running_job_is_never_left_running_after_a_restart() {
         let store = jobs::JobStore::new(reg.clone());
         let reroute = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "a"})).await.unwrap();
         let tune = store.create(JobKind::FineTune, &serde_json::json!({"site_id": "a"})).await.unwrap();
+        let tired = store.create(JobKind::Evaluate, &serde_json::json!({"site_id": "a"})).await.unwrap();
         let waiting = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "b"})).await.unwrap();
-        // Simulate a crash mid-run: both started, the process died.
-        for id in [&reroute.id, &tune.id] {
-            sqlx::query("UPDATE jobs SET state = 'running', attempts = 1 WHERE id = ?").bind(id).execute(reg.pool()).await.unwrap();
+        // Simulate a crash mid-run: three started (one on its last allowed attempt), the process died.
+        for (id, attempts) in [(&reroute.id, 1), (&tune.id, 1), (&tired.id, jobs::MAX_ATTEMPTS)] {
+            sqlx::query("UPDATE jobs SET state = 'running', attempts = ? WHERE id = ?")
+                .bind(attempts)
+                .bind(id)
+                .execute(reg.pool())
+                .await
+                .unwrap();
         }
         let requeued = store.recover().await.unwrap();
-        assert_eq!(requeued.len(), 2);
-        assert!(requeued.contains(&reroute.id) && requeued.contains(&waiting.id));
+        assert_eq!(requeued.len(), 3);
+        assert!(requeued.contains(&reroute.id) && requeued.contains(&tune.id) && requeued.contains(&waiting.id));
         let tune = store.get(&tune.id).await.unwrap().unwrap();
-        assert_eq!(tune.state, JobState::Failed);
-        assert!(tune.error.unwrap().contains("restart"));
+        assert_eq!(tune.state, JobState::Queued);
+        assert!(tune.error.unwrap().contains("last completed epoch"));
         let reroute = store.get(&reroute.id).await.unwrap().unwrap();
         assert_eq!(reroute.state, JobState::Queued);
         assert!(reroute.error.unwrap().contains("interrupted"));
+        let tired = store.get(&tired.id).await.unwrap().unwrap();
+        assert_eq!(tired.state, JobState::Failed);
+        assert!(tired.error.unwrap().contains("giving up"));
     });
 }
