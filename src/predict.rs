@@ -485,38 +485,3 @@ pub fn load_model(base: &std::path::Path) -> anyhow::Result<PhaseShift> {
     let (model, _, _) = model::load_checkpoint(base, DType::F32, &device)?;
     Ok(model)
 }
-
-/// Teacher-forced mean per-step NLL (nats) of `model` over up to `max_windows` windows of
-/// `recording` with `horizon_steps` observed future steps, drawn as balanced prefixes (seed 0)
-/// over `map`. Returns the NLL and the windows scored; `None` when no window is eligible.
-pub fn validation_nll(
-    model: &PhaseShift,
-    recording: &Recording,
-    map: &SceneMap,
-    horizon_steps: usize,
-    max_windows: usize,
-) -> candle_core::Result<Option<(f64, usize)>> {
-    use crate::data::windows::{BalancedPool, eligible_windows};
-    let w = model.config.history_steps;
-    let h = Harmonizer::new(recording, map, HarmonizeConfig::default());
-    let pool = BalancedPool::new(&recording.site_id, eligible_windows(recording, horizon_steps), 0);
-    let mut owned = Vec::new();
-    for win in pool.draw(pool.len()).unwrap_or_default() {
-        if owned.len() == max_windows {
-            break;
-        }
-        let Some(first) = (win.anchor as usize + 1).checked_sub(w) else { continue };
-        if let Ok(window) = observed_window(&h, win.track as usize, first, w + horizon_steps) {
-            owned.push(window);
-        }
-    }
-    let (mut total, mut count) = (0.0, 0usize);
-    for chunk in owned.chunks(16) {
-        let views: Vec<Window> = chunk.iter().map(|(t, p)| Window { tokens: t, poses: p, valid: None }).collect();
-        let batch = Batch::new(&views, &model.config, model.dtype(), model.device())?;
-        let loss = model.loss(&batch, &mut Mode::Eval)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        total += loss * chunk.len() as f64;
-        count += chunk.len();
-    }
-    Ok((count > 0).then(|| (total / count as f64, count)))
-}

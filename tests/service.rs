@@ -179,17 +179,32 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     eprintln!("held-out {served} cases, 2 s: minADE(6) {model_ade:.3} m, constant velocity ADE {cv_ade:.3} m, observed NLL {nll:.3}");
     assert!(model_ade < cv_ade, "minADE {model_ade} vs constant velocity {cv_ade}");
 
-    // 5. An evaluation job scores the checkpoint on the site's tracks; routing then rests on it.
+    // 5. An evaluation job scores the checkpoint on the validation interval of the site's tracks
+    // (their last 20 %, 96 s here: long enough for 2-s and 5-s scenarios, too short for a track
+    // to hold a 10-s one); routing then rests on it where it exists.
     let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "max_windows": 32}}));
     assert_eq!(r.status, 202, "{}", r.text());
     let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
-    assert_eq!(job["result"]["evaluations"].as_array().unwrap().len(), 3, "{job}");
+    let evaluations = job["result"]["evaluations"].as_array().unwrap();
+    let horizons: Vec<u64> = evaluations.iter().map(|e| e["horizon_steps"].as_u64().unwrap()).collect();
+    assert!(horizons.starts_with(&[20, 50]), "{job}");
+    for e in evaluations {
+        for metric in ["nll", "min_ade_m", "min_fde_m"] {
+            assert!(e["metrics"][metric].as_f64().unwrap().is_finite(), "{e}");
+        }
+        assert!(e["windows"].as_u64().unwrap() > 0, "{e}");
+    }
+    eprintln!("validation, 2 s: {}", evaluations[0]["metrics"]);
     let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
     for d in routing["decisions"].as_array().unwrap() {
-        assert!(d["reason"].as_str().unwrap().contains("lowest validation nll"), "{d}");
-        assert_eq!(d["candidates"][0]["evidence_source"], "evaluate_job", "{d}");
-        assert!(d["candidates"][0]["objective_value"].as_f64().unwrap().is_finite());
+        if horizons.contains(&d["horizon_steps"].as_u64().unwrap()) {
+            assert!(d["reason"].as_str().unwrap().contains("lowest validation nll"), "{d}");
+            assert_eq!(d["candidates"][0]["evidence_source"], "evaluate_job", "{d}");
+            assert!(d["candidates"][0]["objective_value"].as_f64().unwrap().is_finite());
+        } else {
+            assert!(d["reason"].as_str().unwrap().contains("no validation evidence"), "{d}");
+        }
     }
 
     // 6. Concurrent predicts are batched, and equal the same requests served alone.

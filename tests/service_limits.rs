@@ -1,6 +1,8 @@
 //! The service refuses bad input with the right 4xx naming the field and stays healthy; every
 //! mutation needs a key (401 without, 403 with a wrong one); a `kill -9` during a job, then a
-//! restart, keeps sites, checkpoints and the job record, and the job does not stay `running`.
+//! restart, keeps sites, checkpoints and the job record, and the job does not stay `running`: a
+//! killed fine-tune resumes from its last completed epoch and registers its specialist; the IDM
+//! calibration is stored with the site.
 
 mod common;
 
@@ -118,7 +120,10 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
         ("evaluate an unknown checkpoint", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "checkpoint_ids": ["nope"]}})), 404, "params.checkpoint_ids[0]"),
         ("evaluate a site without tracks", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE}})), 422, "params.site_id"),
         ("unknown job parameter", server.post("/v1/jobs", &json!({"kind": "reroute", "params": {"site_id": SITE, "colour": 1}})), 422, "params.colour"),
-        ("job kind not in this build", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE}})), 422, "kind"),
+        ("calibrate on no windows", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE, "windows": 0}})), 422, "params.windows"),
+        ("calibrate a site without tracks", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE}})), 422, "params.site_id"),
+        ("fine-tune zero epochs", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "max_epochs": 0}})), 422, "params.max_epochs"),
+        ("fine-tune by steps", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "steps": 10}})), 422, "params.steps"),
         ("fine-tune learning rate", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "learning_rate": -1.0}})), 422, "params.learning_rate"),
         ("unknown job", server.get("/v1/jobs/job-404"), 404, "id"),
         ("unknown checkpoint", server.get("/v1/checkpoints/nope"), 404, "id"),
@@ -194,38 +199,49 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     assert!(job["error"].as_str().unwrap().contains("interrupted"), "{job}");
     assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
 
-    // A fine-tune killed mid-run is not resumable: after the restart it is failed, with the
-    // reason, and no half-written checkpoint appears.
+    // A fine-tune killed after its first epoch resumes from it after the restart, registers a
+    // specialist for the site with its validation metrics, which routing then considers.
     let mut server = server;
-    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "steps": 100000}}));
+    let params = json!({"site_id": "big", "windows": 64, "validation_windows": 32, "max_epochs": 30, "patience_epochs": 30});
+    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": params}));
     assert_eq!(r.status, 202, "{}", r.text());
     let tune_id = r.json()["id"].as_str().unwrap().to_string();
+    let run_state = data.path().join("jobs").join(&tune_id).join("run/state.json");
     let t0 = std::time::Instant::now();
-    while server.get(&format!("/v1/jobs/{tune_id}")).json()["progress"].as_f64().unwrap() <= 0.0 {
-        assert!(t0.elapsed() < Duration::from_secs(120), "the fine-tune never progressed");
-        std::thread::sleep(Duration::from_millis(100));
+    while !run_state.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "the fine-tune never completed an epoch");
+        std::thread::sleep(Duration::from_millis(20));
     }
     server.kill9();
     let server = Server::start(data.path(), models.path(), &[]);
-    let tune = server.get(&format!("/v1/jobs/{tune_id}")).json();
-    assert_eq!(tune["state"], "failed", "{tune}");
-    assert!(tune["error"].as_str().unwrap().contains("not resumable"), "{tune}");
-    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 1);
-    assert_eq!(server.get("/v1/sites/big").json()["status"], "ready");
-
-    // A short fine-tune registers a specialist for the site, which routing then considers.
-    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "steps": 10}}));
-    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    let job = server.wait_job(&tune_id, Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    assert!(job["error"].as_str().unwrap().contains("last completed epoch"), "{job}");
+    let resumed = job["result"]["resumed_from_epoch"].as_u64().unwrap();
+    assert!(resumed >= 1, "{job}");
+    assert!(job["result"]["fit"]["history"].as_array().unwrap().len() as u64 > resumed, "{job}");
+    assert!(!data.path().join("jobs").join(&tune_id).exists(), "the run directory is removed");
     let id = job["result"]["checkpoint_id"].as_str().unwrap();
     let ckpt = server.get(&format!("/v1/checkpoints/{id}")).json();
     assert_eq!(ckpt["regime"], "fine_tuned");
     assert_eq!(ckpt["target_site"], "big");
     assert_eq!(ckpt["window_counts"]["big"], 64);
+    assert!(ckpt["val_metrics"]["20"]["min_ade_m"].as_f64().unwrap().is_finite(), "{ckpt}");
     let routing = server.get("/v1/sites/big/routing").json();
     for d in routing["decisions"].as_array().unwrap() {
         assert!(d["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == id), "{d}");
     }
+
+    // The IDM calibration stores the site's posterior means with the diagnostics.
+    let r = server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": "big", "windows": 20, "warmup_iterations": 300, "sample_iterations": 50}}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["result"]["calibration"]["diagnostics"]["parameters"].as_array().unwrap().len(), 6, "{job}");
+    let idm = &server.get("/v1/sites/big").json()["idm"];
+    assert!(idm["posterior_mean"]["v0_mps"].as_f64().unwrap() > 0.0, "{idm}");
+    assert!(idm["max_r_hat"].as_f64().unwrap().is_finite(), "{idm}");
 }
 
 /// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models

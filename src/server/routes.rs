@@ -296,7 +296,9 @@ pub struct SubmitJob {
     pub kind: JobKind,
     /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`;
     /// `{"site_id", "checkpoint_ids"?, "horizons_steps"?, "max_windows"?}` for `evaluate`;
-    /// `{"site_id", "from_checkpoint"?, "windows"?, "steps"?, "learning_rate"?}` for `fine_tune`.
+    /// `{"site_id", "from_checkpoint"?, "windows"?, "validation_windows"?, "max_epochs"?,
+    /// "patience_epochs"?, "learning_rate"?}` for `fine_tune`; `{"site_id", "seed"?, "windows"?,
+    /// "warmup_iterations"?, "sample_iterations"?}` for `calibrate_idm`.
     #[schema(value_type = Object)]
     pub params: serde_json::Value,
 }
@@ -306,9 +308,6 @@ pub struct SubmitJob {
     responses((status = 202, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
 pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
-    if !registry::work::supported(body.kind) {
-        return Err(ApiError::invalid("kind", format!("job kind {} is not available in this build", body.kind.as_str())));
-    }
     let site_id = match body.kind {
         JobKind::Evaluate => {
             let p: registry::work::EvaluateParams = parse_value("params", &body.params)?;
@@ -332,24 +331,45 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
             {
                 return Err(ApiError::not_found("params.from_checkpoint", format!("no checkpoint {id:?}")));
             }
-            if !(16..=100_000).contains(&p.windows) {
-                return Err(ApiError::invalid("params.windows", "must be 16–100000"));
+            let cfg = p.train_config();
+            let ranges = [
+                ("params.windows", p.windows, 16, 100_000),
+                ("params.validation_windows", p.validation_windows, 1, 12_000),
+                ("params.max_epochs", cfg.max_epochs, 1, 1000),
+                ("params.patience_epochs", cfg.patience_epochs, 1, 1000),
+            ];
+            for (field, value, lo, hi) in ranges {
+                if !(lo..=hi).contains(&value) {
+                    return Err(ApiError::invalid(field, format!("must be {lo}–{hi}")));
+                }
             }
-            if !(1..=100_000).contains(&p.steps) {
-                return Err(ApiError::invalid("params.steps", "must be 1–100000"));
-            }
-            if !(p.learning_rate.is_finite() && p.learning_rate > 0.0 && p.learning_rate <= 1.0) {
+            if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0 && cfg.learning_rate <= 1.0) {
                 return Err(ApiError::invalid("params.learning_rate", "must be in (0, 1]"));
             }
             p.site_id
         }
-        _ => parse_value::<registry::work::SiteParams>("params", &body.params)?.site_id,
+        JobKind::CalibrateIdm => {
+            let p: registry::work::CalibrateParams = parse_value("params", &body.params)?;
+            let cfg = p.config();
+            let ranges = [
+                ("params.windows", cfg.windows, 1, 1000),
+                ("params.warmup_iterations", cfg.warmup_iterations, 100, 20_000),
+                ("params.sample_iterations", cfg.sample_iterations, 10, 20_000),
+            ];
+            for (field, value, lo, hi) in ranges {
+                if !(lo..=hi).contains(&value) {
+                    return Err(ApiError::invalid(field, format!("must be {lo}–{hi}")));
+                }
+            }
+            p.site_id
+        }
+        JobKind::InduceGeometry | JobKind::Reroute => parse_value::<registry::work::SiteParams>("params", &body.params)?.site_id,
     };
     let site = site_or_404(&state, &site_id, "params.site_id").await?;
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
         return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
     }
-    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
+    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
         return Err(ApiError::invalid("params.site_id", "this job needs a ready site registered with tracks"));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;

@@ -1,0 +1,85 @@
+//! `evaluate`: scores checkpoints on a site's validation interval at each horizon with the
+//! paper's metrics ([`split::validation_metrics`]), stores one evaluation per (checkpoint,
+//! horizon) and re-routes the site.
+
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+use super::{Stop, Work, params, site_with_tracks, split};
+use crate::registry::jobs::{JobContext, JobRecord};
+use crate::registry::{Evaluation, now_unix_s, routing};
+
+/// Parameters of `evaluate`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluateParams {
+    /// The site whose registered tracks are scored (their validation interval).
+    pub site_id: String,
+    /// Checkpoints to evaluate; empty: the site's routing candidates.
+    #[serde(default)]
+    pub checkpoint_ids: Vec<String>,
+    /// Horizons, steps (1–100); empty: the routing policy's.
+    #[serde(default)]
+    pub horizons_steps: Vec<u32>,
+    /// Most validation scenarios per horizon (default [`split::DEFAULT_SCENARIOS`]).
+    #[serde(default = "default_max_windows")]
+    pub max_windows: usize,
+}
+
+fn default_max_windows() -> usize {
+    split::DEFAULT_SCENARIOS
+}
+
+/// Runs an `evaluate` job.
+pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result<serde_json::Value, Stop> {
+    let p: EvaluateParams = params(job)?;
+    let registry = &work.registry;
+    let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;
+    let all = registry.checkpoints().await.map_err(|e| e.to_string())?;
+    let checkpoints: Vec<_> = if p.checkpoint_ids.is_empty() {
+        let decision = routing::decide(&p.site_id, 20, &all, &[], &work.policy, 0);
+        let ids: Vec<String> = decision.map(|d| d.candidates.into_iter().map(|c| c.checkpoint_id).collect()).unwrap_or_default();
+        all.into_iter().filter(|c| ids.contains(&c.id)).collect()
+    } else {
+        p.checkpoint_ids.iter().map(|id| all.iter().find(|c| &c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}"))).collect::<Result<_, _>>()?
+    };
+    let horizons: Vec<u32> = if p.horizons_steps.is_empty() { work.policy.horizons_steps.clone() } else { p.horizons_steps.clone() };
+    let site = Arc::new(tokio::task::spawn_blocking(move || split::service_site(&recording, geometry)).await.map_err(|e| format!("splitting panicked: {e}"))?);
+    let total = (checkpoints.len() * horizons.len()).max(1);
+    let mut stored = Vec::new();
+    for (ci, checkpoint) in checkpoints.iter().enumerate() {
+        let (base, site, horizons, ctx2) = (registry.checkpoint_base(checkpoint), site.clone(), horizons.clone(), ctx.clone());
+        let max_windows = p.max_windows;
+        let scores = tokio::task::spawn_blocking(move || -> Result<Vec<_>, Stop> {
+            let model = crate::predict::load_model(&base).map_err(|e| format!("loading the checkpoint: {e}"))?;
+            let mut out = Vec::new();
+            for (hi, &h) in horizons.iter().enumerate() {
+                ctx2.check()?;
+                let score = split::validation_metrics(&model, &site, h as usize, max_windows).map_err(|e| e.to_string())?;
+                out.push((h, score));
+                ctx2.set_progress((ci * horizons.len() + hi + 1) as f64 / total as f64 * 0.95);
+            }
+            Ok(out)
+        })
+        .await
+        .map_err(|e| format!("evaluation panicked: {e}"))??;
+        for (h, score) in scores {
+            let Some((metrics, windows)) = score else { continue };
+            let evaluation = Evaluation {
+                checkpoint_id: checkpoint.id.clone(),
+                site_id: p.site_id.clone(),
+                horizon_steps: h,
+                metrics,
+                windows: windows as u64,
+                source: "evaluate_job".into(),
+                evaluated_unix_s: now_unix_s(),
+            };
+            registry.put_evaluation(&evaluation).await.map_err(|e| e.to_string())?;
+            stored.push(evaluation);
+        }
+    }
+    ctx.check()?;
+    let decisions = registry.reroute(&p.site_id, &work.policy).await.map_err(|e| e.to_string())?;
+    Ok(serde_json::json!({ "site_id": p.site_id, "evaluations": stored, "routing": decisions }))
+}
