@@ -242,6 +242,21 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let idm = &server.get("/v1/sites/big").json()["idm"];
     assert!(idm["posterior_mean"]["v0_mps"].as_f64().unwrap() > 0.0, "{idm}");
     assert!(idm["max_r_hat"].as_f64().unwrap().is_finite(), "{idm}");
+
+    // A running fine-tune stops at its next update when cancelled, leaving nothing behind.
+    let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "validation_windows": 8, "max_epochs": 1000, "patience_epochs": 1000}}));
+    let cancel_id = r.json()["id"].as_str().unwrap().to_string();
+    let t0 = std::time::Instant::now();
+    while server.get(&format!("/v1/jobs/{cancel_id}")).json()["progress"].as_f64().unwrap() <= 0.0 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "the fine-tune never progressed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = server.request("DELETE", &format!("/v1/jobs/{cancel_id}"), &[("authorization", &format!("Bearer {KEY}"))], None);
+    assert_eq!(r.status, 200, "{}", r.text());
+    let job = server.wait_job(&cancel_id, Duration::from_secs(60));
+    assert_eq!(job["state"], "cancelled", "{job}");
+    assert!(!data.path().join("jobs").join(&cancel_id).exists(), "the run directory is removed");
+    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 2, "the pooled model and one specialist");
 }
 
 /// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models
