@@ -275,6 +275,18 @@ fn write_load_test_checkpoint() {
     std::fs::write(dir.join("sites/lane.json"), serde_json::to_vec_pretty(&geometry()).unwrap()).unwrap();
 }
 
+/// Not a test: writes the `big` fixture site's registration body (`{site_id, recording}`, 40
+/// simulated minutes of a four-leg intersection) to `$PHASESHIFT_FIXTURE_SITE`, for trying the
+/// training jobs by hand against a server with the shipped models.
+#[test]
+#[ignore]
+fn write_fixture_site() {
+    let path = std::env::var("PHASESHIFT_FIXTURE_SITE").expect("PHASESHIFT_FIXTURE_SITE");
+    let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
+    recording.site_id = "big".into();
+    std::fs::write(path, serde_json::to_vec(&json!({"site_id": "big", "recording": recording})).unwrap()).unwrap();
+}
+
 /// A `multipart/form-data` body of `(name, file name, bytes)` parts.
 fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
     let boundary = "phaseshift-test-boundary-7d1f";
