@@ -15,7 +15,7 @@ use crate::data::partition::Split;
 use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
-use crate::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
+use crate::eval::{SAMPLES, SCENARIOS_METRIC, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics};
 use crate::model::checkpoint::checkpoint_paths;
 use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
 use crate::train::dataset::{SiteData, load_sites};
@@ -153,7 +153,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
 /// Scores the checkpoints the service routes among — pooled at every site, each leave-one-out
 /// and fine-tuned checkpoint at its target — on each site's validation split at every horizon
 /// (never the test split), and records the figures in their metadata as `site_val_metrics`:
-/// site → horizon steps → `{nll, min_ade, min_fde}`.
+/// site → horizon steps → [`validation_metrics`] with the scenario count.
 fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: &BTreeMap<String, RunResult>) -> anyhow::Result<()> {
     let routed: Vec<&RunResult> = results
         .values()
@@ -165,16 +165,15 @@ fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: 
         let scored: Vec<&RunResult> =
             routed.iter().copied().filter(|r| r.spec.target_site.as_deref().is_none_or(|t| t == id)).collect();
         let mut per_run: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
-        for &h in &cfg.horizons_steps {
-            let set = ScenarioSet::draw(site, Split::Validation, h, cfg.validation_scenarios_per_site, cfg.seed);
-            let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
-            for run in &scored {
-                let (model, _, _) = load_checkpoint(&run.checkpoint, DType::F32, &Device::Cpu)?;
-                let m = summarize(&evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?, None, seed);
-                per_run.entry(run.spec.name.as_str()).or_default().insert(
-                    h.to_string(),
-                    serde_json::json!({ "nll": m.nll, "min_ade": m.min_ade, "min_fde": m.min_fde }),
-                );
+        for run in &scored {
+            let (model, _, _) = load_checkpoint(&run.checkpoint, DType::F32, &Device::Cpu)?;
+            for &h in &cfg.horizons_steps {
+                let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+                let Some((mut metrics, scenarios)) = validation_metrics(&model, site, h, cfg.validation_scenarios_per_site, seed)? else {
+                    continue;
+                };
+                metrics.insert(SCENARIOS_METRIC.into(), scenarios as f64);
+                per_run.entry(run.spec.name.as_str()).or_default().insert(h.to_string(), serde_json::json!(metrics));
             }
         }
         for (run, horizons) in per_run {

@@ -9,6 +9,8 @@
 
 pub mod report;
 
+use std::collections::BTreeMap;
+
 use candle_core::{DType, Device};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -260,6 +262,44 @@ pub fn evaluate_model(
     }
     Ok(out)
 }
+
+/// The evidence routing reads for `model` at `site` and `horizon_steps`: the paper's metrics on
+/// up to `max_scenarios` scenarios of the site's *validation* split (minADE/minFDE over
+/// [`SAMPLES`] rollouts, the rollout NLL, top-1 and expected ADE), keyed `nll`, `min_ade_m`,
+/// `min_fde_m`, `top1_ade_m`, `top1_fde_m`, `expected_ade_m`, with the scenario count; `None`
+/// when the split holds no scenario at that horizon. The service's `evaluate` and `fine_tune`
+/// jobs and the experiment's shipped checkpoints score the same way.
+pub fn validation_metrics(
+    model: &PhaseShift,
+    site: &SiteData,
+    horizon_steps: usize,
+    max_scenarios: usize,
+    seed: u64,
+) -> candle_core::Result<Option<(BTreeMap<String, f64>, usize)>> {
+    let set = ScenarioSet::draw(site, Split::Validation, horizon_steps, max_scenarios, seed);
+    if set.windows.is_empty() {
+        return Ok(None);
+    }
+    let cell = summarize(&evaluate_model(model, &set, SAMPLES, seed, VALIDATION_CHUNK)?, None, seed);
+    let mut metrics = BTreeMap::from([
+        ("min_ade_m".to_string(), cell.min_ade),
+        ("min_fde_m".to_string(), cell.min_fde),
+        ("top1_ade_m".to_string(), cell.top1_ade),
+        ("top1_fde_m".to_string(), cell.top1_fde),
+        ("expected_ade_m".to_string(), cell.expected_ade),
+    ]);
+    if let Some(nll) = cell.nll {
+        metrics.insert("nll".into(), nll);
+    }
+    Ok(Some((metrics, cell.scenarios)))
+}
+
+/// The metric of a checkpoint's validation metrics that counts the validation windows (scenarios)
+/// behind the others; the registry stores it as an evaluation's `windows`, not as a metric.
+pub const SCENARIOS_METRIC: &str = "scenarios";
+
+/// Scenarios per batched rollout of [`validation_metrics`].
+const VALIDATION_CHUNK: usize = 16;
 
 /// Coverage of the model's one-step predicted distribution on teacher-forced `windows`: for each
 /// query, the share of `draws` mixture samples denser than the ground truth is its

@@ -149,9 +149,7 @@ pub struct CheckpointExtra {
     pub site_val_metrics: BTreeMap<String, BTreeMap<String, BTreeMap<String, f64>>>,
 }
 
-/// The metric of a checkpoint's validation metrics that counts the validation windows (scenarios)
-/// behind the others; it is stored as the evaluation's `windows`, not as a metric.
-pub const SCENARIOS_METRIC: &str = "scenarios";
+pub use crate::eval::SCENARIOS_METRIC;
 
 /// An evaluation from a checkpoint's own metadata: `metrics` at `site` and `horizon` (a string
 /// key of steps; `None` when it is not a number), with `fallback_windows` when the metrics do not

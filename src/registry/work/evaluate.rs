@@ -1,5 +1,5 @@
 //! `evaluate`: scores checkpoints on a site's validation interval at each horizon with the
-//! paper's metrics ([`split::validation_metrics`]), stores one evaluation per (checkpoint,
+//! paper's metrics ([`crate::eval::validation_metrics`]), stores one evaluation per (checkpoint,
 //! horizon) and re-routes the site.
 
 use std::sync::Arc;
@@ -56,7 +56,7 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
             let mut out = Vec::new();
             for (hi, &h) in horizons.iter().enumerate() {
                 ctx2.check()?;
-                let score = split::validation_metrics(&model, &site, h as usize, max_windows).map_err(|e| e.to_string())?;
+                let score = crate::eval::validation_metrics(&model, &site, h as usize, max_windows, split::SCENARIO_SEED).map_err(|e| e.to_string())?;
                 out.push((h, score));
                 ctx2.set_progress((ci * horizons.len() + hi + 1) as f64 / total as f64 * 0.95);
             }

@@ -147,7 +147,7 @@ async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path)
         for (i, &h) in horizons.iter().enumerate() {
             ctx.check()?;
             if let Some((mut metrics, scenarios)) =
-                split::validation_metrics(&model, &site, h as usize, split::DEFAULT_SCENARIOS).map_err(|e| e.to_string())?
+                crate::eval::validation_metrics(&model, &site, h as usize, split::DEFAULT_SCENARIOS, split::SCENARIO_SEED).map_err(|e| e.to_string())?
             {
                 metrics.insert(SCENARIOS_METRIC.into(), scenarios as f64);
                 val_metrics.insert(h.to_string(), serde_json::json!(metrics));
