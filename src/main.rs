@@ -265,6 +265,8 @@ enum GeometryCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    // SAFETY: no other thread exists yet.
+    unsafe { phaseshift::model::configure_cpu_threads() };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

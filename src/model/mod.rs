@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 pub use batch::{Batch, SceneTensors, Window};
 pub use checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 pub use gmm::{Gmm, HostMixture};
+pub use ops::{configure_cpu_threads, split_gemm_across_threads};
 pub use phaseshift::{Mode, PhaseShift};
 pub use rollout::{RolloutConfig, Rollouts, Scenario, SceneSource, rollout};
 

@@ -1,4 +1,5 @@
-//! Fused CPU kernels for the element-wise work that dominates training on small models.
+//! Fused CPU kernels for the element-wise work that dominates training on small models, and
+//! the CPU threading policy of the matrix products.
 //!
 //! candle-nn's `leaky_relu` is five tensor operations (zeros, maximum, minimum, multiply, add),
 //! each allocating a tensor of the input's size, and its backward pass several more; on the
@@ -6,6 +7,44 @@
 //! pass forward and one pass backward. Other devices keep the composite form.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+
+/// Whether CPU matrix products may be split across threads (process-wide; split is the
+/// `gemm` crate's default, `main` turns it off).
+///
+/// candle hands each product to the `gemm` crate with rayon parallelism, which splits any
+/// product above 48·48·256 multiply-adds per block across threads. The backbone's products
+/// are thin (k, n ≤ 2·d_model), so splitting buys little and every split wakes rayon workers
+/// that then spin. On the shared two-core machine, with [`configure_cpu_threads`]' settings, a
+/// `cpu`-preset rollout (N = 6, 100 steps) took about 110 ms instead of 586 ms and a 64-window
+/// training update about 1.8 s instead of 4.5 s.
+pub fn split_gemm_across_threads(split: bool) {
+    gemm::set_threading_threshold(if split { gemm::DEFAULT_THREADING_THRESHOLD } else { usize::MAX });
+}
+
+/// The process's CPU threading for the model, unless the environment already sets it:
+/// RAYON_NUM_THREADS to the available cores, CANDLE_NUM_THREADS to 1, products unsplit.
+///
+/// candle asks for its thread count on every matrix product, and without RAYON_NUM_THREADS
+/// that re-reads /proc/cpuinfo each time (most of a `cpu`-preset rollout's wall time on the
+/// shared machine); rayon's own pool keeps every core for data-parallel work. candle splits
+/// element-wise kernels of ≥ 64 Ki elements over a pool of spinning workers sized by
+/// CANDLE_NUM_THREADS, which on two shared cores costs more than it gives, as does
+/// splitting products ([`split_gemm_across_threads`]).
+///
+/// # Safety
+/// Sets environment variables: call it before any other thread starts.
+pub unsafe fn configure_cpu_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: the caller guarantees no other thread runs.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", cores.to_string()) };
+    }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: as above.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+    split_gemm_across_threads(false);
+}
 
 /// LeakyReLU with negative slope `slope`.
 pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
