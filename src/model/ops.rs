@@ -4,7 +4,8 @@
 //! candle-nn's `leaky_relu` is five tensor operations (zeros, maximum, minimum, multiply, add),
 //! each allocating a tensor of the input's size, and its backward pass several more; on the
 //! `cpu` preset these (M, S, d) temporaries cost more than the matrix products. Here it is one
-//! pass forward and one pass backward. Other devices keep the composite form.
+//! pass forward and one pass backward, and a linear layer's bias is added in the same pass
+//! ([`bias_leaky_relu`]). Other devices keep the composite form.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
@@ -56,6 +57,63 @@ pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
 }
 
 struct LeakyRelu(f64);
+
+/// LeakyReLU(`xs` + `bias`) with negative slope `slope`, `bias` (d) broadcast over the rows
+/// of `xs` (…, d): a linear layer's bias and activation in one pass.
+pub fn bias_leaky_relu(xs: &Tensor, bias: &Tensor, slope: f64) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op2(&bias.contiguous()?, BiasLeakyRelu(slope))
+    } else {
+        candle_nn::ops::leaky_relu(&xs.broadcast_add(bias)?, slope)
+    }
+}
+
+struct BiasLeakyRelu(f64);
+
+fn bias_leaky<T>(xs: &[T], bias: &[T], slope: T) -> Vec<T>
+where
+    T: Copy + Default + PartialOrd + std::ops::Add<Output = T> + std::ops::Mul<Output = T>,
+{
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(bias.len()) {
+        out.extend(row.iter().zip(bias).map(|(&x, &b)| {
+            let v = x + b;
+            if v > T::default() { v } else { v * slope }
+        }));
+    }
+    out
+}
+
+impl CustomOp2 for BiasLeakyRelu {
+    fn name(&self) -> &'static str {
+        "bias-leaky-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = l2.shape().elem_count();
+        if l1.shape().dims().last() != Some(&d) {
+            candle_core::bail!("bias_leaky_relu: bias of {d} for input {:?}", l1.shape());
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(b)) => {
+                CpuStorage::F32(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0 as f32))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(b)) => {
+                CpuStorage::F64(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0))
+            }
+            _ => candle_core::bail!("bias_leaky_relu: unsupported or mismatched dtypes"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    /// The output has the sign of x + b (the slope is positive), so the mask comes from it.
+    fn bwd(&self, _xs: &Tensor, bias: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = res.apply_op2_no_bwd(&grad_res.contiguous()?, &LeakyReluGrad(self.0))?;
+        let d = bias.elem_count();
+        let grad_bias = grad.reshape((grad.elem_count() / d, d))?.sum(0)?;
+        Ok((Some(grad), Some(grad_bias)))
+    }
+}
 
 fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {

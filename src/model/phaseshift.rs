@@ -59,6 +59,17 @@ fn apply(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
     out.reshape(shape)
 }
 
+/// LeakyReLU(`layer`(`xs`)) over the last dimension, the bias added in the activation's pass.
+fn apply_leaky(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
+    match layer.bias() {
+        Some(bias) => {
+            let unbiased = Linear::new(layer.weight().clone(), None);
+            super::ops::bias_leaky_relu(&apply(&unbiased, xs)?, bias, LEAKY_SLOPE)
+        }
+        None => super::ops::leaky_relu(&apply(layer, xs)?, LEAKY_SLOPE),
+    }
+}
+
 /// Softmax over `dim`, differentiable.
 fn softmax(xs: &Tensor, dim: usize) -> Result<Tensor> {
     let max = xs.max_keepdim(dim)?.detach();
@@ -101,8 +112,7 @@ impl Tokenizer {
 
     /// φ(x) over the last dimension.
     pub fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let h = super::ops::leaky_relu(&apply(&self.linear, xs)?, LEAKY_SLOPE)?;
-        mode.dropout(h, self.dropout)
+        mode.dropout(apply_leaky(&self.linear, xs)?, self.dropout)
     }
 }
 
@@ -189,7 +199,7 @@ impl CrossAttentionLayer {
         let a = mode.dropout(self.attention.forward(x, kv, bias)?, self.dropout)?;
         let x = self.norm1.forward(&(x + a)?)?;
         let Some((fin, fout)) = &self.ffn else { return Ok(x) };
-        let f = fout.forward(&super::ops::leaky_relu(&fin.forward(&x)?, LEAKY_SLOPE)?)?;
+        let f = fout.forward(&apply_leaky(fin, &x)?)?;
         let f = mode.dropout(f, self.dropout)?;
         self.norm2.forward(&(x + f)?)
     }
@@ -289,8 +299,7 @@ impl TemporalDecoder {
 
     /// RPE^{t,τ} for (Q, W, RPE_FEATURES) relative poses → (Q, W, d).
     pub fn rpe(&self, relative: &Tensor) -> Result<Tensor> {
-        let h = super::ops::leaky_relu(&apply(&self.rpe_in, relative)?, LEAKY_SLOPE)?;
-        apply(&self.rpe_out, &h)
+        apply(&self.rpe_out, &apply_leaky(&self.rpe_in, relative)?)
     }
 
     /// `query` (Q, d) = e_t; `history` (Q, W, d) = e_τ newest first; `relative` (Q, W, 5);
