@@ -114,8 +114,8 @@ impl ModelConfig {
     pub const PRESETS: [&'static str; 3] = ["paper", "cpu", "tiny"];
 
     /// Forward multiply-add FLOPs (2 per MAC, matrix products only) of the spatial encoder for
-    /// one scene-step: tokenizers, then per layer the query, key/value (over every key slot),
-    /// score, weighted-sum, output and feed-forward products.
+    /// one scene-step as executed: tokenizers, then per layer the products of the folded
+    /// attention (see [`phaseshift::Attention::forward`]) and the feed-forward block.
     pub fn spatial_flops_per_step(&self) -> f64 {
         use crate::harmonize::*;
         let d = self.d_model as f64;
@@ -130,7 +130,7 @@ impl ModelConfig {
                 + (nb + pd + lanes + stops) * pose
                 + lanes * (LANE_TOKEN as f64 - pose)
                 + stops * (STOP_TOKEN as f64 - pose));
-        tokenizers + self.spatial_layers as f64 * self.layer_flops(keys)
+        tokenizers + self.spatial_layers as f64 * self.layer_flops(keys, self.spatial_heads)
     }
 
     /// Forward FLOPs of the temporal decoder and GMM head for one query over a full window.
@@ -139,13 +139,17 @@ impl ModelConfig {
         let w = self.history_steps as f64;
         let rpe = w * (2.0 * batch::RPE_FEATURES as f64 * d + 2.0 * d * d);
         let head = 2.0 * d * 5.0 * self.mixtures as f64;
-        rpe + self.temporal_layers as f64 * self.layer_flops(w) + head
+        rpe + self.temporal_layers as f64 * self.layer_flops(w, self.temporal_heads) + head
     }
 
-    fn layer_flops(&self, keys: f64) -> f64 {
+    /// One attention layer over `keys` slots for one query: the query projection, its fold
+    /// into key space (q_h W_k,h), scores and weighted sum per head over d-wide slots, the value
+    /// and output projections, the feed-forward block. The textbook form would instead project
+    /// every slot's key and value (4 · keys · d² instead of 4 · heads · keys · d + 2 d²).
+    fn layer_flops(&self, keys: f64, heads: usize) -> f64 {
         let d = self.d_model as f64;
         let ffn = 4.0 * d * d * self.ffn_mult as f64;
-        2.0 * d * d + 4.0 * keys * d * d + 4.0 * keys * d + 2.0 * d * d + ffn
+        4.0 * 2.0 * d * d + 4.0 * heads as f64 * keys * d + ffn
     }
 
     /// Forward FLOPs of one rollout of `samples` samples over `steps` steps from a full

@@ -466,29 +466,41 @@ fn checkpoints_round_trip() {
     assert_eq!(rollouts(&model, &h, &ws, 1, 5).trajectories, rollouts(&loaded, &h, &ws, 1, 5).trajectories);
 }
 
-/// Forward FLOPs and wall time of one `cpu`-preset rollout, N = 6, 100 steps (not a test of
-/// behaviour: run with `--ignored --nocapture`).
+/// Forward FLOPs and wall time of `cpu`-preset rollouts, N = 6, 100 steps, of 1 and of 32
+/// targets together (not a test of behaviour: run with `--ignored --nocapture`, and with
+/// RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 as `main` sets them).
 #[test]
 #[ignore]
 fn cpu_rollout_timing() {
+    super::split_gemm_across_threads(false);
     let s = site(9);
     let h = Harmonizer::new(&s.recording, &s.map, HarmonizeConfig::default());
     let cfg = ModelConfig::cpu();
-    let ws: Vec<_> = windows(&h, &s.recording, cfg.history_steps, 50, |_| true).into_iter().take(1).collect();
+    let ws: Vec<_> = windows(&h, &s.recording, cfg.history_steps, 50, |_| true);
     let (model, _) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
-    let scenario = Scenario { tokens: &ws[0].tokens, poses: &ws[0].poses, step: ws[0].step };
-    let track = ws[0].track;
-    let mut source = |_: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(track), out);
-    let rc = RolloutConfig { samples: 6, horizon: 100, seed: 0, ..RolloutConfig::default() };
-    rollout(&model, &[scenario], &rc, &mut source).unwrap(); // warm-up
-    let runs = 5;
-    let t0 = std::time::Instant::now();
-    for seed in 0..runs {
-        rollout(&model, &[scenario], &RolloutConfig { seed, ..rc.clone() }, &mut source).unwrap();
+    for targets in [1, 32] {
+        let picked: Vec<&OwnedWindow> = ws.iter().cycle().take(targets).collect();
+        let scenarios: Vec<Scenario> =
+            picked.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
+        let mut source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
+            h.tokens_at_pose(pose, step, Some(picked[si].track), out)
+        };
+        let rc = RolloutConfig { samples: 6, horizon: 100, seed: 0, ..RolloutConfig::default() };
+        rollout(&model, &scenarios, &rc, &mut source).unwrap(); // warm-up
+        let runs = 3;
+        let t0 = std::time::Instant::now();
+        for seed in 0..runs {
+            rollout(&model, &scenarios, &RolloutConfig { seed, ..rc.clone() }, &mut source).unwrap();
+        }
+        let secs = t0.elapsed().as_secs_f64() / runs as f64;
+        let flops = targets as f64 * cfg.rollout_flops(6, 100);
+        eprintln!(
+            "cpu preset rollout of {targets} targets, N=6 H=100: {:.3} GFLOP forward, {:.1} ms wall ({:.2} GFLOP/s)",
+            flops / 1e9,
+            secs * 1e3,
+            flops / secs / 1e9
+        );
     }
-    let secs = t0.elapsed().as_secs_f64() / runs as f64;
-    let flops = cfg.rollout_flops(6, 100);
-    eprintln!("cpu preset rollout N=6 H=100: {:.3} GFLOP forward, {:.1} ms wall ({:.2} GFLOP/s)", flops / 1e9, secs * 1e3, flops / secs / 1e9);
 }
 
 #[test]
@@ -525,10 +537,12 @@ fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
 }
 
 /// Wall time of the pieces of one `cpu`-preset training update, batch 64 windows of 40 steps
-/// (not a test of behaviour: run with `--ignored --nocapture`).
+/// (not a test of behaviour: run with `--ignored --nocapture`, and with RAYON_NUM_THREADS=2
+/// CANDLE_NUM_THREADS=1 as `main` sets them).
 #[test]
 #[ignore]
 fn cpu_train_step_timing() {
+    super::split_gemm_across_threads(false);
     let s = site(9);
     let h = Harmonizer::new(&s.recording, &s.map, HarmonizeConfig::default());
     let cfg = ModelConfig::cpu();
