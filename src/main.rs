@@ -212,6 +212,19 @@ enum BenchCommand {
         #[arg(long)]
         digest: bool,
     },
+    /// Time the model per preset on synthetic scenes: rollout latency (one target, N = 6,
+    /// 10 s) and batch-32 throughput, training windows/s, FLOPs against the machine's GEMM rate.
+    Perf {
+        /// Comma-separated presets.
+        #[arg(long, value_delimiter = ',', default_value = "tiny,cpu,paper")]
+        presets: Vec<String>,
+        /// Timed batch-1 rollouts per preset (a fifth of them for the paper preset).
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the paper's site table measured from generated recordings.
     Stats {
         /// Directory written by `bench generate`.
@@ -336,6 +349,14 @@ fn main() -> anyhow::Result<()> {
                             r.tokens_digest.as_deref().unwrap_or("-")
                         );
                     }
+                }
+            }
+            BenchCommand::Perf { presets, runs, json } => {
+                let figures = bench::perf::measure(&presets, runs)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&figures)?);
+                } else {
+                    print!("{}", figures.to_markdown());
                 }
             }
             BenchCommand::Stats { dir, json } => {

@@ -1,0 +1,225 @@
+//! `phaseshift bench perf`: rollout latency and throughput, training throughput, FLOPs and the
+//! machine's own GEMM rate, per preset, on synthetic scenes.
+//!
+//! The network's cost depends on the token slots, not on their values, so the scenes are
+//! synthetic (every slot present, features drawn from a seed) and replayed by a source that
+//! ignores the generated pose: the figures time the model, not the harmonizer (which `bench
+//! harmonize` times). Weights are a fresh initialisation of the preset.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Result, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::harmonize::{Pose, SceneTokens};
+use crate::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout};
+use crate::train::adam::Adam;
+
+/// Samples N per target of the timed rollouts.
+pub const SAMPLES: usize = 6;
+/// Generated steps of the timed rollouts (10 s at 10 Hz).
+pub const HORIZON_STEPS: usize = 100;
+/// Targets of the throughput rollout.
+pub const BATCH_TARGETS: usize = 32;
+/// Windows per timed training update (the `cpu` budget's batch).
+pub const TRAIN_WINDOWS: usize = 32;
+/// Poses per training window (20 observed + 20 future steps).
+pub const TRAIN_WINDOW_STEPS: usize = 40;
+
+/// The figures of one preset.
+#[derive(Debug, Clone, Serialize)]
+pub struct PresetFigures {
+    /// Preset name.
+    pub preset: String,
+    /// Median latency of one target's rollout (N samples, H steps), milliseconds.
+    pub rollout_batch1_p50_ms: f64,
+    /// 95th-percentile latency of the same, milliseconds.
+    pub rollout_batch1_p95_ms: f64,
+    /// Wall time of one rollout of [`BATCH_TARGETS`] targets together, milliseconds.
+    pub rollout_batch32_ms: f64,
+    /// Targets rolled out per second at batch 32.
+    pub rollout_batch32_targets_per_s: f64,
+    /// Forward FLOPs of one target's rollout as executed (folded attention), GFLOP.
+    pub rollout_gflop: f64,
+    /// Achieved rate of the batch-32 rollout, GFLOP/s.
+    pub rollout_gflops: f64,
+    /// Achieved rate as a share of [`Figures::gemm_peak_gflops`].
+    pub rollout_share_of_gemm_peak: f64,
+    /// Training windows per second (forward, backward and Adam update of
+    /// [`TRAIN_WINDOWS`]-window batches).
+    pub train_windows_per_s: f64,
+    /// The machine's measured single-precision GEMM rate, GFLOP/s (repeated per preset).
+    pub gemm_peak_gflops: f64,
+    /// Peak resident memory of the process after this preset, MiB.
+    pub peak_rss_mib: f64,
+}
+
+/// Everything `bench perf` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct Figures {
+    /// Best rate of a 1024³ f32 matrix product through candle, every core, GFLOP/s.
+    pub gemm_peak_gflops: f64,
+    /// The same on one thread, GFLOP/s.
+    pub gemm_single_thread_gflops: f64,
+    /// Per preset, in the order asked.
+    pub presets: Vec<PresetFigures>,
+}
+
+/// Best rate of `reps` products of two `n`×`n` f32 matrices, GFLOP/s.
+fn gemm_gflops(n: usize, reps: usize) -> Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
+    a.matmul(&b)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        a.matmul(&b)?;
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (n as f64).powi(3) / best / 1e9)
+}
+
+/// Peak resident set of this process (VmHWM), MiB; 0 where /proc is unavailable.
+pub fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// A scene with every slot present and features in [−1, 1).
+fn synthetic_scene(rng: &mut ChaCha8Rng) -> SceneTokens {
+    let mut s = SceneTokens::default();
+    let mut fill = |xs: &mut [f32]| xs.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+    fill(&mut s.ego);
+    s.neighbors.iter_mut().for_each(|t| fill(t));
+    s.pedestrians.iter_mut().for_each(|t| fill(t));
+    s.lanes.iter_mut().flatten().for_each(|t| fill(t));
+    s.stop_lines.iter_mut().for_each(|t| fill(t));
+    s.neighbor_mask.fill(true);
+    s.pedestrian_mask.fill(true);
+    s.lane_mask.iter_mut().for_each(|m| m.fill(true));
+    s.stop_line_mask.fill(true);
+    s
+}
+
+/// `steps` scenes and poses of an ego driving straight at 10 m/s, from `seed`.
+fn synthetic_track(steps: usize, seed: u64) -> (Vec<SceneTokens>, Vec<Pose>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let tokens = (0..steps).map(|_| synthetic_scene(&mut rng)).collect();
+    let poses = (0..steps).map(|k| Pose { x_m: k as f64, y_m: 0.0, heading_rad: 0.0 }).collect();
+    (tokens, poses)
+}
+
+/// Wall seconds of each of `runs` rollouts of `targets` targets.
+fn time_rollouts(model: &PhaseShift, targets: usize, runs: usize) -> Result<Vec<f64>> {
+    let w = model.config.history_steps;
+    let tracks: Vec<_> = (0..targets).map(|i| synthetic_track(w, i as u64)).collect();
+    let replay: Vec<SceneTokens> = tracks.iter().map(|(t, _)| t[w - 1]).collect();
+    let scenarios: Vec<Scenario> =
+        tracks.iter().map(|(tokens, poses)| Scenario { tokens, poses, step: 0 }).collect();
+    let mut source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
+    let cfg = RolloutConfig { samples: SAMPLES, horizon: HORIZON_STEPS, ..RolloutConfig::default() };
+    rollout(model, &scenarios, &RolloutConfig { horizon: 2, ..cfg.clone() }, &mut source)?; // warm-up
+    (0..runs)
+        .map(|seed| {
+            let t0 = Instant::now();
+            rollout(model, &scenarios, &RolloutConfig { seed: seed as u64, ..cfg.clone() }, &mut source)?;
+            Ok(t0.elapsed().as_secs_f64())
+        })
+        .collect()
+}
+
+/// Training windows per second over `updates` timed updates (after one untimed).
+fn train_windows_per_s(cfg: &ModelConfig, updates: usize) -> Result<f64> {
+    let (model, varmap) = PhaseShift::init(cfg, 0, DType::F32, &Device::Cpu)?;
+    let mut adam = Adam::new(&varmap)?;
+    let tracks: Vec<_> = (0..TRAIN_WINDOWS).map(|i| synthetic_track(TRAIN_WINDOW_STEPS, 1000 + i as u64)).collect();
+    let windows: Vec<Window> = tracks
+        .iter()
+        .map(|(tokens, poses)| Window { tokens: &tokens[..TRAIN_WINDOW_STEPS - 1], poses, valid: None })
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut step = || -> Result<()> {
+        let batch = Batch::new(&windows, cfg, DType::F32, &Device::Cpu)?;
+        let loss = model.loss(&batch, &mut Mode::Train(&mut rng))?;
+        adam.update(&loss.backward()?, 1e-4)
+    };
+    step()?;
+    let t0 = Instant::now();
+    for _ in 0..updates {
+        step()?;
+    }
+    Ok((updates * TRAIN_WINDOWS) as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// The `q`-quantile of `xs` (nearest rank).
+fn quantile(xs: &[f64], q: f64) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+/// Measures `presets` (names of [`ModelConfig::preset`]) with `runs` batch-1 rollouts each.
+pub fn measure(presets: &[String], runs: usize) -> anyhow::Result<Figures> {
+    crate::model::split_gemm_across_threads(true);
+    let gemm_peak_gflops = gemm_gflops(1024, 5)?;
+    crate::model::split_gemm_across_threads(false);
+    let gemm_single_thread_gflops = gemm_gflops(1024, 3)?;
+    let mut rows = Vec::new();
+    for name in presets {
+        let cfg = ModelConfig::preset(name).ok_or_else(|| anyhow::anyhow!("unknown preset {name}"))?;
+        let (model, _) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu)?;
+        let big = cfg.d_model >= 256;
+        let batch1 = time_rollouts(&model, 1, if big { runs.div_ceil(5) } else { runs }.max(1))?;
+        let batch32 = time_rollouts(&model, BATCH_TARGETS, 1)?[0];
+        let flops = cfg.rollout_flops(SAMPLES, HORIZON_STEPS);
+        let rollout_gflops = BATCH_TARGETS as f64 * flops / batch32 / 1e9;
+        rows.push(PresetFigures {
+            preset: name.clone(),
+            rollout_batch1_p50_ms: quantile(&batch1, 0.5) * 1e3,
+            rollout_batch1_p95_ms: quantile(&batch1, 0.95) * 1e3,
+            rollout_batch32_ms: batch32 * 1e3,
+            rollout_batch32_targets_per_s: BATCH_TARGETS as f64 / batch32,
+            rollout_gflop: flops / 1e9,
+            rollout_gflops,
+            rollout_share_of_gemm_peak: rollout_gflops / gemm_peak_gflops,
+            train_windows_per_s: train_windows_per_s(&cfg, if big { 1 } else { 5 })?,
+            gemm_peak_gflops,
+            peak_rss_mib: peak_rss_mib(),
+        });
+    }
+    Ok(Figures { gemm_peak_gflops, gemm_single_thread_gflops, presets: rows })
+}
+
+impl Figures {
+    /// The figures as a Markdown table.
+    pub fn to_markdown(&self) -> String {
+        let mut s = format!(
+            "GEMM 1024³ f32: {:.1} GFLOP/s on every core, {:.1} on one thread\n\n",
+            self.gemm_peak_gflops, self.gemm_single_thread_gflops
+        );
+        s.push_str("| preset | rollout batch 1 p50 / p95 ms | batch 32 ms | targets/s | GFLOP per rollout | GFLOP/s at batch 32 | share of GEMM peak | training windows/s | peak RSS MiB |\n");
+        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+        for r in &self.presets {
+            s.push_str(&format!(
+                "| {} | {:.1} / {:.1} | {:.0} | {:.1} | {:.3} | {:.1} | {:.0} % | {:.1} | {:.0} |\n",
+                r.preset,
+                r.rollout_batch1_p50_ms,
+                r.rollout_batch1_p95_ms,
+                r.rollout_batch32_ms,
+                r.rollout_batch32_targets_per_s,
+                r.rollout_gflop,
+                r.rollout_gflops,
+                100.0 * r.rollout_share_of_gemm_peak,
+                r.train_windows_per_s,
+                r.peak_rss_mib
+            ));
+        }
+        s
+    }
+}
