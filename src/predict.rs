@@ -472,7 +472,7 @@ fn observed_nll(model: &PhaseShift, recording: &Recording, map: &SceneMap, track
     let len = recording.tracks[track].samples.len();
     let (tokens, poses) = observed_window(&h, track, len - future - w, w + future)?;
     let batch = Batch::new(&[Window { tokens: &tokens, poses: &poses, valid: None }], &model.config, model.dtype(), model.device())?;
-    model.loss(&batch, &mut Mode::Eval)?.to_dtype(DType::F64)?.to_scalar::<f64>()
+    model.loss(&batch, &mut Mode::Infer)?.to_dtype(DType::F64)?.to_scalar::<f64>()
 }
 
 /// Loads a checkpoint's model for serving: CPU, f32 (or the first CUDA device with the
@@ -514,7 +514,7 @@ pub fn validation_nll(
     for chunk in owned.chunks(16) {
         let views: Vec<Window> = chunk.iter().map(|(t, p)| Window { tokens: t, poses: p, valid: None }).collect();
         let batch = Batch::new(&views, &model.config, model.dtype(), model.device())?;
-        let loss = model.loss(&batch, &mut Mode::Eval)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let loss = model.loss(&batch, &mut Mode::Infer)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         total += loss * chunk.len() as f64;
         count += chunk.len();
     }

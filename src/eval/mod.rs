@@ -268,7 +268,7 @@ pub fn coverage(model: &PhaseShift, windows: &[TokenWindow], draws: usize, seed:
     for chunk in windows.chunks(64) {
         let views: Vec<_> = chunk.iter().map(TokenWindow::view).collect();
         let batch = Batch::new(&views, &model.config, DType::F32, &Device::Cpu)?;
-        let mixture = model.forward(&batch, &mut crate::model::Mode::Eval)?.to_host()?;
+        let mixture = model.forward(&batch, &mut crate::model::Mode::Infer)?.to_host()?;
         let targets = batch.targets.to_dtype(DType::F64)?.to_vec2::<f64>()?;
         let mask = batch.target_mask.to_dtype(DType::F64)?.to_vec1::<f64>()?;
         for (row, target) in targets.iter().enumerate() {

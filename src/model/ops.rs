@@ -5,7 +5,9 @@
 //! each allocating a tensor of the input's size, and its backward pass several more; on the
 //! `cpu` preset these (M, S, d) temporaries cost more than the matrix products. Here it is one
 //! pass forward and one pass backward, and a linear layer's bias is added in the same pass
-//! ([`bias_leaky_relu`]). Other devices keep the composite form.
+//! ([`bias_leaky_relu`]). Inference, which needs no backward pass, also gets one-pass softmax
+//! and layer norm ([`softmax_last_dim`], [`layer_norm`]), on the calling thread (candle-nn's
+//! fused ones hand every call to rayon). Other devices keep the composite forms.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
@@ -45,6 +47,103 @@ pub unsafe fn configure_cpu_threads() {
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
     split_gemm_across_threads(false);
+}
+
+/// Softmax over the last dimension, one pass per row, no backward pass.
+pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
+    } else {
+        candle_nn::ops::softmax_last_dim(xs)
+    }
+}
+
+struct SoftmaxLastDim;
+
+fn softmax_rows<T: num_traits::Float>(xs: &[T], width: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(width) {
+        let max = row.iter().copied().fold(T::neg_infinity(), T::max);
+        let start = out.len();
+        out.extend(row.iter().map(|&x| (x - max).exp()));
+        let sum = out[start..].iter().copied().fold(T::zero(), |a, b| a + b);
+        out[start..].iter_mut().for_each(|v| *v = *v / sum);
+    }
+    out
+}
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let width = *layout.shape().dims().last().unwrap_or(&1);
+        let out = match storage {
+            CpuStorage::F32(s) => CpuStorage::F32(softmax_rows(contiguous(s, layout)?, width)),
+            CpuStorage::F64(s) => CpuStorage::F64(softmax_rows(contiguous(s, layout)?, width)),
+            _ => candle_core::bail!("softmax: unsupported dtype"),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+}
+
+/// Layer normalisation over the last dimension (the arithmetic of
+/// `candle_nn::ops::layer_norm_slow`), one pass per row, no backward pass.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &LayerNorm(eps))
+    } else {
+        candle_nn::ops::layer_norm_slow(xs, weight, bias, eps as f32)
+    }
+}
+
+struct LayerNorm(f64);
+
+fn layer_norm_rows<T: num_traits::Float>(xs: &[T], weight: &[T], bias: &[T], eps: T) -> Vec<T> {
+    let width = weight.len();
+    let n = T::from(width).expect("a width fits the float type");
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(width) {
+        let mean = row.iter().copied().fold(T::zero(), |a, b| a + b) / n;
+        let var = row.iter().fold(T::zero(), |a, &x| a + (x - mean) * (x - mean)) / n;
+        let scale = (var + eps).sqrt();
+        out.extend(row.iter().zip(weight).zip(bias).map(|((&x, &w), &b)| (x - mean) / scale * w + b));
+    }
+    out
+}
+
+impl candle_core::CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape().dims().last() != Some(&l2.shape().elem_count()) {
+            candle_core::bail!("layer_norm: weight of {:?} for input {:?}", l2.shape(), l1.shape());
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(layer_norm_rows(
+                contiguous(x, l1)?,
+                contiguous(w, l2)?,
+                contiguous(b, l3)?,
+                self.0 as f32,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                CpuStorage::F64(layer_norm_rows(contiguous(x, l1)?, contiguous(w, l2)?, contiguous(b, l3)?, self.0))
+            }
+            _ => candle_core::bail!("layer_norm: unsupported or mismatched dtypes"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
 }
 
 /// LeakyReLU with negative slope `slope`.
@@ -118,7 +217,7 @@ impl CustomOp2 for BiasLeakyRelu {
 fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
-        None => candle_core::bail!("leaky_relu needs a contiguous input"),
+        None => candle_core::bail!("a fused kernel needs a contiguous input"),
     }
 }
 

@@ -24,15 +24,24 @@ const LEAKY_SLOPE: f64 = 0.01;
 /// Layer-norm epsilon.
 const NORM_EPS: f64 = 1e-5;
 
-/// Whether a forward pass trains (dropout drawn from the given generator) or evaluates.
+/// Whether a forward pass trains (dropout drawn from the given generator), evaluates, or
+/// infers.
 pub enum Mode<'a> {
     /// No dropout.
     Eval,
+    /// No dropout and no backward pass: softmax and layer norm in one-pass kernels (the
+    /// rollout, validation and serving). Equal to [`Mode::Eval`] up to rounding.
+    Infer,
     /// Dropout masks drawn from this generator (deterministic for a seed).
     Train(&'a mut ChaCha8Rng),
 }
 
 impl Mode<'_> {
+    /// Whether no backward pass will be asked for.
+    fn infers(&self) -> bool {
+        matches!(self, Mode::Infer)
+    }
+
     /// Inverted dropout of `xs` with probability `p`.
     fn dropout(&mut self, xs: Tensor, p: f32) -> Result<Tensor> {
         match self {
@@ -92,8 +101,12 @@ impl Norm {
         })
     }
 
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, NORM_EPS as f32)
+    fn forward(&self, xs: &Tensor, mode: &Mode) -> Result<Tensor> {
+        if mode.infers() {
+            super::ops::layer_norm(xs, &self.weight, &self.bias, NORM_EPS)
+        } else {
+            candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, NORM_EPS as f32)
+        }
     }
 }
 
@@ -146,14 +159,16 @@ impl Attention {
     /// the softmax; Σ_s p_s v_s = W_v,h (Σ_s p_s x_s) + b_v,h since Σ_s p_s = 1. The result is
     /// the same attention, computed with batched products over (M, h, d) instead of
     /// elementwise work over (M, S, d) per projection.
-    pub fn forward(&self, query: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    /// `mode` only picks the kernels (attention dropout is the caller's).
+    pub fn forward(&self, query: &Tensor, kv: &Tensor, bias: &Tensor, mode: &Mode) -> Result<Tensor> {
         let (m, _, d) = kv.dims3()?;
         let (h, dh) = (self.heads, d / self.heads);
         let per_head = |w: &Tensor| w.reshape((h, dh, d)); // rows of W grouped by head
         let q = self.q.forward(query)?.reshape((m, h, dh))?.transpose(0, 1)?.contiguous()?; // (h, M, dh)
         let q_folded = q.matmul(&per_head(self.k.weight())?)?.transpose(0, 1)?.contiguous()?; // (M, h, d)
         let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? / (dh as f64).sqrt())?; // (M, h, S)
-        let p = softmax(&scores.broadcast_add(&bias.unsqueeze(1)?)?, 2)?;
+        let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
+        let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
         let context = p.matmul(kv)?.transpose(0, 1)?.contiguous()?; // (h, M, d)
         let out = context.matmul(&per_head(self.v.weight())?.transpose(1, 2)?)?; // (h, M, dh)
         let mut out = out.transpose(0, 1)?.reshape((m, d))?;
@@ -196,12 +211,13 @@ impl CrossAttentionLayer {
 
     /// `x` (M, d) attends over `kv` (M, S, d) with additive `bias` (M, S).
     pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let a = mode.dropout(self.attention.forward(x, kv, bias)?, self.dropout)?;
-        let x = self.norm1.forward(&(x + a)?)?;
+        let a = self.attention.forward(x, kv, bias, mode)?;
+        let a = mode.dropout(a, self.dropout)?;
+        let x = self.norm1.forward(&(x + a)?, mode)?;
         let Some((fin, fout)) = &self.ffn else { return Ok(x) };
         let f = fout.forward(&apply_leaky(fin, &x)?)?;
         let f = mode.dropout(f, self.dropout)?;
-        self.norm2.forward(&(x + f)?)
+        self.norm2.forward(&(x + f)?, mode)
     }
 }
 

@@ -97,12 +97,25 @@ pub struct Rollouts {
 /// Index of the speed and yaw-rate fields of an agent descriptor.
 const SPEED: usize = AgentClass::ALL.len();
 
-/// Rolls every scenario out `cfg.samples` times for `cfg.horizon` steps.
+/// Rolls every scenario out `cfg.samples` times for `cfg.horizon` steps, with the inference
+/// kernels ([`Mode::Infer`]).
 pub fn rollout<S: SceneSource + ?Sized>(
     model: &PhaseShift,
     scenarios: &[Scenario<'_>],
     cfg: &RolloutConfig,
     source: &mut S,
+) -> Result<Rollouts> {
+    rollout_in(model, scenarios, cfg, source, Mode::Infer)
+}
+
+/// [`rollout`] with the kernels of `mode` ([`Mode::Infer`] or the differentiable
+/// [`Mode::Eval`]; the tests compare the two).
+pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
+    model: &PhaseShift,
+    scenarios: &[Scenario<'_>],
+    cfg: &RolloutConfig,
+    source: &mut S,
+    mut mode: Mode<'_>,
 ) -> Result<Rollouts> {
     let mcfg = &model.config;
     let (w, d, n) = (mcfg.history_steps, mcfg.d_model, cfg.samples);
@@ -121,7 +134,6 @@ pub fn rollout<S: SceneSource + ?Sized>(
         }
     }
     let (device, dtype) = (model.device().clone(), model.dtype());
-    let mut mode = Mode::Eval;
 
     // Encode each scenario's observed history once.
     let used: Vec<&[SceneTokens]> = scenarios.iter().map(|s| &s.tokens[s.tokens.len().saturating_sub(w)..]).collect();

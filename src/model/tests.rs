@@ -359,6 +359,33 @@ fn seeded_rollouts_are_reproducible() {
     assert_eq!(rollouts(&again, &h, &ws, 42, 12).trajectories, a.trajectories);
 }
 
+/// The inference kernels (one-pass softmax and layer norm) give the differentiable kernels'
+/// mixtures within 1e-5 and, drawing the same samples, rollouts within 1e-4 m.
+#[test]
+fn inference_kernels_equal_the_differentiable_ones() {
+    let s = site(9);
+    let h = Harmonizer::new(&s.recording, &s.map, HarmonizeConfig::default());
+    let cfg = ModelConfig::cpu();
+    let (model, _) = PhaseShift::init(&cfg, 4, DType::F32, &Device::Cpu).unwrap();
+    let ws: Vec<_> = windows(&h, &s.recording, 30, 11, |_| true).into_iter().take(4).collect();
+    let b = batch(&ws, &cfg, DType::F32);
+    let fast = model.forward(&b, &mut Mode::Infer).unwrap().to_host().unwrap();
+    let slow = model.forward(&b, &mut Mode::Eval).unwrap().to_host().unwrap();
+    for (f, s) in [(&fast.logits, &slow.logits), (&fast.mu, &slow.mu), (&fast.log_sigma, &slow.log_sigma)] {
+        let worst = f.iter().zip(s).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-5, "mixture parameters differ by {worst}");
+    }
+    let ws: Vec<_> = windows(&h, &s.recording, cfg.history_steps, 50, |_| true).into_iter().take(2).collect();
+    let scenarios: Vec<Scenario> = ws.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
+    let mut source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(ws[si].track), out);
+    let rc = RolloutConfig { samples: 3, horizon: 30, seed: 5, ..RolloutConfig::default() };
+    let fast = rollout(&model, &scenarios, &rc, &mut source).unwrap();
+    let slow = super::rollout::rollout_in(&model, &scenarios, &rc, &mut source, Mode::Eval).unwrap();
+    for (a, b) in fast.trajectories.iter().flatten().flatten().zip(slow.trajectories.iter().flatten().flatten()) {
+        assert!((a.x_m - b.x_m).abs() < 1e-4 && (a.y_m - b.y_m).abs() < 1e-4, "{a:?} vs {b:?}");
+    }
+}
+
 // ---------------------------------------------------------------- training
 
 /// NLL of `targets` under one diagonal Gaussian fitted to `fit` (maximum likelihood).
@@ -600,7 +627,7 @@ fn folded_attention_case(dtype: DType) {
     bias[3] = -1e9;
     bias[s + 1] = -1e9;
     let bias = Tensor::from_vec(bias, (m, s), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
-    let got = attention.forward(query.as_tensor(), kv.as_tensor(), &bias).unwrap();
+    let got = attention.forward(query.as_tensor(), kv.as_tensor(), &bias, &Mode::Eval).unwrap();
 
     let vars = varmap.data().lock().unwrap();
     let lin = |name: &str| {

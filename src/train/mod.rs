@@ -131,7 +131,7 @@ pub fn mean_nll(model: &PhaseShift, windows: &[&TokenWindow], batch_size: usize)
         let views: Vec<_> = chunk.iter().map(|w| w.view()).collect();
         let batch = Batch::new(&views, &model.config, model.dtype(), model.device())?;
         let n = scalar(&batch.target_mask.sum_all()?)?;
-        total += scalar(&model.loss(&batch, &mut Mode::Eval)?)? * n;
+        total += scalar(&model.loss(&batch, &mut Mode::Infer)?)? * n;
         count += n;
     }
     Ok(if count > 0.0 { total / count } else { f64::NAN })
