@@ -1,11 +1,150 @@
-//! Fused CPU kernels for the element-wise work that dominates training on small models.
+//! Fused CPU kernels for the element-wise work that dominates training on small models, and
+//! the CPU threading policy of the matrix products.
 //!
 //! candle-nn's `leaky_relu` is five tensor operations (zeros, maximum, minimum, multiply, add),
 //! each allocating a tensor of the input's size, and its backward pass several more; on the
 //! `cpu` preset these (M, S, d) temporaries cost more than the matrix products. Here it is one
-//! pass forward and one pass backward. Other devices keep the composite form.
+//! pass forward and one pass backward, and a linear layer's bias is added in the same pass
+//! ([`bias_leaky_relu`]). Inference, which needs no backward pass, also gets one-pass softmax
+//! and layer norm ([`softmax_last_dim`], [`layer_norm`]), on the calling thread (candle-nn's
+//! fused ones hand every call to rayon). Other devices keep the composite forms.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+
+/// Whether CPU matrix products may be split across threads (process-wide; split is the
+/// `gemm` crate's default, `main` turns it off).
+///
+/// candle hands each product to the `gemm` crate with rayon parallelism, which splits any
+/// product above 48·48·256 multiply-adds per block across threads. The backbone's products
+/// are thin (k, n ≤ 2·d_model), so splitting buys little and every split wakes rayon workers
+/// that then spin. On the shared two-core machine, with [`configure_cpu_threads`]' settings, a
+/// `cpu`-preset rollout (N = 6, 100 steps) took about 110 ms instead of 586 ms and a 64-window
+/// training update about 1.8 s instead of 4.5 s.
+pub fn split_gemm_across_threads(split: bool) {
+    gemm::set_threading_threshold(if split { gemm::DEFAULT_THREADING_THRESHOLD } else { usize::MAX });
+}
+
+/// The process's CPU threading for the model, unless the environment already sets it:
+/// RAYON_NUM_THREADS to the available cores, CANDLE_NUM_THREADS to 1, products unsplit.
+///
+/// candle asks for its thread count on every matrix product, and without RAYON_NUM_THREADS
+/// that re-reads /proc/cpuinfo each time (most of a `cpu`-preset rollout's wall time on the
+/// shared machine); rayon's own pool keeps every core for data-parallel work. candle splits
+/// element-wise kernels of ≥ 64 Ki elements over a pool of spinning workers sized by
+/// CANDLE_NUM_THREADS, which on two shared cores costs more than it gives, as does
+/// splitting products ([`split_gemm_across_threads`]).
+///
+/// # Safety
+/// Sets environment variables: call it before any other thread starts.
+pub unsafe fn configure_cpu_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: the caller guarantees no other thread runs.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", cores.to_string()) };
+    }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: as above.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+    split_gemm_across_threads(false);
+}
+
+/// Softmax over the last dimension, one pass per row, no backward pass.
+pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
+    } else {
+        candle_nn::ops::softmax_last_dim(xs)
+    }
+}
+
+struct SoftmaxLastDim;
+
+fn softmax_rows<T: num_traits::Float>(xs: &[T], width: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(width) {
+        let max = row.iter().copied().fold(T::neg_infinity(), T::max);
+        let start = out.len();
+        out.extend(row.iter().map(|&x| (x - max).exp()));
+        let sum = out[start..].iter().copied().fold(T::zero(), |a, b| a + b);
+        out[start..].iter_mut().for_each(|v| *v = *v / sum);
+    }
+    out
+}
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let width = *layout.shape().dims().last().unwrap_or(&1);
+        let out = match storage {
+            CpuStorage::F32(s) => CpuStorage::F32(softmax_rows(contiguous(s, layout)?, width)),
+            CpuStorage::F64(s) => CpuStorage::F64(softmax_rows(contiguous(s, layout)?, width)),
+            _ => candle_core::bail!("softmax: unsupported dtype"),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+}
+
+/// Layer normalisation over the last dimension (the arithmetic of
+/// `candle_nn::ops::layer_norm_slow`), one pass per row, no backward pass.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &LayerNorm(eps))
+    } else {
+        candle_nn::ops::layer_norm_slow(xs, weight, bias, eps as f32)
+    }
+}
+
+struct LayerNorm(f64);
+
+fn layer_norm_rows<T: num_traits::Float>(xs: &[T], weight: &[T], bias: &[T], eps: T) -> Vec<T> {
+    let width = weight.len();
+    let n = T::from(width).expect("a width fits the float type");
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(width) {
+        let mean = row.iter().copied().fold(T::zero(), |a, b| a + b) / n;
+        let var = row.iter().fold(T::zero(), |a, &x| a + (x - mean) * (x - mean)) / n;
+        let scale = (var + eps).sqrt();
+        out.extend(row.iter().zip(weight).zip(bias).map(|((&x, &w), &b)| (x - mean) / scale * w + b));
+    }
+    out
+}
+
+impl candle_core::CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape().dims().last() != Some(&l2.shape().elem_count()) {
+            candle_core::bail!("layer_norm: weight of {:?} for input {:?}", l2.shape(), l1.shape());
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(layer_norm_rows(
+                contiguous(x, l1)?,
+                contiguous(w, l2)?,
+                contiguous(b, l3)?,
+                self.0 as f32,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                CpuStorage::F64(layer_norm_rows(contiguous(x, l1)?, contiguous(w, l2)?, contiguous(b, l3)?, self.0))
+            }
+            _ => candle_core::bail!("layer_norm: unsupported or mismatched dtypes"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
 
 /// LeakyReLU with negative slope `slope`.
 pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
@@ -18,10 +157,67 @@ pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
 
 struct LeakyRelu(f64);
 
+/// LeakyReLU(`xs` + `bias`) with negative slope `slope`, `bias` (d) broadcast over the rows
+/// of `xs` (…, d): a linear layer's bias and activation in one pass.
+pub fn bias_leaky_relu(xs: &Tensor, bias: &Tensor, slope: f64) -> Result<Tensor> {
+    if xs.device().is_cpu() && matches!(xs.dtype(), DType::F32 | DType::F64) {
+        xs.contiguous()?.apply_op2(&bias.contiguous()?, BiasLeakyRelu(slope))
+    } else {
+        candle_nn::ops::leaky_relu(&xs.broadcast_add(bias)?, slope)
+    }
+}
+
+struct BiasLeakyRelu(f64);
+
+fn bias_leaky<T>(xs: &[T], bias: &[T], slope: T) -> Vec<T>
+where
+    T: Copy + Default + PartialOrd + std::ops::Add<Output = T> + std::ops::Mul<Output = T>,
+{
+    let mut out = Vec::with_capacity(xs.len());
+    for row in xs.chunks_exact(bias.len()) {
+        out.extend(row.iter().zip(bias).map(|(&x, &b)| {
+            let v = x + b;
+            if v > T::default() { v } else { v * slope }
+        }));
+    }
+    out
+}
+
+impl CustomOp2 for BiasLeakyRelu {
+    fn name(&self) -> &'static str {
+        "bias-leaky-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = l2.shape().elem_count();
+        if l1.shape().dims().last() != Some(&d) {
+            candle_core::bail!("bias_leaky_relu: bias of {d} for input {:?}", l1.shape());
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(b)) => {
+                CpuStorage::F32(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0 as f32))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(b)) => {
+                CpuStorage::F64(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0))
+            }
+            _ => candle_core::bail!("bias_leaky_relu: unsupported or mismatched dtypes"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    /// The output has the sign of x + b (the slope is positive), so the mask comes from it.
+    fn bwd(&self, _xs: &Tensor, bias: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = res.apply_op2_no_bwd(&grad_res.contiguous()?, &LeakyReluGrad(self.0))?;
+        let d = bias.elem_count();
+        let grad_bias = grad.reshape((grad.elem_count() / d, d))?.sum(0)?;
+        Ok((Some(grad), Some(grad_bias)))
+    }
+}
+
 fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
-        None => candle_core::bail!("leaky_relu needs a contiguous input"),
+        None => candle_core::bail!("a fused kernel needs a contiguous input"),
     }
 }
 
