@@ -479,7 +479,7 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         out_dir: args.out.clone(),
         sites: args.sites,
         budget,
-        scenarios_per_site: args.scenarios.unwrap_or(if args.preset == "cpu" { 50 } else { 1000 }),
+        scenarios_per_site: args.scenarios.unwrap_or(if args.preset == "cpu" { 500 } else { 1000 }),
         validation_scenarios_per_site: args.validation_scenarios.unwrap_or(if args.preset == "cpu" { 100 } else { 1000 }),
         horizons_steps: phaseshift::data::windows::EVAL_HORIZON_STEPS.to_vec(),
         seed: args.seed,

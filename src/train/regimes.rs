@@ -108,18 +108,18 @@ impl Budget {
         }
     }
 
-    /// Scaled so that the whole protocol with the `cpu` preset fits well under an hour on two
-    /// cores, where training measured 5–35 windows/s depending on what else ran: 300 training
-    /// windows per site, 100 fine-tune windows (the paper's 1 % of the local budget would be 3),
-    /// 50 validation windows per site, 3 pre-training epochs (patience 2) at batch 32 with 10
-    /// warm-up updates; the fine-tune table's rate and batch, 4 epochs.
+    /// Scaled so that the whole protocol with the `cpu` preset fits in about an hour on two
+    /// cores (training measured 35–90 windows/s there, depending on what else ran): 500
+    /// training windows per site, 100 fine-tune windows (the paper's 1 % of the local budget
+    /// would be 5), 50 validation windows per site, 5 pre-training epochs (patience 2) at batch
+    /// 32 with 10 warm-up updates; the fine-tune table's rate and batch, 4 epochs.
     pub fn cpu() -> Self {
         let paper = Self::paper();
         Budget {
-            windows_per_site: 300,
+            windows_per_site: 500,
             fine_tune_windows: 100,
             validation_per_site: 50,
-            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 3, patience_epochs: 2, ..paper.pretrain },
+            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, ..paper.pretrain },
             fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, ..paper.fine_tune },
             ..paper
         }
