@@ -221,6 +221,15 @@ enum BenchCommand {
         /// Timed batch-1 rollouts per preset (a fifth of them for the paper preset).
         #[arg(long, default_value_t = 20)]
         runs: usize,
+        /// Device: `cpu`, or `cuda` (GPU 0; needs a `--features cuda` build).
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Python that runs the PyTorch reference (skipped when torch does not import there).
+        #[arg(long, default_value = "python3")]
+        python: String,
+        /// Leave the PyTorch reference out.
+        #[arg(long)]
+        no_torch: bool,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -351,8 +360,14 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             }
-            BenchCommand::Perf { presets, runs, json } => {
-                let figures = bench::perf::measure(&presets, runs)?;
+            BenchCommand::Perf { presets, runs, device, python, no_torch, json } => {
+                let device = match device.as_str() {
+                    "cpu" => candle_core::Device::Cpu,
+                    "cuda" => candle_core::Device::new_cuda(0)?,
+                    other => anyhow::bail!("unknown device {other}: cpu or cuda"),
+                };
+                let python = (!no_torch).then_some(python.as_str());
+                let figures = bench::perf::measure(&presets, runs, &device, python)?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&figures)?);
                 } else {

@@ -4,8 +4,12 @@
 //! The network's cost depends on the token slots, not on their values, so the scenes are
 //! synthetic (every slot present, features drawn from a seed) and replayed by a source that
 //! ignores the generated pose: the figures time the model, not the harmonizer (which `bench
-//! harmonize` times). Weights are a fresh initialisation of the preset.
+//! harmonize` times). Weights are a fresh initialisation of the preset. When PyTorch imports,
+//! the reference (`reference/phaseshift_ref.py`) is timed in the same run on the same weights,
+//! written to a temporary checkpoint.
 
+use std::path::Path;
+use std::process::Command;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Result, Tensor};
@@ -14,7 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::harmonize::{Pose, SceneTokens};
-use crate::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout};
+use crate::model::{
+    Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout, save_checkpoint,
+};
 use crate::train::adam::Adam;
 
 /// Samples N per target of the timed rollouts.
@@ -54,6 +60,27 @@ pub struct PresetFigures {
     pub gemm_peak_gflops: f64,
     /// Peak resident memory of the process after this preset, MiB.
     pub peak_rss_mib: f64,
+    /// The PyTorch reference's figures on the same weights, when torch imports.
+    pub torch: Option<TorchFigures>,
+    /// PyTorch eager batch-1 p50 latency over ours (> 1: we are faster).
+    pub torch_speedup_batch1: Option<f64>,
+    /// PyTorch eager batch-32 wall time over ours.
+    pub torch_speedup_batch32: Option<f64>,
+}
+
+/// What `phaseshift_ref.py bench` prints: PyTorch eager on CPU, same shapes and weights.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct TorchFigures {
+    /// torch.__version__.
+    pub torch_version: String,
+    /// torch.get_num_threads().
+    pub threads: usize,
+    /// Median latency of one target's rollout, milliseconds.
+    pub rollout_batch1_p50_ms: f64,
+    /// 95th-percentile latency of the same, milliseconds.
+    pub rollout_batch1_p95_ms: f64,
+    /// Wall time of one rollout of 32 targets together, milliseconds.
+    pub rollout_batch32_ms: f64,
 }
 
 /// Everything `bench perf` prints.
@@ -68,14 +95,16 @@ pub struct Figures {
 }
 
 /// Best rate of `reps` products of two `n`×`n` f32 matrices, GFLOP/s.
-fn gemm_gflops(n: usize, reps: usize) -> Result<f64> {
-    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
-    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu)?;
+fn gemm_gflops(n: usize, reps: usize, device: &Device) -> Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (n, n), device)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), device)?;
     a.matmul(&b)?;
+    device.synchronize()?;
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t0 = Instant::now();
         a.matmul(&b)?;
+        device.synchronize()?;
         best = best.min(t0.elapsed().as_secs_f64());
     }
     Ok(2.0 * (n as f64).powi(3) / best / 1e9)
@@ -107,11 +136,22 @@ fn synthetic_scene(rng: &mut ChaCha8Rng) -> SceneTokens {
     s
 }
 
-/// `steps` scenes and poses of an ego driving straight at 10 m/s, from `seed`.
-fn synthetic_track(steps: usize, seed: u64) -> (Vec<SceneTokens>, Vec<Pose>) {
+/// `steps` synthetic scenes (every slot present, features in [−1, 1) from `seed`) and the poses
+/// of an ego driving a gentle arc at 10 m/s: the inputs of `bench perf` and of the reference
+/// parity test.
+pub fn synthetic_track(steps: usize, seed: u64) -> (Vec<SceneTokens>, Vec<Pose>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let tokens = (0..steps).map(|_| synthetic_scene(&mut rng)).collect();
-    let poses = (0..steps).map(|k| Pose { x_m: k as f64, y_m: 0.0, heading_rad: 0.0 }).collect();
+    let mut pose = Pose { x_m: 0.0, y_m: 0.0, heading_rad: rng.random_range(-3.0..3.0) };
+    let poses = (0..steps)
+        .map(|_| {
+            let now = pose;
+            pose.x_m += pose.heading_rad.cos();
+            pose.y_m += pose.heading_rad.sin();
+            pose.heading_rad += 0.02;
+            now
+        })
+        .collect();
     (tokens, poses)
 }
 
@@ -135,8 +175,8 @@ fn time_rollouts(model: &PhaseShift, targets: usize, runs: usize) -> Result<Vec<
 }
 
 /// Training windows per second over `updates` timed updates (after one untimed).
-fn train_windows_per_s(cfg: &ModelConfig, updates: usize) -> Result<f64> {
-    let (model, varmap) = PhaseShift::init(cfg, 0, DType::F32, &Device::Cpu)?;
+fn train_windows_per_s(cfg: &ModelConfig, updates: usize, device: &Device) -> Result<f64> {
+    let (model, varmap) = PhaseShift::init(cfg, 0, DType::F32, device)?;
     let mut adam = Adam::new(&varmap)?;
     let tracks: Vec<_> = (0..TRAIN_WINDOWS).map(|i| synthetic_track(TRAIN_WINDOW_STEPS, 1000 + i as u64)).collect();
     let windows: Vec<Window> = tracks
@@ -145,7 +185,7 @@ fn train_windows_per_s(cfg: &ModelConfig, updates: usize) -> Result<f64> {
         .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut step = || -> Result<()> {
-        let batch = Batch::new(&windows, cfg, DType::F32, &Device::Cpu)?;
+        let batch = Batch::new(&windows, cfg, DType::F32, device)?;
         let loss = model.loss(&batch, &mut Mode::Train(&mut rng))?;
         adam.update(&loss.backward()?, 1e-4)
     };
@@ -164,33 +204,64 @@ fn quantile(xs: &[f64], q: f64) -> f64 {
     v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
-/// Measures `presets` (names of [`ModelConfig::preset`]) with `runs` batch-1 rollouts each.
-pub fn measure(presets: &[String], runs: usize) -> anyhow::Result<Figures> {
+/// Times the PyTorch reference under `python` on `model`'s weights; `None` (with a note on
+/// stderr) when torch does not import there.
+fn torch_figures(python: &str, preset: &str, model: &PhaseShift, varmap: &candle_nn::VarMap, runs: usize) -> anyhow::Result<Option<TorchFigures>> {
+    let imports = Command::new(python).args(["-c", "import torch, safetensors"]).output();
+    if !imports.is_ok_and(|o| o.status.success()) {
+        eprintln!("bench perf: torch does not import under {python}; skipping the PyTorch reference");
+        return Ok(None);
+    }
+    let dir = std::env::temp_dir().join(format!("phaseshift-perf-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let base = dir.join(preset);
+    save_checkpoint(&base, varmap, &CheckpointMeta::new(preset, &model.config, serde_json::json!({})))?;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("reference/phaseshift_ref.py");
+    let out = Command::new(python)
+        .arg(&script)
+        .args(["bench", &base.display().to_string(), "--runs", &runs.to_string()])
+        .output()?;
+    std::fs::remove_dir_all(&dir)?;
+    anyhow::ensure!(out.status.success(), "{} bench failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    Ok(Some(serde_json::from_slice(&out.stdout)?))
+}
+
+/// Measures `presets` (names of [`ModelConfig::preset`]) on `device` with `runs` batch-1
+/// rollouts each, and the PyTorch reference under `python` when given and torch imports.
+pub fn measure(presets: &[String], runs: usize, device: &Device, python: Option<&str>) -> anyhow::Result<Figures> {
     crate::model::split_gemm_across_threads(true);
-    let gemm_peak_gflops = gemm_gflops(1024, 5)?;
+    let gemm_peak_gflops = gemm_gflops(1024, 5, device)?;
     crate::model::split_gemm_across_threads(false);
-    let gemm_single_thread_gflops = gemm_gflops(1024, 3)?;
+    let gemm_single_thread_gflops = gemm_gflops(1024, 3, device)?;
     let mut rows = Vec::new();
     for name in presets {
         let cfg = ModelConfig::preset(name).ok_or_else(|| anyhow::anyhow!("unknown preset {name}"))?;
-        let (model, _) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu)?;
+        let (model, varmap) = PhaseShift::init(&cfg, 0, DType::F32, device)?;
         let big = cfg.d_model >= 256;
         let batch1 = time_rollouts(&model, 1, if big { runs.div_ceil(5) } else { runs }.max(1))?;
         let batch32 = time_rollouts(&model, BATCH_TARGETS, 1)?[0];
         let flops = cfg.rollout_flops(SAMPLES, HORIZON_STEPS);
         let rollout_gflops = BATCH_TARGETS as f64 * flops / batch32 / 1e9;
+        let p50 = quantile(&batch1, 0.5);
+        let torch = match python {
+            Some(python) => torch_figures(python, name, &model, &varmap, batch1.len())?,
+            None => None,
+        };
         rows.push(PresetFigures {
             preset: name.clone(),
-            rollout_batch1_p50_ms: quantile(&batch1, 0.5) * 1e3,
+            rollout_batch1_p50_ms: p50 * 1e3,
             rollout_batch1_p95_ms: quantile(&batch1, 0.95) * 1e3,
             rollout_batch32_ms: batch32 * 1e3,
             rollout_batch32_targets_per_s: BATCH_TARGETS as f64 / batch32,
             rollout_gflop: flops / 1e9,
             rollout_gflops,
             rollout_share_of_gemm_peak: rollout_gflops / gemm_peak_gflops,
-            train_windows_per_s: train_windows_per_s(&cfg, if big { 1 } else { 5 })?,
+            train_windows_per_s: train_windows_per_s(&cfg, if big { 1 } else { 5 }, device)?,
             gemm_peak_gflops,
             peak_rss_mib: peak_rss_mib(),
+            torch_speedup_batch1: torch.as_ref().map(|t| t.rollout_batch1_p50_ms / (p50 * 1e3)),
+            torch_speedup_batch32: torch.as_ref().map(|t| t.rollout_batch32_ms / (batch32 * 1e3)),
+            torch,
         });
     }
     Ok(Figures { gemm_peak_gflops, gemm_single_thread_gflops, presets: rows })
@@ -203,11 +274,17 @@ impl Figures {
             "GEMM 1024³ f32: {:.1} GFLOP/s on every core, {:.1} on one thread\n\n",
             self.gemm_peak_gflops, self.gemm_single_thread_gflops
         );
-        s.push_str("| preset | rollout batch 1 p50 / p95 ms | batch 32 ms | targets/s | GFLOP per rollout | GFLOP/s at batch 32 | share of GEMM peak | training windows/s | peak RSS MiB |\n");
-        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+        s.push_str("| preset | rollout batch 1 p50 / p95 ms | batch 32 ms | targets/s | GFLOP per rollout | GFLOP/s at batch 32 | share of GEMM peak | training windows/s | peak RSS MiB | PyTorch eager batch 1 p50 / batch 32 ms | speed-up over PyTorch batch 1 / 32 |\n");
+        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
         for r in &self.presets {
+            let torch = match (&r.torch, r.torch_speedup_batch1, r.torch_speedup_batch32) {
+                (Some(t), Some(b1), Some(b32)) => {
+                    format!("{:.1} / {:.0} | {b1:.2}× / {b32:.2}×", t.rollout_batch1_p50_ms, t.rollout_batch32_ms)
+                }
+                _ => "– | –".to_string(),
+            };
             s.push_str(&format!(
-                "| {} | {:.1} / {:.1} | {:.0} | {:.1} | {:.3} | {:.1} | {:.0} % | {:.1} | {:.0} |\n",
+                "| {} | {:.1} / {:.1} | {:.0} | {:.1} | {:.3} | {:.1} | {:.0} % | {:.1} | {:.0} | {torch} |\n",
                 r.preset,
                 r.rollout_batch1_p50_ms,
                 r.rollout_batch1_p95_ms,
