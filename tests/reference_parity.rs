@@ -23,6 +23,11 @@ fn python() -> Option<String> {
     let python = std::env::var("PHASESHIFT_PYTHON").unwrap_or_else(|_| "python3".into());
     let ok = Command::new(&python).args(["-c", "import torch, safetensors"]).output().is_ok_and(|o| o.status.success());
     if !ok {
+        // CI installs the reference, so there a missing torch is a failure, not a skip.
+        assert!(
+            std::env::var_os("PHASESHIFT_REQUIRE_REFERENCE").is_none(),
+            "PHASESHIFT_REQUIRE_REFERENCE is set but torch and safetensors do not import under {python}"
+        );
         // Straight to the stream, past the test harness's capture, so that the skip shows.
         let note = format!("\n*** SKIPPED: torch and safetensors do not import under {python}; install reference/requirements.txt or set PHASESHIFT_PYTHON ***\n");
         let _ = std::io::Write::write_all(&mut std::io::stderr(), note.as_bytes());
