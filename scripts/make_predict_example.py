@@ -17,7 +17,7 @@ tracks = defaultdict(list)
 for r in rows:
     tracks[(r["track_id"], r["class"])].append(r)
 t_end = max(r["t_s"] for r in rows)
-t0 = 0.95 * t_end  # inside the test interval (the last 9 % of the recording)
+t0 = 0.95 * t_end  # inside the test interval (the last 8.5 % of the recording)
 
 
 def sample(r):
