@@ -159,21 +159,23 @@ fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: 
         .values()
         .filter(|r| matches!(r.spec.regime, Regime::Pooled | Regime::ZeroShot | Regime::FineTuned))
         .collect();
+    let models = routed
+        .iter()
+        .map(|r| Ok((r.spec.name.as_str(), load_checkpoint(&r.checkpoint, DType::F32, &Device::Cpu)?.0)))
+        .collect::<anyhow::Result<BTreeMap<_, _>>>()?;
     let mut evidence: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
     for site in sites {
         let id = site.site_id.as_str();
-        let scored: Vec<&RunResult> =
-            routed.iter().copied().filter(|r| r.spec.target_site.as_deref().is_none_or(|t| t == id)).collect();
+        let scored: Vec<&str> =
+            routed.iter().filter(|r| r.spec.target_site.as_deref().is_none_or(|t| t == id)).map(|r| r.spec.name.as_str()).collect();
         let mut per_run: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
-        for run in &scored {
-            let (model, _, _) = load_checkpoint(&run.checkpoint, DType::F32, &Device::Cpu)?;
-            for &h in &cfg.horizons_steps {
-                let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
-                let Some((mut metrics, scenarios)) = validation_metrics(&model, site, h, cfg.validation_scenarios_per_site, seed)? else {
-                    continue;
-                };
+        for &h in &cfg.horizons_steps {
+            let set = ScenarioSet::draw(site, Split::Validation, h, cfg.validation_scenarios_per_site, cfg.seed);
+            let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+            for &run in &scored {
+                let Some((mut metrics, scenarios)) = validation_metrics(&models[run], &set, seed)? else { continue };
                 metrics.insert(SCENARIOS_METRIC.into(), scenarios as f64);
-                per_run.entry(run.spec.name.as_str()).or_default().insert(h.to_string(), serde_json::json!(metrics));
+                per_run.entry(run).or_default().insert(h.to_string(), serde_json::json!(metrics));
             }
         }
         for (run, horizons) in per_run {

@@ -263,24 +263,21 @@ pub fn evaluate_model(
     Ok(out)
 }
 
-/// The evidence routing reads for `model` at `site` and `horizon_steps`: the paper's metrics on
-/// up to `max_scenarios` scenarios of the site's *validation* split (minADE/minFDE over
-/// [`SAMPLES`] rollouts, the rollout NLL, top-1 and expected ADE), keyed `nll`, `min_ade_m`,
-/// `min_fde_m`, `top1_ade_m`, `top1_fde_m`, `expected_ade_m`, with the scenario count; `None`
-/// when the split holds no scenario at that horizon. The service's `evaluate` and `fine_tune`
-/// jobs and the experiment's shipped checkpoints score the same way.
+/// The evidence routing reads for `model`: the paper's metrics on `set`, scenarios of a site's
+/// *validation* split (minADE/minFDE over [`SAMPLES`] rollouts, the rollout NLL, top-1 and
+/// expected ADE), keyed `nll`, `min_ade_m`, `min_fde_m`, `top1_ade_m`, `top1_fde_m`,
+/// `expected_ade_m`, with the scenario count; `None` when the set is empty. The service's
+/// `evaluate` and `fine_tune` jobs and the experiment's shipped checkpoints score the same way;
+/// callers draw each (site, horizon) set once and score every candidate on it.
 pub fn validation_metrics(
     model: &PhaseShift,
-    site: &SiteData,
-    horizon_steps: usize,
-    max_scenarios: usize,
+    set: &ScenarioSet<'_>,
     seed: u64,
 ) -> candle_core::Result<Option<(BTreeMap<String, f64>, usize)>> {
-    let set = ScenarioSet::draw(site, Split::Validation, horizon_steps, max_scenarios, seed);
     if set.windows.is_empty() {
         return Ok(None);
     }
-    let cell = summarize(&evaluate_model(model, &set, SAMPLES, seed, VALIDATION_CHUNK)?, None, seed);
+    let cell = summarize(&evaluate_model(model, set, SAMPLES, seed, VALIDATION_CHUNK)?, None, seed);
     let mut metrics = BTreeMap::from([
         ("min_ade_m".to_string(), cell.min_ade),
         ("min_fde_m".to_string(), cell.min_fde),

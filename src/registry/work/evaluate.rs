@@ -1,13 +1,13 @@
 //! `evaluate`: scores checkpoints on a site's validation interval at each horizon with the
-//! paper's metrics ([`crate::eval::validation_metrics`]), stores one evaluation per (checkpoint,
+//! paper's metrics ([`validation_metrics`]), stores one evaluation per (checkpoint,
 //! horizon) and re-routes the site.
-
-use std::sync::Arc;
 
 use serde::Deserialize;
 
 use super::{Stop, Work, params, site_with_tracks, split};
 use crate::registry::jobs::{JobContext, JobRecord};
+use crate::data::partition::Split;
+use crate::eval::{ScenarioSet, validation_metrics};
 use crate::registry::{Evaluation, now_unix_s, routing};
 
 /// Parameters of `evaluate`.
@@ -45,39 +45,42 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         p.checkpoint_ids.iter().map(|id| all.iter().find(|c| &c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}"))).collect::<Result<_, _>>()?
     };
     let horizons: Vec<u32> = if p.horizons_steps.is_empty() { work.policy.horizons_steps.clone() } else { p.horizons_steps.clone() };
-    let site = Arc::new(tokio::task::spawn_blocking(move || split::service_site(&recording, geometry)).await.map_err(|e| format!("splitting panicked: {e}"))?);
-    let total = (checkpoints.len() * horizons.len()).max(1);
-    let mut stored = Vec::new();
-    for (ci, checkpoint) in checkpoints.iter().enumerate() {
-        let (base, site, horizons, ctx2) = (registry.checkpoint_base(checkpoint), site.clone(), horizons.clone(), ctx.clone());
-        let max_windows = p.max_windows;
-        let scores = tokio::task::spawn_blocking(move || -> Result<Vec<_>, Stop> {
-            let model = crate::predict::load_model(&base).map_err(|e| format!("loading the checkpoint: {e}"))?;
-            let mut out = Vec::new();
-            for (hi, &h) in horizons.iter().enumerate() {
+    let bases: Vec<_> = checkpoints.iter().map(|c| registry.checkpoint_base(c)).collect();
+    let (max_windows, horizons2, ctx2) = (p.max_windows, horizons.clone(), ctx.clone());
+    // One blocking pass: each horizon's scenarios are drawn once and every checkpoint scored on them.
+    let scores = tokio::task::spawn_blocking(move || -> Result<Vec<(usize, u32, Option<_>)>, Stop> {
+        let site = split::service_site(&recording, geometry);
+        let sets: Vec<ScenarioSet> =
+            horizons2.iter().map(|&h| ScenarioSet::draw(&site, Split::Validation, h as usize, max_windows, split::SCENARIO_SEED)).collect();
+        let total = (bases.len() * sets.len()).max(1);
+        let mut out = Vec::new();
+        for (ci, base) in bases.iter().enumerate() {
+            let model = crate::predict::load_model(base).map_err(|e| format!("loading the checkpoint: {e}"))?;
+            for (hi, (set, &h)) in sets.iter().zip(&horizons2).enumerate() {
                 ctx2.check()?;
-                let score = crate::eval::validation_metrics(&model, &site, h as usize, max_windows, split::SCENARIO_SEED).map_err(|e| e.to_string())?;
-                out.push((h, score));
-                ctx2.set_progress((ci * horizons.len() + hi + 1) as f64 / total as f64 * 0.95);
+                let score = validation_metrics(&model, set, split::SCENARIO_SEED).map_err(|e| e.to_string())?;
+                out.push((ci, h, score));
+                ctx2.set_progress((ci * sets.len() + hi + 1) as f64 / total as f64 * 0.95);
             }
-            Ok(out)
-        })
-        .await
-        .map_err(|e| format!("evaluation panicked: {e}"))??;
-        for (h, score) in scores {
-            let Some((metrics, windows)) = score else { continue };
-            let evaluation = Evaluation {
-                checkpoint_id: checkpoint.id.clone(),
-                site_id: p.site_id.clone(),
-                horizon_steps: h,
-                metrics,
-                windows: windows as u64,
-                source: "evaluate_job".into(),
-                evaluated_unix_s: now_unix_s(),
-            };
-            registry.put_evaluation(&evaluation).await.map_err(|e| e.to_string())?;
-            stored.push(evaluation);
         }
+        Ok(out)
+    })
+    .await
+    .map_err(|e| format!("evaluation panicked: {e}"))??;
+    let mut stored = Vec::new();
+    for (ci, h, score) in scores {
+        let Some((metrics, windows)) = score else { continue };
+        let evaluation = Evaluation {
+            checkpoint_id: checkpoints[ci].id.clone(),
+            site_id: p.site_id.clone(),
+            horizon_steps: h,
+            metrics,
+            windows: windows as u64,
+            source: "evaluate_job".into(),
+            evaluated_unix_s: now_unix_s(),
+        };
+        registry.put_evaluation(&evaluation).await.map_err(|e| e.to_string())?;
+        stored.push(evaluation);
     }
     ctx.check()?;
     let decisions = registry.reroute(&p.site_id, &work.policy).await.map_err(|e| e.to_string())?;

@@ -13,6 +13,8 @@ use std::path::Path;
 use serde::Deserialize;
 
 use super::{Stop, Work, params, site_with_tracks, split};
+use crate::data::partition::Split;
+use crate::eval::{ScenarioSet, validation_metrics};
 use crate::model::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::registry::jobs::{JobContext, JobRecord};
 use crate::registry::{CheckpointRecord, Regime, Registry, SCENARIOS_METRIC, write_file_atomically};
@@ -146,9 +148,8 @@ async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path)
         let mut val_metrics = serde_json::Map::new();
         for (i, &h) in horizons.iter().enumerate() {
             ctx.check()?;
-            if let Some((mut metrics, scenarios)) =
-                crate::eval::validation_metrics(&model, &site, h as usize, split::DEFAULT_SCENARIOS, split::SCENARIO_SEED).map_err(|e| e.to_string())?
-            {
+            let set = ScenarioSet::draw(&site, Split::Validation, h as usize, split::DEFAULT_SCENARIOS, split::SCENARIO_SEED);
+            if let Some((mut metrics, scenarios)) = validation_metrics(&model, &set, split::SCENARIO_SEED).map_err(|e| e.to_string())? {
                 metrics.insert(SCENARIOS_METRIC.into(), scenarios as f64);
                 val_metrics.insert(h.to_string(), serde_json::json!(metrics));
             }
