@@ -21,7 +21,6 @@ pub mod work;
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
@@ -82,42 +81,8 @@ pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<(), RegistryEr
     std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
 }
 
-/// The training regime a checkpoint came from (the paper's regimes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum Regime {
-    /// Trained on every site.
-    Pooled,
-    /// Trained on every site but `target_site` (leave-one-site-out).
-    ZeroShot,
-    /// A zero-shot backbone fine-tuned on `target_site`.
-    FineTuned,
-    /// Trained on `target_site` only.
-    Local,
-    /// Trained from scratch on a fine-tuning budget of `target_site`.
-    Scratch,
-}
-
-impl Regime {
-    /// The snake-case name stored in the database.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Regime::Pooled => "pooled",
-            Regime::ZeroShot => "zero_shot",
-            Regime::FineTuned => "fine_tuned",
-            Regime::Local => "local",
-            Regime::Scratch => "scratch",
-        }
-    }
-}
-
-impl FromStr for Regime {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.to_string()))
-            .map_err(|_| format!("unknown regime {s:?} (pooled, zero_shot, fine_tuned, local, scratch)"))
-    }
-}
+/// The training regime a checkpoint came from: the training side's own enum.
+pub use crate::train::regimes::Regime;
 
 /// What a checkpoint's metadata `extra` carries (the training side's contract).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]

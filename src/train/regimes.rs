@@ -22,8 +22,8 @@ use super::dataset::TokenWindow;
 use super::{FitOutcome, Progress, TrainConfig, fit};
 use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
 
-/// Which regime a run belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+/// Which regime a run belongs to (also what the registry records of a checkpoint).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Regime {
     /// Per-site, from scratch.
@@ -51,6 +51,14 @@ impl Regime {
             Regime::Scratch => "scratch",
             Regime::Mixture => "mixture",
         }
+    }
+}
+
+impl std::str::FromStr for Regime {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.to_string()))
+            .map_err(|_| format!("unknown regime {s:?} (local, pooled, zero_shot, fine_tuned, scratch, mixture)"))
     }
 }
 
@@ -297,6 +305,24 @@ pub struct RunResult {
     pub seconds: f64,
 }
 
+/// The `extra` metadata of a checkpoint selected by `outcome` of run `spec`, as the registry
+/// reads it (regime, target and source sites, window counts, validation sites, initialisation,
+/// selection and optimisation).
+pub fn run_metadata(spec: &RunSpec, outcome: &FitOutcome) -> serde_json::Value {
+    serde_json::json!({
+        "regime": spec.regime.as_str(),
+        "target_site": spec.target_site,
+        "source_sites": spec.train_counts.keys().collect::<Vec<_>>(),
+        "window_counts": spec.train_counts,
+        "validation_sites": spec.validation_sites,
+        "init_from": spec.init_from,
+        "val_nll": outcome.best_val_nll,
+        "best_epoch": outcome.best_epoch,
+        "epochs": outcome.history.len(),
+        "train": spec.train,
+    })
+}
+
 /// Executes `spec` on `corpus`, initialised from the checkpoint `init` when given (else fresh
 /// weights of `model_cfg` seeded by the run's seed), and writes the selected weights as the
 /// checkpoint `out_dir/<name>` with the run's metadata. The run's resumable state lives in
@@ -328,22 +354,7 @@ pub fn execute(
     tracing::info!(run = %spec.name, train = train.len(), validation = validation.len(), "training");
     let outcome = fit(&model, &varmap, &train, &validation, &spec.train, Some(&run_dir), resume, observer)?;
     let checkpoint = out_dir.join(&spec.name);
-    let meta = CheckpointMeta::new(
-        &preset,
-        &cfg,
-        serde_json::json!({
-            "regime": spec.regime.as_str(),
-            "target_site": spec.target_site,
-            "source_sites": spec.train_counts.keys().collect::<Vec<_>>(),
-            "window_counts": spec.train_counts,
-            "validation_sites": spec.validation_sites,
-            "init_from": spec.init_from,
-            "val_nll": outcome.best_val_nll,
-            "best_epoch": outcome.best_epoch,
-            "epochs": outcome.history.len(),
-            "train": spec.train,
-        }),
-    );
+    let meta = CheckpointMeta::new(&preset, &cfg, run_metadata(spec, &outcome));
     save_checkpoint(&checkpoint, &varmap, &meta)?;
     Ok(RunResult { spec: spec.clone(), checkpoint, outcome, seconds: started.elapsed().as_secs_f64() })
 }

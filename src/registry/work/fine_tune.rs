@@ -18,7 +18,7 @@ use crate::eval::{ScenarioSet, validation_metrics};
 use crate::model::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::registry::jobs::{JobContext, JobRecord};
 use crate::registry::{CheckpointRecord, Regime, Registry, SCENARIOS_METRIC, write_file_atomically};
-use crate::train::regimes::Corpus;
+use crate::train::regimes::{Corpus, RunSpec, run_metadata};
 use crate::train::{FitOutcome, TrainConfig, fit};
 
 /// Parameters of `fine_tune`; omitted optimisation fields take the paper's fine-tune table
@@ -155,20 +155,18 @@ async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path)
             }
             ctx.set_progress(0.85 + 0.1 * (i + 1) as f64 / horizons.len() as f64);
         }
-        let extra = serde_json::json!({
-            "regime": Regime::FineTuned.as_str(),
-            "target_site": p2.site_id,
-            "source_sites": [p2.site_id],
-            "window_counts": { p2.site_id.clone(): train.len() },
-            "validation_sites": [p2.site_id],
-            "init_from": base_id,
-            "val_nll": outcome.best_val_nll,
-            "best_epoch": outcome.best_epoch,
-            "epochs": outcome.history.len(),
-            "train": cfg,
-            "val_metrics": val_metrics,
-            "validation": format!("validation windows of the last 20 % of the site's registered recording ({} selecting, up to {} scenarios per horizon scored); training windows from the first 80 %", validation.len(), split::DEFAULT_SCENARIOS),
-        });
+        let spec = RunSpec {
+            name: format!("fine_tuned-{}", p2.site_id),
+            regime: Regime::FineTuned,
+            target_site: Some(p2.site_id.clone()),
+            train_counts: [(p2.site_id.clone(), train.len())].into(),
+            validation_sites: vec![p2.site_id.clone()],
+            init_from: Some(base_id),
+            train: cfg,
+        };
+        let mut extra = run_metadata(&spec, &outcome);
+        extra["val_metrics"] = serde_json::Value::Object(val_metrics);
+        extra["validation"] = format!("validation windows of the last 20 % of the site's registered recording ({} selecting, up to {} scenarios per horizon scored); training windows from the first 80 %", validation.len(), split::DEFAULT_SCENARIOS).into();
         let new_meta = CheckpointMeta::new(&meta.preset, &meta.config, extra);
         let weights = dir.join("weights");
         save_checkpoint(&weights, &varmap, &new_meta).map_err(|e| e.to_string())?;
