@@ -393,8 +393,7 @@ fn main() -> anyhow::Result<()> {
 fn train(args: TrainArgs) -> anyhow::Result<()> {
     use phaseshift::train::dataset::load_sites;
     use phaseshift::train::regimes::{Budget, Corpus, Regime, RunSpec, execute};
-    let regime: Regime = serde_json::from_value(serde_json::json!(args.regime))
-        .with_context(|| format!("unknown regime {}", args.regime))?;
+    let regime: Regime = args.regime.parse().map_err(anyhow::Error::msg)?;
     let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset)
         .with_context(|| format!("unknown preset {}", args.preset))?;
     let sites = load_sites(&args.data, None)?;
