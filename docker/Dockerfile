@@ -8,6 +8,8 @@ COPY migrations migrations
 RUN cargo build --release --locked --bin phaseshift
 
 FROM debian:bookworm-slim
+# CA roots for an https object store (S3 and compatibles).
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 --home-dir /srv/phaseshift --create-home phaseshift \
     && mkdir -p /data && chown phaseshift /data
 COPY --from=build /src/target/release/phaseshift /usr/local/bin/phaseshift

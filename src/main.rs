@@ -151,9 +151,27 @@ struct ServeArgs {
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
     addr: SocketAddr,
-    /// Registry directory (SQLite database and checkpoint files).
+    /// This replica's data directory: the SQLite registry and the checkpoint objects with the
+    /// defaults; a remote store's cache and fine-tune runs always.
     #[arg(long, default_value = "data", env = "PHASESHIFT_DATA_DIR")]
     data_dir: PathBuf,
+    /// Registry database: sqlite://PATH (default: DATA_DIR/registry.db) or postgres://USER:PASS@HOST/DB
+    /// (several replicas share it and its job queue).
+    #[arg(long, env = "PHASESHIFT_DATABASE_URL", hide_env_values = true)]
+    database_url: Option<String>,
+    /// Checkpoint and recording store: file:///DIR (default: DATA_DIR) or s3://BUCKET[/PREFIX], with
+    /// AWS_ENDPOINT, AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, AWS_ALLOW_HTTP from the environment.
+    #[arg(long, env = "PHASESHIFT_OBJECT_STORE_URL")]
+    object_store_url: Option<String>,
+    /// This replica's name in the jobs it claims; unique among live replicas (default: $HOSTNAME-PID).
+    #[arg(long, env = "PHASESHIFT_REPLICA_ID")]
+    replica_id: Option<String>,
+    /// Seconds a claimed job's lease lasts without a heartbeat; a dead replica's jobs move after it.
+    #[arg(long, default_value_t = 30.0)]
+    job_lease_s: f64,
+    /// How often idle job workers poll the shared queue, milliseconds.
+    #[arg(long, default_value_t = 1000)]
+    job_poll_ms: u64,
     /// Shipped checkpoints and site geometries, imported on start.
     #[arg(long, default_value = "models", env = "PHASESHIFT_MODELS_DIR")]
     models_dir: PathBuf,
@@ -303,6 +321,14 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => {
             let mut config = phaseshift::server::ServeConfig::new(args.addr, args.data_dir);
             config.models_dir = args.models_dir;
+            config.database_url = args.database_url;
+            config.object_store_url = args.object_store_url;
+            if let Some(id) = args.replica_id {
+                config.queue.replica_id = id;
+            }
+            anyhow::ensure!(args.job_lease_s.is_finite() && args.job_lease_s >= 1.0, "--job-lease-s must be at least 1");
+            config.queue.lease = std::time::Duration::from_secs_f64(args.job_lease_s);
+            config.queue.poll = std::time::Duration::from_millis(args.job_poll_ms.max(10));
             config.api_keys = args.api_keys.into_iter().map(|k| k.trim().to_string()).filter(|k| !k.is_empty()).collect();
             config.job_workers = args.job_workers;
             config.batch.max_batch_targets = args.max_batch_targets.max(1);

@@ -11,39 +11,22 @@ use std::time::Duration;
 use common::{KEY, Server};
 use serde_json::{Value, json};
 
-const SITE: &str = "lane";
+const SITE: &str = common::LANE_SITE;
 
-/// A one-movement site along +x with a stop line at x = 30.
 fn geometry() -> Value {
-    json!({
-        "site_id": SITE,
-        "movements": [{"id": "m0", "entry_zone": "w", "exit_zone": "e", "turn": "through",
-                       "polyline": [[-50.0, 0.0], [0.0, 0.0], [50.0, 0.0]], "support": 10}],
-        "stop_lines": [{"segment": [[30.0, -2.0], [30.0, 2.0]], "movement_ids": ["m0"], "signal_group": "1"}],
-        "signal_mapping": {"default": {"G": "protected_green", "r": "red"}}
-    })
+    common::lane_geometry()
 }
 
 fn ship_untrained(models: &std::path::Path) {
-    use candle_core::{DType, Device};
-    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
-    let cfg = ModelConfig::tiny();
-    let (_, varmap) = PhaseShift::init(&cfg, 4, DType::F32, &Device::Cpu).unwrap();
-    save_checkpoint(&models.join("pooled-untrained"), &varmap, &CheckpointMeta::new("tiny", &cfg, json!({"regime": "pooled"}))).unwrap();
+    common::ship_untrained(models, "pooled-untrained");
 }
 
 fn history(n: usize, t0: f64) -> Vec<Value> {
-    (0..n).map(|k| json!({"t_s": t0 + k as f64 * 0.1, "x_m": -20.0 + 0.8 * k as f64, "y_m": 0.0, "speed_mps": 8.0})).collect()
+    common::lane_history(n, t0)
 }
 
 fn valid() -> Value {
-    json!({
-        "site_id": SITE, "horizon_steps": 10, "samples": 3, "seed": 1,
-        "targets": [{"id": "ego", "class": "car", "history": history(20, 0.0)}],
-        "context": {"tracks": [{"id": "lead", "class": "car", "samples": history(30, 0.0).iter().map(|s| {
-            let mut s = s.clone(); s["x_m"] = json!(s["x_m"].as_f64().unwrap() + 10.0); s }).collect::<Vec<_>>()}],
-            "signals": [{"group_id": "1", "changes": [{"t_s": 0.0, "raw_state": "G"}]}]}
-    })
+    common::lane_predict_request()
 }
 
 /// `v` with the value at JSON pointer `pointer` set (an object key is added when missing).

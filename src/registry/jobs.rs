@@ -1,24 +1,31 @@
-//! Persisted jobs: the store (rows of `jobs`) and the bounded worker pool that runs them off
-//! the request path.
+//! Persisted jobs: the store (rows of `jobs`, a queue shared by every replica on the same
+//! database) and the bounded worker pool that runs them off the request path.
 //!
 //! A job is `queued` → `running` → `succeeded` | `failed` | `cancelled`. Every transition is a
-//! database write, so a crash leaves at most `running` rows behind; [`JobStore::recover`] turns
-//! those into `queued` again on the next start (every kind can be re-run: most write their
-//! results only at the end, idempotently, and `fine_tune` resumes its training run from the last
-//! completed epoch), or `failed` with the reason once a job has been interrupted
-//! [`MAX_ATTEMPTS`] times. Nothing is ever left `running` by a dead process.
+//! database write. A worker *claims* the oldest queued job in one statement (`FOR UPDATE SKIP
+//! LOCKED` on PostgreSQL; SQLite serialises writers), so each run belongs to exactly one replica,
+//! and holds it with a lease it renews at every heartbeat. When a replica dies its lease lapses
+//! and any other replica's next claim takes the job over (every kind can be re-run: most write
+//! their results only at the end, idempotently; `fine_tune` resumes its training run from the
+//! last completed epoch when the same replica's data directory has it, else starts it again), or
+//! marks it `failed` with the reason once it has been interrupted [`MAX_ATTEMPTS`] times. A
+//! restarting process releases its own runs at once instead of waiting for the lease (with
+//! SQLite, one process owns the database, so every `running` row is its own). Cancelling a job
+//! another replica runs sets a flag its heartbeat reads.
 
 use std::collections::HashMap;
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
+use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
-use super::{Registry, RegistryError, now_unix_s};
+use super::{Backend, Registry, RegistryError, now_unix_s};
 
 /// What a job does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
@@ -126,8 +133,10 @@ pub struct JobRecord {
     pub result: Option<serde_json::Value>,
     /// Why it failed or was cancelled.
     pub error: Option<String>,
-    /// Runs started (more than one after a restart resumed it).
+    /// Runs started (more than one after a restart or another replica resumed it).
     pub attempts: i64,
+    /// The replica that runs it, or ran it last.
+    pub worker_id: Option<String>,
     /// Submission time, seconds since the Unix epoch.
     pub created_unix_s: i64,
     /// Start of the latest run.
@@ -140,6 +149,49 @@ pub struct JobRecord {
 #[derive(Debug, Clone)]
 pub struct JobStore {
     registry: Registry,
+}
+
+/// How this replica takes part in the shared queue.
+#[derive(Debug, Clone)]
+pub struct QueueConfig {
+    /// This replica's name in a claimed job's `worker_id`; unique among live replicas.
+    pub replica_id: String,
+    /// How long a claim holds without a heartbeat; a dead replica's jobs are taken over after it.
+    pub lease: Duration,
+    /// How often idle workers look for queued jobs (a submission to this replica wakes them at once).
+    pub poll: Duration,
+}
+
+impl QueueConfig {
+    /// A unique name for this process (`$HOSTNAME-pid`), a 30-s lease and 1-s polling.
+    pub fn new() -> QueueConfig {
+        let host = std::env::var("HOSTNAME").ok().filter(|h| !h.is_empty()).unwrap_or_else(|| "replica".into());
+        QueueConfig { replica_id: format!("{host}-{}", std::process::id()), lease: Duration::from_secs(30), poll: Duration::from_secs(1) }
+    }
+
+    /// The heartbeat period: a quarter of the lease, at most half a second (progress rides on it).
+    pub fn heartbeat(&self) -> Duration {
+        (self.lease / 4).min(Duration::from_millis(500))
+    }
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        QueueConfig::new()
+    }
+}
+
+/// What a heartbeat found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Lease {
+    /// Still ours; whether a client asked to cancel.
+    Held { cancel_requested: bool },
+    /// Another replica took the job over (our lease lapsed) or it ended: stop, write nothing.
+    Lost,
+}
+
+fn now_unix_ms() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
 }
 
 fn new_job_id() -> String {
@@ -158,7 +210,7 @@ impl JobStore {
     pub async fn create(&self, kind: JobKind, params: &serde_json::Value) -> Result<JobRecord, RegistryError> {
         let id = new_job_id();
         sqlx::query(
-            "INSERT INTO jobs (id, kind, params_json, state, progress, attempts, created_unix_s) VALUES (?, ?, ?, 'queued', 0, 0, ?)",
+            "INSERT INTO jobs (id, kind, params_json, state, progress, attempts, created_unix_s) VALUES ($1, $2, $3, 'queued', 0, 0, $4)",
         )
         .bind(&id)
         .bind(kind.as_str())
@@ -171,7 +223,7 @@ impl JobStore {
 
     /// Job `id`.
     pub async fn get(&self, id: &str) -> Result<Option<JobRecord>, RegistryError> {
-        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?").bind(id).fetch_optional(self.registry.pool()).await?;
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = $1").bind(id).fetch_optional(self.registry.pool()).await?;
         row.as_ref().map(job_from_row).transpose()
     }
 
@@ -181,31 +233,82 @@ impl JobStore {
         rows.iter().map(|r| Ok((JobState::parse(r.get("state"))?, r.get::<i64, _>("n")))).collect()
     }
 
-    /// Moves a queued job to running (one more attempt). False if it was not queued.
-    async fn start(&self, id: &str) -> Result<bool, RegistryError> {
-        let done = sqlx::query(
-            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_unix_s = ?, progress = 0 WHERE id = ? AND state = 'queued'",
+    /// Claims the oldest runnable job for `replica` with a lease of `lease`: a queued one, or a
+    /// running one whose lease lapsed (its replica died), whose note then says so. Lapsed runs that
+    /// were asked to cancel end cancelled, and those interrupted [`MAX_ATTEMPTS`] times end failed,
+    /// instead. Returns the claimed job's id.
+    pub async fn claim(&self, replica: &str, lease: Duration) -> Result<Option<String>, RegistryError> {
+        let pool = self.registry.pool();
+        let now_ms = now_unix_ms();
+        sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', error = 'cancelled while its replica was gone', finished_unix_s = $1
+             WHERE state = 'running' AND lease_expires_unix_ms < $2 AND cancel_requested = 1",
         )
         .bind(now_unix_s())
-        .bind(id)
-        .execute(self.registry.pool())
+        .bind(now_ms)
+        .execute(pool)
         .await?;
-        Ok(done.rows_affected() == 1)
-    }
-
-    async fn progress(&self, id: &str, fraction: f64) -> Result<(), RegistryError> {
-        sqlx::query("UPDATE jobs SET progress = ? WHERE id = ? AND state = 'running'")
-            .bind(fraction.clamp(0.0, 1.0))
-            .bind(id)
-            .execute(self.registry.pool())
-            .await?;
-        Ok(())
-    }
-
-    async fn finish(&self, id: &str, state: JobState, result: Option<&serde_json::Value>, error: Option<&str>) -> Result<(), RegistryError> {
         sqlx::query(
-            "UPDATE jobs SET state = ?, result_json = ?, error = COALESCE(?, error), finished_unix_s = ?,
-             progress = CASE WHEN ? = 'succeeded' THEN 1.0 ELSE progress END WHERE id = ?",
+            "UPDATE jobs SET state = 'failed', error = $1, finished_unix_s = $2
+             WHERE state = 'running' AND lease_expires_unix_ms < $3 AND attempts >= $4",
+        )
+        .bind(format!("interrupted {MAX_ATTEMPTS} times (its replica stopped renewing the lease); giving up"))
+        .bind(now_unix_s())
+        .bind(now_ms)
+        .bind(MAX_ATTEMPTS)
+        .execute(pool)
+        .await?;
+        let sql = format!(
+            "UPDATE jobs SET state = 'running', attempts = attempts + 1, worker_id = $1, lease_expires_unix_ms = $2,
+               started_unix_s = $3, progress = 0,
+               error = CASE WHEN state = 'running' THEN $4 ELSE error END
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' OR (state = 'running' AND lease_expires_unix_ms < $5)
+                         ORDER BY created_unix_s, id LIMIT 1{})
+             RETURNING id",
+            self.registry.backend().skip_locked()
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(replica)
+            .bind(now_ms + lease.as_millis() as i64)
+            .bind(now_unix_s())
+            .bind(format!("the previous attempt's replica stopped renewing its lease; taken over by {replica}"))
+            .bind(now_ms)
+            .fetch_optional(pool)
+            .await?;
+        Ok(row.map(|r| r.get("id")))
+    }
+
+    /// Renews `replica`'s lease on running job `id` and stores its progress.
+    pub(crate) async fn heartbeat(&self, id: &str, replica: &str, fraction: f64, lease: Duration) -> Result<Lease, RegistryError> {
+        let row = sqlx::query(
+            "UPDATE jobs SET progress = $1, lease_expires_unix_ms = $2 WHERE id = $3 AND worker_id = $4 AND state = 'running'
+             RETURNING cancel_requested",
+        )
+        .bind(fraction.clamp(0.0, 1.0))
+        .bind(now_unix_ms() + lease.as_millis() as i64)
+        .bind(id)
+        .bind(replica)
+        .fetch_optional(self.registry.pool())
+        .await?;
+        Ok(match row {
+            Some(r) => Lease::Held { cancel_requested: r.get::<i64, _>("cancel_requested") != 0 },
+            None => Lease::Lost,
+        })
+    }
+
+    /// Ends `replica`'s run of job `id`; false (nothing written) when the run is no longer its own.
+    pub(crate) async fn finish(
+        &self,
+        id: &str,
+        replica: &str,
+        state: JobState,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+    ) -> Result<bool, RegistryError> {
+        let done = sqlx::query(
+            "UPDATE jobs SET state = $1, result_json = $2, error = COALESCE($3, error), finished_unix_s = $4,
+             progress = CASE WHEN $5 = 'succeeded' THEN 1.0 ELSE progress END
+             WHERE id = $6 AND worker_id = $7 AND state = 'running'",
         )
         .bind(state.as_str())
         .bind(result.map(|r| r.to_string()))
@@ -213,15 +316,16 @@ impl JobStore {
         .bind(now_unix_s())
         .bind(state.as_str())
         .bind(id)
+        .bind(replica)
         .execute(self.registry.pool())
         .await?;
-        Ok(())
+        Ok(done.rows_affected() == 1)
     }
 
-    /// Cancels a queued job at once. Returns the state it was in.
+    /// Cancels a queued job at once. Returns whether it was queued.
     async fn cancel_queued(&self, id: &str) -> Result<bool, RegistryError> {
         let done = sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', error = 'cancelled before it started', finished_unix_s = ? WHERE id = ? AND state = 'queued'",
+            "UPDATE jobs SET state = 'cancelled', error = 'cancelled before it started', finished_unix_s = $1 WHERE id = $2 AND state = 'queued'",
         )
         .bind(now_unix_s())
         .bind(id)
@@ -230,34 +334,45 @@ impl JobStore {
         Ok(done.rows_affected() == 1)
     }
 
-    /// After a restart: every `running` job (its process died) becomes `queued` again, or
-    /// `failed` with the reason after [`MAX_ATTEMPTS`] interrupted runs. Returns the ids to run,
-    /// oldest first.
-    pub async fn recover(&self) -> Result<Vec<String>, RegistryError> {
-        let rows = sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running'").fetch_all(self.registry.pool()).await?;
+    /// Asks whichever replica runs job `id` to stop it (read at its next heartbeat).
+    async fn request_cancel(&self, id: &str) -> Result<(), RegistryError> {
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND state = 'running'").bind(id).execute(self.registry.pool()).await?;
+        Ok(())
+    }
+
+    /// At start: the `running` jobs a previous process of this replica left (with SQLite, every
+    /// `running` job: one process owns the database) become `queued` again, or `failed` with the
+    /// reason after [`MAX_ATTEMPTS`] interrupted runs, without waiting for their leases.
+    pub async fn recover(&self, replica: &str) -> Result<(), RegistryError> {
+        let pool = self.registry.pool();
+        let rows = match self.registry.backend() {
+            Backend::Sqlite => sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running'").fetch_all(pool).await?,
+            Backend::Postgres => {
+                sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running' AND worker_id = $1").bind(replica).fetch_all(pool).await?
+            }
+        };
         for r in &rows {
             let id: String = r.get("id");
             let kind = JobKind::parse(r.get("kind"))?;
             let attempts: i64 = r.get("attempts");
-            if attempts < MAX_ATTEMPTS {
-                sqlx::query("UPDATE jobs SET state = 'queued', error = ? WHERE id = ?")
-                    .bind(format!("attempt {attempts} was interrupted by a service restart; {}", kind.resume_note()))
-                    .bind(&id)
-                    .execute(self.registry.pool())
-                    .await?;
+            let (state, note) = if attempts < MAX_ATTEMPTS {
+                ("queued", format!("attempt {attempts} was interrupted by a service restart; {}", kind.resume_note()))
             } else {
-                let reason = format!("interrupted by a service restart {attempts} times; giving up");
-                self.finish(&id, JobState::Failed, None, Some(&reason)).await?;
-            }
+                ("failed", format!("interrupted by a service restart {attempts} times; giving up"))
+            };
+            sqlx::query("UPDATE jobs SET state = $1, error = $2, finished_unix_s = $3 WHERE id = $4 AND state = 'running'")
+                .bind(state)
+                .bind(note)
+                .bind((state == "failed").then(now_unix_s))
+                .bind(&id)
+                .execute(self.registry.pool())
+                .await?;
         }
-        let queued = sqlx::query("SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_unix_s, id")
-            .fetch_all(self.registry.pool())
-            .await?;
-        Ok(queued.iter().map(|r| r.get("id")).collect())
+        Ok(())
     }
 }
 
-fn job_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<JobRecord, RegistryError> {
+fn job_from_row(r: &AnyRow) -> Result<JobRecord, RegistryError> {
     let json = |s: Option<String>| s.map(|s| serde_json::from_str(&s).map_err(|e| RegistryError::Corrupt(e.to_string()))).transpose();
     Ok(JobRecord {
         id: r.get("id"),
@@ -268,6 +383,7 @@ fn job_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<JobRecord, RegistryError>
         result: json(r.get("result_json"))?,
         error: r.get("error"),
         attempts: r.get("attempts"),
+        worker_id: r.get("worker_id"),
         created_unix_s: r.get("created_unix_s"),
         started_unix_s: r.get("started_unix_s"),
         finished_unix_s: r.get("finished_unix_s"),
@@ -315,35 +431,44 @@ pub enum JobOutcome {
 /// The job bodies, one async function from (job, context) to outcome.
 pub type JobBody = Arc<dyn Fn(JobRecord, JobContext) -> Pin<Box<dyn Future<Output = JobOutcome> + Send>> + Send + Sync>;
 
-/// The bounded worker pool.
+/// The bounded worker pool of this replica.
 #[derive(Clone)]
 pub struct JobRunner {
     store: JobStore,
-    queue: tokio::sync::mpsc::UnboundedSender<String>,
+    queue: QueueConfig,
+    wake: Arc<tokio::sync::Notify>,
     running: Arc<Mutex<HashMap<String, JobContext>>>,
 }
 
 impl JobRunner {
-    /// Starts `workers` workers running `body`, after recovering the jobs a previous process
-    /// left behind (which are queued first).
-    pub async fn start(store: JobStore, workers: usize, body: JobBody) -> Result<JobRunner, RegistryError> {
-        let (tx, rx) = tokio::sync::mpsc::unbounded_channel::<String>();
-        let rx = Arc::new(tokio::sync::Mutex::new(rx));
-        let runner = JobRunner { store: store.clone(), queue: tx, running: Arc::default() };
+    /// Releases the runs a previous process of this replica left behind, then starts `workers`
+    /// workers that claim jobs from the shared queue and run `body`.
+    pub async fn start(store: JobStore, workers: usize, body: JobBody, queue: QueueConfig) -> Result<JobRunner, RegistryError> {
+        store.recover(&queue.replica_id).await?;
+        let runner = JobRunner { store, queue, wake: Arc::default(), running: Arc::default() };
         for _ in 0..workers.max(1) {
-            let (rx, runner, body) = (rx.clone(), runner.clone(), body.clone());
+            let (runner, body) = (runner.clone(), body.clone());
             tokio::spawn(async move {
                 loop {
-                    let next = rx.lock().await.recv().await;
-                    let Some(id) = next else { break };
-                    if let Err(e) = runner.run_one(&id, &body).await {
-                        tracing::error!(job = %id, error = %e, "job bookkeeping failed");
+                    match runner.store.claim(&runner.queue.replica_id, runner.queue.lease).await {
+                        Ok(Some(id)) => {
+                            if let Err(e) = runner.run_one(&id, &body).await {
+                                tracing::error!(job = %id, error = %e, "job bookkeeping failed");
+                            }
+                        }
+                        Ok(None) => {
+                            tokio::select! {
+                                () = runner.wake.notified() => {}
+                                () = tokio::time::sleep(runner.queue.poll) => {}
+                            }
+                        }
+                        Err(e) => {
+                            tracing::warn!(error = %e, "claiming a job failed; retrying");
+                            tokio::time::sleep(runner.queue.poll).await;
+                        }
                     }
                 }
             });
-        }
-        for id in store.recover().await? {
-            let _ = runner.queue.send(id);
         }
         Ok(runner)
     }
@@ -353,46 +478,62 @@ impl JobRunner {
         &self.store
     }
 
-    /// Persists and queues a job.
+    /// Persists and queues a job (waking one of this replica's idle workers).
     pub async fn submit(&self, kind: JobKind, params: serde_json::Value) -> Result<JobRecord, RegistryError> {
         let job = self.store.create(kind, &params).await?;
-        let _ = self.queue.send(job.id.clone());
+        self.wake.notify_one();
         Ok(job)
     }
 
-    /// Cancels job `id`: a queued job ends at once, a running one at its next check. Returns the
-    /// job afterwards (`None` if unknown).
+    /// Cancels job `id`: a queued job ends at once, a running one at its next check (on this
+    /// replica) or heartbeat (on another). Returns the job afterwards (`None` if unknown).
     pub async fn cancel(&self, id: &str) -> Result<Option<JobRecord>, RegistryError> {
-        if !self.store.cancel_queued(id).await?
-            && let Some(ctx) = self.running.lock().expect("job table").get(id)
-        {
-            ctx.cancelled.store(true, Ordering::Relaxed);
+        if !self.store.cancel_queued(id).await? {
+            self.store.request_cancel(id).await?;
+            if let Some(ctx) = self.running.lock().expect("job table").get(id) {
+                ctx.cancelled.store(true, Ordering::Relaxed);
+            }
         }
         self.store.get(id).await
     }
 
     async fn run_one(&self, id: &str, body: &JobBody) -> Result<(), RegistryError> {
-        if !self.store.start(id).await? {
-            return Ok(());
-        }
         let Some(job) = self.store.get(id).await? else { return Ok(()) };
+        let replica = self.queue.replica_id.as_str();
         let ctx = JobContext::default();
         self.running.lock().expect("job table").insert(id.to_string(), ctx.clone());
         let work = tokio::spawn(body(job, ctx.clone()));
         tokio::pin!(work);
-        let mut ticker = tokio::time::interval(std::time::Duration::from_millis(250));
+        let mut ticker = tokio::time::interval(self.queue.heartbeat());
+        let mut lost = false;
         let outcome = loop {
             tokio::select! {
                 out = &mut work => break out.unwrap_or_else(|e| JobOutcome::Failed(format!("job panicked: {e}"))),
-                _ = ticker.tick() => { self.store.progress(id, ctx.progress()).await?; }
+                _ = ticker.tick() => match self.store.heartbeat(id, replica, ctx.progress(), self.queue.lease).await {
+                    Ok(Lease::Held { cancel_requested }) => if cancel_requested { ctx.cancelled.store(true, Ordering::Relaxed) },
+                    Ok(Lease::Lost) => {
+                        // Another replica owns the job now: stop ours and write nothing.
+                        lost = true;
+                        ctx.cancelled.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::warn!(job = %id, error = %e, "heartbeat failed; retrying"),
+                },
             }
         };
         self.running.lock().expect("job table").remove(id);
-        self.store.progress(id, ctx.progress()).await?;
-        match outcome {
-            JobOutcome::Done(result) => self.store.finish(id, JobState::Succeeded, Some(&result), None).await,
-            JobOutcome::Failed(reason) => self.store.finish(id, JobState::Failed, None, Some(&reason)).await,
-            JobOutcome::Cancelled => self.store.finish(id, JobState::Cancelled, None, Some("cancelled while running")).await,
+        if lost {
+            tracing::warn!(job = %id, "lost the job's lease to another replica; dropped this run");
+            return Ok(());
         }
+        self.store.heartbeat(id, replica, ctx.progress(), self.queue.lease).await?;
+        let finished = match outcome {
+            JobOutcome::Done(result) => self.store.finish(id, replica, JobState::Succeeded, Some(&result), None).await?,
+            JobOutcome::Failed(reason) => self.store.finish(id, replica, JobState::Failed, None, Some(&reason)).await?,
+            JobOutcome::Cancelled => self.store.finish(id, replica, JobState::Cancelled, None, Some("cancelled while running")).await?,
+        };
+        if !finished {
+            tracing::warn!(job = %id, "the job's lease lapsed before it ended; its outcome is left to the replica that took it over");
+        }
+        Ok(())
     }
 }

@@ -1,31 +1,37 @@
-//! The persistent registry: sites, checkpoints, evaluations, routing decisions and jobs in an
-//! embedded SQLite database under the data directory, with checkpoint weights as immutable files
-//! beside it (`checkpoints/<id>.safetensors` + `.json`, written atomically).
+//! The persistent registry: sites, checkpoints, evaluations, routing decisions and jobs in a
+//! database ([`db`]: embedded SQLite under the data directory by default, PostgreSQL for several
+//! replicas), with checkpoint weights and registered recordings in an object store ([`store`]: the
+//! data directory by default, an S3-compatible bucket by URL). Checkpoint objects are immutable
+//! and content-addressed (`checkpoints/<id>/<sha256>.{safetensors,json}`), their hash verified on
+//! every load.
 //!
-//! Layout of a data directory:
+//! Layout of a data directory with the defaults:
 //!
 //! ```text
-//! registry.db                 SQLite (sqlx, migrations in migrations/)
-//! checkpoints/<id>.{safetensors,json}
+//! registry.db                 SQLite (sqlx, migrations in migrations/sqlite/)
+//! checkpoints/<id>/<sha256>.{safetensors,json}
 //! recordings/<site>.json      tracks a site was registered with (JSON recording form)
-//! uploads/<job>/...           files a job reads (SUMO/SinD uploads)
+//! cache/...                   a remote store's objects this replica has loaded
+//! uploads/<job>/...           files a request reads (SUMO/SinD uploads), removed after
+//! jobs/<job>/run              a fine-tune job's resumable training run
 //! ```
 //!
 //! [`Registry::import_shipped`] copies a shipped `models/` directory in on first start and is a
 //! no-op for what is already registered.
 
+pub mod db;
 pub mod jobs;
 pub mod routing;
+pub mod store;
 pub mod work;
 
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
-use sqlx::migrate::{Migration, MigrationType, Migrator};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::AnyPool;
+use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
 use crate::baselines::calibrate::Calibration;
@@ -34,7 +40,9 @@ use crate::data::Recording;
 use crate::geometry::SiteGeometry;
 use crate::model::CheckpointMeta;
 
+pub use db::{Backend, Db};
 pub use jobs::{JobKind, JobRecord, JobState};
+pub use store::BlobStore;
 pub use routing::{Candidate, Decision, Objective, RoutingPolicy};
 
 /// Errors of the registry.
@@ -57,6 +65,12 @@ pub enum RegistryError {
     /// Stored or shipped content is malformed.
     #[error("{0}")]
     Corrupt(String),
+    /// A checkpoint with this id is registered already (checkpoints are immutable).
+    #[error("checkpoint {0} exists and is immutable")]
+    Exists(String),
+    /// A database or object-store URL is unusable.
+    #[error("{0}")]
+    Config(String),
 }
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> RegistryError {
@@ -160,7 +174,9 @@ pub struct CheckpointRecord {
     /// Everything else the metadata records (architecture, seed, ...).
     #[schema(value_type = Object)]
     pub meta: serde_json::Value,
-    /// Path of the checkpoint's files (without extension), relative to the data directory.
+    /// SHA-256 (hex) of the weights object, checked whenever the weights are loaded.
+    pub weights_sha256: String,
+    /// Object-store key of the checkpoint's objects (without extension).
     #[serde(skip)]
     pub base_path: String,
 }
@@ -216,7 +232,7 @@ pub struct SiteRecord {
     pub updated_unix_s: i64,
     /// The latest IDM calibration of the site (a `calibrate_idm` job), if any.
     pub idm: Option<SiteIdm>,
-    /// Stored recording, relative to the data directory.
+    /// Object-store key of the stored recording.
     #[serde(skip)]
     pub recording_path: Option<String>,
 }
@@ -283,21 +299,12 @@ pub struct ImportReport {
     pub sites: Vec<String>,
 }
 
-/// The registry: an SQLite pool and the data directory.
+/// The registry: a database, an object store and this replica's data directory.
 #[derive(Debug, Clone)]
 pub struct Registry {
-    pool: SqlitePool,
+    db: Db,
+    blobs: BlobStore,
     dir: PathBuf,
-}
-
-fn migrator() -> Migrator {
-    let migration = |version: i64, name: &'static str, sql: &'static str| {
-        Migration::new(version, Cow::Borrowed(name), MigrationType::Simple, sqlx::SqlSafeStr::into_sql_str(sql), false)
-    };
-    Migrator::with_migrations(vec![
-        migration(1, "registry", include_str!("../../migrations/0001_registry.sql")),
-        migration(2, "idm_calibrations", include_str!("../../migrations/0002_idm_calibrations.sql")),
-    ])
 }
 
 /// Sites with their IDM calibration (`site_from_row`'s columns), as a literal for `concat!`.
@@ -317,19 +324,24 @@ pub fn valid_id(id: &str) -> bool {
 }
 
 impl Registry {
-    /// Opens (creating if needed) the registry under `dir` and applies pending migrations.
+    /// Opens (creating if needed) the registry under `dir` with the defaults: SQLite in
+    /// `dir/registry.db`, objects in `dir`.
     pub async fn open(dir: &Path) -> Result<Registry, RegistryError> {
+        Registry::connect(dir, None, None).await
+    }
+
+    /// Opens the registry on `database_url` (default: SQLite in `dir/registry.db`) and the
+    /// object store at `object_store_url` (default: `dir`), with `dir` as this replica's data
+    /// directory; applies pending migrations and records the hash of any checkpoint registered
+    /// before hashes were.
+    pub async fn connect(dir: &Path, database_url: Option<&str>, object_store_url: Option<&str>) -> Result<Registry, RegistryError> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-        let options = SqliteConnectOptions::new()
-            .filename(dir.join("registry.db"))
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            .busy_timeout(std::time::Duration::from_secs(5));
-        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
-        migrator().run(&pool).await?;
-        Ok(Registry { pool, dir: dir.to_path_buf() })
+        let default_url = format!("sqlite://{}", dir.join("registry.db").display());
+        let db = Db::connect(database_url.unwrap_or(&default_url)).await?;
+        let blobs = BlobStore::open(object_store_url, dir)?;
+        let registry = Registry { db, blobs, dir: dir.to_path_buf() };
+        registry.hash_legacy_checkpoints().await?;
+        Ok(registry)
     }
 
     /// The data directory.
@@ -337,14 +349,35 @@ impl Registry {
         &self.dir
     }
 
-    /// Whether the database answers.
+    /// Whether the database and the object store answer.
     pub async fn ping(&self) -> bool {
-        sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
+        sqlx::query("SELECT 1").execute(&self.db.pool).await.is_ok() && self.blobs.ping().await
     }
 
     /// The database pool (for the job store).
-    pub(crate) fn pool(&self) -> &SqlitePool {
-        &self.pool
+    pub(crate) fn pool(&self) -> &AnyPool {
+        &self.db.pool
+    }
+
+    /// Which database the registry is on.
+    pub fn backend(&self) -> Backend {
+        self.db.backend
+    }
+
+    /// The object store.
+    pub fn blobs(&self) -> &BlobStore {
+        &self.blobs
+    }
+
+    async fn hash_legacy_checkpoints(&self) -> Result<(), RegistryError> {
+        let rows = sqlx::query("SELECT id, base_path FROM checkpoints WHERE weights_sha256 IS NULL").fetch_all(self.pool()).await?;
+        for row in &rows {
+            let (id, base): (String, String) = (row.get("id"), row.get("base_path"));
+            let sha = store::sha256_hex(&self.blobs.get(&format!("{base}.safetensors")).await?);
+            sqlx::query("UPDATE checkpoints SET weights_sha256 = $1 WHERE id = $2").bind(&sha).bind(&id).execute(self.pool()).await?;
+            tracing::info!(checkpoint = %id, sha256 = %sha, "recorded the weights hash of a checkpoint registered before hashes were");
+        }
+        Ok(())
     }
 
     // ------------------------------------------------------------------ import
@@ -373,17 +406,22 @@ impl Registry {
             let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json).map_err(|e| io_err(&json, e))?)
                 .map_err(|e| RegistryError::Corrupt(format!("{}: {e}", json.display())))?;
             let weights_bytes = std::fs::read(&weights).map_err(|e| io_err(&weights, e))?;
-            self.add_checkpoint(&name, &weights_bytes, &meta).await?;
-            report.checkpoints.push(name);
+            match self.add_checkpoint(&name, &weights_bytes, &meta).await {
+                Ok(_) => report.checkpoints.push(name),
+                // Another replica starting at the same time registered it first.
+                Err(RegistryError::Exists(_)) => {}
+                Err(e) => return Err(e),
+            }
         }
         Ok(report)
     }
 
     // ------------------------------------------------------------------ checkpoints
 
-    /// Registers checkpoint `id`: writes its two files atomically (weights first) under
-    /// `checkpoints/`, then its row, and records its own validation metrics as evaluations of
-    /// its target site. Refuses an id that exists: checkpoints are immutable.
+    /// Registers checkpoint `id`: writes its two objects (weights first) under
+    /// `checkpoints/<id>/<sha256 of the weights>`, then its row with that hash, and records its own
+    /// validation metrics as evaluations of the sites they were measured at. Refuses an id that
+    /// exists: checkpoints are immutable.
     pub async fn add_checkpoint(
         &self,
         id: &str,
@@ -397,16 +435,17 @@ impl Registry {
             .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: extra: {e}")))?;
         let regime = extra.regime.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: extra.regime is missing")))?;
         if self.checkpoint(id).await?.is_some() {
-            return Err(RegistryError::Corrupt(format!("checkpoint {id} exists and is immutable")));
+            return Err(RegistryError::Exists(id.to_string()));
         }
-        let base = format!("checkpoints/{id}");
-        let (weights_path, json_path) = crate::model::checkpoint::checkpoint_paths(&self.dir.join(&base));
-        write_file_atomically(&weights_path, weights)?;
+        let sha = store::sha256_hex(weights);
+        let base = format!("checkpoints/{id}/{sha}");
+        self.blobs.put(&format!("{base}.safetensors"), weights.to_vec()).await?;
         let meta_text = serde_json::to_string_pretty(meta).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
-        write_file_atomically(&json_path, meta_text.as_bytes())?;
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
-            "INSERT INTO checkpoints (id, preset, regime, target_site, meta_json, base_path, created_unix_s) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        self.blobs.put(&format!("{base}.json"), meta_text.clone().into_bytes()).await?;
+        let mut tx = self.db.pool.begin().await?;
+        let inserted = sqlx::query(
+            "INSERT INTO checkpoints (id, preset, regime, target_site, meta_json, base_path, created_unix_s, weights_sha256)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8) ON CONFLICT (id) DO NOTHING",
         )
         .bind(id)
         .bind(&meta.preset)
@@ -415,8 +454,12 @@ impl Registry {
         .bind(&meta_text)
         .bind(&base)
         .bind(meta.created_unix_s as i64)
+        .bind(&sha)
         .execute(&mut *tx)
         .await?;
+        if inserted.rows_affected() == 0 {
+            return Err(RegistryError::Exists(id.to_string()));
+        }
         let own = extra.target_site.iter().flat_map(|site| {
             let windows = extra.window_counts.get(site).copied().unwrap_or(0);
             extra.val_metrics.iter().map(move |(h, m)| (site.as_str(), h, m, windows))
@@ -433,24 +476,32 @@ impl Registry {
 
     /// Every checkpoint, oldest first.
     pub async fn checkpoints(&self) -> Result<Vec<CheckpointRecord>, RegistryError> {
-        let rows = sqlx::query("SELECT id, meta_json, base_path FROM checkpoints ORDER BY created_unix_s, id")
-            .fetch_all(&self.pool)
+        let rows = sqlx::query("SELECT id, meta_json, base_path, weights_sha256 FROM checkpoints ORDER BY created_unix_s, id")
+            .fetch_all(self.pool())
             .await?;
         rows.iter().map(checkpoint_from_row).collect()
     }
 
     /// Checkpoint `id`.
     pub async fn checkpoint(&self, id: &str) -> Result<Option<CheckpointRecord>, RegistryError> {
-        let row = sqlx::query("SELECT id, meta_json, base_path FROM checkpoints WHERE id = ?")
+        let row = sqlx::query("SELECT id, meta_json, base_path, weights_sha256 FROM checkpoints WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.pool())
             .await?;
         row.as_ref().map(checkpoint_from_row).transpose()
     }
 
-    /// Absolute path (without extension) of checkpoint `record`'s files.
-    pub fn checkpoint_base(&self, record: &CheckpointRecord) -> PathBuf {
-        self.dir.join(&record.base_path)
+    /// Local files of checkpoint `record` to load (their path without extension): the weights
+    /// verified against the registered SHA-256 (fetched into this replica's cache from a remote
+    /// store), the metadata written from the database beside them. A corrupted object is refused.
+    pub async fn checkpoint_files(&self, record: &CheckpointRecord) -> Result<PathBuf, RegistryError> {
+        let weights = self.blobs.verified_file(&format!("{}.safetensors", record.base_path), &record.weights_sha256).await?;
+        let json = weights.with_extension("json");
+        if !json.exists() {
+            let text = serde_json::to_string_pretty(&record.meta).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+            write_file_atomically(&json, text.as_bytes())?;
+        }
+        Ok(weights.with_extension(""))
     }
 
     // ------------------------------------------------------------------ sites
@@ -460,7 +511,7 @@ impl Registry {
         let json = serde_json::to_string(geometry).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
         let now = now_unix_s();
         sqlx::query(
-            "INSERT INTO sites (id, status, geometry_json, source, created_unix_s, updated_unix_s) VALUES (?, 'ready', ?, ?, ?, ?)
+            "INSERT INTO sites (id, status, geometry_json, source, created_unix_s, updated_unix_s) VALUES ($1, 'ready', $2, $3, $4, $5)
              ON CONFLICT(id) DO UPDATE SET status = 'ready', geometry_json = excluded.geometry_json,
              source = excluded.source, error = NULL, updated_unix_s = excluded.updated_unix_s",
         )
@@ -469,7 +520,7 @@ impl Registry {
         .bind(source)
         .bind(now)
         .bind(now)
-        .execute(&self.pool)
+        .execute(self.pool())
         .await?;
         Ok(())
     }
@@ -477,24 +528,24 @@ impl Registry {
     /// Registers site `recording.site_id` as inducing: stores its recording (atomically) for the
     /// induction job. Returns false, storing nothing, when the site exists.
     pub async fn add_inducing_site(&self, recording: &Recording) -> Result<bool, RegistryError> {
-        let rel = format!("recordings/{}.json", recording.site_id);
+        let key = format!("recordings/{}.json", recording.site_id);
         let now = now_unix_s();
         let inserted = sqlx::query(
-            "INSERT INTO sites (id, status, source, recording_path, created_unix_s, updated_unix_s) VALUES (?, 'inducing', 'induced', ?, ?, ?)
+            "INSERT INTO sites (id, status, source, recording_path, created_unix_s, updated_unix_s) VALUES ($1, 'inducing', 'induced', $2, $3, $4)
              ON CONFLICT(id) DO NOTHING",
         )
         .bind(&recording.site_id)
-        .bind(&rel)
+        .bind(&key)
         .bind(now)
         .bind(now)
-        .execute(&self.pool)
+        .execute(self.pool())
         .await?
         .rows_affected()
             == 1;
         if inserted {
             let text = crate::data::json::to_json_string(recording);
-            if let Err(e) = write_file_atomically(&self.dir.join(&rel), text.as_bytes()) {
-                sqlx::query("DELETE FROM sites WHERE id = ?").bind(&recording.site_id).execute(&self.pool).await?;
+            if let Err(e) = self.blobs.put(&key, text.into_bytes()).await {
+                sqlx::query("DELETE FROM sites WHERE id = $1").bind(&recording.site_id).execute(self.pool()).await?;
                 return Err(e);
             }
         }
@@ -503,31 +554,36 @@ impl Registry {
 
     /// Marks site `id`'s induction as failed with `error`.
     pub async fn fail_site(&self, id: &str, error: &str) -> Result<(), RegistryError> {
-        sqlx::query("UPDATE sites SET status = 'failed', error = ?, updated_unix_s = ? WHERE id = ?")
+        sqlx::query("UPDATE sites SET status = 'failed', error = $1, updated_unix_s = $2 WHERE id = $3")
             .bind(error)
             .bind(now_unix_s())
             .bind(id)
-            .execute(&self.pool)
+            .execute(self.pool())
             .await?;
         Ok(())
     }
 
-    /// The recording site `id` was registered with, if it has one.
-    pub fn site_recording(&self, site: &SiteRecord) -> Result<Option<Recording>, RegistryError> {
-        let Some(rel) = &site.recording_path else { return Ok(None) };
-        let path = self.dir.join(rel);
-        crate::data::json::from_json_file(&path).map(Some).map_err(|e| RegistryError::Corrupt(e.to_string()))
+    /// The recording site `id` was registered with, if it has one (from the object store).
+    pub async fn site_recording(&self, site: &SiteRecord) -> Result<Option<Recording>, RegistryError> {
+        let Some(key) = &site.recording_path else { return Ok(None) };
+        let bytes = self.blobs.get(key).await?;
+        let source = key.clone();
+        tokio::task::spawn_blocking(move || crate::data::json::from_json_slice(&source, &bytes))
+            .await
+            .map_err(|e| RegistryError::Corrupt(e.to_string()))?
+            .map(Some)
+            .map_err(|e| RegistryError::Corrupt(e.to_string()))
     }
 
     /// Every site, by id.
     pub async fn sites(&self) -> Result<Vec<SiteRecord>, RegistryError> {
-        let rows = sqlx::query(concat!(site_select!(), " ORDER BY s.id")).fetch_all(&self.pool).await?;
+        let rows = sqlx::query(concat!(site_select!(), " ORDER BY s.id")).fetch_all(self.pool()).await?;
         rows.iter().map(site_from_row).collect()
     }
 
     /// Site `id`.
     pub async fn site(&self, id: &str) -> Result<Option<SiteRecord>, RegistryError> {
-        let row = sqlx::query(concat!(site_select!(), " WHERE s.id = ?")).bind(id).fetch_optional(&self.pool).await?;
+        let row = sqlx::query(concat!(site_select!(), " WHERE s.id = $1")).bind(id).fetch_optional(self.pool()).await?;
         row.as_ref().map(site_from_row).transpose()
     }
 
@@ -537,7 +593,7 @@ impl Registry {
         let json = serde_json::to_string(calibration).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
         let now = now_unix_s();
         sqlx::query(
-            "INSERT INTO idm_calibrations (site_id, calibration_json, job_id, calibrated_unix_s) VALUES (?, ?, ?, ?)
+            "INSERT INTO idm_calibrations (site_id, calibration_json, job_id, calibrated_unix_s) VALUES ($1, $2, $3, $4)
              ON CONFLICT(site_id) DO UPDATE SET calibration_json = excluded.calibration_json, job_id = excluded.job_id,
              calibrated_unix_s = excluded.calibrated_unix_s",
         )
@@ -545,7 +601,7 @@ impl Registry {
         .bind(json)
         .bind(job_id)
         .bind(now)
-        .execute(&self.pool)
+        .execute(self.pool())
         .await?;
         Ok(SiteIdm::new(calibration, job_id, now))
     }
@@ -554,14 +610,14 @@ impl Registry {
 
     /// Stores (replacing) an evaluation.
     pub async fn put_evaluation(&self, evaluation: &Evaluation) -> Result<(), RegistryError> {
-        insert_evaluation(&self.pool, evaluation).await
+        insert_evaluation(self.pool(), evaluation).await
     }
 
     /// Every evaluation at `site`.
     pub async fn evaluations(&self, site: &str) -> Result<Vec<Evaluation>, RegistryError> {
-        let rows = sqlx::query("SELECT * FROM evaluations WHERE site_id = ? ORDER BY checkpoint_id, horizon_steps")
+        let rows = sqlx::query("SELECT * FROM evaluations WHERE site_id = $1 ORDER BY checkpoint_id, horizon_steps")
             .bind(site)
-            .fetch_all(&self.pool)
+            .fetch_all(self.pool())
             .await?;
         rows.iter()
             .map(|r| {
@@ -585,17 +641,17 @@ impl Registry {
         let evidence = serde_json::to_string(&decision.candidates).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
         sqlx::query(
             "INSERT INTO routing_decisions (site_id, horizon_steps, checkpoint_id, objective, reason, domain_flag, evidence_json, decided_unix_s)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
         )
         .bind(&decision.site_id)
         .bind(decision.horizon_steps as i64)
         .bind(&decision.checkpoint_id)
         .bind(decision.objective.as_str())
         .bind(&decision.reason)
-        .bind(decision.domain_flag)
+        .bind(i64::from(decision.domain_flag))
         .bind(evidence)
         .bind(decision.decided_unix_s)
-        .execute(&self.pool)
+        .execute(self.pool())
         .await?;
         Ok(())
     }
@@ -604,11 +660,11 @@ impl Registry {
     pub async fn decisions(&self, site: &str) -> Result<Vec<Decision>, RegistryError> {
         let rows = sqlx::query(
             "SELECT d.* FROM routing_decisions d JOIN
-               (SELECT horizon_steps, MAX(id) AS id FROM routing_decisions WHERE site_id = ? GROUP BY horizon_steps) latest
+               (SELECT horizon_steps, MAX(id) AS id FROM routing_decisions WHERE site_id = $1 GROUP BY horizon_steps) latest
              ON d.id = latest.id ORDER BY d.horizon_steps",
         )
         .bind(site)
-        .fetch_all(&self.pool)
+        .fetch_all(self.pool())
         .await?;
         rows.iter()
             .map(|r| {
@@ -618,7 +674,7 @@ impl Registry {
                     checkpoint_id: r.get("checkpoint_id"),
                     objective: r.get::<String, _>("objective").parse().map_err(RegistryError::Corrupt)?,
                     reason: r.get("reason"),
-                    domain_flag: r.get("domain_flag"),
+                    domain_flag: r.get::<i64, _>("domain_flag") != 0,
                     residual: None,
                     candidates: serde_json::from_str(r.get("evidence_json")).map_err(|e| RegistryError::Corrupt(e.to_string()))?,
                     decided_unix_s: r.get("decided_unix_s"),
@@ -644,13 +700,13 @@ impl Registry {
     }
 }
 
-async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Sqlite>>(
+async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
     executor: E,
     e: &Evaluation,
 ) -> Result<(), RegistryError> {
     sqlx::query(
         "INSERT INTO evaluations (checkpoint_id, site_id, horizon_steps, metrics_json, windows, source, evaluated_unix_s)
-         VALUES (?, ?, ?, ?, ?, ?, ?)
+         VALUES ($1, $2, $3, $4, $5, $6, $7)
          ON CONFLICT(checkpoint_id, site_id, horizon_steps) DO UPDATE SET metrics_json = excluded.metrics_json,
          windows = excluded.windows, source = excluded.source, evaluated_unix_s = excluded.evaluated_unix_s",
     )
@@ -666,7 +722,7 @@ async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Sqlite>>(
     Ok(())
 }
 
-fn checkpoint_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<CheckpointRecord, RegistryError> {
+fn checkpoint_from_row(row: &AnyRow) -> Result<CheckpointRecord, RegistryError> {
     let id: String = row.get("id");
     let meta: CheckpointMeta = serde_json::from_str(row.get("meta_json"))
         .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
@@ -684,12 +740,13 @@ fn checkpoint_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<CheckpointRecord
         created_unix_s: meta.created_unix_s as i64,
         meta: serde_json::to_value(&meta).unwrap_or_default(),
         base_path: row.get("base_path"),
+        weights_sha256: row.get::<Option<String>, _>("weights_sha256").ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: no weights hash")))?,
         id,
     })
 }
 
 
-fn site_from_row(row: &sqlx::sqlite::SqliteRow) -> Result<SiteRecord, RegistryError> {
+fn site_from_row(row: &AnyRow) -> Result<SiteRecord, RegistryError> {
     let id: String = row.get("id");
     let geometry = row
         .get::<Option<String>, _>("geometry_json")

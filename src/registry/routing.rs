@@ -234,6 +234,7 @@ mod tests {
             created_unix_s: created,
             meta: serde_json::Value::Null,
             base_path: String::new(),
+            weights_sha256: String::new(),
         }
     }
 

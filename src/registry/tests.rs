@@ -46,7 +46,12 @@ fn shipped_models_import_once_and_feed_routing() {
         let first = reg.import_shipped(models.path()).await.unwrap();
         assert_eq!(first.checkpoints, ["ft-a", "pooled-v1"]);
         assert_eq!(first.sites, ["a"]);
-        assert!(data.path().join("checkpoints/ft-a.safetensors").exists());
+        // Content-addressed: the object's key holds the hash the row records.
+        let ft = reg.checkpoint("ft-a").await.unwrap().unwrap();
+        let shipped = std::fs::read(models.path().join("ft-a.safetensors")).unwrap();
+        assert_eq!(ft.weights_sha256, store::sha256_hex(&shipped));
+        let object = data.path().join(format!("checkpoints/ft-a/{}.safetensors", ft.weights_sha256));
+        assert_eq!(std::fs::read(&object).unwrap(), shipped);
         // Later starts (a new pool on the same directory) import nothing.
         drop(reg);
         let reg = Registry::open(data.path()).await.unwrap();
@@ -64,6 +69,15 @@ fn shipped_models_import_once_and_feed_routing() {
         assert_eq!(reg.decisions("a").await.unwrap(), decisions);
         let unseen = reg.reroute("zzz", &RoutingPolicy::default()).await.unwrap();
         assert!(unseen.iter().all(|d| d.checkpoint_id == "pooled-v1"));
+        // Loading verifies the hash: intact weights load, a flipped byte is refused by name.
+        let base = reg.checkpoint_files(&ft).await.unwrap();
+        assert!(crate::predict::load_model(&base).is_ok());
+        let mut bytes = shipped.clone();
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 0x01;
+        std::fs::write(&object, &bytes).unwrap();
+        let err = reg.checkpoint_files(&ft).await.unwrap_err().to_string();
+        assert!(err.contains("SHA-256") && err.contains("checkpoints/ft-a/") && err.contains("refusing"), "{err}");
     });
 }
 
@@ -127,16 +141,14 @@ fn a_running_job_is_never_left_running_after_a_restart() {
         let waiting = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "b"})).await.unwrap();
         // Simulate a crash mid-run: three started (one on its last allowed attempt), the process died.
         for (id, attempts) in [(&reroute.id, 1), (&tune.id, 1), (&tired.id, jobs::MAX_ATTEMPTS)] {
-            sqlx::query("UPDATE jobs SET state = 'running', attempts = ? WHERE id = ?")
+            sqlx::query("UPDATE jobs SET state = 'running', attempts = $1, worker_id = 'old-process' WHERE id = $2")
                 .bind(attempts)
                 .bind(id)
                 .execute(reg.pool())
                 .await
                 .unwrap();
         }
-        let requeued = store.recover().await.unwrap();
-        assert_eq!(requeued.len(), 3);
-        assert!(requeued.contains(&reroute.id) && requeued.contains(&tune.id) && requeued.contains(&waiting.id));
+        store.recover("new-process").await.unwrap();
         let tune = store.get(&tune.id).await.unwrap().unwrap();
         assert_eq!(tune.state, JobState::Queued);
         assert!(tune.error.unwrap().contains("last completed epoch"));
@@ -146,5 +158,46 @@ fn a_running_job_is_never_left_running_after_a_restart() {
         let tired = store.get(&tired.id).await.unwrap().unwrap();
         assert_eq!(tired.state, JobState::Failed);
         assert!(tired.error.unwrap().contains("giving up"));
+        assert_eq!(store.get(&waiting.id).await.unwrap().unwrap().state, JobState::Queued);
+    });
+}
+
+#[test]
+fn a_claim_is_exclusive_and_a_lapsed_lease_moves_the_job_to_another_replica() {
+    use jobs::Lease;
+    use std::time::Duration;
+    let data = tempfile::tempdir().unwrap();
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        let store = jobs::JobStore::new(reg.clone());
+        let first = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "a"})).await.unwrap();
+        let second = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "b"})).await.unwrap();
+        let long = Duration::from_secs(60);
+        // Oldest first, each job to one claimant; then nothing is left.
+        assert_eq!(store.claim("r1", long).await.unwrap().as_deref(), Some(first.id.as_str()));
+        assert_eq!(store.claim("r2", long).await.unwrap().as_deref(), Some(second.id.as_str()));
+        assert_eq!(store.claim("r2", long).await.unwrap(), None);
+        assert_eq!(store.heartbeat(&first.id, "r1", 0.5, long).await.unwrap(), Lease::Held { cancel_requested: false });
+        assert_eq!(store.heartbeat(&first.id, "r2", 0.5, long).await.unwrap(), Lease::Lost, "r2 holds no lease on it");
+        // r2 dies: its lease lapses and r1 takes the job over, as attempt 2 with a note.
+        store.heartbeat(&second.id, "r2", 0.1, Duration::ZERO).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        assert_eq!(store.claim("r1", long).await.unwrap().as_deref(), Some(second.id.as_str()));
+        let taken = store.get(&second.id).await.unwrap().unwrap();
+        assert_eq!((taken.state, taken.attempts, taken.worker_id.as_deref()), (JobState::Running, 2, Some("r1")));
+        assert!(taken.error.unwrap().contains("taken over by r1"));
+        // The old owner can neither renew nor finish it.
+        assert_eq!(store.heartbeat(&second.id, "r2", 0.9, long).await.unwrap(), Lease::Lost);
+        assert!(!store.finish(&second.id, "r2", JobState::Succeeded, None, None).await.unwrap());
+        assert!(store.finish(&second.id, "r1", JobState::Succeeded, Some(&serde_json::json!({})), None).await.unwrap());
+        assert_eq!(store.get(&second.id).await.unwrap().unwrap().state, JobState::Succeeded);
+        // A job whose lease lapses on its last allowed attempt fails with the reason.
+        sqlx::query("UPDATE jobs SET attempts = $1 WHERE id = $2").bind(jobs::MAX_ATTEMPTS).bind(&first.id).execute(reg.pool()).await.unwrap();
+        store.heartbeat(&first.id, "r1", 0.5, Duration::ZERO).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        assert_eq!(store.claim("r2", long).await.unwrap(), None);
+        let failed = store.get(&first.id).await.unwrap().unwrap();
+        assert_eq!(failed.state, JobState::Failed);
+        assert!(failed.error.unwrap().contains("giving up"));
     });
 }

@@ -27,7 +27,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use crate::harmonize::map::SceneMap;
-use crate::registry::jobs::{JobRunner, JobStore};
+use crate::registry::jobs::{JobRunner, JobStore, QueueConfig};
 use crate::registry::work::{self, Work};
 use crate::registry::{Registry, RoutingPolicy};
 use batcher::{BatchConfig, Batcher};
@@ -37,8 +37,15 @@ use batcher::{BatchConfig, Batcher};
 pub struct ServeConfig {
     /// Address to listen on.
     pub addr: SocketAddr,
-    /// The registry's directory.
+    /// This replica's data directory (the SQLite registry and objects by default; the cache of a
+    /// remote store and fine-tune runs always).
     pub data_dir: PathBuf,
+    /// The registry database (`sqlite://…` or `postgres://…`); default SQLite in `data_dir`.
+    pub database_url: Option<String>,
+    /// The checkpoint and recording store (`file:///…` or `s3://bucket/prefix`); default `data_dir`.
+    pub object_store_url: Option<String>,
+    /// How this replica takes part in the shared job queue.
+    pub queue: QueueConfig,
     /// Shipped checkpoints and site geometries imported on start.
     pub models_dir: PathBuf,
     /// Accepted API keys for mutating routes; none disables mutations.
@@ -61,6 +68,9 @@ impl ServeConfig {
         ServeConfig {
             addr,
             data_dir,
+            database_url: None,
+            object_store_url: None,
+            queue: QueueConfig::new(),
             models_dir: PathBuf::from("models"),
             api_keys: Vec::new(),
             batch: BatchConfig::default(),
@@ -126,7 +136,7 @@ pub fn metrics_handle() -> PrometheusHandle {
 /// Opens the registry, imports the shipped models, recovers and starts the job pool: the state
 /// the router serves.
 pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> {
-    let registry = Registry::open(&config.data_dir).await?;
+    let registry = Registry::connect(&config.data_dir, config.database_url.as_deref(), config.object_store_url.as_deref()).await?;
     let imported = registry.import_shipped(&config.models_dir).await?;
     if !imported.checkpoints.is_empty() || !imported.sites.is_empty() {
         tracing::info!(checkpoints = ?imported.checkpoints, sites = ?imported.sites, "imported shipped models");
@@ -135,7 +145,8 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         }
     }
     let work = Arc::new(Work { registry: registry.clone(), policy: config.policy.clone() });
-    let jobs = JobRunner::start(JobStore::new(registry.clone()), config.job_workers, work::body(work)).await?;
+    let jobs = JobRunner::start(JobStore::new(registry.clone()), config.job_workers, work::body(work), config.queue.clone()).await?;
+    tracing::info!(replica = %config.queue.replica_id, backend = ?registry.backend(), objects = %registry.blobs().url(), "registry open");
     if config.api_keys.is_empty() {
         tracing::warn!("no API keys configured (PHASESHIFT_API_KEYS): mutating routes answer 401");
     }

@@ -454,7 +454,9 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
     if let Some(b) = models.get(&checkpoint.id) {
         return Ok(b.clone());
     }
-    let base = state.registry.checkpoint_base(checkpoint);
+    let base = state.registry.checkpoint_files(checkpoint).await.map_err(|e| {
+        ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
+    })?;
     let model = tokio::task::spawn_blocking(move || predict::load_model(&base)).await.map_err(ApiError::internal)?.map_err(|e| {
         ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
     })?;

@@ -14,6 +14,45 @@ use serde_json::Value;
 /// The API key the tests configure.
 pub const KEY: &str = "test-key-1";
 
+/// The one-movement site of [`lane_geometry`].
+pub const LANE_SITE: &str = "lane";
+
+/// A one-movement site along +x with a stop line at x = 30.
+pub fn lane_geometry() -> Value {
+    serde_json::json!({
+        "site_id": LANE_SITE,
+        "movements": [{"id": "m0", "entry_zone": "w", "exit_zone": "e", "turn": "through",
+                       "polyline": [[-50.0, 0.0], [0.0, 0.0], [50.0, 0.0]], "support": 10}],
+        "stop_lines": [{"segment": [[30.0, -2.0], [30.0, 2.0]], "movement_ids": ["m0"], "signal_group": "1"}],
+        "signal_mapping": {"default": {"G": "protected_green", "r": "red"}}
+    })
+}
+
+/// `n` samples at 10 Hz from `t0` of a car at 8 m/s along the lane.
+pub fn lane_history(n: usize, t0: f64) -> Vec<Value> {
+    (0..n).map(|k| serde_json::json!({"t_s": t0 + k as f64 * 0.1, "x_m": -20.0 + 0.8 * k as f64, "y_m": 0.0, "speed_mps": 8.0})).collect()
+}
+
+/// A valid 10-step, 3-sample prediction request on the lane, with a leader and a green signal.
+pub fn lane_predict_request() -> Value {
+    serde_json::json!({
+        "site_id": LANE_SITE, "horizon_steps": 10, "samples": 3, "seed": 1,
+        "targets": [{"id": "ego", "class": "car", "history": lane_history(20, 0.0)}],
+        "context": {"tracks": [{"id": "lead", "class": "car", "samples": lane_history(30, 0.0).iter().map(|s| {
+            let mut s = s.clone(); s["x_m"] = serde_json::json!(s["x_m"].as_f64().unwrap() + 10.0); s }).collect::<Vec<_>>()}],
+            "signals": [{"group_id": "1", "changes": [{"t_s": 0.0, "raw_state": "G"}]}]}
+    })
+}
+
+/// Writes an untrained `tiny` pooled checkpoint `name` into a models directory.
+pub fn ship_untrained(models: &Path, name: &str) {
+    use candle_core::{DType, Device};
+    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
+    let cfg = ModelConfig::tiny();
+    let (_, varmap) = PhaseShift::init(&cfg, 4, DType::F32, &Device::Cpu).unwrap();
+    save_checkpoint(&models.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, serde_json::json!({"regime": "pooled"}))).unwrap();
+}
+
 /// A running `phaseshift serve`.
 pub struct Server {
     pub child: Child,
@@ -29,8 +68,14 @@ fn free_port() -> u16 {
 impl Server {
     /// Starts the binary on a free port and waits for `/health`.
     pub fn start(data_dir: &Path, models_dir: &Path, extra: &[&str]) -> Server {
+        Server::start_with_env(data_dir, models_dir, extra, &[])
+    }
+
+    /// As [`Server::start`], with extra environment variables.
+    pub fn start_with_env(data_dir: &Path, models_dir: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let addr: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let child = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+            .envs(env.iter().copied())
             .args(["serve", "--addr", &addr.to_string()])
             .arg("--data-dir")
             .arg(data_dir)

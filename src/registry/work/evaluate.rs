@@ -45,7 +45,10 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         p.checkpoint_ids.iter().map(|id| all.iter().find(|c| &c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}"))).collect::<Result<_, _>>()?
     };
     let horizons: Vec<u32> = if p.horizons_steps.is_empty() { work.policy.horizons_steps.clone() } else { p.horizons_steps.clone() };
-    let bases: Vec<_> = checkpoints.iter().map(|c| registry.checkpoint_base(c)).collect();
+    let mut bases = Vec::with_capacity(checkpoints.len());
+    for c in &checkpoints {
+        bases.push(registry.checkpoint_files(c).await.map_err(|e| format!("checkpoint {}: {e}", c.id))?);
+    }
     let (max_windows, horizons2, ctx2) = (p.max_windows, horizons.clone(), ctx.clone());
     // One blocking pass: each horizon's scenarios are drawn once and every checkpoint scored on them.
     let scores = tokio::task::spawn_blocking(move || -> Result<Vec<(usize, u32, Option<_>)>, Stop> {

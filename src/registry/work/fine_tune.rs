@@ -115,7 +115,8 @@ async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path)
     let registry = &work.registry;
     let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;
     let base = backbone(registry, &p, job_dir).await?;
-    let (base_path, dir, horizons) = (registry.checkpoint_base(&base), job_dir.to_path_buf(), work.policy.horizons_steps.clone());
+    let base_path = registry.checkpoint_files(&base).await.map_err(|e| format!("checkpoint {}: {e}", base.id))?;
+    let (dir, horizons) = (job_dir.to_path_buf(), work.policy.horizons_steps.clone());
     let (p2, base_id, ctx) = (p.clone(), base.id.clone(), job_ctx.clone());
     let trained = tokio::task::spawn_blocking(move || -> Result<Trained, Stop> {
         let (model, varmap, meta) = load_checkpoint(&base_path, candle_core::DType::F32, &candle_core::Device::Cpu)
