@@ -183,6 +183,11 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     let checkpoints = fresh.get("/v1/checkpoints").json();
     let names: Vec<&str> = checkpoints.as_array().unwrap().iter().map(|c| c["id"].as_str().unwrap()).collect();
     assert!(names.contains(&"pooled-untrained") && names.contains(&specialist.as_str()), "{names:?}");
+    // The survivor's re-route after registering the specialist is what every replica serves from.
+    let routing = fresh.get("/v1/sites/big/routing").json();
+    for d in routing["decisions"].as_array().unwrap() {
+        assert!(d["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == specialist.as_str()), "{d}");
+    }
     for id in ids.iter().chain([&tune]) {
         assert_eq!(fresh.get(&format!("/v1/jobs/{id}")).json()["state"], "succeeded");
     }
