@@ -8,7 +8,8 @@
 //! What it shows: a shipped checkpoint imported by both replicas at once is registered once; a
 //! site registered on one replica is predicted on the other; ten jobs submitted across both run
 //! exactly once each; `kill -9` of the replica running a fine-tune moves the job to the other
-//! within the lease, which finishes it, and nothing registered is lost; a corrupted object in the
+//! within the lease, which resumes it from the epoch mirrored in the bucket and finishes it, and
+//! nothing registered is lost; a corrupted object in the
 //! bucket is refused on load with an error naming it, while a replica holding a verified copy
 //! keeps serving.
 
@@ -153,7 +154,13 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     let tune = r.json()["id"].as_str().unwrap().to_string();
     let running = wait_state(a, &tune, "running", Duration::from_secs(60));
     let victim = running["worker_id"].as_str().unwrap().to_string();
-    std::thread::sleep(Duration::from_millis(500));
+    // Kill it once an epoch is mirrored in the bucket, so the takeover can resume from it.
+    let manifest = format!("registry/runs/{tune}/latest");
+    let t0 = Instant::now();
+    while object(&services, &manifest).is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no epoch of the fine-tune was mirrored");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let victim_index = replicas.iter().position(|(id, _)| *id == victim).unwrap();
     let (survivor_id, _) = replicas[1 - victim_index];
     replicas[victim_index].1.kill9();
@@ -174,6 +181,9 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     let job = survivor.wait_job(&tune, Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
     assert_eq!((job["attempts"].as_i64(), job["worker_id"].as_str()), (Some(2), Some(survivor_id)), "{job}");
+    assert!(job["result"]["resumed_from_epoch"].as_u64().unwrap() >= 1, "the takeover did not resume the mirrored run: {job}");
+    assert!(object(&services, &manifest).is_none(), "the mirrored run is removed when the job ends");
+    eprintln!("the takeover resumed from epoch {}", job["result"]["resumed_from_epoch"]);
     let specialist = job["result"]["checkpoint_id"].as_str().unwrap().to_string();
 
     // Nothing is lost: a new replica on an empty data directory sees every site, checkpoint and job.
@@ -206,15 +216,33 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     assert_eq!(still.status, 200, "{}", still.text());
 }
 
-/// Overwrites object `key` of the test bucket with other bytes, as a faulty disk or a careless
-/// operator would.
-fn corrupt_object(services: &Services, key: &str) {
-    use object_store::ObjectStoreExt;
+/// The test bucket, as the replicas see it.
+fn bucket(services: &Services) -> object_store::aws::AmazonS3 {
     let mut builder = object_store::aws::AmazonS3Builder::new().with_bucket_name(&services.bucket);
     for (k, v) in aws_env(services) {
         builder = builder.with_config(k.to_ascii_lowercase().parse().unwrap(), v);
     }
-    let store = builder.build().unwrap();
+    builder.build().unwrap()
+}
+
+/// The bytes of object `key`, if it exists.
+fn object(services: &Services, key: &str) -> Option<Vec<u8>> {
+    use object_store::ObjectStoreExt;
+    let store = bucket(services);
+    runtime().block_on(async {
+        match store.get(&object_store::path::Path::from(key)).await {
+            Ok(got) => Some(got.bytes().await.unwrap().to_vec()),
+            Err(object_store::Error::NotFound { .. }) => None,
+            Err(e) => panic!("reading {key}: {e}"),
+        }
+    })
+}
+
+/// Overwrites object `key` of the test bucket with other bytes, as a faulty disk or a careless
+/// operator would.
+fn corrupt_object(services: &Services, key: &str) {
+    use object_store::ObjectStoreExt;
+    let store = bucket(services);
     runtime().block_on(async {
         let path = object_store::path::Path::from(key);
         let mut bytes = store.get(&path).await.expect("the object exists").bytes().await.unwrap().to_vec();

@@ -394,6 +394,7 @@ fn job_from_row(r: &AnyRow) -> Result<JobRecord, RegistryError> {
 #[derive(Debug, Clone, Default)]
 pub struct JobContext {
     cancelled: Arc<AtomicBool>,
+    lease_lost: Arc<AtomicBool>,
     progress_bits: Arc<AtomicU64>,
 }
 
@@ -410,6 +411,12 @@ impl JobContext {
     /// `Err(Cancelled)` once a client cancelled the job: bodies call this between units of work.
     pub fn check(&self) -> Result<(), Cancelled> {
         if self.cancelled.load(Ordering::Relaxed) { Err(Cancelled) } else { Ok(()) }
+    }
+
+    /// Whether the job was stopped because another replica took it over (its lease lapsed):
+    /// the body must then leave shared state, such as a mirrored run, to the new owner.
+    pub fn lease_lost(&self) -> bool {
+        self.lease_lost.load(Ordering::Relaxed)
     }
 
     fn progress(&self) -> f64 {
@@ -514,6 +521,7 @@ impl JobRunner {
                     Ok(Lease::Lost) => {
                         // Another replica owns the job now: stop ours and write nothing.
                         lost = true;
+                        ctx.lease_lost.store(true, Ordering::Relaxed);
                         ctx.cancelled.store(true, Ordering::Relaxed);
                     }
                     Err(e) => tracing::warn!(job = %id, error = %e, "heartbeat failed; retrying"),

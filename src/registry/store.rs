@@ -90,6 +90,23 @@ impl BlobStore {
         Ok(got.bytes().await.map_err(|e| store_err(key, e))?.to_vec())
     }
 
+    /// The bytes of object `key`, or `None` when there is no such object.
+    pub async fn get_optional(&self, key: &str) -> Result<Option<Vec<u8>>, RegistryError> {
+        match self.store.get(&ObjectPath::from(key)).await {
+            Ok(got) => Ok(Some(got.bytes().await.map_err(|e| store_err(key, e))?.to_vec())),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(store_err(key, e)),
+        }
+    }
+
+    /// Deletes object `key` (nothing when it does not exist).
+    pub async fn delete(&self, key: &str) -> Result<(), RegistryError> {
+        match self.store.delete(&ObjectPath::from(key)).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(store_err(key, e)),
+        }
+    }
+
     /// Whether the store answers (a missing probe object counts as answering).
     pub async fn ping(&self) -> bool {
         match self.store.head(&ObjectPath::from(".phaseshift-ping")).await {

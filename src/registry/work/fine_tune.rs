@@ -5,19 +5,22 @@
 //!
 //! The training run lives in `jobs/<job id>/` under the data directory (the backbone's id, the
 //! run's per-epoch state): after a crash the re-queued job resumes from its last completed epoch
-//! with the same windows (their draw is seeded). Cancellation is honoured after every update.
-//! The directory is removed once the job ends.
+//! with the same windows (their draw is seeded). On a shared (PostgreSQL) registry the run is
+//! also mirrored in the object store after every epoch ([`super::mirror`]), so the replica that
+//! takes the job over from a dead one resumes it the same way. Cancellation is honoured after
+//! every update. The directory and the mirror are removed once the job ends.
 
 use std::path::Path;
 
 use serde::Deserialize;
 
+use super::mirror::RunMirror;
 use super::{Stop, Work, params, site_with_tracks, split};
 use crate::data::partition::Split;
 use crate::eval::{ScenarioSet, validation_metrics};
 use crate::model::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::registry::jobs::{JobContext, JobRecord};
-use crate::registry::{CheckpointRecord, Regime, Registry, SCENARIOS_METRIC, write_file_atomically};
+use crate::registry::{Backend, CheckpointRecord, Regime, Registry, SCENARIOS_METRIC, write_file_atomically};
 use crate::train::regimes::{Corpus, RunSpec, run_metadata};
 use crate::train::{FitOutcome, TrainConfig, fit};
 
@@ -105,19 +108,33 @@ struct Trained {
 /// Runs a `fine_tune` job.
 pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result<serde_json::Value, Stop> {
     let job_dir = work.registry.dir().join("jobs").join(&job.id);
-    let result = tune(work, job, ctx, &job_dir).await;
+    let shared = work.registry.backend() == Backend::Postgres;
+    let mirror = shared.then(|| RunMirror::new(work.registry.blobs().clone(), &job.id, &job_dir));
+    let result = tune(work, job, ctx.clone(), &job_dir, mirror.clone()).await;
     let _ = std::fs::remove_dir_all(&job_dir);
+    // A replica that lost the job to another leaves the mirror to the new owner.
+    if let (Some(mut mirror), false) = (mirror, ctx.lease_lost()) {
+        if let Err(e) = mirror.remove().await {
+            tracing::warn!(job = %job.id, error = %e, "removing the mirrored run failed");
+        }
+    }
     result
 }
 
-async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path) -> Result<serde_json::Value, Stop> {
+async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path, mut mirror: Option<RunMirror>) -> Result<serde_json::Value, Stop> {
     let p: FineTuneParams = params(job)?;
     let registry = &work.registry;
     let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;
+    if let Some(m) = mirror.as_mut()
+        && let Some(epoch) = m.restore().await.map_err(|e| format!("restoring the mirrored run: {e}"))?
+    {
+        tracing::info!(job = %job.id, epoch, "restored the run another replica mirrored");
+    }
     let base = backbone(registry, &p, job_dir).await?;
     let base_path = registry.checkpoint_files(&base).await.map_err(|e| format!("checkpoint {}: {e}", base.id))?;
     let (dir, horizons) = (job_dir.to_path_buf(), work.policy.horizons_steps.clone());
     let (p2, base_id, ctx) = (p.clone(), base.id.clone(), job_ctx.clone());
+    let runtime = tokio::runtime::Handle::current();
     let trained = tokio::task::spawn_blocking(move || -> Result<Trained, Stop> {
         let (model, varmap, meta) = load_checkpoint(&base_path, candle_core::DType::F32, &candle_core::Device::Cpu)
             .map_err(|e| format!("loading {}: {e}", base_path.display()))?;
@@ -137,7 +154,17 @@ async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path)
             .ok()
             .and_then(|b| serde_json::from_slice::<FitOutcome>(&b).ok())
             .map_or(0, |o| o.history.len());
+        let mut mirrored = resumed_from_epoch;
         let mut observer = |progress: &crate::train::Progress| {
+            // The first update of an epoch follows the saved state of the one before it.
+            if let Some(m) = mirror.as_mut()
+                && progress.epoch > mirrored + 1
+            {
+                mirrored = progress.epoch - 1;
+                if let Err(e) = runtime.block_on(m.save(mirrored)) {
+                    tracing::warn!(epoch = mirrored, error = %e, "mirroring the run failed; a takeover would start over");
+                }
+            }
             ctx.set_progress(progress.step as f64 / progress.max_steps.max(1) as f64 * 0.85);
             ctx.check().is_ok()
         };

@@ -5,11 +5,13 @@
 //! * [`evaluate`]: checkpoints × horizons on a site's validation interval → stored evaluations;
 //! * [`fine_tune`]: a specialist trained with [`crate::train::fit`], resumable after a crash;
 //! * [`calibrate`]: the site's Bayesian IDM calibration, stored in the registry;
+//! * [`mirror`]: a fine-tune's run copied to the object store, for a replica taking it over;
 //! * [`split`]: the chronological train/validation split they share.
 
 pub mod calibrate;
 pub mod evaluate;
 pub mod fine_tune;
+pub mod mirror;
 pub mod split;
 
 use std::sync::Arc;
