@@ -90,12 +90,13 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
             continue;
         }
         let init = spec.init_from.as_ref().map(|n| checkpoints.join(n));
-        let result = execute(&spec, &corpus, &cfg.preset, &model_cfg, init.as_deref(), &checkpoints, cfg.resume, &mut |_| true)?;
+        let result = execute(&spec, &corpus, &sites, &cfg.preset, &model_cfg, init.as_deref(), &checkpoints, cfg.resume, &mut |_| true)?;
         tracing::info!(
             run = %spec.name,
             seconds = result.seconds,
             best_epoch = result.outcome.best_epoch,
             val_nll = result.outcome.best_val_nll,
+            selection = result.outcome.best_selection(),
             "run finished"
         );
         results.insert(spec.name.clone(), result);
@@ -128,6 +129,10 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
                 best_epoch: r.outcome.best_epoch,
                 val_nll_initial: r.outcome.initial_val_nll,
                 val_nll: r.outcome.best_val_nll,
+                selection: Some(r.outcome.selection.label()),
+                val_rollout_initial: r.outcome.initial_rollout.clone(),
+                val_rollout: r.outcome.best_rollout().cloned(),
+                history: r.outcome.history.clone(),
                 seconds: r.seconds,
                 windows_per_s: mean(r.outcome.history.iter().map(|e| e.windows_per_s)),
             })

@@ -431,7 +431,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         .filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id))
         .collect();
     let corpus = Corpus::draw(&used, &sources, args.windows, args.validation, args.seed);
-    let result = execute(&spec, &corpus, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
+    let result = execute(&spec, &corpus, &used, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
     println!("{}", serde_json::to_string_pretty(&result)?);
     Ok(())
 }

@@ -296,7 +296,7 @@ pub fn validation_metrics(
 pub const SCENARIOS_METRIC: &str = "scenarios";
 
 /// Scenarios per batched rollout of [`validation_metrics`].
-const VALIDATION_CHUNK: usize = 16;
+pub const VALIDATION_CHUNK: usize = 16;
 
 /// Coverage of the model's one-step predicted distribution on teacher-forced `windows`: for each
 /// query, the share of `draws` mixture samples denser than the ground truth is its

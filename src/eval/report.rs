@@ -53,10 +53,22 @@ pub struct RunRow {
     pub epochs: usize,
     /// Selected epoch (0 = initial weights).
     pub best_epoch: usize,
-    /// Validation NLL of the initial and the selected weights.
+    /// Teacher-forced validation NLL of the initial weights.
     pub val_nll_initial: f64,
-    /// Validation NLL of the selected weights.
+    /// Teacher-forced validation NLL of the selected weights.
     pub val_nll: f64,
+    /// The selection criterion (older reports: none, teacher-forced).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<String>,
+    /// Rollout validation metrics of the initial weights (rollout selection only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_rollout_initial: Option<crate::train::RolloutScore>,
+    /// Rollout validation metrics of the selected weights (rollout selection only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_rollout: Option<crate::train::RolloutScore>,
+    /// Every epoch's record: both validation NLLs, the criterion's value.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub history: Vec<crate::train::EpochLog>,
     /// Wall time, seconds.
     pub seconds: f64,
     /// Mean training throughput, windows per second.
@@ -260,12 +272,40 @@ impl Report {
                 m.min_fde_ci.lo, m.min_fde_ci.hi, m.top1_ade, m.expected_ade, cov
             );
         }
-        let _ = writeln!(md, "\n## Training runs\n\n| run | windows | epochs | selected epoch | val NLL initial → selected | seconds | windows/s |\n| --- | ---: | ---: | ---: | --- | ---: | ---: |");
+        let _ = writeln!(
+            md,
+            "\n## Training runs\n\nSelection criterion: {}. Teacher-forced (2-s windows) and rollout validation NLL, nats; \
+             rollout minADE on the same validation scenarios, metres; per epoch: the criterion's value from epoch 0 (the initial weights).\n\n\
+             | run | windows | epochs | selected epoch | teacher-forced val NLL initial → selected | rollout val NLL initial → selected | rollout val minADE initial → selected | criterion per epoch | seconds | windows/s |\n\
+             | --- | ---: | ---: | ---: | --- | --- | --- | --- | ---: | ---: |",
+            self.runs.iter().find_map(|r| r.selection.clone()).unwrap_or_else(|| "teacher-forced NLL".into())
+        );
         for r in &self.runs {
+            let pair = |f: &dyn Fn(&crate::train::RolloutScore) -> f64| match (&r.val_rollout_initial, &r.val_rollout) {
+                (Some(a), Some(b)) => format!("{:.3} → {:.3}", f(a), f(b)),
+                _ => "–".into(),
+            };
+            let initial = r.val_rollout_initial.as_ref().map(|x| x.nll).filter(|_| r.selection.as_deref().is_some_and(|s| s.starts_with("rollout")));
+            let per_epoch: Vec<String> = initial
+                .or(Some(r.val_nll_initial))
+                .into_iter()
+                .chain(r.history.iter().map(|e| e.selection()))
+                .map(|v| format!("{v:.2}"))
+                .collect();
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {:.3} → {:.3} | {:.0} | {:.0} |",
-                r.name, r.windows, r.epochs, r.best_epoch, r.val_nll_initial, r.val_nll, r.seconds, r.windows_per_s
+                "| {} | {} | {} | {} | {:.3} → {:.3} | {} | {} | {} | {:.0} | {:.0} |",
+                r.name,
+                r.windows,
+                r.epochs,
+                r.best_epoch,
+                r.val_nll_initial,
+                r.val_nll,
+                pair(&|x| x.nll),
+                pair(&|x| x.min_ade_m),
+                if r.history.is_empty() { "–".into() } else { per_epoch.join(", ") },
+                r.seconds,
+                r.windows_per_s
             );
         }
         md

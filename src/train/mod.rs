@@ -3,6 +3,15 @@
 //! patience, selection of the lowest-validation-NLL weights, fine-tuning with the fine-tune
 //! table, resumable runs; then the regimes and the composition sweep ([`regimes`]).
 //!
+//! Which validation NLL selects is [`TrainConfig::selection`]: the teacher-forced NLL of the
+//! 2-s training windows (cheap; the registry's fine-tune job and the `tiny` tests), or the
+//! paper's NLL — "calculated by feeding the sampled state and averaging over the N samples and
+//! the prediction horizon" — of rollouts on validation scenarios at the longest evaluated
+//! horizon ([`Selection::RolloutNll`], the `cpu` and `paper` budgets), scored by the code the
+//! evaluation uses ([`RolloutValidation`]). Teacher-forced selection rewards the 2-s fit the
+//! training loss already measures and let longer training degrade 10-s rollouts; the paper
+//! selects "on validation at the intended horizon". Both NLLs are recorded every epoch.
+//!
 //! * [`dataset`]: sites, partitions and tokenized windows;
 //! * [`adam`]: Adam with saveable moments;
 //! * [`regimes`]: Local, Pooled, Zero-Shot, Fine-Tuned, the matched scratch control and the
@@ -45,8 +54,48 @@ pub struct TrainConfig {
     pub max_epochs: usize,
     /// Stop after this many epochs without a lower validation NLL.
     pub patience_epochs: usize,
-    /// Seed of the window order and dropout.
+    /// Seed of the window order and dropout (and of the selection's scenarios and rollouts).
     pub seed: u64,
+    /// What selects the kept weights and drives early stopping (absent in older records:
+    /// teacher-forced).
+    #[serde(default)]
+    pub selection: Selection,
+}
+
+/// The validation criterion of checkpoint selection and early stopping; lower is better.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "criterion")]
+pub enum Selection {
+    /// Teacher-forced NLL of the validation windows (the training objective's 2-s futures).
+    #[default]
+    TeacherForcedNll,
+    /// The paper's rollout NLL (sampled state fed back, averaged over the samples and the
+    /// horizon) on `scenarios_per_site` validation scenarios per validation site (equal counts
+    /// per site) at `rollout_nll_at_horizon_steps`, as [`crate::eval::validation_metrics`]
+    /// scores it.
+    RolloutNll {
+        /// Rolled-out steps (100: the 10-s horizon).
+        rollout_nll_at_horizon_steps: usize,
+        /// Validation scenarios per site.
+        scenarios_per_site: usize,
+    },
+}
+
+impl Selection {
+    /// The rollout criterion at `horizon_steps` over `scenarios_per_site` scenarios per site.
+    pub fn rollout(horizon_steps: usize, scenarios_per_site: usize) -> Self {
+        Selection::RolloutNll { rollout_nll_at_horizon_steps: horizon_steps, scenarios_per_site }
+    }
+
+    /// A short name for logs and reports.
+    pub fn label(&self) -> String {
+        match self {
+            Selection::TeacherForcedNll => "teacher-forced NLL".into(),
+            Selection::RolloutNll { rollout_nll_at_horizon_steps: h, scenarios_per_site: n } => {
+                format!("rollout NLL @ {h} steps, {n}/site")
+            }
+        }
+    }
 }
 
 impl TrainConfig {
@@ -60,6 +109,7 @@ impl TrainConfig {
             max_epochs: 100,
             patience_epochs: 10,
             seed: 0,
+            selection: Selection::TeacherForcedNll,
         }
     }
 
@@ -83,8 +133,14 @@ pub struct EpochLog {
     pub epoch: usize,
     /// Mean training NLL over the epoch's updates, nats.
     pub train_nll: f64,
-    /// Validation NLL after the epoch, nats.
+    /// Teacher-forced validation NLL after the epoch, nats.
     pub val_nll: f64,
+    /// The rollout validation metrics after the epoch (rollout selection only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_rollout: Option<RolloutScore>,
+    /// The selection criterion's value after the epoch (older records: none, read as `val_nll`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection_value: Option<f64>,
     /// Learning rate of the epoch's last update.
     pub learning_rate: f64,
     /// Training windows per second.
@@ -98,16 +154,127 @@ pub struct FitOutcome {
     pub history: Vec<EpochLog>,
     /// The epoch whose weights were kept (0: the initial weights were never beaten).
     pub best_epoch: usize,
-    /// Their validation NLL.
+    /// Their teacher-forced validation NLL.
     pub best_val_nll: f64,
-    /// Validation NLL of the initial weights.
+    /// Teacher-forced validation NLL of the initial weights.
     pub initial_val_nll: f64,
+    /// The criterion that selected (older records: teacher-forced).
+    #[serde(default)]
+    pub selection: Selection,
+    /// The criterion's value of the selected weights (older records: none, read as
+    /// `best_val_nll`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_selection_value: Option<f64>,
+    /// Rollout validation metrics of the initial weights (rollout selection only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_rollout: Option<RolloutScore>,
     /// Updates applied.
     pub steps: usize,
     /// Whether patience ran out before `max_epochs`.
     pub stopped_early: bool,
     /// Whether the observer cancelled the run.
     pub cancelled: bool,
+}
+
+impl FitOutcome {
+    /// The selection criterion's value of the kept weights.
+    pub fn best_selection(&self) -> f64 {
+        self.best_selection_value.unwrap_or(self.best_val_nll)
+    }
+
+    /// The rollout metrics of the kept weights (rollout selection only).
+    pub fn best_rollout(&self) -> Option<&RolloutScore> {
+        match self.best_epoch {
+            0 => self.initial_rollout.as_ref(),
+            e => self.history.get(e - 1).and_then(|h| h.val_rollout.as_ref()),
+        }
+    }
+}
+
+impl EpochLog {
+    /// The selection criterion's value after this epoch.
+    pub fn selection(&self) -> f64 {
+        self.selection_value.unwrap_or(self.val_nll)
+    }
+}
+
+/// Rollout validation metrics of one set of weights: the paper's metrics over the validation
+/// scenarios of every validation site together (equal counts per site).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutScore {
+    /// Rolled-out steps.
+    pub horizon_steps: usize,
+    /// Scenarios scored (all sites).
+    pub scenarios: usize,
+    /// Rollout NLL, nats.
+    pub nll: f64,
+    /// minADE over the samples, metres.
+    pub min_ade_m: f64,
+    /// minFDE over the samples, metres.
+    pub min_fde_m: f64,
+}
+
+/// The fixed validation scenarios a rollout criterion scores on: per validation site, the first
+/// scenarios of its validation split at the horizon (the prefix of the set the experiment's
+/// routing evidence uses), truncated to the smallest site's count, each site with the rollout
+/// seed the evaluation gives it, so every epoch is scored on the same scenarios and samples.
+pub struct RolloutValidation<'a> {
+    /// Per site: the scenarios and the rollout seed.
+    pub sets: Vec<(crate::eval::ScenarioSet<'a>, u64)>,
+    /// Rolled-out steps.
+    pub horizon_steps: usize,
+}
+
+impl<'a> RolloutValidation<'a> {
+    /// Draws `scenarios_per_site` validation scenarios at `horizon_steps` for each of `sites`
+    /// under `seed`.
+    pub fn draw(sites: &[&'a dataset::SiteData], horizon_steps: usize, scenarios_per_site: usize, seed: u64) -> Self {
+        use crate::data::partition::Split;
+        let mut sets: Vec<_> = sites
+            .iter()
+            .map(|s| {
+                let set = crate::eval::ScenarioSet::draw(s, Split::Validation, horizon_steps, scenarios_per_site, seed);
+                (set, seed ^ crate::data::windows::site_hash(&s.site_id) ^ horizon_steps as u64)
+            })
+            .collect();
+        let n = sets.iter().map(|(s, _)| s.windows.len()).min().unwrap_or(0);
+        for (set, _) in &mut sets {
+            set.windows.truncate(n);
+            set.scenes.truncate(n);
+        }
+        RolloutValidation { sets, horizon_steps }
+    }
+
+    /// The scenarios `selection` scores on at `sites` (none for teacher-forced selection).
+    pub fn for_selection(selection: Selection, sites: &[&'a dataset::SiteData], seed: u64) -> Option<Self> {
+        match selection {
+            Selection::TeacherForcedNll => None,
+            Selection::RolloutNll { rollout_nll_at_horizon_steps: h, scenarios_per_site: n } => {
+                Some(Self::draw(sites, h, n, seed))
+            }
+        }
+    }
+
+    /// Scenarios per site.
+    pub fn scenarios_per_site(&self) -> usize {
+        self.sets.first().map_or(0, |(s, _)| s.windows.len())
+    }
+
+    /// The metrics of `model` over every site's scenarios.
+    pub fn score(&self, model: &PhaseShift) -> candle_core::Result<RolloutScore> {
+        let mut results = Vec::new();
+        for (set, seed) in &self.sets {
+            results.extend(crate::eval::evaluate_model(model, set, crate::eval::SAMPLES, *seed, crate::eval::VALIDATION_CHUNK)?);
+        }
+        let cell = crate::eval::summarize(&results, None, 0);
+        Ok(RolloutScore {
+            horizon_steps: self.horizon_steps,
+            scenarios: cell.scenarios,
+            nll: cell.nll.unwrap_or(f64::NAN),
+            min_ade_m: cell.min_ade,
+            min_fde_m: cell.min_fde,
+        })
+    }
 }
 
 /// A progress report, handed to the observer after every update and epoch.
@@ -168,8 +335,10 @@ fn save_varmap(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Trains `model` (whose weights are `varmap`) on `train`, selecting by NLL on `validation`;
-/// on return `varmap` holds the selected weights.
+/// Trains `model` (whose weights are `varmap`) on `train`, selecting by teacher-forced NLL on
+/// `validation`; on return `varmap` holds the selected weights. `cfg.selection` must be
+/// [`Selection::TeacherForcedNll`]: a rollout criterion needs its scenarios, see
+/// [`fit_selecting`].
 ///
 /// With `run_dir`, the run's state (last and best weights, optimiser moments, epoch log) is
 /// written after every epoch; with `resume` and a state present there, the run continues from
@@ -185,10 +354,53 @@ pub fn fit(
     resume: bool,
     observer: &mut dyn FnMut(&Progress) -> bool,
 ) -> anyhow::Result<FitOutcome> {
+    fit_selecting(model, varmap, train, validation, None, cfg, run_dir, resume, observer)
+}
+
+/// [`fit`] with the rollout validation scenarios `rollout`: required when `cfg.selection` is
+/// [`Selection::RolloutNll`] (and then drawn at its horizon and count, see
+/// [`RolloutValidation::for_selection`]); given with teacher-forced selection, the rollout
+/// metrics are recorded each epoch but do not select. The initial weights are scored too
+/// (epoch 0), so a run that only degrades the criterion keeps them.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_selecting(
+    model: &PhaseShift,
+    varmap: &VarMap,
+    train: &[&TokenWindow],
+    validation: &[&TokenWindow],
+    rollout: Option<&RolloutValidation<'_>>,
+    cfg: &TrainConfig,
+    run_dir: Option<&Path>,
+    resume: bool,
+    observer: &mut dyn FnMut(&Progress) -> bool,
+) -> anyhow::Result<FitOutcome> {
     if train.is_empty() || validation.is_empty() {
         anyhow::bail!("training needs windows: {} train, {} validation", train.len(), validation.len());
     }
+    if let Selection::RolloutNll { rollout_nll_at_horizon_steps: h, scenarios_per_site: n } = cfg.selection {
+        let Some(r) = rollout else {
+            anyhow::bail!("selection by {} needs validation scenarios", cfg.selection.label());
+        };
+        if r.horizon_steps != h || r.scenarios_per_site() == 0 || r.scenarios_per_site() > n {
+            anyhow::bail!(
+                "selection by {}: {} scenarios per site at {} steps given",
+                cfg.selection.label(),
+                r.scenarios_per_site(),
+                r.horizon_steps
+            );
+        }
+    }
     let eval_batch = 256;
+    // Teacher-forced NLL, rollout metrics (when scenarios are given) and the criterion's value.
+    let score = |model: &PhaseShift| -> anyhow::Result<(f64, Option<RolloutScore>, f64)> {
+        let nll = mean_nll(model, validation, eval_batch)?;
+        let rolled = rollout.map(|r| r.score(model)).transpose()?;
+        let value = match (cfg.selection, &rolled) {
+            (Selection::RolloutNll { .. }, Some(r)) => r.nll,
+            _ => nll,
+        };
+        Ok((nll, rolled, value))
+    };
     let files = run_dir.map(RunFiles::new);
     let mut adam = Adam::new(varmap)?;
     let mut outcome = None;
@@ -196,6 +408,14 @@ pub fn fit(
         if f.state.exists() {
             let state: FitOutcome = serde_json::from_slice(&std::fs::read(&f.state)?)
                 .with_context(|| format!("reading {}", f.state.display()))?;
+            if state.selection != cfg.selection {
+                anyhow::bail!(
+                    "{} was selected by {}, not {}: resume it with the same criterion",
+                    f.state.display(),
+                    state.selection.label(),
+                    cfg.selection.label()
+                );
+            }
             let mut vm = varmap.clone();
             vm.load(&f.weights)?;
             adam.load(&f.adam, state.steps)?;
@@ -206,12 +426,16 @@ pub fn fit(
     let mut outcome = match outcome {
         Some(o) => o,
         None => {
-            let initial = mean_nll(model, validation, eval_batch)?;
+            let (initial, initial_rollout, value) = score(model)?;
+            tracing::info!(val_nll = initial, selection = value, rollout = ?initial_rollout, "initial weights scored");
             FitOutcome {
                 history: Vec::new(),
                 best_epoch: 0,
                 best_val_nll: initial,
                 initial_val_nll: initial,
+                selection: cfg.selection,
+                best_selection_value: Some(value),
+                initial_rollout,
                 steps: 0,
                 stopped_early: false,
                 cancelled: false,
@@ -281,16 +505,19 @@ pub fn fit(
             break;
         }
         let seconds = started.elapsed().as_secs_f64();
-        let val_nll = mean_nll(model, validation, eval_batch)?;
+        let (val_nll, val_rollout, value) = score(model)?;
         outcome.history.push(EpochLog {
             epoch,
             train_nll: loss_sum / updates.max(1) as f64,
             val_nll,
+            val_rollout: val_rollout.clone(),
+            selection_value: Some(value),
             learning_rate: lr,
             windows_per_s: train.len() as f64 / seconds.max(1e-9),
         });
-        if val_nll < outcome.best_val_nll {
+        if value < outcome.best_selection() {
             outcome.best_val_nll = val_nll;
+            outcome.best_selection_value = Some(value);
             outcome.best_epoch = epoch;
             best = snapshot(varmap)?;
             since_best = 0;
@@ -300,7 +527,7 @@ pub fn fit(
         } else {
             since_best += 1;
         }
-        tracing::debug!(epoch, val_nll, best = outcome.best_val_nll, "epoch done");
+        tracing::info!(epoch, val_nll, selection = value, rollout = ?val_rollout, best_epoch = outcome.best_epoch, "epoch done");
         if let Some(f) = &files {
             save_varmap(varmap, &f.weights)?;
             adam.save(&f.adam)?;

@@ -19,7 +19,8 @@ use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
 use super::dataset::TokenWindow;
-use super::{FitOutcome, Progress, TrainConfig, fit};
+use super::dataset::SiteData;
+use super::{FitOutcome, Progress, RolloutValidation, Selection, TrainConfig, fit_selecting};
 use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
 
 /// Which regime a run belongs to (also what the registry records of a checkpoint).
@@ -103,14 +104,16 @@ pub struct Budget {
 
 impl Budget {
     /// The paper's protocol: 100,000 training windows per site, 1,000 fine-tune windows, 12,000
-    /// validation windows, the Appendix tables; the sweep at s7.
+    /// validation windows, the Appendix tables; the sweep at s7. Every run selects (and stops
+    /// early) on the rollout NLL of 1,000 validation scenarios per site at the 10-s horizon.
     pub fn paper() -> Self {
+        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, 1_000);
         Budget {
             windows_per_site: 100_000,
             fine_tune_windows: 1_000,
             validation_per_site: 12_000,
-            pretrain: TrainConfig::pretrain(),
-            fine_tune: TrainConfig::fine_tune(),
+            pretrain: TrainConfig { selection, ..TrainConfig::pretrain() },
+            fine_tune: TrainConfig { selection, ..TrainConfig::fine_tune() },
             sweep_site: "s7".into(),
             sweep_target_shares: vec![1.0, 0.8, 0.6, 0.4, 0.2],
         }
@@ -120,19 +123,28 @@ impl Budget {
     /// cores (training measured 35–90 windows/s there, depending on what else ran): 500
     /// training windows per site, 100 fine-tune windows (the paper's 1 % of the local budget
     /// would be 5), 50 validation windows per site, 5 pre-training epochs (patience 2) at batch
-    /// 32 with 10 warm-up updates; the fine-tune table's rate and batch, 4 epochs.
+    /// 32 with 10 warm-up updates; the fine-tune table's rate and batch, 4 epochs. Selection on
+    /// the rollout NLL of [`CPU_SELECTION_SCENARIOS`] validation scenarios per site at 10 s.
     pub fn cpu() -> Self {
         let paper = Self::paper();
+        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, CPU_SELECTION_SCENARIOS);
         Budget {
             windows_per_site: 500,
             fine_tune_windows: 100,
             validation_per_site: 50,
-            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, ..paper.pretrain },
-            fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, ..paper.fine_tune },
+            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, selection, ..paper.pretrain },
+            fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, selection, ..paper.fine_tune },
             ..paper
         }
     }
 }
+
+/// The horizon the budgets select at: the longest evaluated one (10 s).
+pub const SELECTION_HORIZON_STEPS: usize = 100;
+
+/// Validation scenarios per site of the `cpu` budget's selection (a 10-s rollout of 32
+/// scenarios × 6 samples takes about 7 s on one of two busy cores).
+pub const CPU_SELECTION_SCENARIOS: usize = 32;
 
 /// The shares of a sweep mixture: `target_share` at the target, the rest evenly elsewhere.
 pub fn sweep_shares(sites: &[String], target: &str, target_share: f64) -> BTreeMap<String, f64> {
@@ -317,6 +329,9 @@ pub fn run_metadata(spec: &RunSpec, outcome: &FitOutcome) -> serde_json::Value {
         "validation_sites": spec.validation_sites,
         "init_from": spec.init_from,
         "val_nll": outcome.best_val_nll,
+        "selection": outcome.selection,
+        "selection_value": outcome.best_selection(),
+        "val_rollout": outcome.best_rollout(),
         "best_epoch": outcome.best_epoch,
         "epochs": outcome.history.len(),
         "train": spec.train,
@@ -326,10 +341,13 @@ pub fn run_metadata(spec: &RunSpec, outcome: &FitOutcome) -> serde_json::Value {
 /// Executes `spec` on `corpus`, initialised from the checkpoint `init` when given (else fresh
 /// weights of `model_cfg` seeded by the run's seed), and writes the selected weights as the
 /// checkpoint `out_dir/<name>` with the run's metadata. The run's resumable state lives in
-/// `out_dir/runs/<name>/`.
+/// `out_dir/runs/<name>/`. A rollout selection draws its validation scenarios from the
+/// validation sites among `sites`.
+#[allow(clippy::too_many_arguments)]
 pub fn execute(
     spec: &RunSpec,
     corpus: &Corpus,
+    sites: &[SiteData],
     preset: &str,
     model_cfg: &ModelConfig,
     init: Option<&Path>,
@@ -352,7 +370,17 @@ pub fn execute(
     let validation = corpus.validation_windows(spec)?;
     let run_dir = out_dir.join("runs").join(&spec.name);
     tracing::info!(run = %spec.name, train = train.len(), validation = validation.len(), "training");
-    let outcome = fit(&model, &varmap, &train, &validation, &spec.train, Some(&run_dir), resume, observer)?;
+    let validation_sites = spec
+        .validation_sites
+        .iter()
+        .map(|id| sites.iter().find(|s| &s.site_id == id).ok_or_else(|| anyhow::anyhow!("{}: no site data for {id}", spec.name)))
+        .collect::<anyhow::Result<Vec<_>>>();
+    let rollout = match spec.train.selection {
+        Selection::TeacherForcedNll => None,
+        selection => RolloutValidation::for_selection(selection, &validation_sites?, spec.train.seed),
+    };
+    let outcome =
+        fit_selecting(&model, &varmap, &train, &validation, rollout.as_ref(), &spec.train, Some(&run_dir), resume, observer)?;
     let checkpoint = out_dir.join(&spec.name);
     let meta = CheckpointMeta::new(&preset, &cfg, run_metadata(spec, &outcome));
     save_checkpoint(&checkpoint, &varmap, &meta)?;

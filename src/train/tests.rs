@@ -4,7 +4,7 @@ use candle_core::{DType, Device};
 
 use super::dataset::{SiteData, TokenWindow, draw_tokenized};
 use super::regimes::{Budget, Regime, protocol, sweep_shares};
-use super::{TrainConfig, fit};
+use super::{RolloutValidation, Selection, TrainConfig, fit, fit_selecting};
 use crate::data::partition::Split;
 use crate::data::windows::TRAIN_FUTURE_STEPS;
 use crate::model::{ModelConfig, PhaseShift};
@@ -81,7 +81,7 @@ fn a_resumed_run_repeats_the_uninterrupted_one_and_selects_by_validation() {
     let train = draws(&site, Split::Train, 24);
     let val = draws(&site, Split::Validation, 8);
     let (train, val): (Vec<&TokenWindow>, Vec<&TokenWindow>) = (train.iter().collect(), val.iter().collect());
-    let cfg = TrainConfig { learning_rate: 3e-3, batch_size: 8, warmup_steps: 3, max_epochs: 3, patience_epochs: 3, seed: 5 };
+    let cfg = TrainConfig { learning_rate: 3e-3, batch_size: 8, warmup_steps: 3, max_epochs: 3, patience_epochs: 3, seed: 5, selection: Selection::TeacherForcedNll };
     let model_cfg = ModelConfig::tiny();
     let run = |dir: &std::path::Path, epochs_first: Option<usize>| {
         let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
@@ -115,11 +115,87 @@ fn cancelling_keeps_the_best_weights_so_far() {
     let train = draws(&site, Split::Train, 16);
     let val = draws(&site, Split::Validation, 4);
     let (train, val): (Vec<&TokenWindow>, Vec<&TokenWindow>) = (train.iter().collect(), val.iter().collect());
-    let cfg = TrainConfig { learning_rate: 1e-3, batch_size: 8, warmup_steps: 2, max_epochs: 5, patience_epochs: 5, seed: 1 };
+    let cfg = TrainConfig { learning_rate: 1e-3, batch_size: 8, warmup_steps: 2, max_epochs: 5, patience_epochs: 5, seed: 1, selection: Selection::TeacherForcedNll };
     let (model, varmap) = PhaseShift::init(&ModelConfig::tiny(), 1, DType::F32, &Device::Cpu).unwrap();
     let before = weights(&varmap);
     let outcome = fit(&model, &varmap, &train, &val, &cfg, None, false, &mut |p| p.step < 1).unwrap();
     assert!(outcome.cancelled);
     assert_eq!(outcome.best_epoch, 0, "no epoch finished, so the initial weights are kept");
     assert_eq!(weights(&varmap), before);
+}
+
+#[test]
+fn rollout_selection_keeps_the_epoch_with_the_lowest_rollout_nll_and_resumes_exactly() {
+    let site = fixture_site();
+    let train = draws(&site, Split::Train, 24);
+    let val = draws(&site, Split::Validation, 8);
+    let (train, val): (Vec<&TokenWindow>, Vec<&TokenWindow>) = (train.iter().collect(), val.iter().collect());
+    let selection = Selection::rollout(12, 3);
+    let cfg = TrainConfig { learning_rate: 3e-3, batch_size: 8, warmup_steps: 3, max_epochs: 3, patience_epochs: 3, seed: 5, selection };
+    let rollout = RolloutValidation::for_selection(selection, &[&site], cfg.seed).unwrap();
+    assert_eq!((rollout.scenarios_per_site(), rollout.horizon_steps), (3, 12));
+    let model_cfg = ModelConfig::tiny();
+
+    // Without its scenarios a rollout criterion cannot select.
+    let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
+    assert!(fit(&model, &varmap, &train, &val, &cfg, None, false, &mut |_| true).is_err());
+
+    let run = |dir: &std::path::Path, epochs_first: Option<usize>| {
+        let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
+        if let Some(e) = epochs_first {
+            let first = TrainConfig { max_epochs: e, ..cfg.clone() };
+            fit_selecting(&model, &varmap, &train, &val, Some(&rollout), &first, Some(dir), false, &mut |_| true).unwrap();
+            // Resuming under another criterion is refused.
+            let tf = TrainConfig { selection: Selection::TeacherForcedNll, ..cfg.clone() };
+            assert!(fit_selecting(&model, &varmap, &train, &val, Some(&rollout), &tf, Some(dir), true, &mut |_| true).is_err());
+        }
+        let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
+        let outcome =
+            fit_selecting(&model, &varmap, &train, &val, Some(&rollout), &cfg, Some(dir), epochs_first.is_some(), &mut |_| true)
+                .unwrap();
+        // The kept weights score what the record says they score.
+        let rescored = rollout.score(&model).unwrap();
+        (outcome, weights(&varmap), rescored)
+    };
+    let (a_dir, b_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (whole, whole_weights, rescored) = run(a_dir.path(), None);
+    let (resumed, resumed_weights, _) = run(b_dir.path(), Some(1));
+    assert_eq!(whole.history.len(), 3);
+    let record = |o: &super::FitOutcome| {
+        let epochs: Vec<_> = o.history.iter().map(|e| (e.train_nll, e.val_nll, e.val_rollout.clone(), e.selection_value, e.learning_rate)).collect();
+        (epochs, o.best_epoch, o.best_selection_value, o.initial_rollout.clone(), o.steps)
+    };
+    assert_eq!(record(&whole), record(&resumed), "a resumed run must repeat the uninterrupted one");
+    assert_eq!(whole_weights, resumed_weights);
+
+    assert_eq!(whole.selection, selection);
+    let initial = whole.initial_rollout.as_ref().expect("the initial weights are scored");
+    let mut values = vec![initial.nll];
+    for e in &whole.history {
+        let r = e.val_rollout.as_ref().expect("every epoch records its rollout metrics");
+        assert_eq!((r.horizon_steps, r.scenarios), (12, 3));
+        assert!(r.nll.is_finite() && r.min_ade_m.is_finite() && e.val_nll.is_finite());
+        assert_eq!(e.selection(), r.nll, "the criterion is the rollout NLL, not the teacher-forced one");
+        values.push(r.nll);
+    }
+    let best = (0..values.len()).min_by(|&a, &b| values[a].total_cmp(&values[b])).unwrap();
+    assert_eq!(whole.best_epoch, best, "the kept epoch has the lowest rollout NLL of epochs 0..=3: {values:?}");
+    assert_eq!(whole.best_selection(), values[best]);
+    let teacher_forced = if best == 0 { whole.initial_val_nll } else { whole.history[best - 1].val_nll };
+    assert_eq!(whole.best_val_nll, teacher_forced, "best_val_nll is the kept weights' teacher-forced NLL");
+    assert_eq!(whole.best_rollout().unwrap().nll, values[best]);
+    assert!((rescored.nll - values[best]).abs() < 1e-9, "restored weights rescore {} vs {}", rescored.nll, values[best]);
+}
+
+#[test]
+fn the_cpu_and_paper_budgets_select_on_the_ten_second_rollout_nll() {
+    for budget in [Budget::cpu(), Budget::paper()] {
+        for cfg in [&budget.pretrain, &budget.fine_tune] {
+            assert!(matches!(cfg.selection, Selection::RolloutNll { rollout_nll_at_horizon_steps: 100, .. }), "{cfg:?}");
+        }
+    }
+    assert_eq!(TrainConfig::fine_tune().selection, Selection::TeacherForcedNll, "the bare tables stay teacher-forced");
+    // Records written before the setting existed read as teacher-forced.
+    let old = r#"{"learning_rate":0.001,"batch_size":32,"warmup_steps":10,"max_epochs":5,"patience_epochs":2,"seed":0}"#;
+    assert_eq!(serde_json::from_str::<TrainConfig>(old).unwrap().selection, Selection::TeacherForcedNll);
 }
