@@ -197,7 +197,8 @@ fn now_unix_ms() -> i64 {
 fn new_job_id() -> String {
     use rand::Rng;
     let bits: u64 = rand::rng().random();
-    format!("job-{:x}-{bits:016x}", now_unix_s())
+    // Milliseconds first, fixed width: ids of one second sort by creation (the queue's order).
+    format!("job-{:011x}-{bits:016x}", now_unix_ms())
 }
 
 impl JobStore {

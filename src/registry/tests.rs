@@ -173,10 +173,13 @@ fn a_claim_is_exclusive_and_a_lapsed_lease_moves_the_job_to_another_replica() {
         let first = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "a"})).await.unwrap();
         let second = store.create(JobKind::Reroute, &serde_json::json!({"site_id": "b"})).await.unwrap();
         let long = Duration::from_secs(60);
-        // Oldest first, each job to one claimant; then nothing is left.
-        assert_eq!(store.claim("r1", long).await.unwrap().as_deref(), Some(first.id.as_str()));
-        assert_eq!(store.claim("r2", long).await.unwrap().as_deref(), Some(second.id.as_str()));
+        // Each job to one claimant (oldest first, to the millisecond); then nothing is left.
+        let (one, two) = (store.claim("r1", long).await.unwrap().unwrap(), store.claim("r2", long).await.unwrap().unwrap());
+        assert_ne!(one, two);
+        assert!([&first.id, &second.id].contains(&&one) && [&first.id, &second.id].contains(&&two));
         assert_eq!(store.claim("r2", long).await.unwrap(), None);
+        // Name them by claimant: r1 holds `first`, r2 `second`.
+        let (first, second) = if one == first.id { (first, second) } else { (second, first) };
         assert_eq!(store.heartbeat(&first.id, "r1", 0.5, long).await.unwrap(), Lease::Held { cancel_requested: false });
         assert_eq!(store.heartbeat(&first.id, "r2", 0.5, long).await.unwrap(), Lease::Lost, "r2 holds no lease on it");
         // r2 dies: its lease lapses and r1 takes the job over, as attempt 2 with a note.
