@@ -71,8 +71,17 @@ impl ApiError {
 }
 
 impl From<crate::registry::RegistryError> for ApiError {
+    /// A database that does not answer (down, unreachable, pool exhausted) is 503 with
+    /// `Retry-After`: the request may succeed on a retry or another replica. Anything else is 500.
     fn from(e: crate::registry::RegistryError) -> Self {
-        ApiError::internal(e)
+        use crate::registry::RegistryError;
+        match e {
+            RegistryError::Db(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_)) => {
+                tracing::warn!(error = %e, "registry database unavailable");
+                ApiError::unavailable("registry_unavailable", "the registry database does not answer; retry shortly", 5)
+            }
+            e => ApiError::internal(e),
+        }
     }
 }
 

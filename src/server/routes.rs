@@ -79,13 +79,13 @@ pub struct Readiness {
 /// loaded on the first readiness check).
 #[utoipa::path(get, path = "/ready", tag = "operations", responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn ready(State(state): St) -> Response {
-    let registry_ok = state.registry.ping().await;
-    let checkpoints = state.registry.checkpoints().await.unwrap_or_default();
+    // A probe must answer fast: a registry that does not answer within 2 s is not ready.
+    let registry_ok = tokio::time::timeout(std::time::Duration::from_secs(2), state.registry.ping()).await.unwrap_or(false);
+    let checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
     let mut reasons = Vec::new();
     if !registry_ok {
-        reasons.push("the registry does not answer".to_string());
-    }
-    if checkpoints.is_empty() {
+        reasons.push("the registry (database or object store) does not answer".to_string());
+    } else if checkpoints.is_empty() {
         reasons.push("no checkpoint is registered (ship one under models/)".to_string());
     } else if state.models.lock().await.is_empty() {
         let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
@@ -470,7 +470,7 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
 #[utoipa::path(post, path = "/v1/predict", tag = "predict", request_body = PredictRequest,
     responses((status = 200, body = PredictResponse), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full or deadline passed; see Retry-After")))]
+        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full, deadline passed or registry unavailable; see Retry-After")))]
 pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<PredictResponse>> {
     let deadline = Instant::now() + state.predict_deadline;
     let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
