@@ -176,7 +176,7 @@ fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: 
         let mut per_run: BTreeMap<&str, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
         for &h in &cfg.horizons_steps {
             let set = ScenarioSet::draw(site, Split::Validation, h, cfg.validation_scenarios_per_site, cfg.seed);
-            let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+            let seed = crate::eval::rollout_seed(cfg.seed, id, h);
             for &run in &scored {
                 let Some((mut metrics, scenarios)) = validation_metrics(&models[run], &set, seed)? else { continue };
                 metrics.insert(SCENARIOS_METRIC.into(), scenarios as f64);
@@ -226,7 +226,7 @@ fn evaluate_site(
     for &h in &cfg.horizons_steps {
         let set = ScenarioSet::draw(site, Split::Test, h, cfg.scenarios_per_site, cfg.seed);
         let horizon_s = h as f64 * crate::data::DT_S;
-        let seed = cfg.seed ^ crate::data::windows::site_hash(id) ^ h as u64;
+        let seed = crate::eval::rollout_seed(cfg.seed, id, h);
         let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] = [
             ("cv", Box::new(cv::predict)),
             ("idm", Box::new(|scene, steps| idm::predict(scene, &calibration.posterior_mean, steps))),

@@ -291,6 +291,12 @@ pub fn validation_metrics(
     Ok(Some((metrics, cell.scenarios)))
 }
 
+/// The rollout seed of `site`'s scenarios at `horizon_steps` under the global `seed`: the
+/// experiment's test and validation scoring and the rollout selection criterion all sample with it.
+pub fn rollout_seed(seed: u64, site: &str, horizon_steps: usize) -> u64 {
+    seed ^ crate::data::windows::site_hash(site) ^ horizon_steps as u64
+}
+
 /// The metric of a checkpoint's validation metrics that counts the validation windows (scenarios)
 /// behind the others; the registry stores it as an evaluation's `windows`, not as a metric.
 pub const SCENARIOS_METRIC: &str = "scenarios";

@@ -234,7 +234,7 @@ impl<'a> RolloutValidation<'a> {
             .iter()
             .map(|s| {
                 let set = crate::eval::ScenarioSet::draw(s, Split::Validation, horizon_steps, scenarios_per_site, seed);
-                (set, seed ^ crate::data::windows::site_hash(&s.site_id) ^ horizon_steps as u64)
+                (set, crate::eval::rollout_seed(seed, &s.site_id, horizon_steps))
             })
             .collect();
         let n = sets.iter().map(|(s, _)| s.windows.len()).min().unwrap_or(0);
