@@ -8,26 +8,10 @@ mod common;
 
 use std::time::Duration;
 
-use common::{KEY, Server};
+use common::{KEY, Server, lane_geometry as geometry, lane_history as history, lane_predict_request as valid};
 use serde_json::{Value, json};
 
 const SITE: &str = common::LANE_SITE;
-
-fn geometry() -> Value {
-    common::lane_geometry()
-}
-
-fn ship_untrained(models: &std::path::Path) {
-    common::ship_untrained(models, "pooled-untrained");
-}
-
-fn history(n: usize, t0: f64) -> Vec<Value> {
-    common::lane_history(n, t0)
-}
-
-fn valid() -> Value {
-    common::lane_predict_request()
-}
 
 /// `v` with the value at JSON pointer `pointer` set (an object key is added when missing).
 fn with(mut v: Value, pointer: &str, value: Value) -> Value {
@@ -46,7 +30,7 @@ fn with(mut v: Value, pointer: &str, value: Value) -> Value {
 fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
     let data = tempfile::tempdir().unwrap();
     let models = tempfile::tempdir().unwrap();
-    ship_untrained(models.path());
+    common::ship_untrained(models.path(), "pooled-untrained");
     let server = Server::start(data.path(), models.path(), &[]);
     let r = server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()}));
     assert_eq!(r.status, 201, "{}", r.text());
@@ -149,7 +133,7 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
 fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let data = tempfile::tempdir().unwrap();
     let models = tempfile::tempdir().unwrap();
-    ship_untrained(models.path());
+    common::ship_untrained(models.path(), "pooled-untrained");
     let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
     recording.site_id = "big".into();
     let mut server = Server::start(data.path(), models.path(), &[]);

@@ -297,25 +297,26 @@ impl JobStore {
         })
     }
 
-    /// Ends `replica`'s run of job `id`; false (nothing written) when the run is no longer its own.
+    /// Ends `replica`'s run of job `id` at `fraction` done (1 when it succeeded); false (nothing
+    /// written) when the run is no longer its own.
     pub(crate) async fn finish(
         &self,
         id: &str,
         replica: &str,
         state: JobState,
+        fraction: f64,
         result: Option<&serde_json::Value>,
         error: Option<&str>,
     ) -> Result<bool, RegistryError> {
         let done = sqlx::query(
-            "UPDATE jobs SET state = $1, result_json = $2, error = COALESCE($3, error), finished_unix_s = $4,
-             progress = CASE WHEN $5 = 'succeeded' THEN 1.0 ELSE progress END
+            "UPDATE jobs SET state = $1, result_json = $2, error = COALESCE($3, error), finished_unix_s = $4, progress = $5
              WHERE id = $6 AND worker_id = $7 AND state = 'running'",
         )
         .bind(state.as_str())
         .bind(result.map(|r| r.to_string()))
         .bind(error)
         .bind(now_unix_s())
-        .bind(state.as_str())
+        .bind(if state == JobState::Succeeded { 1.0 } else { fraction.clamp(0.0, 1.0) })
         .bind(id)
         .bind(replica)
         .execute(self.registry.pool())
@@ -534,11 +535,13 @@ impl JobRunner {
             tracing::warn!(job = %id, "lost the job's lease to another replica; dropped this run");
             return Ok(());
         }
-        self.store.heartbeat(id, replica, ctx.progress(), self.queue.lease).await?;
+        let fraction = ctx.progress();
         let finished = match outcome {
-            JobOutcome::Done(result) => self.store.finish(id, replica, JobState::Succeeded, Some(&result), None).await?,
-            JobOutcome::Failed(reason) => self.store.finish(id, replica, JobState::Failed, None, Some(&reason)).await?,
-            JobOutcome::Cancelled => self.store.finish(id, replica, JobState::Cancelled, None, Some("cancelled while running")).await?,
+            JobOutcome::Done(result) => self.store.finish(id, replica, JobState::Succeeded, fraction, Some(&result), None).await?,
+            JobOutcome::Failed(reason) => self.store.finish(id, replica, JobState::Failed, fraction, None, Some(&reason)).await?,
+            JobOutcome::Cancelled => {
+                self.store.finish(id, replica, JobState::Cancelled, fraction, None, Some("cancelled while running")).await?
+            }
         };
         if !finished {
             tracing::warn!(job = %id, "the job's lease lapsed before it ended; its outcome is left to the replica that took it over");

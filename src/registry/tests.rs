@@ -191,8 +191,8 @@ fn a_claim_is_exclusive_and_a_lapsed_lease_moves_the_job_to_another_replica() {
         assert!(taken.error.unwrap().contains("taken over by r1"));
         // The old owner can neither renew nor finish it.
         assert_eq!(store.heartbeat(&second.id, "r2", 0.9, long).await.unwrap(), Lease::Lost);
-        assert!(!store.finish(&second.id, "r2", JobState::Succeeded, None, None).await.unwrap());
-        assert!(store.finish(&second.id, "r1", JobState::Succeeded, Some(&serde_json::json!({})), None).await.unwrap());
+        assert!(!store.finish(&second.id, "r2", JobState::Succeeded, 1.0, None, None).await.unwrap());
+        assert!(store.finish(&second.id, "r1", JobState::Succeeded, 1.0, Some(&serde_json::json!({})), None).await.unwrap());
         assert_eq!(store.get(&second.id).await.unwrap().unwrap().state, JobState::Succeeded);
         // A job whose lease lapses on its last allowed attempt fails with the reason.
         sqlx::query("UPDATE jobs SET attempts = $1 WHERE id = $2").bind(jobs::MAX_ATTEMPTS).bind(&first.id).execute(reg.pool()).await.unwrap();
