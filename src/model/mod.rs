@@ -14,12 +14,14 @@
 //!
 //! The model never reads recordings or knows about sites: it sees tokens and poses only.
 
+mod attend;
 pub mod batch;
 pub mod checkpoint;
 pub mod gmm;
 mod ops;
 pub mod phaseshift;
 pub mod rollout;
+mod tokenize;
 
 use serde::{Deserialize, Serialize};
 

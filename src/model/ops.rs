@@ -8,6 +8,7 @@
 //! ([`bias_leaky_relu`]). Inference, which needs no backward pass, also gets one-pass softmax
 //! and layer norm ([`softmax_last_dim`], [`layer_norm`]), on the calling thread (candle-nn's
 //! fused ones hand every call to rayon). Other devices keep the composite forms.
+//! The attention core has its own fused kernel in [`super::attend`].
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
@@ -47,6 +48,11 @@ pub unsafe fn configure_cpu_threads() {
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
     split_gemm_across_threads(false);
+}
+
+/// Whether `xs` can take the fused f32 inference kernels ([`super::attend`]).
+pub fn fusable(xs: &Tensor) -> bool {
+    xs.device().is_cpu() && xs.dtype() == DType::F32
 }
 
 /// Softmax over the last dimension, one pass per row, no backward pass.
@@ -214,7 +220,7 @@ impl CustomOp2 for BiasLeakyRelu {
     }
 }
 
-fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
+pub(super) fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
         None => candle_core::bail!("a fused kernel needs a contiguous input"),

@@ -8,6 +8,8 @@
 //! candle 0.11's fused `softmax_last_dim` and `ops::layer_norm` record no backward pass, so
 //! this file composes softmax and layer norm from differentiable primitives.
 
+use std::ops::Range;
+
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use candle_nn::{Linear, Module, VarBuilder, VarMap, linear};
 use rand::{Rng, SeedableRng};
@@ -18,6 +20,7 @@ use crate::harmonize::{AGENT_FEATURES, LANE_TOKEN, POSE_FEATURES, SIGNAL_STATES,
 use super::ModelConfig;
 use super::batch::{Batch, RPE_FEATURES, SceneTensors};
 use super::gmm::Gmm;
+use super::tokenize::{Part, TokenType};
 
 /// Negative slope of every LeakyReLU.
 const LEAKY_SLOPE: f64 = 0.01;
@@ -166,10 +169,15 @@ impl Attention {
         let per_head = |w: &Tensor| w.reshape((h, dh, d)); // rows of W grouped by head
         let q = self.q.forward(query)?.reshape((m, h, dh))?.transpose(0, 1)?.contiguous()?; // (h, M, dh)
         let q_folded = q.matmul(&per_head(self.k.weight())?)?.transpose(0, 1)?.contiguous()?; // (M, h, d)
-        let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? / (dh as f64).sqrt())?; // (M, h, S)
-        let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
-        let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
-        let context = p.matmul(kv)?.transpose(0, 1)?.contiguous()?; // (h, M, d)
+        let scale = 1.0 / (dh as f64).sqrt();
+        let context = if mode.infers() && super::ops::fusable(kv) {
+            super::attend::attend(&q_folded, kv, bias, scale)? // (h, M, d)
+        } else {
+            let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? * scale)?; // (M, h, S)
+            let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
+            let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
+            p.matmul(kv)?.transpose(0, 1)?.contiguous()? // (h, M, d)
+        };
         let out = context.matmul(&per_head(self.v.weight())?.transpose(1, 2)?)?; // (h, M, dh)
         let mut out = out.transpose(0, 1)?.reshape((m, d))?;
         if let Some(b) = self.v.bias() {
@@ -262,9 +270,9 @@ impl SpatialEncoder {
         })
     }
 
-    /// e = NeighborAttention^L(φ_kin(ego), [φ_kin(ego); tokens]) for M scene-steps → (M, d).
-    /// The ego's own token is always a key, so a scene with no other token is well defined.
-    pub fn forward(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<Tensor> {
+    /// φ_kin(ego) (M, d) and the keys/values [φ_kin(ego); tokens] (M, S, d), each token the sum
+    /// of its type's tokenizers.
+    fn tokens(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<(Tensor, Tensor)> {
         let split = |x: &Tensor, at: usize, len: usize| x.narrow(D::Minus1, at, len)?.contiguous();
         let p = POSE_FEATURES;
         let actor = |x: &Tensor, pose: &Tokenizer, mode: &mut Mode| -> Result<Tensor> {
@@ -281,6 +289,43 @@ impl SpatialEncoder {
             + self.pose_stop.forward(&split(&scene.stop_lines, 0, p)?, mode)?)?
             + self.signal.forward(&split(&scene.stop_lines, p + stop_desc, SIGNAL_STATES.len())?, mode)?)?;
         let kv = Tensor::cat(&[&ego.unsqueeze(1)?, &neighbors, &pedestrians, &lanes, &stops], 1)?;
+        Ok((ego, kv))
+    }
+
+    /// The same composition as [`SpatialEncoder::tokens`], described for the fused kernel.
+    fn token_types<'a>(&'a self, scene: &'a SceneTensors) -> [TokenType<'a>; 5] {
+        let p = POSE_FEATURES;
+        let part = |columns: Range<usize>, tokenizer: &'a Tokenizer| Part { columns, linear: &tokenizer.linear };
+        let actor = |tokens, pose| TokenType {
+            tokens,
+            parts: vec![part(0..p, pose), part(p..p + AGENT_FEATURES, &self.agent)],
+        };
+        let stop_desc = p..STOP_TOKEN - SIGNAL_STATES.len();
+        [
+            TokenType { tokens: &scene.ego, parts: vec![part(0..AGENT_FEATURES, &self.agent)] },
+            actor(&scene.neighbors, &self.pose_neighbor),
+            actor(&scene.pedestrians, &self.pose_pedestrian),
+            TokenType { tokens: &scene.lanes, parts: vec![part(0..p, &self.pose_lane), part(p..LANE_TOKEN, &self.lane)] },
+            TokenType {
+                tokens: &scene.stop_lines,
+                parts: vec![
+                    part(0..p, &self.pose_stop),
+                    part(stop_desc.clone(), &self.stop),
+                    part(stop_desc.end..STOP_TOKEN, &self.signal),
+                ],
+            },
+        ]
+    }
+
+    /// e = NeighborAttention^L(φ_kin(ego), [φ_kin(ego); tokens]) for M scene-steps → (M, d).
+    /// The ego's own token is always a key, so a scene with no other token is well defined.
+    pub fn forward(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<Tensor> {
+        let (ego, kv) = if mode.infers() && super::ops::fusable(&scene.ego) {
+            let kv = super::tokenize::compose(&self.token_types(scene), &scene.key_bias, LEAKY_SLOPE)?;
+            (kv.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?, kv)
+        } else {
+            self.tokens(scene, mode)?
+        };
         let mut x = ego;
         for layer in &self.layers {
             x = layer.forward(&x, &kv, &scene.key_bias, mode)?;

@@ -9,10 +9,12 @@
 //! scene per sample.
 
 use std::collections::VecDeque;
+use std::ops::Range;
 
 use candle_core::{Result, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 use crate::data::AgentClass;
 use crate::harmonize::{Pose, SceneTokens, wrap_angle};
@@ -97,6 +99,10 @@ pub struct Rollouts {
 /// Index of the speed and yaw-rate fields of an agent descriptor.
 const SPEED: usize = AgentClass::ALL.len();
 
+/// Rows per thread below which a step is not split across threads: under it the hand-off
+/// costs more than the halved work.
+const MIN_ROWS_PER_THREAD: usize = 16;
+
 /// Rolls every scenario out `cfg.samples` times for `cfg.horizon` steps, with the inference
 /// kernels ([`Mode::Infer`]).
 pub fn rollout<S: SceneSource + ?Sized>(
@@ -105,18 +111,39 @@ pub fn rollout<S: SceneSource + ?Sized>(
     cfg: &RolloutConfig,
     source: &mut S,
 ) -> Result<Rollouts> {
-    rollout_in(model, scenarios, cfg, source, Mode::Infer)
+    rollout_in(model, scenarios, cfg, source, true)
 }
 
-/// [`rollout`] with the kernels of `mode` ([`Mode::Infer`] or the differentiable
-/// [`Mode::Eval`]; the tests compare the two).
+/// Splits `rows` into one contiguous range per rayon thread, each of at least
+/// [`MIN_ROWS_PER_THREAD`] rows (a single range for small batches).
+fn row_chunks(rows: usize) -> Vec<Range<usize>> {
+    let threads = rayon::current_num_threads().min(rows / MIN_ROWS_PER_THREAD).max(1);
+    let per = rows.div_ceil(threads);
+    (0..rows).step_by(per).map(|start| start..(start + per).min(rows)).collect()
+}
+
+/// `f(chunk index, rows)` for every chunk, in parallel when there are several, in order.
+fn per_chunk<T: Send>(chunks: &[Range<usize>], f: impl Fn(usize, Range<usize>) -> Result<T> + Sync) -> Result<Vec<T>> {
+    match chunks {
+        [only] => Ok(vec![f(0, only.clone())?]),
+        _ => chunks.par_iter().enumerate().map(|(c, rows)| f(c, rows.clone())).collect(),
+    }
+}
+
+/// [`rollout`] with the one-pass inference kernels ([`Mode::Infer`]) when `infer`, else the
+/// differentiable [`Mode::Eval`] ones (the tests compare the two).
+///
+/// The rows (scenario × sample) are split into [`row_chunks`] that encode and decode on their
+/// own threads; the context is replayed and the samples drawn on the calling thread, so the
+/// trajectories do not depend on the split.
 pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
     model: &PhaseShift,
     scenarios: &[Scenario<'_>],
     cfg: &RolloutConfig,
     source: &mut S,
-    mut mode: Mode<'_>,
+    infer: bool,
 ) -> Result<Rollouts> {
+    let mode = || if infer { Mode::Infer } else { Mode::Eval };
     let mcfg = &model.config;
     let (w, d, n) = (mcfg.history_steps, mcfg.d_model, cfg.samples);
     let rows = scenarios.len() * n;
@@ -137,8 +164,12 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
 
     // Encode each scenario's observed history once.
     let used: Vec<&[SceneTokens]> = scenarios.iter().map(|s| &s.tokens[s.tokens.len().saturating_sub(w)..]).collect();
-    let scene = SceneTensors::new(used.iter().flat_map(|t| t.iter()).collect::<Vec<_>>().into_iter(), dtype, &device)?;
-    let emb = model.spatial.forward(&scene, &mut mode)?.detach();
+    let observed: Vec<&SceneTokens> = used.iter().flat_map(|t| t.iter()).collect();
+    let parts = per_chunk(&row_chunks(observed.len()), |_, steps| {
+        let scene = SceneTensors::new(observed[steps].iter().copied(), dtype, &device)?;
+        model.spatial.forward(&scene, &mut mode())
+    })?;
+    let emb = Tensor::cat(&parts, 0)?.detach();
     let mut offsets = Vec::with_capacity(scenarios.len());
     let mut acc = 0u32;
     for t in &used {
@@ -164,7 +195,9 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
             egos.push(s.tokens[s.tokens.len() - 1].ego);
         }
     }
-    let mut history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
+    let history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
+    let chunks = row_chunks(rows);
+    let mut histories: Vec<Tensor> = chunks.iter().map(|r| history.narrow(0, r.start, r.len())).collect::<Result<_>>()?;
     let mut rngs: Vec<ChaCha8Rng> = (0..scenarios.len())
         .map(|i| match cfg.scenario_seeds.get(i) {
             Some(&seed) => ChaCha8Rng::seed_from_u64(seed),
@@ -185,10 +218,14 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
                 relative[at..at + RPE_FEATURES].copy_from_slice(&relative_pose(&query, key, back, mcfg));
             }
         }
-        let rel = Tensor::from_slice(&relative, (rows, w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
-        let key_bias = Tensor::from_slice(&bias, (rows, w), &device)?.to_dtype(dtype)?;
-        let query = history.narrow(1, 0, 1)?.squeeze(1)?;
-        let h = model.temporal.forward(&query, &history, &rel, &key_bias, &mut mode)?;
+        let h = per_chunk(&chunks, |c, r| {
+            let rel = &relative[r.start * w * RPE_FEATURES..r.end * w * RPE_FEATURES];
+            let rel = Tensor::from_slice(rel, (r.len(), w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
+            let key_bias = Tensor::from_slice(&bias[r.start * w..r.end * w], (r.len(), w), &device)?.to_dtype(dtype)?;
+            let query = histories[c].narrow(1, 0, 1)?.squeeze(1)?;
+            model.temporal.forward(&query, &histories[c], &rel, &key_bias, &mut mode())
+        })?;
+        let h = Tensor::cat(&h, 0)?;
         let mixture = model.head.forward(&h)?.to_host()?;
         for r in 0..rows {
             let (_, disp) = mixture.sample(r, &mut rngs[r / n]);
@@ -227,9 +264,10 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
             source.scene(si, poses[r][0], step, tokens);
             tokens.ego = egos[r];
         }
-        let scene = SceneTensors::new(buffer.iter(), dtype, &device)?;
-        let e = model.spatial.forward(&scene, &mut mode)?.detach();
-        history = Tensor::cat(&[&e.unsqueeze(1)?, &history.narrow(1, 0, w - 1)?], 1)?;
+        histories = per_chunk(&chunks, |c, r| {
+            let e = model.spatial.forward(&SceneTensors::new(buffer[r].iter(), dtype, &device)?, &mut mode())?.detach();
+            Tensor::cat(&[&e.unsqueeze(1)?, &histories[c].narrow(1, 0, w - 1)?], 1)
+        })?;
         for r in 0..rows {
             bias.copy_within(r * w..r * w + w - 1, r * w + 1);
             bias[r * w] = 0.0;

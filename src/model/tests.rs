@@ -380,7 +380,7 @@ fn inference_kernels_equal_the_differentiable_ones() {
     let mut source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(ws[si].track), out);
     let rc = RolloutConfig { samples: 3, horizon: 30, seed: 5, ..RolloutConfig::default() };
     let fast = rollout(&model, &scenarios, &rc, &mut source).unwrap();
-    let slow = super::rollout::rollout_in(&model, &scenarios, &rc, &mut source, Mode::Eval).unwrap();
+    let slow = super::rollout::rollout_in(&model, &scenarios, &rc, &mut source, false).unwrap();
     for (a, b) in fast.trajectories.iter().flatten().flatten().zip(slow.trajectories.iter().flatten().flatten()) {
         assert!((a.x_m - b.x_m).abs() < 1e-4 && (a.y_m - b.y_m).abs() < 1e-4, "{a:?} vs {b:?}");
     }
@@ -530,6 +530,8 @@ fn cpu_rollout_timing() {
     }
 }
 
+/// Also holds the threaded rollout to the single-threaded one: the batch's 36 rows are split
+/// across threads (with two or more), a scenario's 12 alone are not.
 #[test]
 fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
     let s = site(9);
@@ -545,7 +547,7 @@ fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
             h.tokens_at_pose(pose, step, Some(tracks[picked[scenario]]), out)
         };
         let rc = RolloutConfig {
-            samples: 4,
+            samples: 12,
             horizon: 15,
             scenario_seeds: picked.iter().map(|&i| 100 + i as u64).collect(),
             ..RolloutConfig::default()

@@ -1,0 +1,258 @@
+//! The attention core, fused for inference: for every row m and head h the probabilities
+//! p = softmax(scale · q[m, h] · kv[m, s] + bias[m, s]) over the row's slots s, and the context
+//! Σ_s p_s kv[m, s], in one pass per row while the row's slots sit in L1.
+//!
+//! The composite form is two batched products of one tiny matrix per row (whose per-call set-up
+//! costs more than their arithmetic at d_model 64) and three (M, H, S) temporaries. On x86-64
+//! with AVX2 and FMA (checked at run time) the heads of a row share every load of a slot; other
+//! CPUs take a portable loop with the same arithmetic up to rounding.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::ops::contiguous;
+
+/// The fused attention core. `q` (M, H, d) are the queries folded into key space, `kv`
+/// (M, S, d) the slots, `bias` (M, S) the additive mask → the contexts (H, M, d), head-major
+/// as the value projection consumes them. f32 on the CPU only ([`super::ops::fusable`]); no
+/// backward pass.
+pub fn attend(q: &Tensor, kv: &Tensor, bias: &Tensor, scale: f64) -> Result<Tensor> {
+    q.contiguous()?.apply_op3_no_bwd(&kv.contiguous()?, &bias.contiguous()?, &Attend(scale as f32))
+}
+
+struct Attend(f32);
+
+/// Dimensions of an [`attend`] call.
+#[derive(Debug, Clone, Copy)]
+struct Rows {
+    m: usize,
+    heads: usize,
+    slots: usize,
+    d: usize,
+}
+
+impl CustomOp3 for Attend {
+    fn name(&self) -> &'static str {
+        "attend"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, heads, d) = l1.shape().dims3()?;
+        let (m_kv, slots, d_kv) = l2.shape().dims3()?;
+        if (m_kv, d_kv) != (m, d) || l3.shape().dims() != [m, slots] {
+            candle_core::bail!("attend: q {:?}, kv {:?}, bias {:?}", l1.shape(), l2.shape(), l3.shape());
+        }
+        let (CpuStorage::F32(q), CpuStorage::F32(kv), CpuStorage::F32(bias)) = (s1, s2, s3) else {
+            candle_core::bail!("attend: f32 only");
+        };
+        let (q, kv, bias) = (contiguous(q, l1)?, contiguous(kv, l2)?, contiguous(bias, l3)?);
+        let out = attend_rows(q, kv, bias, Rows { m, heads, slots, d }, self.0);
+        Ok((CpuStorage::F32(out), Shape::from((heads, m, d))))
+    }
+}
+
+/// The AVX2 kernel where the CPU and d allow, else the portable one.
+fn attend_rows(q: &[f32], kv: &[f32], bias: &[f32], shape: Rows, scale: f32) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if avx2::available(shape.d) {
+        // SAFETY: `available` checked AVX2 and FMA, and the slices have the lengths of `shape`.
+        return unsafe { avx2::attend_rows(q, kv, bias, shape, scale) };
+    }
+    portable(q, kv, bias, shape, scale)
+}
+
+/// One row and head at a time.
+fn portable(q: &[f32], kv: &[f32], bias: &[f32], shape: Rows, scale: f32) -> Vec<f32> {
+    let Rows { m, heads, slots, d } = shape;
+    let mut out = vec![0f32; heads * m * d];
+    let mut p = vec![0f32; slots];
+    for row in 0..m {
+        let keys = &kv[row * slots * d..][..slots * d];
+        for head in 0..heads {
+            let query = &q[(row * heads + head) * d..][..d];
+            for ((score, key), &b) in p.iter_mut().zip(keys.chunks_exact(d)).zip(&bias[row * slots..][..slots]) {
+                *score = query.iter().zip(key).map(|(x, y)| x * y).sum::<f32>() * scale + b;
+            }
+            softmax_in_place(&mut p);
+            let context = &mut out[(head * m + row) * d..][..d];
+            for (&weight, key) in p.iter().zip(keys.chunks_exact(d)).filter(|(w, _)| **w != 0.0) {
+                context.iter_mut().zip(key).for_each(|(c, &k)| *c += weight * k);
+            }
+        }
+    }
+    out
+}
+
+/// Softmax of one row of scores, in place. A masked slot (bias −1e9) gets exactly 0.
+#[inline]
+fn softmax_in_place(scores: &mut [f32]) {
+    let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0f32;
+    for v in scores.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    scores.iter_mut().for_each(|v| *v /= sum);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{Rows, softmax_in_place};
+
+    /// f32 lanes of one register.
+    const LANES: usize = 8;
+
+    /// Whether this CPU has AVX2 and FMA and d fills whole registers.
+    pub fn available(d: usize) -> bool {
+        d % LANES == 0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    }
+
+    /// The heads of each row in groups of up to four, which share every load of a slot.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; d is a multiple of 8.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn attend_rows(q: &[f32], kv: &[f32], bias: &[f32], shape: Rows, scale: f32) -> Vec<f32> {
+        let Rows { m, heads, slots, d } = shape;
+        assert!(q.len() == m * heads * d && kv.len() == m * slots * d && bias.len() == m * slots && d % LANES == 0);
+        let mut out = vec![0f32; heads * m * d];
+        let mut scratch = Scratch { p: vec![0f32; 4 * slots], live: Vec::with_capacity(slots) };
+        for row in 0..m {
+            let mut head = 0;
+            while head < heads {
+                let at = Group { row, head, shape };
+                // SAFETY (all three): the lengths were asserted above, the features are ours.
+                head += unsafe {
+                    match heads - head {
+                        1 => group::<1>(q, kv, bias, scale, at, &mut scratch, &mut out),
+                        2 | 3 => group::<2>(q, kv, bias, scale, at, &mut scratch, &mut out),
+                        _ => group::<4>(q, kv, bias, scale, at, &mut scratch, &mut out),
+                    }
+                };
+            }
+        }
+        out
+    }
+
+    /// Where a group of heads of one row sits.
+    #[derive(Clone, Copy)]
+    struct Group {
+        row: usize,
+        head: usize,
+        shape: Rows,
+    }
+
+    /// Per-call buffers: the probabilities of up to four heads, the slots any of them attends.
+    struct Scratch {
+        p: Vec<f32>,
+        live: Vec<usize>,
+    }
+
+    /// `G` heads of one row: scores with one accumulator register per head over d, the
+    /// softmax, then per 8 lanes of d the probability-weighted sum over the attended slots.
+    /// Returns `G`.
+    ///
+    /// # Safety
+    /// As [`attend_rows`], whose assertion bounds every pointer here.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn group<const G: usize>(
+        q: &[f32],
+        kv: &[f32],
+        bias: &[f32],
+        scale: f32,
+        at: Group,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) -> usize {
+        let Rows { m, heads, slots, d } = at.shape;
+        let queries = q[(at.row * heads + at.head) * d..][..G * d].as_ptr();
+        let keys = kv[at.row * slots * d..][..slots * d].as_ptr();
+        let bias = &bias[at.row * slots..][..slots];
+        let (p, live) = (&mut scratch.p[..G * slots], &mut scratch.live);
+        let chunks = d / LANES;
+        for (s, &b) in bias.iter().enumerate() {
+            let mut acc = [_mm256_setzero_ps(); G];
+            for c in 0..chunks {
+                // SAFETY: s < slots and c · 8 + 8 ≤ d, inside this row's slots and queries.
+                let k = unsafe { _mm256_loadu_ps(keys.add(s * d + c * LANES)) };
+                for (g, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(unsafe { _mm256_loadu_ps(queries.add(g * d + c * LANES)) }, k, *a);
+                }
+            }
+            for (g, a) in acc.iter().enumerate() {
+                p[g * slots + s] = horizontal_sum(*a) * scale + b;
+            }
+        }
+        p.chunks_exact_mut(slots).for_each(softmax_in_place);
+        live.clear();
+        live.extend((0..slots).filter(|&s| (0..G).any(|g| p[g * slots + s] != 0.0)));
+        for c in 0..chunks {
+            let mut acc = [_mm256_setzero_ps(); G];
+            for &s in live.iter() {
+                // SAFETY: as above.
+                let k = unsafe { _mm256_loadu_ps(keys.add(s * d + c * LANES)) };
+                for (g, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(_mm256_set1_ps(p[g * slots + s]), k, *a);
+                }
+            }
+            for (g, a) in acc.iter().enumerate() {
+                let at_out = &mut out[((at.head + g) * m + at.row) * d + c * LANES..][..LANES];
+                // SAFETY: `at_out` holds 8 floats.
+                unsafe { _mm256_storeu_ps(at_out.as_mut_ptr(), *a) };
+            }
+        }
+        G
+    }
+
+    /// The sum of the 8 lanes.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn horizontal_sum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The kernel this CPU runs equals the portable one, and both equal the composite
+    /// (products, softmax) form, with masked slots and every head-group size.
+    #[test]
+    fn fused_attention_equals_the_composite_form() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for (m, heads, slots, d) in [(5, 4, 7, 16), (3, 2, 5, 32), (4, 3, 6, 8), (2, 5, 9, 24), (3, 4, 4, 12)] {
+            let q: Vec<f32> = (0..m * heads * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let kv: Vec<f32> = (0..m * slots * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let bias: Vec<f32> = (0..m * slots).map(|i| if i % 3 == 2 { super::super::batch::MASKED } else { 0.0 }).collect();
+            let shape = Rows { m, heads, slots, d };
+            let fast = attend_rows(&q, &kv, &bias, shape, 0.5);
+            let slow = portable(&q, &kv, &bias, shape, 0.5);
+            let t = |v: &[f32], dims: &[usize]| Tensor::from_slice(v, dims, &candle_core::Device::Cpu).unwrap();
+            let (qt, kvt, bt) = (t(&q, &[m, heads, d]), t(&kv, &[m, slots, d]), t(&bias, &[m, slots]));
+            let scores = (qt.matmul(&kvt.transpose(1, 2).unwrap()).unwrap() * 0.5).unwrap();
+            let scores = scores.broadcast_add(&bt.unsqueeze(1).unwrap()).unwrap();
+            let p = candle_nn::ops::softmax_last_dim(&scores).unwrap();
+            let composite = p.matmul(&kvt).unwrap().transpose(0, 1).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (name, got) in [("dispatched", &fast), ("portable", &slow)] {
+                let worst = got.iter().zip(&composite).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                assert!(worst < 1e-5, "{name} kernel, shape {shape:?}: differs by {worst}");
+            }
+        }
+    }
+}
