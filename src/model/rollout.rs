@@ -6,7 +6,8 @@
 //! the ego descriptor takes the generated speed and yaw rate, and the relative poses of the
 //! history are recomputed from the generated states. Embeddings of past steps are cached (a
 //! step's spatial embedding does not depend on other steps), so each step encodes one new
-//! scene per sample.
+//! scene per sample. A large batch's rows are encoded and decoded in one chunk per rayon
+//! thread; drawing and replay stay on the caller, so the split never changes a trajectory.
 
 use std::collections::VecDeque;
 use std::ops::Range;

@@ -88,24 +88,17 @@ struct Slots {
     d: usize,
 }
 
-/// [`compose_body`] for AVX2 where the CPU has it (the axpy loops vectorise 8 wide).
+/// The AVX2 kernel where the CPU and d allow, else [`compose_body`].
 fn compose_type(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
-        return unsafe { compose_avx2(x, parts, bias, at, slope, out) };
+    if avx2::available(at.d) {
+        // SAFETY: `available` checked AVX2, FMA and d; `compose` sized the slices to `at`.
+        return unsafe { avx2::compose(x, parts, bias, at, slope, out) };
     }
     compose_body(x, parts, bias, at, slope, out)
 }
 
-/// [`compose_body`] compiled for AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn compose_avx2(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
-    compose_body(x, parts, bias, at, slope, out)
-}
-
-#[inline(always)]
+/// One token at a time, one part at a time, axpy over d per input column.
 fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
     let Slots { m, slots, first, n, features, d } = at;
     let mut acc = vec![0f32; d];
@@ -125,6 +118,130 @@ fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f
                     }
                 }
                 embedding.iter_mut().zip(&acc).for_each(|(e, &a)| *e += if a > 0.0 { a } else { a * slope });
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{HostPart, MASKED, Slots};
+
+    /// f32 lanes of one register.
+    const LANES: usize = 8;
+    /// Registers of one block of d kept in flight (64 floats).
+    const BLOCK: usize = 8;
+
+    /// Whether this CPU has AVX2 and FMA and d fills whole registers.
+    pub fn available(d: usize) -> bool {
+        d % LANES == 0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    }
+
+    /// [`super::compose_body`] with each token's embedding held in registers, 64 floats of d
+    /// at a time, across all its parts and input columns.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; d is a multiple of 8.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn compose(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
+        let Slots { m, slots, first, n, features, d } = at;
+        assert!(x.len() == m * n * features && bias.len() == m * slots && out.len() == m * slots * d);
+        assert!(parts.iter().all(|p| p.columns.end <= features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d));
+        for row in 0..m {
+            for t in 0..n {
+                let slot = first + t;
+                if bias[row * slots + slot] == MASKED {
+                    continue;
+                }
+                let token = &x[(row * n + t) * features..][..features];
+                let embedding = &mut out[(row * slots + slot) * d..][..d];
+                let mut start = 0;
+                while start < d {
+                    // SAFETY (both): the assertions bound every offset below start + 8 · R ≤ d.
+                    start += unsafe {
+                        if d - start >= BLOCK * LANES {
+                            block::<BLOCK>(token, parts, start, slope, embedding)
+                        } else {
+                            block::<1>(token, parts, start, slope, embedding)
+                        }
+                    };
+                }
+            }
+        }
+    }
+
+    /// Floats start..start + 8R of one token's embedding: Σ_parts LeakyReLU(b + Σ_j x_j W_j).
+    /// Returns 8R.
+    ///
+    /// # Safety
+    /// As [`compose`]; start + 8R ≤ d.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn block<const R: usize>(token: &[f32], parts: &[HostPart], start: usize, slope: f32, embedding: &mut [f32]) -> usize {
+        let d = embedding.len();
+        let (zero, slope) = (_mm256_setzero_ps(), _mm256_set1_ps(slope));
+        let mut sum = [zero; R];
+        for part in parts {
+            let bias = part.bias[start..][..R * LANES].as_ptr();
+            // SAFETY: `bias` holds R · 8 floats.
+            let mut acc: [__m256; R] = std::array::from_fn(|r| unsafe { _mm256_loadu_ps(bias.add(r * LANES)) });
+            for (j, &xj) in token[part.columns.clone()].iter().enumerate() {
+                if xj == 0.0 {
+                    continue;
+                }
+                let (xj, w) = (_mm256_set1_ps(xj), part.weight_t[j * d + start..][..R * LANES].as_ptr());
+                for (r, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: `w` holds R · 8 floats.
+                    *a = _mm256_fmadd_ps(xj, unsafe { _mm256_loadu_ps(w.add(r * LANES)) }, *a);
+                }
+            }
+            for (s, a) in sum.iter_mut().zip(acc) {
+                // LeakyReLU(a) = max(a, 0) + slope · min(a, 0).
+                *s = _mm256_add_ps(*s, _mm256_fmadd_ps(slope, _mm256_min_ps(a, zero), _mm256_max_ps(a, zero)));
+            }
+        }
+        let dst = embedding[start..][..R * LANES].as_mut_ptr();
+        for (r, s) in sum.iter().enumerate() {
+            // SAFETY: `dst` holds R · 8 floats.
+            unsafe { _mm256_storeu_ps(dst.add(r * LANES), *s) };
+        }
+        R * LANES
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// The kernel this CPU runs equals the portable one, masked slots stay zero, and a d that
+    /// is not a whole number of 64-float blocks is covered.
+    #[test]
+    fn dispatched_composition_equals_the_portable_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for d in [8, 72, 64] {
+            let (m, n, features) = (3, 4, 7);
+            let at = Slots { m, slots: n + 1, first: 1, n, features, d };
+            let mut part = |columns: Range<usize>| HostPart {
+                weight_t: (0..columns.len() * d).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                bias: (0..d).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                columns,
+            };
+            let parts = [part(0..3), part(3..7)];
+            let x: Vec<f32> = (0..m * n * features).map(|i| if i % 5 == 0 { 0.0 } else { rng.random_range(-2.0..2.0) }).collect();
+            let bias: Vec<f32> = (0..m * (n + 1)).map(|i| if i % 4 == 3 { MASKED } else { 0.0 }).collect();
+            let (mut fast, mut slow) = (vec![0f32; m * (n + 1) * d], vec![0f32; m * (n + 1) * d]);
+            compose_type(&x, &parts, &bias, at, 0.01, &mut fast);
+            compose_body(&x, &parts, &bias, at, 0.01, &mut slow);
+            let worst = fast.iter().zip(&slow).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(worst < 1e-5, "d {d}: differs by {worst}");
+            for (i, &b) in bias.iter().enumerate() {
+                let zero = fast[i * d..][..d].iter().all(|&v| v == 0.0);
+                assert_eq!(zero, b == MASKED || i % (n + 1) == 0, "slot {i}");
             }
         }
     }
