@@ -180,38 +180,114 @@ mod avx2 {
         let bias = &bias[at.row * slots..][..slots];
         let (p, live) = (&mut scratch.p[..G * slots], &mut scratch.live);
         let chunks = d / LANES;
-        for (s, &b) in bias.iter().enumerate() {
-            let mut acc = [_mm256_setzero_ps(); G];
-            for c in 0..chunks {
-                // SAFETY: s < slots and c · 8 + 8 ≤ d, inside this row's slots and queries.
-                let k = unsafe { _mm256_loadu_ps(keys.add(s * d + c * LANES)) };
-                for (g, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_fmadd_ps(unsafe { _mm256_loadu_ps(queries.add(g * d + c * LANES)) }, k, *a);
+        let mut s = 0;
+        while s < slots {
+            // SAFETY (both): s + P ≤ slots, so the slots read are this row's.
+            s += unsafe {
+                if s + 2 <= slots {
+                    scores::<G, 2>(queries, keys, d, s, scale, bias, p)
+                } else {
+                    scores::<G, 1>(queries, keys, d, s, scale, bias, p)
                 }
-            }
-            for (g, a) in acc.iter().enumerate() {
-                p[g * slots + s] = horizontal_sum(*a) * scale + b;
-            }
+            };
         }
         p.chunks_exact_mut(slots).for_each(softmax_in_place);
         live.clear();
         live.extend((0..slots).filter(|&s| (0..G).any(|g| p[g * slots + s] != 0.0)));
-        for c in 0..chunks {
-            let mut acc = [_mm256_setzero_ps(); G];
-            for &s in live.iter() {
-                // SAFETY: as above.
-                let k = unsafe { _mm256_loadu_ps(keys.add(s * d + c * LANES)) };
-                for (g, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_fmadd_ps(_mm256_set1_ps(p[g * slots + s]), k, *a);
+        let mut c = 0;
+        while c < chunks {
+            let first = ((at.head * m + at.row) * d + c * LANES, m * d);
+            // SAFETY (both): c + C ≤ chunks, so the lanes read and written are this row's.
+            c += unsafe {
+                if c + 2 <= chunks {
+                    context::<G, 2>(keys, d, c, live, (p, slots), &mut out[first.0..], first.1)
+                } else {
+                    context::<G, 1>(keys, d, c, live, (p, slots), &mut out[first.0..], first.1)
                 }
-            }
-            for (g, a) in acc.iter().enumerate() {
-                let at_out = &mut out[((at.head + g) * m + at.row) * d + c * LANES..][..LANES];
-                // SAFETY: `at_out` holds 8 floats.
-                unsafe { _mm256_storeu_ps(at_out.as_mut_ptr(), *a) };
-            }
+            };
         }
         G
+    }
+
+    /// Scores of slots s..s+P for the `G` heads: 2 G independent accumulator chains, each
+    /// query chunk loaded once for the P slots. Returns P.
+    ///
+    /// # Safety
+    /// `queries` holds G · d floats, `keys` the row's S · d; s + P ≤ S = `bias.len()`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn scores<const G: usize, const P: usize>(
+        queries: *const f32,
+        keys: *const f32,
+        d: usize,
+        s: usize,
+        scale: f32,
+        bias: &[f32],
+        p: &mut [f32],
+    ) -> usize {
+        let slots = bias.len();
+        let mut acc = [[_mm256_setzero_ps(); P]; G];
+        for c in 0..d / LANES {
+            let mut k = [_mm256_setzero_ps(); P];
+            for (j, kj) in k.iter_mut().enumerate() {
+                // SAFETY: slot s + j < S and c · 8 + 8 ≤ d.
+                *kj = unsafe { _mm256_loadu_ps(keys.add((s + j) * d + c * LANES)) };
+            }
+            for (g, a) in acc.iter_mut().enumerate() {
+                // SAFETY: head g < G and c · 8 + 8 ≤ d.
+                let q = unsafe { _mm256_loadu_ps(queries.add(g * d + c * LANES)) };
+                for j in 0..P {
+                    a[j] = _mm256_fmadd_ps(q, k[j], a[j]);
+                }
+            }
+        }
+        for (g, a) in acc.iter().enumerate() {
+            for (j, &v) in a.iter().enumerate() {
+                p[g * slots + s + j] = horizontal_sum(v) * scale + bias[s + j];
+            }
+        }
+        P
+    }
+
+    /// Lanes of chunks c..c+C of the `G` heads' contexts: Σ over the attended slots of
+    /// p_s · key_s, G · C independent chains, each probability broadcast once for the C chunks.
+    /// `out` starts at head 0, chunk c of this row; heads are `head_stride` apart. Returns C.
+    ///
+    /// # Safety
+    /// `keys` holds the row's S · d floats; c + C ≤ d / 8; every slot in `live` is < S.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn context<const G: usize, const C: usize>(
+        keys: *const f32,
+        d: usize,
+        c: usize,
+        live: &[usize],
+        (p, slots): (&[f32], usize),
+        out: &mut [f32],
+        head_stride: usize,
+    ) -> usize {
+        let mut acc = [[_mm256_setzero_ps(); C]; G];
+        for &s in live {
+            let mut k = [_mm256_setzero_ps(); C];
+            for (j, kj) in k.iter_mut().enumerate() {
+                // SAFETY: s < S and (c + j) · 8 + 8 ≤ d.
+                *kj = unsafe { _mm256_loadu_ps(keys.add(s * d + (c + j) * LANES)) };
+            }
+            for (g, a) in acc.iter_mut().enumerate() {
+                let w = _mm256_set1_ps(p[g * slots + s]);
+                for j in 0..C {
+                    a[j] = _mm256_fmadd_ps(w, k[j], a[j]);
+                }
+            }
+        }
+        for (g, a) in acc.iter().enumerate() {
+            let dst = &mut out[g * head_stride..][..C * LANES];
+            for (j, &v) in a.iter().enumerate() {
+                // SAFETY: `dst` holds C · 8 floats.
+                unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(j * LANES), v) };
+            }
+        }
+        C
     }
 
     /// The sum of the 8 lanes.
