@@ -106,7 +106,7 @@ fn softmax_in_place(scores: &mut [f32]) {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{Rows, softmax_in_place};
+    use super::Rows;
 
     /// f32 lanes of one register.
     const LANES: usize = 8;
@@ -191,7 +191,7 @@ mod avx2 {
                 }
             };
         }
-        p.chunks_exact_mut(slots).for_each(softmax_in_place);
+        p.chunks_exact_mut(slots).for_each(|row| softmax(row));
         live.clear();
         live.extend((0..slots).filter(|&s| (0..G).any(|g| p[g * slots + s] != 0.0)));
         let mut c = 0;
@@ -290,6 +290,61 @@ mod avx2 {
         C
     }
 
+    /// [`softmax_in_place`] 8 lanes at a time with [`exp`]; the tail takes the scalar path.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn softmax(scores: &mut [f32]) {
+        let full = scores.len() / LANES * LANES;
+        let (body, tail) = scores.split_at_mut(full);
+        let mut max = _mm256_set1_ps(f32::NEG_INFINITY);
+        for chunk in body.chunks_exact(LANES) {
+            // SAFETY: `chunk` holds 8 floats.
+            max = _mm256_max_ps(max, unsafe { _mm256_loadu_ps(chunk.as_ptr()) });
+        }
+        let mut lanes = [0f32; LANES];
+        // SAFETY: `lanes` holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), max) };
+        let max = lanes.iter().chain(tail.iter()).copied().fold(f32::NEG_INFINITY, f32::max);
+        let (shift, mut sum) = (_mm256_set1_ps(max), _mm256_setzero_ps());
+        for chunk in body.chunks_exact_mut(LANES) {
+            // SAFETY: `chunk` holds 8 floats.
+            let e = exp(_mm256_sub_ps(unsafe { _mm256_loadu_ps(chunk.as_ptr()) }, shift));
+            sum = _mm256_add_ps(sum, e);
+            unsafe { _mm256_storeu_ps(chunk.as_mut_ptr(), e) };
+        }
+        let mut total = horizontal_sum(sum);
+        for v in tail.iter_mut() {
+            *v = (*v - max).exp();
+            total += *v;
+        }
+        let inverse = _mm256_set1_ps(1.0 / total);
+        for chunk in body.chunks_exact_mut(LANES) {
+            // SAFETY: `chunk` holds 8 floats.
+            unsafe { _mm256_storeu_ps(chunk.as_mut_ptr(), _mm256_mul_ps(_mm256_loadu_ps(chunk.as_ptr()), inverse)) };
+        }
+        tail.iter_mut().for_each(|v| *v /= total);
+    }
+
+    /// e^x per lane for x ≤ 0 (shifted scores): Cephes' single-precision range reduction
+    /// x = n ln 2 + r and degree-6 polynomial (relative error about 2e-7); lanes below −87 (a
+    /// masked slot's −1e9) are exactly 0, as `expf` gives.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn exp(x: __m256) -> __m256 {
+        let underflow = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(-87.0));
+        let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(0.5)));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut y = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        }
+        let y = _mm256_add_ps(_mm256_fmadd_ps(y, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0));
+        let pow2n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127))));
+        _mm256_andnot_ps(underflow, _mm256_mul_ps(y, pow2n))
+    }
+
     /// The sum of the 8 lanes.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
@@ -297,6 +352,30 @@ mod avx2 {
         let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)))
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        /// The vector exp against `f32::exp` over the shifted scores' range, and exactly 0
+        /// below it (masked slots).
+        #[test]
+        fn vector_exp_matches_the_scalar_one() {
+            if !available(LANES) {
+                return;
+            }
+            let xs: Vec<f32> = (0..8000).map(|i| -90.0 + i as f32 * 0.01125).chain([-1e9, -0.0, 0.0, -1e-3, -5e-8, -2.0, -3.0, -4.0]).collect();
+            for chunk in xs.chunks_exact(LANES) {
+                let mut got = [0f32; LANES];
+                // SAFETY: the CPU has AVX2 and FMA (checked above); both buffers hold 8 floats.
+                unsafe { _mm256_storeu_ps(got.as_mut_ptr(), exp(_mm256_loadu_ps(chunk.as_ptr()))) };
+                for (&x, &y) in chunk.iter().zip(&got) {
+                    let want = if x < -87.0 { 0.0 } else { x.exp() };
+                    assert!((y - want).abs() <= 4e-7 * want, "exp({x}) = {y}, not {want}");
+                }
+            }
+        }
     }
 }
 
