@@ -373,7 +373,16 @@ impl TemporalDecoder {
         bias: &Tensor,
         mode: &mut Mode,
     ) -> Result<Tensor> {
-        let kv = (history + self.rpe(relative)?)?;
+        let rpe = if mode.infers() && super::ops::fusable(relative) {
+            // The first layer fused with the bias and activation; masked steps stay 0 (their
+            // keys never count).
+            let part = Part { columns: 0..RPE_FEATURES, linear: &self.rpe_in };
+            let hidden = super::tokenize::compose(&[TokenType { tokens: relative, parts: vec![part] }], bias, LEAKY_SLOPE)?;
+            apply(&self.rpe_out, &hidden)?
+        } else {
+            self.rpe(relative)?
+        };
+        let kv = (history + rpe)?;
         let mut x = query.clone();
         for layer in &self.layers {
             x = layer.forward(&x, &kv, bias, mode)?;

@@ -5,7 +5,8 @@
 //! The composite form runs, per token type, a product of k ≤ 10 inputs per part, a bias and
 //! activation pass, a sum and a narrow-and-copy, and then concatenates the types: six passes
 //! over (M, S, d) where this makes one, and absent tokens (masked in attention, so their
-//! values never count) are left at zero instead of computed.
+//! values never count) are left at zero instead of computed. The temporal decoder's
+//! relative-position embedding uses it for its first layer too.
 
 use std::ops::Range;
 
