@@ -99,36 +99,41 @@ fn compose_type(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f
     compose_body(x, parts, bias, at, slope, out)
 }
 
-/// One token at a time, one part at a time, axpy over d per input column.
-fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
+/// Calls `f(token, embedding)` for every present token of a type, row by row.
+#[inline(always)]
+fn for_each_present(x: &[f32], bias: &[f32], at: Slots, out: &mut [f32], mut f: impl FnMut(&[f32], &mut [f32])) {
     let Slots { m, slots, first, n, features, d } = at;
-    let mut acc = vec![0f32; d];
     for row in 0..m {
         for t in 0..n {
             let slot = first + t;
-            if bias[row * slots + slot] == MASKED {
-                continue;
-            }
-            let token = &x[(row * n + t) * features..][..features];
-            let embedding = &mut out[(row * slots + slot) * d..][..d];
-            for part in parts {
-                acc.copy_from_slice(&part.bias);
-                for (&xj, w) in token[part.columns.clone()].iter().zip(part.weight_t.chunks_exact(d)) {
-                    if xj != 0.0 {
-                        acc.iter_mut().zip(w).for_each(|(a, &w)| *a += xj * w);
-                    }
-                }
-                embedding.iter_mut().zip(&acc).for_each(|(e, &a)| *e += if a > 0.0 { a } else { a * slope });
+            if bias[row * slots + slot] != MASKED {
+                f(&x[(row * n + t) * features..][..features], &mut out[(row * slots + slot) * d..][..d]);
             }
         }
     }
+}
+
+/// One token at a time, one part at a time, axpy over d per input column.
+fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
+    let mut acc = vec![0f32; at.d];
+    for_each_present(x, bias, at, out, |token, embedding| {
+        for part in parts {
+            acc.copy_from_slice(&part.bias);
+            for (&xj, w) in token[part.columns.clone()].iter().zip(part.weight_t.chunks_exact(at.d)) {
+                if xj != 0.0 {
+                    acc.iter_mut().zip(w).for_each(|(a, &w)| *a += xj * w);
+                }
+            }
+            embedding.iter_mut().zip(&acc).for_each(|(e, &a)| *e += if a > 0.0 { a } else { a * slope });
+        }
+    });
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{HostPart, MASKED, Slots};
+    use super::{HostPart, Slots};
 
     /// f32 lanes of one register.
     const LANES: usize = 8;
@@ -147,30 +152,22 @@ mod avx2 {
     /// The CPU has AVX2 and FMA; d is a multiple of 8.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn compose(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
-        let Slots { m, slots, first, n, features, d } = at;
+        let Slots { m, slots, n, features, d, .. } = at;
         assert!(x.len() == m * n * features && bias.len() == m * slots && out.len() == m * slots * d);
         assert!(parts.iter().all(|p| p.columns.end <= features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d));
-        for row in 0..m {
-            for t in 0..n {
-                let slot = first + t;
-                if bias[row * slots + slot] == MASKED {
-                    continue;
-                }
-                let token = &x[(row * n + t) * features..][..features];
-                let embedding = &mut out[(row * slots + slot) * d..][..d];
-                let mut start = 0;
-                while start < d {
-                    // SAFETY (both): the assertions bound every offset below start + 8 · R ≤ d.
-                    start += unsafe {
-                        if d - start >= BLOCK * LANES {
-                            block::<BLOCK>(token, parts, start, slope, embedding)
-                        } else {
-                            block::<1>(token, parts, start, slope, embedding)
-                        }
-                    };
-                }
+        super::for_each_present(x, bias, at, out, |token, embedding| {
+            let mut start = 0;
+            while start < d {
+                // SAFETY (both): the assertions bound every offset below start + 8 · R ≤ d.
+                start += unsafe {
+                    if d - start >= BLOCK * LANES {
+                        block::<BLOCK>(token, parts, start, slope, embedding)
+                    } else {
+                        block::<1>(token, parts, start, slope, embedding)
+                    }
+                };
             }
-        }
+        });
     }
 
     /// Floats start..start + 8R of one token's embedding: Σ_parts LeakyReLU(b + Σ_j x_j W_j).
