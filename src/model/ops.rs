@@ -8,7 +8,8 @@
 //! ([`bias_leaky_relu`]). Inference, which needs no backward pass, also gets one-pass softmax
 //! and layer norm ([`softmax_last_dim`], [`layer_norm`]), on the calling thread (candle-nn's
 //! fused ones hand every call to rayon). Other devices keep the composite forms.
-//! The attention core has its own fused kernel in [`super::attend`].
+//! The attention core and the tokenizers' composition have their own fused kernels in
+//! [`super::attend`] and [`super::tokenize`].
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
@@ -50,7 +51,8 @@ pub unsafe fn configure_cpu_threads() {
     split_gemm_across_threads(false);
 }
 
-/// Whether `xs` can take the fused f32 inference kernels ([`super::attend`]).
+/// Whether `xs` can take the fused f32 inference kernels ([`super::attend`],
+/// [`super::tokenize`]).
 pub fn fusable(xs: &Tensor) -> bool {
     xs.device().is_cpu() && xs.dtype() == DType::F32
 }

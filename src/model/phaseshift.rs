@@ -271,46 +271,49 @@ impl SpatialEncoder {
     }
 
     /// φ_kin(ego) (M, d) and the keys/values [φ_kin(ego); tokens] (M, S, d), each token the sum
-    /// of its type's tokenizers.
+    /// of its type's tokenizers in [`SpatialEncoder::token_types`]' order (which is also the
+    /// order their dropout masks are drawn in).
     fn tokens(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<(Tensor, Tensor)> {
-        let split = |x: &Tensor, at: usize, len: usize| x.narrow(D::Minus1, at, len)?.contiguous();
-        let p = POSE_FEATURES;
-        let actor = |x: &Tensor, pose: &Tokenizer, mode: &mut Mode| -> Result<Tensor> {
-            self.agent.forward(&split(x, p, AGENT_FEATURES)?, mode)? + pose.forward(&split(x, 0, p)?, mode)?
-        };
-        let ego = self.agent.forward(&scene.ego, mode)?;
-        let neighbors = actor(&scene.neighbors, &self.pose_neighbor, mode)?;
-        let pedestrians = actor(&scene.pedestrians, &self.pose_pedestrian, mode)?;
-        let lane_desc = LANE_TOKEN - p;
-        let lanes = (self.lane.forward(&split(&scene.lanes, p, lane_desc)?, mode)?
-            + self.pose_lane.forward(&split(&scene.lanes, 0, p)?, mode)?)?;
-        let stop_desc = STOP_TOKEN - p - SIGNAL_STATES.len();
-        let stops = ((self.stop.forward(&split(&scene.stop_lines, p, stop_desc)?, mode)?
-            + self.pose_stop.forward(&split(&scene.stop_lines, 0, p)?, mode)?)?
-            + self.signal.forward(&split(&scene.stop_lines, p + stop_desc, SIGNAL_STATES.len())?, mode)?)?;
-        let kv = Tensor::cat(&[&ego.unsqueeze(1)?, &neighbors, &pedestrians, &lanes, &stops], 1)?;
-        Ok((ego, kv))
+        let mut embedded = Vec::with_capacity(5);
+        for ty in self.token_types(scene) {
+            let mut sum: Option<Tensor> = None;
+            for part in &ty.parts {
+                let x = ty.tokens.narrow(D::Minus1, part.columns.start, part.columns.len())?.contiguous()?;
+                // Tokenizer::forward on the part's columns; every tokenizer has the same rate.
+                let e = mode.dropout(apply_leaky(part.linear, &x)?, self.agent.dropout)?;
+                sum = Some(match sum {
+                    Some(s) => (s + e)?,
+                    None => e,
+                });
+            }
+            embedded.push(sum.expect("every token type has a part"));
+        }
+        let ego = embedded[0].clone();
+        embedded[0] = ego.unsqueeze(1)?;
+        Ok((ego, Tensor::cat(&embedded, 1)?))
     }
 
-    /// The same composition as [`SpatialEncoder::tokens`], described for the fused kernel.
+    /// The token types in slot order (ego, neighbours, pedestrians, lanes, stop lines), each
+    /// with the columns its tokenizers read: the composite path and the fused kernel both
+    /// compose from this one description.
     fn token_types<'a>(&'a self, scene: &'a SceneTensors) -> [TokenType<'a>; 5] {
         let p = POSE_FEATURES;
         let part = |columns: Range<usize>, tokenizer: &'a Tokenizer| Part { columns, linear: &tokenizer.linear };
         let actor = |tokens, pose| TokenType {
             tokens,
-            parts: vec![part(0..p, pose), part(p..p + AGENT_FEATURES, &self.agent)],
+            parts: vec![part(p..p + AGENT_FEATURES, &self.agent), part(0..p, pose)],
         };
         let stop_desc = p..STOP_TOKEN - SIGNAL_STATES.len();
         [
             TokenType { tokens: &scene.ego, parts: vec![part(0..AGENT_FEATURES, &self.agent)] },
             actor(&scene.neighbors, &self.pose_neighbor),
             actor(&scene.pedestrians, &self.pose_pedestrian),
-            TokenType { tokens: &scene.lanes, parts: vec![part(0..p, &self.pose_lane), part(p..LANE_TOKEN, &self.lane)] },
+            TokenType { tokens: &scene.lanes, parts: vec![part(p..LANE_TOKEN, &self.lane), part(0..p, &self.pose_lane)] },
             TokenType {
                 tokens: &scene.stop_lines,
                 parts: vec![
-                    part(0..p, &self.pose_stop),
                     part(stop_desc.clone(), &self.stop),
+                    part(0..p, &self.pose_stop),
                     part(stop_desc.end..STOP_TOKEN, &self.signal),
                 ],
             },
