@@ -420,12 +420,12 @@ fn run_group(model: &PhaseShift, items: &[&Prepared], samples: usize, horizon: u
         .zip(&owners)
         .map(|((tokens, poses), &(_, _, step, _, _))| Scenario { tokens, poses, step })
         .collect();
-    let mut source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
+    let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
         let (i, track, ..) = owners[scenario];
         harmonizers[i].tokens_at_pose(pose, step, Some(track), out)
     };
     let cfg = RolloutConfig { samples, horizon, scenario_seeds: seeds, record_mixtures: true, ..RolloutConfig::default() };
-    let rollouts = model::rollout(model, &scenarios, &cfg, &mut source)?;
+    let rollouts = model::rollout(model, &scenarios, &cfg, &source)?;
     let mut results: Vec<Vec<TargetOutput>> = items.iter().map(|p| Vec::with_capacity(p.targets.len())).collect();
     for (s, &(i, _, _, t0, j)) in owners.iter().enumerate() {
         let start = *histories[s].1.last().expect("a full history");

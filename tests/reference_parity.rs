@@ -104,9 +104,9 @@ fn reference_rollouts_match_with_shared_noise() {
     let tracks: Vec<_> = (0..2).map(|i| synthetic_track(w, 20 + i)).collect();
     let replay: Vec<SceneTokens> = tracks.iter().map(|(t, _)| t[w - 1]).collect();
     let scenarios: Vec<Scenario> = tracks.iter().map(|(tokens, poses)| Scenario { tokens, poses, step: 0 }).collect();
-    let mut source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
+    let source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
     let cfg = RolloutConfig { samples, horizon, seed, ..RolloutConfig::default() };
-    let ours = rollout(&model, &scenarios, &cfg, &mut source).unwrap();
+    let ours = rollout(&model, &scenarios, &cfg, &source).unwrap();
 
     // The draws the rollout made: per step, per row, a uniform and two normals from the
     // row's scenario stream of `seed`.

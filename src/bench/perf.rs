@@ -162,13 +162,13 @@ fn time_rollouts(model: &PhaseShift, targets: usize, runs: usize) -> Result<Vec<
     let replay: Vec<SceneTokens> = tracks.iter().map(|(t, _)| t[w - 1]).collect();
     let scenarios: Vec<Scenario> =
         tracks.iter().map(|(tokens, poses)| Scenario { tokens, poses, step: 0 }).collect();
-    let mut source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
+    let source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
     let cfg = RolloutConfig { samples: SAMPLES, horizon: HORIZON_STEPS, ..RolloutConfig::default() };
-    rollout(model, &scenarios, &RolloutConfig { horizon: 2, ..cfg.clone() }, &mut source)?; // warm-up
+    rollout(model, &scenarios, &RolloutConfig { horizon: 2, ..cfg.clone() }, &source)?; // warm-up
     (0..runs)
         .map(|seed| {
             let t0 = Instant::now();
-            rollout(model, &scenarios, &RolloutConfig { seed: seed as u64, ..cfg.clone() }, &mut source)?;
+            rollout(model, &scenarios, &RolloutConfig { seed: seed as u64, ..cfg.clone() }, &source)?;
             Ok(t0.elapsed().as_secs_f64())
         })
         .collect()

@@ -234,10 +234,10 @@ pub fn evaluate_model(
             record_mixtures: true,
             ..RolloutConfig::default()
         };
-        let mut source = |si: usize, pose: Pose, step: i64, out: &mut crate::harmonize::SceneTokens| {
+        let source = |si: usize, pose: Pose, step: i64, out: &mut crate::harmonize::SceneTokens| {
             harmonizer.tokens_at_pose(pose, step, Some(tracks[si]), out)
         };
-        let rolled = rollout(model, &scenarios, &cfg, &mut source)?;
+        let rolled = rollout(model, &scenarios, &cfg, &source)?;
         for (si, w) in windows.iter().enumerate() {
             let truth = &w.poses[crate::data::windows::HISTORY_STEPS..];
             let last_observed = w.poses[crate::data::windows::HISTORY_STEPS - 1];

@@ -59,6 +59,17 @@ pub struct HostMixture {
 }
 
 impl HostMixture {
+    /// The rows of `parts` one after another (all of the same K); `None` for no parts.
+    pub fn concat(parts: impl IntoIterator<Item = HostMixture>) -> Option<HostMixture> {
+        parts.into_iter().reduce(|mut all, part| {
+            assert_eq!(part.k, all.k, "mixtures of different K");
+            all.logits.extend(part.logits);
+            all.mu.extend(part.mu);
+            all.log_sigma.extend(part.log_sigma);
+            all
+        })
+    }
+
     /// Rows.
     pub fn rows(&self) -> usize {
         self.logits.len() / self.k

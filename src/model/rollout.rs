@@ -6,8 +6,9 @@
 //! the ego descriptor takes the generated speed and yaw rate, and the relative poses of the
 //! history are recomputed from the generated states. Embeddings of past steps are cached (a
 //! step's spatial embedding does not depend on other steps), so each step encodes one new
-//! scene per sample. A large batch's rows are encoded and decoded in one chunk per rayon
-//! thread; drawing and replay stay on the caller, so the split never changes a trajectory.
+//! scene per sample. A large batch's scenarios are split into one group per rayon thread,
+//! each rolled out whole on its own thread; a scenario draws from its own generator, so the
+//! split never changes a trajectory.
 
 use std::collections::VecDeque;
 use std::ops::Range;
@@ -37,14 +38,15 @@ pub struct Scenario<'a> {
 }
 
 /// Supplies the replayed scene (neighbours, pedestrians, map, signals) around a generated ego
-/// pose at an absolute step. The rollout overwrites `out.ego` afterwards.
-pub trait SceneSource {
+/// pose at an absolute step. The rollout overwrites `out.ego` afterwards. Shared by the threads
+/// of a split rollout, each asking only for its own scenarios.
+pub trait SceneSource: Sync {
     /// Writes the tokens of `scenario` around `pose` at `step` into `out`.
-    fn scene(&mut self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens);
+    fn scene(&self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens);
 }
 
-impl<F: FnMut(usize, Pose, i64, &mut SceneTokens)> SceneSource for F {
-    fn scene(&mut self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens) {
+impl<F: Fn(usize, Pose, i64, &mut SceneTokens) + Sync> SceneSource for F {
+    fn scene(&self, scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens) {
         self(scenario, pose, step, out)
     }
 }
@@ -100,7 +102,7 @@ pub struct Rollouts {
 /// Index of the speed and yaw-rate fields of an agent descriptor.
 const SPEED: usize = AgentClass::ALL.len();
 
-/// Rows per thread below which a step is not split across threads: under it the hand-off
+/// Rows per thread below which a rollout is not split across threads: under it the hand-off
 /// costs more than the halved work.
 const MIN_ROWS_PER_THREAD: usize = 16;
 
@@ -110,41 +112,69 @@ pub fn rollout<S: SceneSource + ?Sized>(
     model: &PhaseShift,
     scenarios: &[Scenario<'_>],
     cfg: &RolloutConfig,
-    source: &mut S,
+    source: &S,
 ) -> Result<Rollouts> {
     rollout_in(model, scenarios, cfg, source, true)
 }
 
-/// Splits `rows` into one contiguous range per rayon thread, each of at least
-/// [`MIN_ROWS_PER_THREAD`] rows (a single range for small batches).
-fn row_chunks(rows: usize) -> Vec<Range<usize>> {
-    let threads = rayon::current_num_threads().min(rows / MIN_ROWS_PER_THREAD).max(1);
-    let per = rows.div_ceil(threads);
-    (0..rows).step_by(per).map(|start| start..(start + per).min(rows)).collect()
-}
-
-/// `f(chunk index, rows)` for every chunk, in parallel when there are several, in order.
-fn per_chunk<T: Send>(chunks: &[Range<usize>], f: impl Fn(usize, Range<usize>) -> Result<T> + Sync) -> Result<Vec<T>> {
-    match chunks {
-        [only] => Ok(vec![f(0, only.clone())?]),
-        _ => chunks.par_iter().enumerate().map(|(c, rows)| f(c, rows.clone())).collect(),
-    }
+/// Splits `scenarios` (of `samples` rows each) into one contiguous group per rayon thread,
+/// each of at least [`MIN_ROWS_PER_THREAD`] rows where there are several (a single group for
+/// small batches).
+fn scenario_groups(scenarios: usize, samples: usize) -> Vec<Range<usize>> {
+    let threads = rayon::current_num_threads().min(scenarios * samples / MIN_ROWS_PER_THREAD).clamp(1, scenarios.max(1));
+    let per = scenarios.div_ceil(threads).max(1);
+    (0..scenarios).step_by(per).map(|start| start..(start + per).min(scenarios)).collect()
 }
 
 /// [`rollout`] with the one-pass inference kernels ([`Mode::Infer`]) when `infer`, else the
 /// differentiable [`Mode::Eval`] ones (the tests compare the two).
 ///
-/// The rows (scenario × sample) are split into [`row_chunks`] that encode and decode on their
-/// own threads; the context is replayed and the samples drawn on the calling thread, so the
-/// trajectories do not depend on the split.
+/// A scenario's rows depend on no other scenario's, and each scenario draws from its own
+/// generator, so the [`scenario_groups`] roll out whole on their own threads, with no hand-off
+/// per step, and the trajectories do not depend on the split.
 pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
     model: &PhaseShift,
     scenarios: &[Scenario<'_>],
     cfg: &RolloutConfig,
-    source: &mut S,
+    source: &S,
+    infer: bool,
+) -> Result<Rollouts> {
+    for s in scenarios {
+        if s.tokens.is_empty() || s.tokens.len() != s.poses.len() {
+            candle_core::bail!("a scenario needs as many tokens as poses, at least one");
+        }
+    }
+    let groups = scenario_groups(scenarios.len(), cfg.samples);
+    let parts: Vec<Rollouts> = match groups.as_slice() {
+        [only] => vec![roll_group(model, scenarios, only.clone(), cfg, source, infer)?],
+        _ => groups.par_iter().map(|g| roll_group(model, scenarios, g.clone(), cfg, source, infer)).collect::<Result<_>>()?,
+    };
+    let mut out = Rollouts { samples: cfg.samples, trajectories: Vec::with_capacity(scenarios.len()), mixtures: Vec::new() };
+    let mut mixtures: Vec<Vec<HostMixture>> = Vec::new();
+    for part in parts {
+        out.trajectories.extend(part.trajectories);
+        mixtures.resize_with(mixtures.len().max(part.mixtures.len()), Vec::new);
+        for (k, m) in part.mixtures.into_iter().enumerate() {
+            mixtures[k].push(m);
+        }
+    }
+    out.mixtures = mixtures.into_iter().filter_map(HostMixture::concat).collect();
+    Ok(out)
+}
+
+/// The rollout of `scenarios[group]` alone: scenario i of the group draws from the generator
+/// and asks `source` for the context of scenario `group.start + i`.
+fn roll_group<S: SceneSource + ?Sized>(
+    model: &PhaseShift,
+    scenarios: &[Scenario<'_>],
+    group: Range<usize>,
+    cfg: &RolloutConfig,
+    source: &S,
     infer: bool,
 ) -> Result<Rollouts> {
     let mode = || if infer { Mode::Infer } else { Mode::Eval };
+    let first = group.start;
+    let scenarios = &scenarios[group];
     let mcfg = &model.config;
     let (w, d, n) = (mcfg.history_steps, mcfg.d_model, cfg.samples);
     let rows = scenarios.len() * n;
@@ -156,21 +186,13 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
     if rows == 0 || cfg.horizon == 0 {
         return Ok(out);
     }
-    for s in scenarios {
-        if s.tokens.is_empty() || s.tokens.len() != s.poses.len() {
-            candle_core::bail!("a scenario needs as many tokens as poses, at least one");
-        }
-    }
     let (device, dtype) = (model.device().clone(), model.dtype());
 
     // Encode each scenario's observed history once.
     let used: Vec<&[SceneTokens]> = scenarios.iter().map(|s| &s.tokens[s.tokens.len().saturating_sub(w)..]).collect();
     let observed: Vec<&SceneTokens> = used.iter().flat_map(|t| t.iter()).collect();
-    let parts = per_chunk(&row_chunks(observed.len()), |_, steps| {
-        let scene = SceneTensors::new(observed[steps].iter().copied(), dtype, &device)?;
-        model.spatial.forward(&scene, &mut mode())
-    })?;
-    let emb = Tensor::cat(&parts, 0)?.detach();
+    let observed = SceneTensors::new(observed.into_iter(), dtype, &device)?;
+    let emb = model.spatial.forward(&observed, &mut mode())?.detach();
     let mut offsets = Vec::with_capacity(scenarios.len());
     let mut acc = 0u32;
     for t in &used {
@@ -196,10 +218,8 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
             egos.push(s.tokens[s.tokens.len() - 1].ego);
         }
     }
-    let history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
-    let chunks = row_chunks(rows);
-    let mut histories: Vec<Tensor> = chunks.iter().map(|r| history.narrow(0, r.start, r.len())).collect::<Result<_>>()?;
-    let mut rngs: Vec<ChaCha8Rng> = (0..scenarios.len())
+    let mut history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
+    let mut rngs: Vec<ChaCha8Rng> = (first..first + scenarios.len())
         .map(|i| match cfg.scenario_seeds.get(i) {
             Some(&seed) => ChaCha8Rng::seed_from_u64(seed),
             None => {
@@ -219,14 +239,10 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
                 relative[at..at + RPE_FEATURES].copy_from_slice(&relative_pose(&query, key, back, mcfg));
             }
         }
-        let h = per_chunk(&chunks, |c, r| {
-            let rel = &relative[r.start * w * RPE_FEATURES..r.end * w * RPE_FEATURES];
-            let rel = Tensor::from_slice(rel, (r.len(), w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
-            let key_bias = Tensor::from_slice(&bias[r.start * w..r.end * w], (r.len(), w), &device)?.to_dtype(dtype)?;
-            let query = histories[c].narrow(1, 0, 1)?.squeeze(1)?;
-            model.temporal.forward(&query, &histories[c], &rel, &key_bias, &mut mode())
-        })?;
-        let h = Tensor::cat(&h, 0)?;
+        let rel = Tensor::from_slice(&relative, (rows, w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
+        let key_bias = Tensor::from_slice(&bias, (rows, w), &device)?.to_dtype(dtype)?;
+        let query = history.narrow(1, 0, 1)?.squeeze(1)?;
+        let h = model.temporal.forward(&query, &history, &rel, &key_bias, &mut mode())?;
         let mixture = model.head.forward(&h)?.to_host()?;
         for r in 0..rows {
             let (_, disp) = mixture.sample(r, &mut rngs[r / n]);
@@ -262,13 +278,11 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
             let si = r / n;
             let step = scenarios[si].step + k as i64 + 1;
             tokens.ego = egos[r];
-            source.scene(si, poses[r][0], step, tokens);
+            source.scene(first + si, poses[r][0], step, tokens);
             tokens.ego = egos[r];
         }
-        histories = per_chunk(&chunks, |c, r| {
-            let e = model.spatial.forward(&SceneTensors::new(buffer[r].iter(), dtype, &device)?, &mut mode())?.detach();
-            Tensor::cat(&[&e.unsqueeze(1)?, &histories[c].narrow(1, 0, w - 1)?], 1)
-        })?;
+        let e = model.spatial.forward(&SceneTensors::new(buffer.iter(), dtype, &device)?, &mut mode())?.detach();
+        history = Tensor::cat(&[&e.unsqueeze(1)?, &history.narrow(1, 0, w - 1)?], 1)?;
         for r in 0..rows {
             bias.copy_within(r * w..r * w + w - 1, r * w + 1);
             bias[r * w] = 0.0;

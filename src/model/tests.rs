@@ -301,11 +301,11 @@ fn rollouts(model: &PhaseShift, h: &Harmonizer, ws: &[OwnedWindow], seed: u64, h
         })
         .collect();
     let tracks: Vec<usize> = ws.iter().map(|w| w.track).collect();
-    let mut source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
+    let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
         h.tokens_at_pose(pose, step, Some(tracks[scenario]), out)
     };
     let cfg = RolloutConfig { samples: 3, horizon, seed, record_mixtures: true, ..RolloutConfig::default() };
-    rollout(model, &scenarios, &cfg, &mut source).unwrap()
+    rollout(model, &scenarios, &cfg, &source).unwrap()
 }
 
 /// Rigidly moving the whole site moves the predicted trajectories with it: the same seed draws
@@ -377,10 +377,10 @@ fn inference_kernels_equal_the_differentiable_ones() {
     }
     let ws: Vec<_> = windows(&h, &s.recording, cfg.history_steps, 50, |_| true).into_iter().take(2).collect();
     let scenarios: Vec<Scenario> = ws.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
-    let mut source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(ws[si].track), out);
+    let source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(ws[si].track), out);
     let rc = RolloutConfig { samples: 3, horizon: 30, seed: 5, ..RolloutConfig::default() };
-    let fast = rollout(&model, &scenarios, &rc, &mut source).unwrap();
-    let slow = super::rollout::rollout_in(&model, &scenarios, &rc, &mut source, false).unwrap();
+    let fast = rollout(&model, &scenarios, &rc, &source).unwrap();
+    let slow = super::rollout::rollout_in(&model, &scenarios, &rc, &source, false).unwrap();
     for (a, b) in fast.trajectories.iter().flatten().flatten().zip(slow.trajectories.iter().flatten().flatten()) {
         assert!((a.x_m - b.x_m).abs() < 1e-4 && (a.y_m - b.y_m).abs() < 1e-4, "{a:?} vs {b:?}");
     }
@@ -509,15 +509,15 @@ fn cpu_rollout_timing() {
         let picked: Vec<&OwnedWindow> = ws.iter().cycle().take(targets).collect();
         let scenarios: Vec<Scenario> =
             picked.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
-        let mut source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
+        let source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
             h.tokens_at_pose(pose, step, Some(picked[si].track), out)
         };
         let rc = RolloutConfig { samples: 6, horizon: 100, seed: 0, ..RolloutConfig::default() };
-        rollout(&model, &scenarios, &rc, &mut source).unwrap(); // warm-up
+        rollout(&model, &scenarios, &rc, &source).unwrap(); // warm-up
         let runs = 3;
         let t0 = std::time::Instant::now();
         for seed in 0..runs {
-            rollout(&model, &scenarios, &RolloutConfig { seed, ..rc.clone() }, &mut source).unwrap();
+            rollout(&model, &scenarios, &RolloutConfig { seed, ..rc.clone() }, &source).unwrap();
         }
         let secs = t0.elapsed().as_secs_f64() / runs as f64;
         let flops = targets as f64 * cfg.rollout_flops(6, 100);
@@ -543,7 +543,7 @@ fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
     let run = |picked: &[usize]| {
         let scenarios: Vec<Scenario> =
             picked.iter().map(|&i| Scenario { tokens: &ws[i].tokens, poses: &ws[i].poses, step: ws[i].step }).collect();
-        let mut source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
+        let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
             h.tokens_at_pose(pose, step, Some(tracks[picked[scenario]]), out)
         };
         let rc = RolloutConfig {
@@ -552,7 +552,7 @@ fn seeded_scenarios_roll_out_the_same_alone_and_batched() {
             scenario_seeds: picked.iter().map(|&i| 100 + i as u64).collect(),
             ..RolloutConfig::default()
         };
-        rollout(&model, &scenarios, &rc, &mut source).unwrap().trajectories
+        rollout(&model, &scenarios, &rc, &source).unwrap().trajectories
     };
     let batched = run(&[0, 1, 2]);
     for i in 0..3 {
