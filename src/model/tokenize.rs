@@ -38,85 +38,102 @@ struct HostPart {
     bias: Vec<f32>,
 }
 
+/// One token type on the host: its raw tokens, n per row of `features` columns, and parts.
+struct HostType {
+    x: Vec<f32>,
+    n: usize,
+    features: usize,
+    parts: Vec<HostPart>,
+}
+
 /// The key/value tensor (M, S, d) of the types in slot order, S = `key_bias`' width; slot s of
 /// row m is 0 where `key_bias` masks it. f32 on the CPU.
 pub(super) fn compose(types: &[TokenType<'_>], key_bias: &Tensor, slope: f64) -> Result<Tensor> {
     let (m, slots) = key_bias.dims2()?;
     let d = types.first().and_then(|t| t.parts.first()).map_or(0, |p| p.linear.weight().dim(0).unwrap_or(0));
     let bias = key_bias.flatten_all()?.to_vec1::<f32>()?;
-    let mut out = vec![0f32; m * slots * d];
-    let mut first_slot = 0;
-    for ty in types {
-        let (n, features) = match ty.tokens.dims() {
-            [_, f] => (1, *f),
-            [_, n, f] => (*n, *f),
-            dims => candle_core::bail!("tokens of shape {dims:?}"),
-        };
-        let parts = ty
-            .parts
-            .iter()
-            .map(|p| {
-                let weight_t = p.linear.weight().t()?.flatten_all()?.to_vec1::<f32>()?;
-                let bias = match p.linear.bias() {
-                    Some(b) => b.to_vec1::<f32>()?,
-                    None => vec![0.0; d],
-                };
-                if p.columns.end > features || weight_t.len() != p.columns.len() * d {
-                    candle_core::bail!("a part reads columns {:?} of {features}", p.columns);
-                }
-                Ok(HostPart { columns: p.columns.clone(), weight_t, bias })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let x = ty.tokens.flatten_all()?.to_vec1::<f32>()?;
-        let at = Slots { m, slots, first: first_slot, n, features, d };
-        compose_type(&x, &parts, &bias, at, slope as f32, &mut out);
-        first_slot += n;
+    let types = types.iter().map(|ty| host_type(ty, d)).collect::<Result<Vec<_>>>()?;
+    let present = types.iter().map(|t| t.n).sum::<usize>();
+    if present != slots {
+        candle_core::bail!("{present} token slots for a mask of {slots}");
     }
-    if first_slot != slots {
-        candle_core::bail!("{first_slot} token slots for a mask of {slots}");
+    if let Some(ty) = types.iter().find(|t| t.x.len() != m * t.n * t.features) {
+        candle_core::bail!("{} token values for {m} rows of {} × {}", ty.x.len(), ty.n, ty.features);
     }
+    let out = compose_rows(&types, &bias, Rows { m, slots, d }, slope as f32);
     Tensor::from_vec(out, (m, slots, d), key_bias.device())
 }
 
-/// Where one token type's slots sit.
+/// The host copy of one token type, with its parts checked against its width and d.
+fn host_type(ty: &TokenType<'_>, d: usize) -> Result<HostType> {
+    let (n, features) = match ty.tokens.dims() {
+        [_, f] => (1, *f),
+        [_, n, f] => (*n, *f),
+        dims => candle_core::bail!("tokens of shape {dims:?}"),
+    };
+    let parts = ty
+        .parts
+        .iter()
+        .map(|p| {
+            let weight_t = p.linear.weight().t()?.flatten_all()?.to_vec1::<f32>()?;
+            let bias = match p.linear.bias() {
+                Some(b) => b.to_vec1::<f32>()?,
+                None => vec![0.0; d],
+            };
+            if p.columns.end > features || weight_t.len() != p.columns.len() * d || bias.len() != d {
+                candle_core::bail!("a part reads columns {:?} of {features} into {d}", p.columns);
+            }
+            Ok(HostPart { columns: p.columns.clone(), weight_t, bias })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(HostType { x: ty.tokens.flatten_all()?.to_vec1::<f32>()?, n, features, parts })
+}
+
+/// The output's dimensions: rows, slots per row (all types' tokens), width.
 #[derive(Clone, Copy)]
-struct Slots {
+struct Rows {
     m: usize,
     slots: usize,
-    first: usize,
-    n: usize,
-    features: usize,
     d: usize,
 }
 
 /// The AVX2 kernel where the CPU and d allow, else [`compose_body`].
-fn compose_type(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
+fn compose_rows(types: &[HostType], bias: &[f32], at: Rows, slope: f32) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     if avx2::available(at.d) {
-        // SAFETY: `available` checked AVX2, FMA and d; `compose` sized the slices to `at`.
-        return unsafe { avx2::compose(x, parts, bias, at, slope, out) };
+        // SAFETY: `available` checked AVX2, FMA and d; `compose` checked the types' sizes.
+        return unsafe { avx2::compose(types, bias, at, slope) };
     }
-    compose_body(x, parts, bias, at, slope, out)
+    compose_body(types, bias, at, slope)
 }
 
-/// Calls `f(token, embedding)` for every present token of a type, row by row.
+/// Walks every slot in output order, appending it to the output zeroed and calling
+/// `f(token, parts, embedding)` on the present ones: each slot is written once, while in
+/// cache.
 #[inline(always)]
-fn for_each_present(x: &[f32], bias: &[f32], at: Slots, out: &mut [f32], mut f: impl FnMut(&[f32], &mut [f32])) {
-    let Slots { m, slots, first, n, features, d } = at;
+fn for_each_present(types: &[HostType], bias: &[f32], at: Rows, mut f: impl FnMut(&[f32], &[HostPart], &mut [f32])) -> Vec<f32> {
+    let Rows { m, slots, d } = at;
+    let mut out = Vec::with_capacity(m * slots * d);
     for row in 0..m {
-        for t in 0..n {
-            let slot = first + t;
-            if bias[row * slots + slot] != MASKED {
-                f(&x[(row * n + t) * features..][..features], &mut out[(row * slots + slot) * d..][..d]);
+        let mut slot = row * slots;
+        for ty in types {
+            for token in ty.x[row * ty.n * ty.features..][..ty.n * ty.features].chunks_exact(ty.features) {
+                let start = out.len();
+                out.resize(start + d, 0.0);
+                if bias[slot] != MASKED {
+                    f(token, &ty.parts, &mut out[start..]);
+                }
+                slot += 1;
             }
         }
     }
+    out
 }
 
 /// One token at a time, one part at a time, axpy over d per input column.
-fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
+fn compose_body(types: &[HostType], bias: &[f32], at: Rows, slope: f32) -> Vec<f32> {
     let mut acc = vec![0f32; at.d];
-    for_each_present(x, bias, at, out, |token, embedding| {
+    for_each_present(types, bias, at, |token, parts, embedding| {
         for part in parts {
             acc.copy_from_slice(&part.bias);
             for (&xj, w) in token[part.columns.clone()].iter().zip(part.weight_t.chunks_exact(at.d)) {
@@ -126,14 +143,14 @@ fn compose_body(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f
             }
             embedding.iter_mut().zip(&acc).for_each(|(e, &a)| *e += if a > 0.0 { a } else { a * slope });
         }
-    });
+    })
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{HostPart, Slots};
+    use super::{HostPart, HostType, Rows};
 
     /// f32 lanes of one register.
     const LANES: usize = 8;
@@ -151,11 +168,13 @@ mod avx2 {
     /// # Safety
     /// The CPU has AVX2 and FMA; d is a multiple of 8.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn compose(x: &[f32], parts: &[HostPart], bias: &[f32], at: Slots, slope: f32, out: &mut [f32]) {
-        let Slots { m, slots, n, features, d, .. } = at;
-        assert!(x.len() == m * n * features && bias.len() == m * slots && out.len() == m * slots * d);
-        assert!(parts.iter().all(|p| p.columns.end <= features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d));
-        super::for_each_present(x, bias, at, out, |token, embedding| {
+    pub unsafe fn compose(types: &[HostType], bias: &[f32], at: Rows, slope: f32) -> Vec<f32> {
+        let d = at.d;
+        assert!(bias.len() == at.m * at.slots);
+        assert!(types.iter().all(|t| t.parts.iter().all(|p| {
+            p.columns.end <= t.features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d
+        })));
+        super::for_each_present(types, bias, at, |token, parts, embedding| {
             let mut start = 0;
             while start < d {
                 // SAFETY (both): the assertions bound every offset below start + 8 · R ≤ d.
@@ -167,7 +186,7 @@ mod avx2 {
                     }
                 };
             }
-        });
+        })
     }
 
     /// Floats start..start + 8R of one token's embedding: Σ_parts LeakyReLU(b + Σ_j x_j W_j).
@@ -216,30 +235,36 @@ mod tests {
 
     use super::*;
 
-    /// The kernel this CPU runs equals the portable one, masked slots stay zero, and a d that
-    /// is not a whole number of 64-float blocks is covered.
+    /// The kernel this CPU runs equals the portable one, masked slots stay zero and present
+    /// ones do not, and a d that is not a whole number of 64-float blocks is covered.
     #[test]
     fn dispatched_composition_equals_the_portable_one() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for d in [8, 72, 64] {
-            let (m, n, features) = (3, 4, 7);
-            let at = Slots { m, slots: n + 1, first: 1, n, features, d };
+            let (m, features) = (3, 7);
             let mut part = |columns: Range<usize>| HostPart {
                 weight_t: (0..columns.len() * d).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 bias: (0..d).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 columns,
             };
-            let parts = [part(0..3), part(3..7)];
-            let x: Vec<f32> = (0..m * n * features).map(|i| if i % 5 == 0 { 0.0 } else { rng.random_range(-2.0..2.0) }).collect();
-            let bias: Vec<f32> = (0..m * (n + 1)).map(|i| if i % 4 == 3 { MASKED } else { 0.0 }).collect();
-            let (mut fast, mut slow) = (vec![0f32; m * (n + 1) * d], vec![0f32; m * (n + 1) * d]);
-            compose_type(&x, &parts, &bias, at, 0.01, &mut fast);
-            compose_body(&x, &parts, &bias, at, 0.01, &mut slow);
+            let parts = (vec![part(0..3)], vec![part(0..3), part(3..7)]);
+            let mut ty = |n: usize, parts: Vec<HostPart>| HostType {
+                x: (0..m * n * features).map(|i| if i % 5 == 0 { 0.0 } else { rng.random_range(-2.0..2.0) }).collect(),
+                n,
+                features,
+                parts,
+            };
+            let types = [ty(1, parts.0), ty(4, parts.1)];
+            let at = Rows { m, slots: 5, d };
+            let bias: Vec<f32> = (0..m * at.slots).map(|i| if i % 4 == 3 { MASKED } else { 0.0 }).collect();
+            let fast = compose_rows(&types, &bias, at, 0.01);
+            let slow = compose_body(&types, &bias, at, 0.01);
+            assert_eq!((fast.len(), slow.len()), (m * at.slots * d, m * at.slots * d));
             let worst = fast.iter().zip(&slow).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
             assert!(worst < 1e-5, "d {d}: differs by {worst}");
             for (i, &b) in bias.iter().enumerate() {
                 let zero = fast[i * d..][..d].iter().all(|&v| v == 0.0);
-                assert_eq!(zero, b == MASKED || i % (n + 1) == 0, "slot {i}");
+                assert_eq!(zero, b == MASKED, "slot {i}");
             }
         }
     }
