@@ -19,6 +19,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod gmm;
 mod ops;
+mod project;
 pub mod phaseshift;
 pub mod rollout;
 mod tokenize;

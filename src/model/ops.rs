@@ -8,8 +8,8 @@
 //! ([`bias_leaky_relu`]). Inference, which needs no backward pass, also gets one-pass softmax
 //! and layer norm ([`softmax_last_dim`], [`layer_norm`]), on the calling thread (candle-nn's
 //! fused ones hand every call to rayon). Other devices keep the composite forms.
-//! The attention core and the tokenizers' composition have their own fused kernels in
-//! [`super::attend`] and [`super::tokenize`].
+//! The attention core, the tokenizers' composition and the attention layers' projections have
+//! their own fused kernels in [`super::attend`], [`super::tokenize`] and [`super::project`].
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
@@ -52,7 +52,7 @@ pub unsafe fn configure_cpu_threads() {
 }
 
 /// Whether `xs` can take the fused f32 inference kernels ([`super::attend`],
-/// [`super::tokenize`]).
+/// [`super::tokenize`], [`super::project`]).
 pub fn fusable(xs: &Tensor) -> bool {
     xs.device().is_cpu() && xs.dtype() == DType::F32
 }

@@ -169,21 +169,33 @@ impl Attention {
         let per_head = |w: &Tensor| w.reshape((h, dh, d)); // rows of W grouped by head
         let q = self.q.forward(query)?.reshape((m, h, dh))?.transpose(0, 1)?.contiguous()?; // (h, M, dh)
         let q_folded = q.matmul(&per_head(self.k.weight())?)?.transpose(0, 1)?.contiguous()?; // (M, h, d)
-        let scale = 1.0 / (dh as f64).sqrt();
-        let context = if mode.infers() && super::ops::fusable(kv) {
-            super::attend::attend(&q_folded, kv, bias, scale)? // (h, M, d)
-        } else {
-            let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? * scale)?; // (M, h, S)
-            let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
-            let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
-            p.matmul(kv)?.transpose(0, 1)?.contiguous()? // (h, M, d)
-        };
+        let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? * self.scale())?; // (M, h, S)
+        let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
+        let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
+        let context = p.matmul(kv)?.transpose(0, 1)?.contiguous()?; // (h, M, d)
         let out = context.matmul(&per_head(self.v.weight())?.transpose(1, 2)?)?; // (h, M, dh)
         let mut out = out.transpose(0, 1)?.reshape((m, d))?;
         if let Some(b) = self.v.bias() {
             out = out.broadcast_add(b)?;
         }
         self.o.forward(&out)
+    }
+
+    /// `query` + [`Attention::forward`] with the fused inference kernels (CPU f32): the same
+    /// folded attention, its products written in place by [`super::project`] and its core by
+    /// [`super::attend`], the residual added in the output projection.
+    fn forward_fused(&self, query: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let q = super::project::linear(query, &self.q, None, None)?;
+        let q_folded = super::project::fold_queries(&q, self.k.weight(), self.heads)?; // (M, h, d)
+        let context = super::attend::attend(&q_folded, kv, bias, self.scale())?; // (h, M, d)
+        let values = super::project::head_values(&context, &self.v)?; // (M, d)
+        super::project::linear(&values, &self.o, Some(query), None)
+    }
+
+    /// 1 / √d_h.
+    fn scale(&self) -> f64 {
+        let d = self.q.weight().dim(0).expect("a d × d weight");
+        1.0 / ((d / self.heads) as f64).sqrt()
     }
 }
 
@@ -219,6 +231,9 @@ impl CrossAttentionLayer {
 
     /// `x` (M, d) attends over `kv` (M, S, d) with additive `bias` (M, S).
     pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        if mode.infers() && super::ops::fusable(x) {
+            return self.forward_fused(x, kv, bias);
+        }
         let a = self.attention.forward(x, kv, bias, mode)?;
         let a = mode.dropout(a, self.dropout)?;
         let x = self.norm1.forward(&(x + a)?, mode)?;
@@ -226,6 +241,15 @@ impl CrossAttentionLayer {
         let f = fout.forward(&apply_leaky(fin, &x)?)?;
         let f = mode.dropout(f, self.dropout)?;
         self.norm2.forward(&(x + f)?, mode)
+    }
+
+    /// [`CrossAttentionLayer::forward`] for inference with the fused kernels (CPU f32): biases
+    /// and residuals added inside the products, the activation in the same pass.
+    fn forward_fused(&self, x: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let x = self.norm1.forward(&self.attention.forward_fused(x, kv, bias)?, &Mode::Infer)?;
+        let Some((fin, fout)) = &self.ffn else { return Ok(x) };
+        let hidden = super::project::linear(&x, fin, None, Some(LEAKY_SLOPE))?;
+        self.norm2.forward(&super::project::linear(&hidden, fout, Some(&x), None)?, &Mode::Infer)
     }
 }
 
@@ -376,16 +400,15 @@ impl TemporalDecoder {
         bias: &Tensor,
         mode: &mut Mode,
     ) -> Result<Tensor> {
-        let rpe = if mode.infers() && super::ops::fusable(relative) {
-            // The first layer fused with the bias and activation; masked steps stay 0 (their
-            // keys never count).
+        let kv = if mode.infers() && super::ops::fusable(relative) {
+            // The first layer fused with the bias and activation (masked steps stay 0: their
+            // keys never count), the second with the bias and the history.
             let part = Part { columns: 0..RPE_FEATURES, linear: &self.rpe_in };
             let hidden = super::tokenize::compose(&[TokenType { tokens: relative, parts: vec![part] }], bias, LEAKY_SLOPE)?;
-            apply(&self.rpe_out, &hidden)?
+            super::project::linear(&hidden, &self.rpe_out, Some(history), None)?
         } else {
-            self.rpe(relative)?
+            (history + self.rpe(relative)?)?
         };
-        let kv = (history + rpe)?;
         let mut x = query.clone();
         for layer in &self.layers {
             x = layer.forward(&x, &kv, bias, mode)?;
