@@ -218,7 +218,7 @@ fn roll_group<S: SceneSource + ?Sized>(
             egos.push(s.tokens[s.tokens.len() - 1].ego);
         }
     }
-    let mut history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
+    let history = emb.index_select(&Tensor::from_vec(index, rows * w, &device)?, 0)?.reshape((rows, w, d))?;
     let mut rngs: Vec<ChaCha8Rng> = (first..first + scenarios.len())
         .map(|i| match cfg.scenario_seeds.get(i) {
             Some(&seed) => ChaCha8Rng::seed_from_u64(seed),
@@ -231,17 +231,21 @@ fn roll_group<S: SceneSource + ?Sized>(
         .collect();
     let mut buffer = vec![SceneTokens::default(); rows];
     let mut relative = vec![0f32; rows * w * RPE_FEATURES];
+    // Each row's window is a ring: the embedding `back` steps old sits in slot (newest + back)
+    // mod W, its relative pose and mask in the same slot (attention does not depend on the
+    // order of its keys), so a step writes one slot instead of shifting the window.
+    let mut newest = 0;
     for k in 0..cfg.horizon {
         for (r, p) in poses.iter().enumerate() {
             let query = p[0];
             for (back, key) in p.iter().enumerate().take(w) {
-                let at = (r * w + back) * RPE_FEATURES;
+                let at = (r * w + (newest + back) % w) * RPE_FEATURES;
                 relative[at..at + RPE_FEATURES].copy_from_slice(&relative_pose(&query, key, back, mcfg));
             }
         }
         let rel = Tensor::from_slice(&relative, (rows, w, RPE_FEATURES), &device)?.to_dtype(dtype)?;
         let key_bias = Tensor::from_slice(&bias, (rows, w), &device)?.to_dtype(dtype)?;
-        let query = history.narrow(1, 0, 1)?.squeeze(1)?;
+        let query = history.narrow(1, newest, 1)?.squeeze(1)?;
         let h = model.temporal.forward(&query, &history, &rel, &key_bias, &mut mode())?;
         let mixture = model.head.forward(&h)?.to_host()?;
         for r in 0..rows {
@@ -282,10 +286,10 @@ fn roll_group<S: SceneSource + ?Sized>(
             tokens.ego = egos[r];
         }
         let e = model.spatial.forward(&SceneTensors::new(buffer.iter(), dtype, &device)?, &mut mode())?.detach();
-        history = Tensor::cat(&[&e.unsqueeze(1)?, &history.narrow(1, 0, w - 1)?], 1)?;
+        newest = (newest + w - 1) % w; // the oldest slot
+        history.slice_set(&e.unsqueeze(1)?.contiguous()?, 1, newest)?;
         for r in 0..rows {
-            bias.copy_within(r * w..r * w + w - 1, r * w + 1);
-            bias[r * w] = 0.0;
+            bias[r * w + newest] = 0.0;
         }
     }
     Ok(out)

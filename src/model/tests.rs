@@ -359,8 +359,9 @@ fn seeded_rollouts_are_reproducible() {
     assert_eq!(rollouts(&again, &h, &ws, 42, 12).trajectories, a.trajectories);
 }
 
-/// The inference kernels (one-pass softmax and layer norm) give the differentiable kernels'
-/// mixtures within 1e-5 and, drawing the same samples, rollouts within 1e-4 m.
+/// The inference kernels (fused tokenizers, projections and attention core, one-pass softmax
+/// and layer norm) give the differentiable kernels' mixtures within 1e-5 and, drawing the same
+/// samples, rollouts within 1e-4 m.
 #[test]
 fn inference_kernels_equal_the_differentiable_ones() {
     let s = site(9);
