@@ -29,6 +29,8 @@ pub const SAMPLES: usize = 6;
 pub const HORIZON_STEPS: usize = 100;
 /// Targets of the throughput rollout.
 pub const BATCH_TARGETS: usize = 32;
+/// Timed batch-32 rollouts per preset, the best one reported.
+pub const BATCH32_RUNS: usize = 3;
 /// Windows per timed training update (the `cpu` budget's batch).
 pub const TRAIN_WINDOWS: usize = 32;
 /// Poses per training window (20 observed + 20 future steps).
@@ -43,7 +45,8 @@ pub struct PresetFigures {
     pub rollout_batch1_p50_ms: f64,
     /// 95th-percentile latency of the same, milliseconds.
     pub rollout_batch1_p95_ms: f64,
-    /// Wall time of one rollout of [`BATCH_TARGETS`] targets together, milliseconds.
+    /// Wall time of one rollout of [`BATCH_TARGETS`] targets together, milliseconds: the best
+    /// of [`BATCH32_RUNS`] (of one for the `paper` preset).
     pub rollout_batch32_ms: f64,
     /// Targets rolled out per second at batch 32.
     pub rollout_batch32_targets_per_s: f64,
@@ -51,12 +54,14 @@ pub struct PresetFigures {
     pub rollout_gflop: f64,
     /// Achieved rate of the batch-32 rollout, GFLOP/s.
     pub rollout_gflops: f64,
-    /// Achieved rate as a share of [`Figures::gemm_peak_gflops`].
+    /// Achieved rate as a share of this preset's [`PresetFigures::gemm_peak_gflops`].
     pub rollout_share_of_gemm_peak: f64,
     /// Training windows per second (forward, backward and Adam update of
     /// [`TRAIN_WINDOWS`]-window batches).
     pub train_windows_per_s: f64,
-    /// The machine's measured single-precision GEMM rate, GFLOP/s (repeated per preset).
+    /// The machine's measured single-precision GEMM rate, GFLOP/s: the better of
+    /// [`Figures::gemm_peak_gflops`] and a measurement right after this preset's batch-32
+    /// rollouts (the shared machine's speed drifts; the higher rate gives the lower share).
     pub gemm_peak_gflops: f64,
     /// Peak resident memory of the process after this preset, MiB.
     pub peak_rss_mib: f64,
@@ -239,7 +244,12 @@ pub fn measure(presets: &[String], runs: usize, device: &Device, python: Option<
         let (model, varmap) = PhaseShift::init(&cfg, 0, DType::F32, device)?;
         let big = cfg.d_model >= 256;
         let batch1 = time_rollouts(&model, 1, if big { runs.div_ceil(5) } else { runs }.max(1))?;
-        let batch32 = time_rollouts(&model, BATCH_TARGETS, 1)?[0];
+        let batch32 = time_rollouts(&model, BATCH_TARGETS, if big { 1 } else { BATCH32_RUNS })?.into_iter().fold(f64::INFINITY, f64::min);
+        // The GEMM rate again right after, on the machine as the rollouts found it; the share
+        // is taken against the better of the two.
+        crate::model::split_gemm_across_threads(true);
+        let gemm_now = gemm_gflops(1024, 5, device)?.max(gemm_peak_gflops);
+        crate::model::split_gemm_across_threads(false);
         let flops = cfg.rollout_flops(SAMPLES, HORIZON_STEPS);
         let rollout_gflops = BATCH_TARGETS as f64 * flops / batch32 / 1e9;
         let p50 = quantile(&batch1, 0.5);
@@ -255,9 +265,9 @@ pub fn measure(presets: &[String], runs: usize, device: &Device, python: Option<
             rollout_batch32_targets_per_s: BATCH_TARGETS as f64 / batch32,
             rollout_gflop: flops / 1e9,
             rollout_gflops,
-            rollout_share_of_gemm_peak: rollout_gflops / gemm_peak_gflops,
+            rollout_share_of_gemm_peak: rollout_gflops / gemm_now,
             train_windows_per_s: train_windows_per_s(&cfg, if big { 1 } else { 5 }, device)?,
-            gemm_peak_gflops,
+            gemm_peak_gflops: gemm_now,
             peak_rss_mib: peak_rss_mib(),
             torch_speedup_batch1: torch.as_ref().map(|t| t.rollout_batch1_p50_ms / (p50 * 1e3)),
             torch_speedup_batch32: torch.as_ref().map(|t| t.rollout_batch32_ms / (batch32 * 1e3)),
@@ -274,7 +284,7 @@ impl Figures {
             "GEMM 1024³ f32: {:.1} GFLOP/s on every core, {:.1} on one thread\n\n",
             self.gemm_peak_gflops, self.gemm_single_thread_gflops
         );
-        s.push_str("| preset | rollout batch 1 p50 / p95 ms | batch 32 ms | targets/s | GFLOP per rollout | GFLOP/s at batch 32 | share of GEMM peak | training windows/s | peak RSS MiB | PyTorch eager batch 1 p50 / batch 32 ms | speed-up over PyTorch batch 1 / 32 |\n");
+        s.push_str("| preset | rollout batch 1 p50 / p95 ms | batch 32 ms | targets/s | GFLOP per rollout | GFLOP/s at batch 32 | share of GEMM peak (GFLOP/s) | training windows/s | peak RSS MiB | PyTorch eager batch 1 p50 / batch 32 ms | speed-up over PyTorch batch 1 / 32 |\n");
         s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
         for r in &self.presets {
             let torch = match (&r.torch, r.torch_speedup_batch1, r.torch_speedup_batch32) {
@@ -284,7 +294,7 @@ impl Figures {
                 _ => "– | –".to_string(),
             };
             s.push_str(&format!(
-                "| {} | {:.1} / {:.1} | {:.0} | {:.1} | {:.3} | {:.1} | {:.0} % | {:.1} | {:.0} | {torch} |\n",
+                "| {} | {:.1} / {:.1} | {:.0} | {:.1} | {:.3} | {:.1} | {:.0} % of {:.0} | {:.1} | {:.0} | {torch} |\n",
                 r.preset,
                 r.rollout_batch1_p50_ms,
                 r.rollout_batch1_p95_ms,
@@ -293,6 +303,7 @@ impl Figures {
                 r.rollout_gflop,
                 r.rollout_gflops,
                 100.0 * r.rollout_share_of_gemm_peak,
+                r.gemm_peak_gflops,
                 r.train_windows_per_s,
                 r.peak_rss_mib
             ));
