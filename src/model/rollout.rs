@@ -117,9 +117,9 @@ pub fn rollout<S: SceneSource + ?Sized>(
     rollout_in(model, scenarios, cfg, source, true)
 }
 
-/// Splits `scenarios` (of `samples` rows each) into one contiguous group per rayon thread,
-/// each of at least [`MIN_ROWS_PER_THREAD`] rows where there are several (a single group for
-/// small batches).
+/// Splits `scenarios` (of `samples` rows each) into contiguous groups of whole scenarios, as
+/// many as rayon has threads but at most one per [`MIN_ROWS_PER_THREAD`] rows and one per
+/// scenario (so a single group for small batches, and one target's samples never split).
 fn scenario_groups(scenarios: usize, samples: usize) -> Vec<Range<usize>> {
     let threads = rayon::current_num_threads().min(scenarios * samples / MIN_ROWS_PER_THREAD).clamp(1, scenarios.max(1));
     let per = scenarios.div_ceil(threads).max(1);
@@ -162,8 +162,8 @@ pub(crate) fn rollout_in<S: SceneSource + ?Sized>(
     Ok(out)
 }
 
-/// The rollout of `scenarios[group]` alone: scenario i of the group draws from the generator
-/// and asks `source` for the context of scenario `group.start + i`.
+/// The rollout of `scenarios[group]` alone: the group's scenario i is scenario
+/// `group.start + i` of the whole batch, for its generator and for `source`.
 fn roll_group<S: SceneSource + ?Sized>(
     model: &PhaseShift,
     scenarios: &[Scenario<'_>],
