@@ -113,25 +113,6 @@ impl Norm {
     }
 }
 
-/// Linear → LeakyReLU → Dropout into d_model.
-#[derive(Debug, Clone)]
-pub struct Tokenizer {
-    linear: Linear,
-    dropout: f32,
-}
-
-impl Tokenizer {
-    /// `inputs` features into `cfg.d_model`.
-    pub fn load(vb: VarBuilder, inputs: usize, cfg: &ModelConfig) -> Result<Self> {
-        Ok(Tokenizer { linear: linear(inputs, cfg.d_model, vb)?, dropout: cfg.dropout })
-    }
-
-    /// φ(x) over the last dimension.
-    pub fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        mode.dropout(apply_leaky(&self.linear, xs)?, self.dropout)
-    }
-}
-
 /// Multi-head attention of one query per row over that row's keys/values.
 #[derive(Debug, Clone)]
 pub struct Attention {
@@ -254,22 +235,26 @@ impl CrossAttentionLayer {
 }
 
 /// Stage 1: tokenizers, additive composition and stacked NeighborAttention layers → one ego
-/// embedding per scene-step.
+/// embedding per scene-step. Each tokenizer φ = Dropout(LeakyReLU(W x + b)) into d_model is
+/// held as its linear layer; activation and dropout are applied where the token types are
+/// composed ([`SpatialEncoder::token_types`]).
 #[derive(Debug, Clone)]
 pub struct SpatialEncoder {
     /// φ_kin of every actor (ego, neighbours, pedestrians): shared across contexts.
-    agent: Tokenizer,
+    agent: Linear,
     /// φ_kin of lane segments (length, turn class).
-    lane: Tokenizer,
+    lane: Linear,
     /// φ_kin of stop lines (length).
-    stop: Tokenizer,
+    stop: Linear,
     /// φ_sig of stop lines (canonical state one-hot).
-    signal: Tokenizer,
+    signal: Linear,
     /// Type-specific φ_pose.
-    pose_neighbor: Tokenizer,
-    pose_pedestrian: Tokenizer,
-    pose_lane: Tokenizer,
-    pose_stop: Tokenizer,
+    pose_neighbor: Linear,
+    pose_pedestrian: Linear,
+    pose_lane: Linear,
+    pose_stop: Linear,
+    /// Dropout probability of every tokenizer, training only.
+    dropout: f32,
     layers: Vec<CrossAttentionLayer>,
 }
 
@@ -281,15 +266,17 @@ impl SpatialEncoder {
         let layers = (0..cfg.spatial_layers)
             .map(|i| CrossAttentionLayer::load(vb.pp(format!("layer{i}")), cfg, cfg.spatial_heads))
             .collect::<Result<_>>()?;
+        let tokenizer = |name: &str, inputs: usize| linear(inputs, cfg.d_model, vb.pp(name));
         Ok(SpatialEncoder {
-            agent: Tokenizer::load(vb.pp("phi_agent"), AGENT_FEATURES, cfg)?,
-            lane: Tokenizer::load(vb.pp("phi_lane"), lane_desc, cfg)?,
-            stop: Tokenizer::load(vb.pp("phi_stop"), stop_desc, cfg)?,
-            signal: Tokenizer::load(vb.pp("phi_sig"), SIGNAL_STATES.len(), cfg)?,
-            pose_neighbor: Tokenizer::load(vb.pp("pose_neighbor"), POSE_FEATURES, cfg)?,
-            pose_pedestrian: Tokenizer::load(vb.pp("pose_pedestrian"), POSE_FEATURES, cfg)?,
-            pose_lane: Tokenizer::load(vb.pp("pose_lane"), POSE_FEATURES, cfg)?,
-            pose_stop: Tokenizer::load(vb.pp("pose_stop"), POSE_FEATURES, cfg)?,
+            agent: tokenizer("phi_agent", AGENT_FEATURES)?,
+            lane: tokenizer("phi_lane", lane_desc)?,
+            stop: tokenizer("phi_stop", stop_desc)?,
+            signal: tokenizer("phi_sig", SIGNAL_STATES.len())?,
+            pose_neighbor: tokenizer("pose_neighbor", POSE_FEATURES)?,
+            pose_pedestrian: tokenizer("pose_pedestrian", POSE_FEATURES)?,
+            pose_lane: tokenizer("pose_lane", POSE_FEATURES)?,
+            pose_stop: tokenizer("pose_stop", POSE_FEATURES)?,
+            dropout: cfg.dropout,
             layers,
         })
     }
@@ -303,8 +290,7 @@ impl SpatialEncoder {
             let mut sum: Option<Tensor> = None;
             for part in &ty.parts {
                 let x = ty.tokens.narrow(D::Minus1, part.columns.start, part.columns.len())?.contiguous()?;
-                // Tokenizer::forward on the part's columns; every tokenizer has the same rate.
-                let e = mode.dropout(apply_leaky(part.linear, &x)?, self.agent.dropout)?;
+                let e = mode.dropout(apply_leaky(part.linear, &x)?, self.dropout)?;
                 sum = Some(match sum {
                     Some(s) => (s + e)?,
                     None => e,
@@ -322,7 +308,7 @@ impl SpatialEncoder {
     /// compose from this one description.
     fn token_types<'a>(&'a self, scene: &'a SceneTensors) -> [TokenType<'a>; 5] {
         let p = POSE_FEATURES;
-        let part = |columns: Range<usize>, tokenizer: &'a Tokenizer| Part { columns, linear: &tokenizer.linear };
+        let part = |columns: Range<usize>, linear: &'a Linear| Part { columns, linear };
         let actor = |tokens, pose| TokenType {
             tokens,
             parts: vec![part(p..p + AGENT_FEATURES, &self.agent), part(0..p, pose)],
