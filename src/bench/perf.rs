@@ -115,6 +115,15 @@ fn gemm_gflops(n: usize, reps: usize, device: &Device) -> Result<f64> {
     Ok(2.0 * (n as f64).powi(3) / best / 1e9)
 }
 
+/// [`gemm_gflops`] of 1024³ products split across every core (the model's own products run
+/// unsplit again afterwards).
+fn gemm_every_core_gflops(device: &Device) -> Result<f64> {
+    crate::model::split_gemm_across_threads(true);
+    let rate = gemm_gflops(1024, 5, device);
+    crate::model::split_gemm_across_threads(false);
+    rate
+}
+
 /// Peak resident set of this process (VmHWM), MiB; 0 where /proc is unavailable.
 pub fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -234,9 +243,7 @@ fn torch_figures(python: &str, preset: &str, model: &PhaseShift, varmap: &candle
 /// Measures `presets` (names of [`ModelConfig::preset`]) on `device` with `runs` batch-1
 /// rollouts each, and the PyTorch reference under `python` when given and torch imports.
 pub fn measure(presets: &[String], runs: usize, device: &Device, python: Option<&str>) -> anyhow::Result<Figures> {
-    crate::model::split_gemm_across_threads(true);
-    let gemm_peak_gflops = gemm_gflops(1024, 5, device)?;
-    crate::model::split_gemm_across_threads(false);
+    let gemm_peak_gflops = gemm_every_core_gflops(device)?;
     let gemm_single_thread_gflops = gemm_gflops(1024, 3, device)?;
     let mut rows = Vec::new();
     for name in presets {
@@ -247,9 +254,7 @@ pub fn measure(presets: &[String], runs: usize, device: &Device, python: Option<
         let batch32 = time_rollouts(&model, BATCH_TARGETS, if big { 1 } else { BATCH32_RUNS })?.into_iter().fold(f64::INFINITY, f64::min);
         // The GEMM rate again right after, on the machine as the rollouts found it; the share
         // is taken against the better of the two.
-        crate::model::split_gemm_across_threads(true);
-        let gemm_now = gemm_gflops(1024, 5, device)?.max(gemm_peak_gflops);
-        crate::model::split_gemm_across_threads(false);
+        let gemm_now = gemm_every_core_gflops(device)?.max(gemm_peak_gflops);
         let flops = cfg.rollout_flops(SAMPLES, HORIZON_STEPS);
         let rollout_gflops = BATCH_TARGETS as f64 * flops / batch32 / 1e9;
         let p50 = quantile(&batch1, 0.5);
