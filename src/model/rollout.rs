@@ -67,8 +67,13 @@ pub struct RolloutConfig {
     pub scenario_seeds: Vec<u64>,
     /// Divides the generated speed in the ego descriptor (the harmonizer's speed scale).
     pub speed_scale_mps: f64,
-    /// Below this displacement the heading is kept instead of following the step's direction.
-    pub min_heading_step_m: f64,
+    /// Steps back to the pose whose chord to the generated position gives the generated
+    /// heading and speed (see [`chord_kinematics`]; 5 steps, the backward half of the
+    /// sensing layer's ±0.5 s window).
+    pub kinematics_chord_steps: usize,
+    /// Below this chord length the heading is kept, as the sensing layer keeps it through
+    /// stops (1 m for vehicles).
+    pub min_heading_chord_m: f64,
     /// Keep every step's mixtures (for likelihoods).
     pub record_mixtures: bool,
 }
@@ -81,7 +86,8 @@ impl Default for RolloutConfig {
             seed: 0,
             scenario_seeds: Vec::new(),
             speed_scale_mps: 20.0,
-            min_heading_step_m: 0.05,
+            kinematics_chord_steps: 5,
+            min_heading_chord_m: 1.0,
             record_mixtures: false,
         }
     }
@@ -101,6 +107,20 @@ pub struct Rollouts {
 
 /// Index of the speed and yaw-rate fields of an agent descriptor.
 const SPEED: usize = AgentClass::ALL.len();
+
+/// The heading and speed of a generated position, derived from positions as the data's are:
+/// the chord from the pose `cfg.kinematics_chord_steps` back (`recent` newest first, the
+/// oldest held when fewer) gives the speed, and its direction the heading unless it is shorter
+/// than `cfg.min_heading_chord_m`, when the previous heading is kept. The direction of the
+/// single sampled step would carry its noise into the ego frame, and so into every later step.
+pub(crate) fn chord_kinematics(recent: &VecDeque<Pose>, position_m: [f64; 2], cfg: &RolloutConfig, dt_s: f64) -> (f64, f64) {
+    let back = cfg.kinematics_chord_steps.clamp(1, recent.len());
+    let from = recent[back - 1];
+    let (dx, dy) = (position_m[0] - from.x_m, position_m[1] - from.y_m);
+    let chord_m = dx.hypot(dy);
+    let heading = if chord_m >= cfg.min_heading_chord_m { dy.atan2(dx) } else { recent[0].heading_rad };
+    (heading, chord_m / (back as f64 * dt_s))
+}
 
 /// Rows per thread below which a rollout is not split across threads: under it the hand-off
 /// costs more than the halved work.
@@ -252,19 +272,11 @@ fn roll_group<S: SceneSource + ?Sized>(
             let (_, disp) = mixture.sample(r, &mut rngs[r / n]);
             let prev = poses[r][0];
             let (sin, cos) = prev.heading_rad.sin_cos();
-            let step_len = disp[0].hypot(disp[1]);
-            let heading = if step_len > cfg.min_heading_step_m {
-                wrap_angle(prev.heading_rad + disp[1].atan2(disp[0]))
-            } else {
-                prev.heading_rad
-            };
-            let next = Pose {
-                x_m: prev.x_m + cos * disp[0] - sin * disp[1],
-                y_m: prev.y_m + sin * disp[0] + cos * disp[1],
-                heading_rad: heading,
-            };
+            let (x_m, y_m) = (prev.x_m + cos * disp[0] - sin * disp[1], prev.y_m + sin * disp[0] + cos * disp[1]);
+            let (heading, speed_mps) = chord_kinematics(&poses[r], [x_m, y_m], cfg, mcfg.dt_s);
+            let next = Pose { x_m, y_m, heading_rad: heading };
             let ego = &mut egos[r];
-            ego[SPEED] = (step_len / mcfg.dt_s / cfg.speed_scale_mps) as f32;
+            ego[SPEED] = (speed_mps / cfg.speed_scale_mps) as f32;
             ego[SPEED + 1] = (wrap_angle(heading - prev.heading_rad) / mcfg.dt_s) as f32;
             ego[SPEED + 2] = 1.0;
             ego[SPEED + 3] = 1.0;

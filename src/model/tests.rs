@@ -387,6 +387,29 @@ fn inference_kernels_equal_the_differentiable_ones() {
     }
 }
 
+#[test]
+fn generated_heading_and_speed_follow_the_chord_not_the_last_step() {
+    let cfg = RolloutConfig::default();
+    let dt_s = 0.1;
+    // Newest first: an ego heading east at 10 m/s, its last recorded heading 0.
+    let east: std::collections::VecDeque<Pose> =
+        (0..20).map(|k| Pose { x_m: -(k as f64), y_m: 0.0, heading_rad: 0.0 }).collect();
+    // A sampled step of 1 m forward and 0.3 m to the left: the step alone points 16.7° left.
+    let (heading, speed_mps) = super::rollout::chord_kinematics(&east, [1.0, 0.3], &cfg, dt_s);
+    let chord = [1.0 + (cfg.kinematics_chord_steps - 1) as f64, 0.3];
+    assert!((heading - chord[1].atan2(chord[0])).abs() < 1e-12 && heading.to_degrees() < 4.0, "heading {heading}");
+    assert!((speed_mps - chord[0].hypot(chord[1]) / (cfg.kinematics_chord_steps as f64 * dt_s)).abs() < 1e-9);
+    // Standing still with 0.2 m of jitter: the heading is kept, the speed is the jitter's.
+    let stopped: std::collections::VecDeque<Pose> = (0..20).map(|_| Pose { x_m: 0.0, y_m: 0.0, heading_rad: 1.0 }).collect();
+    let (heading, speed_mps) = super::rollout::chord_kinematics(&stopped, [0.0, -0.2], &cfg, dt_s);
+    assert_eq!(heading, 1.0);
+    assert!((speed_mps - 0.2 / (cfg.kinematics_chord_steps as f64 * dt_s)).abs() < 1e-9);
+    // With a shorter history than the chord, the oldest pose is the chord's start.
+    let short: std::collections::VecDeque<Pose> = east.iter().take(2).copied().collect();
+    let (heading, _) = super::rollout::chord_kinematics(&short, [1.0, 2.0], &cfg, dt_s);
+    assert!((heading - 2f64.atan2(2.0)).abs() < 1e-12);
+}
+
 // ---------------------------------------------------------------- training
 
 /// NLL of `targets` under one diagonal Gaussian fitted to `fit` (maximum likelihood).

@@ -120,7 +120,7 @@ impl Budget {
     }
 
     /// Scaled so that the whole protocol with the `cpu` preset fits in about an hour on two
-    /// cores (training measured 35–90 windows/s there, depending on what else ran): 500
+    /// cores (training measured 35–90 windows/s there, depending on what else ran): 800
     /// training windows per site, 100 fine-tune windows (the paper's 1 % of the local budget
     /// would be 5), 50 validation windows per site, 5 pre-training epochs (patience 2) at batch
     /// 32 with 10 warm-up updates; the fine-tune table's rate and batch, 4 epochs. Selection on
@@ -129,7 +129,7 @@ impl Budget {
         let paper = Self::paper();
         let selection = Selection::rollout(SELECTION_HORIZON_STEPS, CPU_SELECTION_SCENARIOS);
         Budget {
-            windows_per_site: 500,
+            windows_per_site: 800,
             fine_tune_windows: 100,
             validation_per_site: 50,
             pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, selection, ..paper.pretrain },
