@@ -154,12 +154,13 @@ def wrap(a):
 
 
 @torch.no_grad()
-def rollout(model, history_scene, poses, replay, samples, horizon, noise=None, speed_scale=20.0, min_heading_step=0.05):
+def rollout(model, history_scene, poses, replay, samples, horizon, noise=None, speed_scale=20.0, chord_steps=5, min_heading_chord=1.0):
     """Rollout of every scenario `samples` times: `history_scene` per-field (S·W, …) scene
     tensors of the W observed steps of S scenarios (oldest first), `poses` (S, W, 3) float64,
     `replay` per-field (S, …) the scene replayed at every generated step (ego overwritten),
-    `noise` (H, S·N, 3) uniforms and standard normals (drawn here when None).
-    Returns (S·N, H, 3) poses."""
+    `noise` (H, S·N, 3) uniforms and standard normals (drawn here when None). A generated
+    pose's heading and speed come from the chord from the pose `chord_steps` back (headings
+    kept below `min_heading_chord` metres). Returns (S·N, H, 3) poses."""
     cfg = model.cfg
     s_count, w = poses.shape[:2]
     rows = s_count * samples
@@ -180,11 +181,14 @@ def rollout(model, history_scene, poses, replay, samples, horizon, noise=None, s
         disp = mu[idx, j].double() + log_sigma[idx, j].double().exp() * noise[k, :, 1:]
         prev = pose[:, 0]
         c, s = torch.cos(prev[:, 2]), torch.sin(prev[:, 2])
-        step = torch.hypot(disp[:, 0], disp[:, 1])
-        heading = torch.where(step > min_heading_step, wrap(prev[:, 2] + torch.atan2(disp[:, 1], disp[:, 0])), prev[:, 2])
-        nxt = torch.stack([prev[:, 0] + c * disp[:, 0] - s * disp[:, 1], prev[:, 1] + s * disp[:, 0] + c * disp[:, 1], heading], -1)
+        xy = torch.stack([prev[:, 0] + c * disp[:, 0] - s * disp[:, 1], prev[:, 1] + s * disp[:, 0] + c * disp[:, 1]], -1)
+        back = min(chord_steps, pose.shape[1])
+        chord = xy - pose[:, back - 1, :2]
+        length = torch.hypot(chord[:, 0], chord[:, 1])
+        heading = torch.where(length >= min_heading_chord, torch.atan2(chord[:, 1], chord[:, 0]), prev[:, 2])
+        nxt = torch.cat([xy, heading[:, None]], -1)
         out[:, k] = nxt
-        ego[:, SPEED] = (step / cfg["dt_s"] / speed_scale).float()
+        ego[:, SPEED] = (length / (back * cfg["dt_s"]) / speed_scale).float()
         ego[:, SPEED + 1] = (wrap(heading - prev[:, 2]) / cfg["dt_s"]).float()
         ego[:, SPEED + 2 :] = 1.0
         pose = torch.cat([nxt[:, None], pose[:, :-1]], 1)

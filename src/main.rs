@@ -129,6 +129,10 @@ struct ExperimentArgs {
     /// Upper bound on pre-training epochs (overrides the budget).
     #[arg(long)]
     epochs: Option<usize>,
+    /// Select checkpoints (and stop early) on the rollout NLL at 10 s instead of the
+    /// teacher-forced validation NLL.
+    #[arg(long)]
+    select_on_rollout: bool,
     /// Test scenarios per site and horizon.
     #[arg(long)]
     scenarios: Option<usize>,
@@ -510,6 +514,9 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = args.epochs {
         budget.pretrain.max_epochs = e;
+    }
+    if args.select_on_rollout {
+        budget.select_on_rollout();
     }
     budget.pretrain.seed = args.seed;
     budget.fine_tune.seed = args.seed;

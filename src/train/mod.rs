@@ -4,13 +4,14 @@
 //! table, resumable runs; then the regimes and the composition sweep ([`regimes`]).
 //!
 //! Which validation NLL selects is [`TrainConfig::selection`]: the teacher-forced NLL of the
-//! 2-s training windows (cheap; the registry's fine-tune job and the `tiny` tests), or the
-//! paper's NLL — "calculated by feeding the sampled state and averaging over the N samples and
-//! the prediction horizon" — of rollouts on validation scenarios at the longest evaluated
-//! horizon ([`Selection::RolloutNll`], the `cpu` and `paper` budgets), scored by the code the
-//! evaluation uses ([`RolloutValidation`]). Teacher-forced selection rewards the 2-s fit the
-//! training loss already measures and let longer training degrade 10-s rollouts; the paper
-//! selects "on validation at the intended horizon". Both NLLs are recorded every epoch.
+//! 2-s validation windows (the `cpu` and `paper` budgets, the registry's fine-tune job, the
+//! `tiny` tests), or the paper's NLL — "calculated by feeding the sampled state and averaging
+//! over the N samples and the prediction horizon" — of rollouts on validation scenarios at the
+//! longest evaluated horizon ([`Selection::RolloutNll`], `experiment --select-on-rollout`),
+//! scored by the code the evaluation uses ([`RolloutValidation`]). The rollout criterion
+//! favours blurrier weights, whose sampled states stray less far from the truth's likelihood,
+//! over the sharper later epochs that roll out with lower minADE. Both NLLs are recorded every
+//! epoch when rollout scenarios are given.
 //!
 //! * [`dataset`]: sites, partitions and tokenized windows;
 //! * [`adam`]: Adam with saveable moments;

@@ -105,9 +105,9 @@ pub struct Budget {
 impl Budget {
     /// The paper's protocol: 100,000 training windows per site, 1,000 fine-tune windows, 12,000
     /// validation windows, the Appendix tables; the sweep at s7. Every run selects (and stops
-    /// early) on the rollout NLL of 1,000 validation scenarios per site at the 10-s horizon.
+    /// early) on the teacher-forced validation NLL.
     pub fn paper() -> Self {
-        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, 1_000);
+        let selection = Selection::TeacherForcedNll;
         Budget {
             windows_per_site: 100_000,
             fine_tune_windows: 1_000,
@@ -124,10 +124,10 @@ impl Budget {
     /// training windows per site, 100 fine-tune windows (the paper's 1 % of the local budget
     /// would be 5), 50 validation windows per site, 5 pre-training epochs (patience 2) at batch
     /// 32 with 10 warm-up updates; the fine-tune table's rate and batch, 4 epochs. Selection on
-    /// the rollout NLL of [`CPU_SELECTION_SCENARIOS`] validation scenarios per site at 10 s.
+    /// the teacher-forced validation NLL.
     pub fn cpu() -> Self {
         let paper = Self::paper();
-        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, CPU_SELECTION_SCENARIOS);
+        let selection = Selection::TeacherForcedNll;
         Budget {
             windows_per_site: 800,
             fine_tune_windows: 100,
@@ -137,13 +137,25 @@ impl Budget {
             ..paper
         }
     }
+
+    /// Selects every run (and stops it early) on the rollout NLL at [`SELECTION_HORIZON_STEPS`]
+    /// instead: [`CPU_SELECTION_SCENARIOS`] validation scenarios per site for the 50-window
+    /// validation of the `cpu` budget, 1,000 otherwise. Before the rollout derived its heading
+    /// from the chord ([`crate::model::RolloutConfig::kinematics_chord_steps`]) this countered
+    /// 10-s drift; with it, this criterion keeps the blurrier early epochs.
+    pub fn select_on_rollout(&mut self) {
+        let per_site = if self.validation_per_site <= 50 { CPU_SELECTION_SCENARIOS } else { 1_000 };
+        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, per_site);
+        self.pretrain.selection = selection;
+        self.fine_tune.selection = selection;
+    }
 }
 
-/// The horizon the budgets select at: the longest evaluated one (10 s).
+/// The horizon of rollout selection: the longest evaluated one (10 s).
 pub const SELECTION_HORIZON_STEPS: usize = 100;
 
-/// Validation scenarios per site of the `cpu` budget's selection (a 10-s rollout of 32
-/// scenarios × 6 samples takes about 7 s on one of two busy cores).
+/// Validation scenarios per site of rollout selection on the `cpu` budget (a 10-s rollout of
+/// 32 scenarios × 6 samples takes about 7 s on one of two busy cores).
 pub const CPU_SELECTION_SCENARIOS: usize = 32;
 
 /// The shares of a sweep mixture: `target_share` at the target, the rest evenly elsewhere.

@@ -188,10 +188,12 @@ fn rollout_selection_keeps_the_epoch_with_the_lowest_rollout_nll_and_resumes_exa
 }
 
 #[test]
-fn the_cpu_and_paper_budgets_select_on_the_ten_second_rollout_nll() {
-    for budget in [Budget::cpu(), Budget::paper()] {
+fn the_budgets_select_on_the_teacher_forced_nll_unless_told_the_rollout_one() {
+    for (mut budget, per_site) in [(Budget::cpu(), 32), (Budget::paper(), 1_000)] {
+        assert_eq!((budget.pretrain.selection, budget.fine_tune.selection), (Selection::TeacherForcedNll, Selection::TeacherForcedNll));
+        budget.select_on_rollout();
         for cfg in [&budget.pretrain, &budget.fine_tune] {
-            assert!(matches!(cfg.selection, Selection::RolloutNll { rollout_nll_at_horizon_steps: 100, .. }), "{cfg:?}");
+            assert_eq!(cfg.selection, Selection::rollout(100, per_site), "{cfg:?}");
         }
     }
     assert_eq!(TrainConfig::fine_tune().selection, Selection::TeacherForcedNll, "the bare tables stay teacher-forced");
