@@ -450,7 +450,7 @@ fn tiny_model_learns_the_synthetic_site() {
         .unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut order: Vec<usize> = (0..train.len()).collect();
-    let steps = 300;
+    let steps = 600;
     let batch_size = 16;
     let mut cursor = order.len();
     // Selection by validation NLL every 25 updates, as every regime of the paper selects.
