@@ -516,7 +516,8 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         budget.pretrain.max_epochs = e;
     }
     if args.select_on_rollout {
-        budget.select_on_rollout();
+        use phaseshift::train::regimes::{CPU_SELECTION_SCENARIOS, PAPER_SELECTION_SCENARIOS};
+        budget.select_on_rollout(if args.preset == "cpu" { CPU_SELECTION_SCENARIOS } else { PAPER_SELECTION_SCENARIOS });
     }
     budget.pretrain.seed = args.seed;
     budget.fine_tune.seed = args.seed;

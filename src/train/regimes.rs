@@ -107,13 +107,12 @@ impl Budget {
     /// validation windows, the Appendix tables; the sweep at s7. Every run selects (and stops
     /// early) on the teacher-forced validation NLL.
     pub fn paper() -> Self {
-        let selection = Selection::TeacherForcedNll;
         Budget {
             windows_per_site: 100_000,
             fine_tune_windows: 1_000,
             validation_per_site: 12_000,
-            pretrain: TrainConfig { selection, ..TrainConfig::pretrain() },
-            fine_tune: TrainConfig { selection, ..TrainConfig::fine_tune() },
+            pretrain: TrainConfig::pretrain(),
+            fine_tune: TrainConfig::fine_tune(),
             sweep_site: "s7".into(),
             sweep_target_shares: vec![1.0, 0.8, 0.6, 0.4, 0.2],
         }
@@ -127,25 +126,24 @@ impl Budget {
     /// the teacher-forced validation NLL.
     pub fn cpu() -> Self {
         let paper = Self::paper();
-        let selection = Selection::TeacherForcedNll;
         Budget {
             windows_per_site: 800,
             fine_tune_windows: 100,
             validation_per_site: 50,
-            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, selection, ..paper.pretrain },
-            fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, selection, ..paper.fine_tune },
+            pretrain: TrainConfig { batch_size: 32, warmup_steps: 10, max_epochs: 5, patience_epochs: 2, ..paper.pretrain },
+            fine_tune: TrainConfig { max_epochs: 4, patience_epochs: 2, ..paper.fine_tune },
             ..paper
         }
     }
 
-    /// Selects every run (and stops it early) on the rollout NLL at [`SELECTION_HORIZON_STEPS`]
-    /// instead: [`CPU_SELECTION_SCENARIOS`] validation scenarios per site for the 50-window
-    /// validation of the `cpu` budget, 1,000 otherwise. Before the rollout derived its heading
-    /// from the chord ([`crate::model::RolloutConfig::kinematics_chord_steps`]) this countered
-    /// 10-s drift; with it, this criterion keeps the blurrier early epochs.
-    pub fn select_on_rollout(&mut self) {
-        let per_site = if self.validation_per_site <= 50 { CPU_SELECTION_SCENARIOS } else { 1_000 };
-        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, per_site);
+    /// Selects every run (and stops it early) on the rollout NLL of `scenarios_per_site`
+    /// validation scenarios per site at [`SELECTION_HORIZON_STEPS`] instead
+    /// ([`CPU_SELECTION_SCENARIOS`] for the `cpu` budget, [`PAPER_SELECTION_SCENARIOS`] for the
+    /// paper's). Before the rollout derived its heading from the chord
+    /// ([`crate::model::RolloutConfig::kinematics_chord_steps`]) this countered 10-s drift; with
+    /// it, this criterion keeps the blurrier early epochs.
+    pub fn select_on_rollout(&mut self, scenarios_per_site: usize) {
+        let selection = Selection::rollout(SELECTION_HORIZON_STEPS, scenarios_per_site);
         self.pretrain.selection = selection;
         self.fine_tune.selection = selection;
     }
@@ -157,6 +155,9 @@ pub const SELECTION_HORIZON_STEPS: usize = 100;
 /// Validation scenarios per site of rollout selection on the `cpu` budget (a 10-s rollout of
 /// 32 scenarios × 6 samples takes about 7 s on one of two busy cores).
 pub const CPU_SELECTION_SCENARIOS: usize = 32;
+
+/// Validation scenarios per site of rollout selection on the paper's budget.
+pub const PAPER_SELECTION_SCENARIOS: usize = 1_000;
 
 /// The shares of a sweep mixture: `target_share` at the target, the rest evenly elsewhere.
 pub fn sweep_shares(sites: &[String], target: &str, target_share: f64) -> BTreeMap<String, f64> {

@@ -191,7 +191,7 @@ fn rollout_selection_keeps_the_epoch_with_the_lowest_rollout_nll_and_resumes_exa
 fn the_budgets_select_on_the_teacher_forced_nll_unless_told_the_rollout_one() {
     for (mut budget, per_site) in [(Budget::cpu(), 32), (Budget::paper(), 1_000)] {
         assert_eq!((budget.pretrain.selection, budget.fine_tune.selection), (Selection::TeacherForcedNll, Selection::TeacherForcedNll));
-        budget.select_on_rollout();
+        budget.select_on_rollout(per_site);
         for cfg in [&budget.pretrain, &budget.fine_tune] {
             assert_eq!(cfg.selection, Selection::rollout(100, per_site), "{cfg:?}");
         }
