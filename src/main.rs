@@ -142,6 +142,11 @@ struct ExperimentArgs {
     /// Global seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seed of the training runs alone (initial weights, window order, dropout), when it should
+    /// differ from `--seed`: the data draws, scenarios, calibration and rollouts stay on
+    /// `--seed`, so two runs differ only by training seed.
+    #[arg(long)]
+    train_seed: Option<u64>,
     /// Reuse finished runs and continue interrupted ones.
     #[arg(long)]
     resume: bool,
@@ -519,8 +524,9 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         use phaseshift::train::regimes::{CPU_SELECTION_SCENARIOS, PAPER_SELECTION_SCENARIOS};
         budget.select_on_rollout(if args.preset == "cpu" { CPU_SELECTION_SCENARIOS } else { PAPER_SELECTION_SCENARIOS });
     }
-    budget.pretrain.seed = args.seed;
-    budget.fine_tune.seed = args.seed;
+    let train_seed = args.train_seed.unwrap_or(args.seed);
+    budget.pretrain.seed = train_seed;
+    budget.fine_tune.seed = train_seed;
     let cfg = phaseshift::experiment::ExperimentConfig {
         preset: args.preset.clone(),
         data_dir: args.data,
