@@ -38,7 +38,7 @@ enum Command {
     },
     /// Train one run of a regime (resumable).
     Train(TrainArgs),
-    /// Evaluate one (method, site, horizon) cell on the test split.
+    /// Evaluate one (method, site, horizon) cell, on the test split unless told the validation one.
     Eval(EvalArgs),
     /// Run the whole protocol and write the report.
     Experiment(ExperimentArgs),
@@ -104,6 +104,14 @@ struct EvalArgs {
     /// Seed of scenarios and rollouts.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The split the scenarios come from: `test` (the report's) or `validation` (for looking
+    /// into a model without touching the test split).
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Also split the cell by how far each ego truly went (`by_displacement`: stayed under 5 m,
+    /// 5–40 m, beyond 40 m), to see where the error comes from.
+    #[arg(long)]
+    by_displacement: bool,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -472,35 +480,60 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    use phaseshift::eval::{SAMPLES, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize};
+    use phaseshift::data::partition::Split;
+    use phaseshift::eval::{SAMPLES, ScenarioSet, by_displacement, coverage, evaluate_baseline, evaluate_model, summarize};
     let site = phaseshift::train::dataset::SiteData::load(&args.data.join(&args.site))?;
     let horizon_steps = (args.horizon_s / phaseshift::data::DT_S).round() as usize;
     anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
-    let set = ScenarioSet::draw(&site, phaseshift::data::partition::Split::Test, horizon_steps, args.scenarios, args.seed);
-    let metrics = match args.method.as_str() {
+    let split = match args.split.as_str() {
+        "test" => Split::Test,
+        "validation" => Split::Validation,
+        other => anyhow::bail!("unknown --split {other} (test, validation)"),
+    };
+    let set = ScenarioSet::draw(&site, split, horizon_steps, args.scenarios, args.seed);
+    let (results, coverage) = match args.method.as_str() {
         "model" => {
             let base = args.checkpoint.context("--checkpoint is required for --method model")?;
             let (model, _, _) = phaseshift::model::load_checkpoint(&base, candle_core::DType::F32, &candle_core::Device::Cpu)?;
-            let results = evaluate_model(&model, &set, SAMPLES, args.seed, 32)?;
-            summarize(&results, Some(coverage(&model, &set.windows, 200, args.seed)?), args.seed)
+            (evaluate_model(&model, &set, SAMPLES, args.seed, 32)?, Some(coverage(&model, &set.windows, 200, args.seed)?))
         }
-        "cv" => summarize(&evaluate_baseline(&set, phaseshift::baselines::cv::predict), None, args.seed),
+        "cv" => (evaluate_baseline(&set, phaseshift::baselines::cv::predict), None),
         "idm" => {
             use phaseshift::baselines::calibrate::{CalibrationConfig, calibrate};
             let config = CalibrationConfig { seed: args.seed, ..CalibrationConfig::default() };
-            let calibration = calibrate(site.recording(phaseshift::data::partition::Split::Train), &site.geometry, &config)?;
+            let calibration = calibrate(site.recording(Split::Train), &site.geometry, &config)?;
             let params = calibration.posterior_mean;
-            summarize(&evaluate_baseline(&set, |scene, steps| phaseshift::baselines::idm::predict(scene, &params, steps)), None, args.seed)
+            (evaluate_baseline(&set, |scene, steps| phaseshift::baselines::idm::predict(scene, &params, steps)), None)
         }
         other => anyhow::bail!("unknown --method {other} (model, idm, cv)"),
     };
+    let metrics = summarize(&results, coverage, args.seed);
+    let classes = args.by_displacement.then(|| {
+        let displacements_m: Vec<f64> = (0..results.len()).map(|i| set.true_displacement_m(i)).collect();
+        by_displacement(&displacements_m, &results)
+    });
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&metrics)?);
+        let mut out = serde_json::to_value(&metrics)?;
+        if let Some(classes) = &classes {
+            out["by_displacement"] = serde_json::to_value(classes)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
             "{} {} {} s: minADE {:.3} m, minFDE {:.3} m, NLL {:?} over {} scenarios",
             args.site, args.method, args.horizon_s, metrics.min_ade, metrics.min_fde, metrics.nll, metrics.scenarios
         );
+        for c in classes.iter().flatten() {
+            let to = c.to_m.map_or("∞".to_string(), |m| format!("{m}"));
+            println!(
+                "  went {}–{to} m: {} scenarios, minADE {:.3} m, minFDE {:.3} m, {:.0} % of the minADE",
+                c.from_m,
+                c.scenarios,
+                c.min_ade,
+                c.min_fde,
+                100.0 * c.share_of_min_ade
+            );
+        }
     }
     Ok(())
 }

@@ -194,6 +194,67 @@ impl<'a> ScenarioSet<'a> {
     pub fn truth(&self, i: usize) -> &[Pose] {
         &self.windows[i].poses[crate::data::windows::HISTORY_STEPS..]
     }
+
+    /// How far scenario `i`'s ego truly went over the horizon: metres from its last observed
+    /// position to its final one.
+    pub fn true_displacement_m(&self, i: usize) -> f64 {
+        let (from, to) = (self.windows[i].poses[crate::data::windows::HISTORY_STEPS - 1], self.truth(i).last());
+        to.map_or(0.0, |to| (to.x_m - from.x_m).hypot(to.y_m - from.y_m))
+    }
+}
+
+/// Upper edges, metres, of the classes [`by_displacement`] sorts scenarios into by how far the
+/// ego truly went over the horizon: below 5 m it stayed (in a queue, say), 5–40 m it started
+/// or stopped, beyond 40 m it went through; the last class is open.
+pub const DISPLACEMENT_CLASS_EDGES_M: [f64; 2] = [5.0, 40.0];
+
+/// One class of [`by_displacement`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DisplacementClass {
+    /// Lower edge, metres.
+    pub from_m: f64,
+    /// Upper edge, metres; `None` for the open last class.
+    pub to_m: Option<f64>,
+    /// Scenarios in the class.
+    pub scenarios: usize,
+    /// Mean minADE over the class, metres.
+    pub min_ade: f64,
+    /// Mean minFDE over the class, metres.
+    pub min_fde: f64,
+    /// The class's part of the whole set's minADE (its summed minADE over the set's): where the
+    /// error comes from.
+    pub share_of_min_ade: f64,
+}
+
+/// The results split by [`DISPLACEMENT_CLASS_EDGES_M`] of each scenario's true displacement
+/// (`displacements_m[i]` for `results[i]`), every class listed, empty ones with NaN means.
+pub fn by_displacement(displacements_m: &[f64], results: &[ScenarioResult]) -> Vec<DisplacementClass> {
+    let total: f64 = results.iter().map(ScenarioResult::min_ade).sum();
+    let edges: Vec<(f64, Option<f64>)> = std::iter::once(0.0)
+        .chain(DISPLACEMENT_CLASS_EDGES_M)
+        .zip(DISPLACEMENT_CLASS_EDGES_M.iter().copied().map(Some).chain([None]))
+        .collect();
+    edges
+        .into_iter()
+        .map(|(from_m, to_m)| {
+            let members: Vec<&ScenarioResult> = displacements_m
+                .iter()
+                .zip(results)
+                .filter(|(d, _)| **d >= from_m && to_m.is_none_or(|to| **d < to))
+                .map(|(_, r)| r)
+                .collect();
+            let n = members.len() as f64;
+            let ade_sum: f64 = members.iter().map(|r| r.min_ade()).sum();
+            DisplacementClass {
+                from_m,
+                to_m,
+                scenarios: members.len(),
+                min_ade: ade_sum / n,
+                min_fde: members.iter().map(|r| r.min_fde()).sum::<f64>() / n,
+                share_of_min_ade: ade_sum / total,
+            }
+        })
+        .collect()
 }
 
 /// A deterministic baseline on every scenario: one trajectory each.
@@ -336,4 +397,32 @@ pub fn coverage(model: &PhaseShift, windows: &[TokenWindow], draws: usize, seed:
     }
     let t = total.max(1) as f64;
     Ok((inside50 as f64 / t, inside90 as f64 / t))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(ade_m: &[f64], fde_m: &[f64]) -> ScenarioResult {
+        ScenarioResult { ade_m: ade_m.to_vec(), fde_m: fde_m.to_vec(), sample_log_lik: None, nll: None }
+    }
+
+    #[test]
+    fn by_displacement_sorts_scenarios_into_their_classes_and_shares_the_error() {
+        let results = [result(&[1.0, 0.5], &[2.0, 1.0]), result(&[3.0], &[6.0]), result(&[4.5, 9.0], &[9.0, 8.0])];
+        // 4.9 m stayed, exactly 5 m opens the second class, 60 m went through.
+        let classes = by_displacement(&[4.9, 5.0, 60.0], &results);
+        assert_eq!(classes.len(), 3);
+        assert_eq!((classes[0].from_m, classes[0].to_m, classes[0].scenarios), (0.0, Some(5.0), 1));
+        assert_eq!((classes[1].from_m, classes[1].to_m, classes[1].scenarios), (5.0, Some(40.0), 1));
+        assert_eq!((classes[2].from_m, classes[2].to_m, classes[2].scenarios), (40.0, None, 1));
+        // The best sample per scenario: minADE 0.5, 3, 4.5 (total 8); minFDE 1, 6, 8.
+        assert_eq!([classes[0].min_ade, classes[1].min_ade, classes[2].min_ade], [0.5, 3.0, 4.5]);
+        assert_eq!([classes[0].min_fde, classes[1].min_fde, classes[2].min_fde], [1.0, 6.0, 8.0]);
+        assert_eq!([classes[0].share_of_min_ade, classes[2].share_of_min_ade], [0.0625, 0.5625]);
+        // An empty class is listed, with no mean.
+        let classes = by_displacement(&[1.0, 2.0], &results[..2]);
+        assert_eq!(classes[2].scenarios, 0);
+        assert!(classes[2].min_ade.is_nan() && classes[2].share_of_min_ade == 0.0);
+    }
 }
