@@ -426,9 +426,11 @@ fn a_braking_ego_reads_the_speed_the_data_would_give_not_a_lagging_one() {
     let half_s = k as f64 * dt_s;
     let centred_mps = (x_m(now_s + half_s) - x_m(now_s - half_s)) / (2.0 * half_s);
     assert!((speed_mps - centred_mps).abs() < 1e-9, "{speed_mps} vs {centred_mps}");
-    // The backward chord alone reads 0.75 m/s faster (k/2 steps of 3 m/s² lag).
-    let backward_mps = (x_m(now_s) - x_m(now_s - half_s)) / half_s;
-    assert!((backward_mps - centred_mps - 0.75).abs() < 1e-9);
+    // With fewer than 2k poses the rollout falls back on the backward chord, which reads
+    // 0.75 m/s faster (k/2 steps of 3 m/s² lag).
+    let young: std::collections::VecDeque<Pose> = recent.iter().take(2 * k - 2).copied().collect();
+    let (_, backward_mps) = super::rollout::chord_kinematics(&young, [x_m(now_s), 0.0], &cfg, dt_s);
+    assert!((backward_mps - centred_mps - 0.75).abs() < 1e-9, "{backward_mps} vs {centred_mps}");
 }
 
 // ---------------------------------------------------------------- training
