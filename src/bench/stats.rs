@@ -211,6 +211,9 @@ pub fn complete_vehicle_tracks(recording: &Recording, fov: &FieldOfView) -> usiz
 pub struct CycleStats {
     /// Mean cycle length, seconds (0 when fewer than two cycles were seen).
     pub mean_s: f64,
+    /// Median cycle length, seconds: the middle length, the upper of the two middle ones for an
+    /// even count (the element at index n/2 of the sorted lengths).
+    pub median_s: f64,
     /// Coefficient of variation of the cycle length.
     pub cov: f64,
     /// Mean green fraction per group and cycle.
@@ -240,6 +243,7 @@ fn green_intervals(log: &SignalLog, mapping: &SignalMapping) -> Vec<(f64, f64)> 
     intervals
 }
 
+/// The element at index n/2 of the sorted values (the upper median for an even length).
 fn median(values: &mut [f64]) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
@@ -261,7 +265,7 @@ pub fn signal_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> CycleSta
         });
     let Some(reference) = reference else { return CycleStats::default() };
     let cycles: Vec<(f64, f64)> = reference.windows(2).map(|w| (w[0].0, w[1].0)).collect();
-    let lengths: Vec<f64> = cycles.iter().map(|(a, b)| b - a).collect();
+    let mut lengths: Vec<f64> = cycles.iter().map(|(a, b)| b - a).collect();
     let mean = lengths.iter().sum::<f64>() / lengths.len() as f64;
     let var = lengths.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / lengths.len() as f64;
 
@@ -276,6 +280,7 @@ pub fn signal_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> CycleSta
     }
     CycleStats {
         mean_s: mean,
+        median_s: median(&mut lengths),
         cov: var.sqrt() / mean,
         mean_green_split: split_sum / split_n as f64,
         cycles: cycles.len(),
@@ -319,8 +324,9 @@ mod tests {
         let starts = [0.0, 80.0, 200.0, 280.0, 400.0];
         let a: Vec<(f64, &str)> = starts.iter().flat_map(|&c| [(c, "G"), (c + 30.0, "r")]).collect();
         let stats = signal_cycles(&[log("A", &a)], &SignalMapping::sumo_letters());
-        // lengths 80, 120, 80, 120: mean 100, std 20.
+        // lengths 80, 120, 80, 120: mean 100, upper median 120, std 20.
         assert!((stats.mean_s - 100.0).abs() < 1e-9);
+        assert!((stats.median_s - 120.0).abs() < 1e-9);
         assert!((stats.cov - 0.2).abs() < 1e-9);
     }
 

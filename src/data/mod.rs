@@ -4,9 +4,14 @@
 //! `harmonize` moves anything into an ego frame, and only a [`SignalMapping`] turns raw labels
 //! into [`CanonicalSignal`]s. Missing samples stay gaps: nothing here interpolates.
 
+pub mod atspm;
+pub mod clock;
 mod error;
+pub mod interaction_signals;
+pub mod j2735;
 pub mod json;
 pub mod partition;
+pub mod signals;
 pub mod sind;
 pub mod store;
 pub mod sumo;

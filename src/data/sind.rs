@@ -93,15 +93,15 @@ pub struct TrackMeta {
     pub signal_violation: Option<String>,
 }
 
-/// An open CSV file with its trimmed header.
-struct CsvFile {
-    name: String,
+/// An open CSV file with its trimmed header (shared with the other CSV importers).
+pub(super) struct CsvFile {
+    pub(super) name: String,
     reader: csv::Reader<File>,
-    headers: Vec<String>,
+    pub(super) headers: Vec<String>,
 }
 
 impl CsvFile {
-    fn open(path: &Path) -> Result<Self, ImportError> {
+    pub(super) fn open(path: &Path) -> Result<Self, ImportError> {
         let name = path.display().to_string();
         let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
         let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(file);
@@ -118,12 +118,12 @@ impl CsvFile {
     }
 
     /// Index of the column named `name` (ASCII case-insensitive).
-    fn column(&self, name: &str) -> Option<usize> {
+    pub(super) fn column(&self, name: &str) -> Option<usize> {
         self.headers.iter().position(|h| h.eq_ignore_ascii_case(name))
     }
 
     /// Index of a column that must exist.
-    fn required(&self, name: &str) -> Result<usize, ImportError> {
+    pub(super) fn required(&self, name: &str) -> Result<usize, ImportError> {
         self.column(name).ok_or_else(|| {
             ImportError::invalid(
                 Location::file(&self.name),
@@ -133,7 +133,7 @@ impl CsvFile {
     }
 
     /// Every data row with its 0-based index and 1-based line number.
-    fn rows(
+    pub(super) fn rows(
         &mut self,
     ) -> impl Iterator<Item = Result<(usize, u64, StringRecord), ImportError>> + '_ {
         let name = self.name.clone();
@@ -158,7 +158,7 @@ fn csv_error(name: &str, err: csv::Error) -> ImportError {
 }
 
 /// A cell parsed as a finite number; `None` when the cell is empty.
-fn number(
+pub(super) fn number(
     record: &StringRecord,
     col: usize,
     header: &str,

@@ -214,7 +214,7 @@ impl FloatCol {
 }
 
 /// A parquet column read as optional strings (plain, large, view or dictionary-encoded).
-enum StrCol {
+pub(super) enum StrCol {
     Utf8(arrow_array::StringArray),
     Large(arrow_array::LargeStringArray),
     View(arrow_array::StringViewArray),
@@ -223,7 +223,7 @@ enum StrCol {
 }
 
 impl StrCol {
-    fn new(array: &ArrayRef) -> Option<Self> {
+    pub(super) fn new(array: &ArrayRef) -> Option<Self> {
         match array.data_type() {
             DataType::Utf8 => Some(StrCol::Utf8(array.as_string::<i32>().clone())),
             DataType::LargeUtf8 => Some(StrCol::Large(array.as_string::<i64>().clone())),
@@ -245,7 +245,7 @@ impl StrCol {
         }
     }
 
-    fn get(&self, i: usize) -> Option<&str> {
+    pub(super) fn get(&self, i: usize) -> Option<&str> {
         match self {
             StrCol::Utf8(a) => (!a.is_null(i)).then(|| a.value(i)),
             StrCol::Large(a) => (!a.is_null(i)).then(|| a.value(i)),
