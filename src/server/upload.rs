@@ -1,8 +1,11 @@
 //! `multipart/form-data` site registration: SUMO (`format=sumo`: `fcd` parquet or XML, optional
 //! `tls` state file, optional `classes` JSON of SUMO type id → class) or SinD (`format=sind`:
-//! one or more `tracks` CSV files, optional `lights` CSV). The files are written to a private
-//! directory under `uploads/`, read by the crate's importers on a blocking thread, and removed;
-//! the site keeps the resulting recording in the JSON form.
+//! one or more `tracks` CSV files, optional `lights` CSV). Either may bring its signal states in
+//! a standard form instead: a `signals` file with `signals_format` (`j2735_spat`, `atspm`,
+//! `interaction_signals`) and an optional `signals_epoch` replace the recording's signal logs
+//! and mapping (`data::signals`). The files are written to a private directory under
+//! `uploads/`, read by the crate's importers on a blocking thread, and removed; the site keeps
+//! the resulting recording in the JSON form.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -11,6 +14,7 @@ use axum::extract::{FromRequest, Multipart, Request};
 
 use super::AppState;
 use super::error::ApiError;
+use crate::data::signals::{Epoch, SignalFormat};
 use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, Recording};
 
@@ -43,6 +47,7 @@ pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Re
 async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiError> {
     let (mut site_id, mut format, mut classes) = (None, None, default_classes());
     let (mut fcd, mut tls, mut tracks, mut lights) = (None, None, Vec::new(), None);
+    let (mut signals, mut signals_format, mut signals_epoch) = (None, None, None);
     let bad = |field: &str, e: &dyn std::fmt::Display| ApiError::invalid(field, e.to_string());
     while let Some(field) = form.next_field().await.map_err(|e| {
         ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) }
@@ -67,11 +72,16 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                     classes.insert(k, class);
                 }
             }
-            "fcd" | "tls" | "tracks" | "lights" => {
+            "signals_format" => {
+                signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?)
+            }
+            "signals_epoch" => signals_epoch = Some(Epoch::parse(&text()?).map_err(|e| ApiError::invalid("signals_epoch", e))?),
+            "fcd" | "tls" | "tracks" | "lights" | "signals" => {
                 let parquet = file_name.ends_with(".parquet") || bytes.starts_with(b"PAR1");
                 let ext = match name.as_str() {
                     "fcd" if parquet => "parquet",
                     "fcd" | "tls" => "xml",
+                    "signals" => "data",
                     _ => "csv",
                 };
                 let path = dir.join(format!("{name}-{}.{ext}", tracks.len()));
@@ -80,10 +90,11 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                     "fcd" => fcd = Some(path),
                     "tls" => tls = Some(path),
                     "tracks" => tracks.push(path),
+                    "signals" => signals = Some(path),
                     _ => lights = Some(path),
                 }
             }
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights)")),
+            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights, signals, signals_format, signals_epoch)")),
         }
     }
     let site_id = site_id.ok_or_else(|| ApiError::invalid("site_id", "missing"))?;
@@ -91,11 +102,17 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
     let format = format.ok_or_else(|| ApiError::invalid("format", "missing (sumo or sind)"))?;
+    let signals = match (signals, signals_format) {
+        (Some(path), Some(format)) => Some((path, format, signals_epoch)),
+        (None, None) if signals_epoch.is_none() => None,
+        (Some(_), None) => return Err(ApiError::invalid("signals_format", "missing: the form of the signals file (j2735_spat, atspm, interaction_signals)")),
+        (None, _) => return Err(ApiError::invalid("signals", "missing: signals_format and signals_epoch need a signals file")),
+    };
     let imported = match format {
         Format::Sumo => {
             let fcd = fcd.ok_or_else(|| ApiError::invalid("fcd", "missing: the SUMO FCD file (parquet or XML)"))?;
             tokio::task::spawn_blocking(move || {
-                crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e))
+                crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e)).and_then(|r| with_signals(r, signals))
             })
             .await
         }
@@ -104,7 +121,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                 return Err(ApiError::invalid("tracks", "missing: at least one SinD track CSV"));
             }
             tokio::task::spawn_blocking(move || {
-                crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map_err(|e| ("tracks", e))
+                crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map_err(|e| ("tracks", e)).and_then(|r| with_signals(r, signals))
             })
             .await
         }
@@ -113,4 +130,14 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
     imported
         .map_err(ApiError::internal)?
         .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))
+}
+
+/// The recording with its signal logs and mapping replaced by those of the `signals` file, when
+/// the form has one.
+fn with_signals(mut recording: Recording, signals: Option<(PathBuf, SignalFormat, Option<Epoch>)>) -> Result<Recording, (&'static str, crate::data::ImportError)> {
+    if let Some((path, format, epoch)) = signals {
+        let import = crate::data::signals::read_signals(&path, format, epoch).map_err(|e| ("signals", e))?;
+        import.apply_to(&mut recording, &path.display().to_string()).map_err(|e| ("signals", e))?;
+    }
+    Ok(recording)
 }
