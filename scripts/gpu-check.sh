@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# GPU check (issue 6): build with --features cuda, then print the paper preset's rollout
+# GPU check: build with --features cuda, then print the paper preset's rollout
 # latency/throughput and training throughput on GPU 0 (`bench perf --device cuda`), the run
 # itself bounded to 10 minutes. Needs the CUDA toolkit (nvcc) and an NVIDIA GPU. Record the
-# printed table in the README with the card's name.
+# printed table in docs/performance.md (section GPU) with the card's name.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v nvcc >/dev/null || { echo "gpu-check: nvcc not found; install the CUDA toolkit" >&2; exit 1; }
