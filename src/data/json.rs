@@ -44,6 +44,14 @@ pub fn from_json_slice(source: &str, bytes: &[u8]) -> Result<Recording, ImportEr
     finish(source, parse(source, &mut de))
 }
 
+/// As [`from_json_str`] without [`Recording::validate`]: for [`super::repair::ingest`] with
+/// repair, which drops what breaks the contract and validates the rest. Syntax, unknown fields
+/// and unknown classes are still errors.
+pub fn from_json_str_unvalidated(source: &str, text: &str) -> Result<Recording, ImportError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    build(source, parse(source, &mut de)?)
+}
+
 /// Reads, parses and validates a recording from a JSON file.
 pub fn from_json_file(path: impl AsRef<Path>) -> Result<Recording, ImportError> {
     let name = path.as_ref().display().to_string();
@@ -90,7 +98,12 @@ fn finish(
     source: &str,
     wire: Result<RecordingWire, ImportError>,
 ) -> Result<Recording, ImportError> {
-    let wire = wire?;
+    let recording = build(source, wire?)?;
+    recording.validate(source)?;
+    Ok(recording)
+}
+
+fn build(source: &str, wire: RecordingWire) -> Result<Recording, ImportError> {
     let mut tracks = Vec::with_capacity(wire.tracks.len());
     for t in wire.tracks {
         let class =
@@ -103,14 +116,12 @@ fn finish(
             })?;
         tracks.push(Track { id: t.id, class, samples: t.samples });
     }
-    let recording = Recording {
+    Ok(Recording {
         site_id: wire.site_id,
         tracks,
         signals: wire.signals,
         signal_mapping: wire.signal_mapping,
-    };
-    recording.validate(source)?;
-    Ok(recording)
+    })
 }
 
 /// Where the parser is, so that a serde error can name the track (or signal group) and row.

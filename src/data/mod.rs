@@ -5,8 +5,11 @@
 //! into [`CanonicalSignal`]s. Missing samples stay gaps: nothing here interpolates.
 
 mod error;
+pub mod hints;
+pub mod interaction;
 pub mod json;
 pub mod partition;
+pub mod repair;
 pub mod sind;
 pub mod store;
 pub mod sumo;

@@ -93,15 +93,15 @@ pub struct TrackMeta {
     pub signal_violation: Option<String>,
 }
 
-/// An open CSV file with its trimmed header.
-struct CsvFile {
-    name: String,
+/// An open CSV file with its trimmed header (shared with the other CSV importers).
+pub(crate) struct CsvFile {
+    pub(crate) name: String,
     reader: csv::Reader<File>,
-    headers: Vec<String>,
+    pub(crate) headers: Vec<String>,
 }
 
 impl CsvFile {
-    fn open(path: &Path) -> Result<Self, ImportError> {
+    pub(crate) fn open(path: &Path) -> Result<Self, ImportError> {
         let name = path.display().to_string();
         let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
         let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(file);
@@ -118,12 +118,12 @@ impl CsvFile {
     }
 
     /// Index of the column named `name` (ASCII case-insensitive).
-    fn column(&self, name: &str) -> Option<usize> {
+    pub(crate) fn column(&self, name: &str) -> Option<usize> {
         self.headers.iter().position(|h| h.eq_ignore_ascii_case(name))
     }
 
     /// Index of a column that must exist.
-    fn required(&self, name: &str) -> Result<usize, ImportError> {
+    pub(crate) fn required(&self, name: &str) -> Result<usize, ImportError> {
         self.column(name).ok_or_else(|| {
             ImportError::invalid(
                 Location::file(&self.name),
@@ -133,7 +133,7 @@ impl CsvFile {
     }
 
     /// Every data row with its 0-based index and 1-based line number.
-    fn rows(
+    pub(crate) fn rows(
         &mut self,
     ) -> impl Iterator<Item = Result<(usize, u64, StringRecord), ImportError>> + '_ {
         let name = self.name.clone();
@@ -158,7 +158,28 @@ fn csv_error(name: &str, err: csv::Error) -> ImportError {
 }
 
 /// A cell parsed as a finite number; `None` when the cell is empty.
-fn number(
+pub(crate) fn number(
+    record: &StringRecord,
+    col: usize,
+    header: &str,
+    at: impl Fn() -> Location,
+    line: u64,
+) -> Result<Option<f64>, ImportError> {
+    let cell = record.get(col).unwrap_or("");
+    let Some(value) = any_number(record, col, header, &at, line)? else {
+        return Ok(None);
+    };
+    if !value.is_finite() {
+        return Err(ImportError::invalid(
+            at(),
+            format!("column `{header}`: value {cell:?} is not finite (line {line})"),
+        ));
+    }
+    Ok(Some(value))
+}
+
+/// A cell parsed as a number, `NaN` and infinities included; `None` when the cell is empty.
+pub(crate) fn any_number(
     record: &StringRecord,
     col: usize,
     header: &str,
@@ -169,19 +190,12 @@ fn number(
     if cell.is_empty() {
         return Ok(None);
     }
-    let value: f64 = cell.parse().map_err(|_| {
+    cell.parse().map(Some).map_err(|_| {
         ImportError::invalid(
             at(),
             format!("column `{header}`: {cell:?} is not a number (line {line})"),
         )
-    })?;
-    if !value.is_finite() {
-        return Err(ImportError::invalid(
-            at(),
-            format!("column `{header}`: value {cell:?} is not finite (line {line})"),
-        ));
-    }
-    Ok(Some(value))
+    })
 }
 
 /// Reads one `*_smoothed_tracks.csv` (vehicles or pedestrians) into tracks, in file order.
