@@ -18,6 +18,7 @@ use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::data::hints::{self, HintTolerance, HintWarning};
 use crate::data::{AgentClass, DT_S, Recording, Sample, SignalLog, SignalMapping, Track};
 use crate::harmonize::map::SceneMap;
 use crate::harmonize::{HarmonizeConfig, Harmonizer, Pose, SceneTokens};
@@ -168,6 +169,9 @@ pub struct Prepared {
     pub samples: usize,
     /// The request's seed.
     pub seed: u64,
+    /// Speed or heading hints of the request that disagreed with their positions and were
+    /// ignored ([`crate::data::hints`]).
+    pub warnings: Vec<HintWarning>,
 }
 
 impl Prepared {
@@ -279,7 +283,7 @@ pub fn prepare(
     let mut tracks: Vec<Track> =
         request.targets.iter().map(|t| Track { id: t.id.clone(), class: t.class, samples: t.history.clone() }).collect();
     tracks.extend(request.context.tracks.iter().cloned());
-    let recording = Recording {
+    let mut recording = Recording {
         site_id: request.site_id.clone(),
         tracks,
         signals: request.context.signals.clone(),
@@ -294,11 +298,19 @@ pub fn prepare(
         };
         field_err(field, e.to_string())
     })?;
+    // Hints are checked against the history's positions; a dropped one stays dropped over the
+    // observed future too.
+    let dropped = hints::check_tracks(&mut recording.tracks, &HintTolerance::default()).verdicts;
     let observed = request.targets.iter().any(|t| t.observed_future.is_some()).then(|| {
         let mut with_future = recording.clone();
         for (i, t) in request.targets.iter().enumerate() {
             if let Some(f) = &t.observed_future {
                 with_future.tracks[i].samples.extend(f.iter().copied());
+            }
+        }
+        for v in &dropped {
+            if let Some(track) = with_future.tracks.iter_mut().find(|t| t.id == v.track_id) {
+                hints::drop_hint(track, v.field);
             }
         }
         Arc::new(with_future)
@@ -316,6 +328,7 @@ pub fn prepare(
         horizon_steps: request.horizon_steps as usize,
         samples: request.samples as usize,
         seed,
+        warnings: dropped.iter().map(HintWarning::from).collect(),
     };
     // Every target needs a heading at each of its last T_h history steps.
     let h = Harmonizer::new(&prepared.recording, &prepared.map, HarmonizeConfig::default());

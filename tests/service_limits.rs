@@ -254,25 +254,6 @@ fn write_fixture_site() {
     std::fs::write(path, serde_json::to_vec(&json!({"site_id": "big", "recording": recording})).unwrap()).unwrap();
 }
 
-/// A `multipart/form-data` body of `(name, file name, bytes)` parts.
-fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
-    let boundary = "phaseshift-test-boundary-7d1f";
-    let mut body = Vec::new();
-    for (name, file, bytes) in parts {
-        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
-        match file {
-            Some(f) => body.extend_from_slice(
-                format!("Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes(),
-            ),
-            None => body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes()),
-        }
-        body.extend_from_slice(bytes);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
-
 #[test]
 fn a_sumo_upload_registers_a_site_and_bad_uploads_name_the_part() {
     let data = tempfile::tempdir().unwrap();
@@ -283,7 +264,7 @@ fn a_sumo_upload_registers_a_site_and_bad_uploads_name_the_part() {
     let tls = std::fs::read(fixtures.join("tls.xml")).unwrap();
     let key = format!("Bearer {KEY}");
     let post = |parts: &[(&str, Option<&str>, &[u8])]| {
-        let (ct, body) = multipart(parts);
+        let (ct, body) = common::multipart(parts);
         server.request("POST", "/v1/sites", &[("content-type", &ct), ("authorization", &key)], Some(&body))
     };
     let r = post(&[("site_id", None, b"sumo-small"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("tls", Some("tls.xml"), &tls)]);

@@ -15,6 +15,8 @@ use super::auth::ApiKey;
 use super::batcher::{BatchError, Batcher};
 use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
 use super::{AppState, Health};
+use crate::data::hints::HintWarning;
+use crate::data::repair::{self, IngestReport, RepairConfig};
 use crate::data::{ImportError, Recording};
 use crate::geometry::SiteGeometry;
 use crate::harmonize::HarmonizeConfig;
@@ -123,6 +125,10 @@ pub struct RegisterSite {
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub recording: Option<serde_json::Value>,
+    /// Repair the recording instead of refusing it: drop non-finite, repeated and decreasing
+    /// samples, split tracks at gaps over 1 s; the answer's `ingest_report` says what was done.
+    #[serde(default)]
+    pub repair: bool,
 }
 
 /// Answer of a registration.
@@ -132,6 +138,9 @@ pub struct Registered {
     pub site: SiteRecord,
     /// The induction job, when the geometry is induced from tracks.
     pub job: Option<JobRecord>,
+    /// What ingest checked, repaired and kept, when tracks were registered.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ingest_report: Option<IngestReport>,
 }
 
 fn import_field(prefix: &str, e: &ImportError) -> String {
@@ -154,8 +163,10 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 
 /// Registers a site: JSON `{site_id, geometry}` (ready at once) or `{site_id, recording}`
 /// (a job induces the geometry), or a `multipart/form-data` upload of SUMO (`format=sumo`,
-/// files `fcd` and optional `tls`) or SinD (`format=sind`, files `tracks` (repeatable) and
-/// optional `lights`) files with a `site_id` field.
+/// files `fcd` and optional `tls`), SinD (`format=sind`, files `tracks` (repeatable) and
+/// optional `lights`) or TAF-BW/INTERACTION (`format=interaction`, files `tracks` (repeatable,
+/// named `*_NNN.csv` by clip) and `meta`) files with a `site_id` field. `repair` (a JSON field
+/// or a form field `true`) repairs instead of refusing; tracks come back with an `ingest_report`.
 #[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
     security(("api_key" = [])),
     responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
@@ -164,8 +175,8 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
-        let recording = super::upload::recording_from_multipart(req, &state).await?;
-        return register_recording(&state, recording).await;
+        let (recording, report) = super::upload::recording_from_multipart(req, &state).await?;
+        return register_recording(&state, recording, report).await;
     }
     let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
     check_site_id(&body.site_id, "site_id")?;
@@ -182,16 +193,18 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
             state.registry.put_site_geometry(&geometry, "uploaded").await?;
             state.registry.reroute(&body.site_id, &state.policy).await?;
             let site = state.registry.site(&body.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
-            Ok((StatusCode::CREATED, Json(Registered { site, job: None })).into_response())
+            Ok((StatusCode::CREATED, Json(Registered { site, job: None, ingest_report: None })).into_response())
         }
         (None, Some(r)) => {
-            let mut recording = crate::data::json::from_json_str("recording", &r.to_string())
-                .map_err(|e| ApiError::invalid(import_field("recording", &e), e.to_string()))?;
+            let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
+            let read: fn(&str, &str) -> Result<Recording, ImportError> = if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
+            let mut recording = read("recording", &r.to_string()).map_err(invalid)?;
             if recording.site_id != body.site_id {
                 return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
             recording.site_id = body.site_id.clone();
-            register_recording(&state, recording).await
+            let (recording, report) = repair::ingest(recording, "recording", body.repair.then(RepairConfig::default)).map_err(invalid)?;
+            register_recording(&state, recording, report).await
         }
         (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
         (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
@@ -202,8 +215,8 @@ fn conflict(field: &str, message: String) -> ApiError {
     ApiError { field: Some(field.into()), ..ApiError::new(StatusCode::CONFLICT, "conflict", message) }
 }
 
-/// Stores a recording for a new site and queues its induction job.
-pub(super) async fn register_recording(state: &AppState, recording: Recording) -> AppResult<Response> {
+/// Stores a recording for a new site and queues its induction job; the answer carries `report`.
+pub(super) async fn register_recording(state: &AppState, recording: Recording, report: IngestReport) -> AppResult<Response> {
     if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to induce movements from"));
     }
@@ -212,7 +225,7 @@ pub(super) async fn register_recording(state: &AppState, recording: Recording) -
     }
     let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": recording.site_id })).await?;
     let site = state.registry.site(&recording.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
-    Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job) })).into_response())
+    Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job), ingest_report: Some(report) })).into_response())
 }
 
 impl<T: serde::de::DeserializeOwned> JsonBody<T> {
@@ -426,6 +439,10 @@ pub struct PredictResponse {
     pub served_by: ServedBy,
     /// One entry per target, in request order.
     pub targets: Vec<TargetOutput>,
+    /// Speed or heading hints that disagreed with their track's positions and were ignored
+    /// (derived from positions instead); absent when none.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<HintWarning>,
 }
 
 fn routed_horizon(policy: &registry::RoutingPolicy, horizon_steps: u32) -> u32 {
@@ -504,7 +521,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         .await
         .map_err(ApiError::internal)?
         .map_err(|e| ApiError::invalid(e.field, e.message))?;
-    let seed = prepared.seed;
+    let (seed, warnings) = (prepared.seed, prepared.warnings.clone());
     let targets = batcher.predict(prepared, deadline).await.map_err(|e| match e {
         BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
         BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
@@ -522,6 +539,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
             reason: decision.reason,
         },
         targets,
+        warnings,
     }))
 }
 

@@ -1,8 +1,11 @@
 //! `multipart/form-data` site registration: SUMO (`format=sumo`: `fcd` parquet or XML, optional
-//! `tls` state file, optional `classes` JSON of SUMO type id → class) or SinD (`format=sind`:
-//! one or more `tracks` CSV files, optional `lights` CSV). The files are written to a private
-//! directory under `uploads/`, read by the crate's importers on a blocking thread, and removed;
-//! the site keeps the resulting recording in the JSON form.
+//! `tls` state file, optional `classes` JSON of SUMO type id → class), SinD (`format=sind`:
+//! one or more `tracks` CSV files, optional `lights` CSV) or TAF-BW/INTERACTION
+//! (`format=interaction`: one or more `tracks` clip CSVs named `*_NNN.csv` by clip id, and the
+//! `meta` CSV). An optional `repair` field (`true`/`false`) asks for forgiving ingest. The files
+//! are written to a private directory under `uploads/`, read by the crate's importers and
+//! [`crate::data::repair::ingest`] on a blocking thread, and removed; the site keeps the
+//! resulting recording in the JSON form.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -11,12 +14,14 @@ use axum::extract::{FromRequest, Multipart, Request};
 
 use super::AppState;
 use super::error::ApiError;
+use crate::data::repair::{self, IngestReport, RepairConfig, RowChecks};
 use crate::data::sumo::ClassMap;
-use crate::data::{AgentClass, Recording};
+use crate::data::{AgentClass, ImportError, Recording, interaction};
 
 enum Format {
     Sumo,
     Sind,
+    Interaction,
 }
 
 /// The SUMO type ids mapped by default: the class names themselves and SUMO's default types.
@@ -28,8 +33,8 @@ fn default_classes() -> ClassMap {
     m
 }
 
-/// Reads the multipart form of `req` into a validated recording.
-pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Result<Recording, ApiError> {
+/// Reads the multipart form of `req` into a validated recording and its ingest report.
+pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Result<(Recording, IngestReport), ApiError> {
     let mut form = Multipart::from_request(req, state)
         .await
         .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?;
@@ -40,15 +45,17 @@ pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Re
     result
 }
 
-async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiError> {
-    let (mut site_id, mut format, mut classes) = (None, None, default_classes());
-    let (mut fcd, mut tls, mut tracks, mut lights) = (None, None, Vec::new(), None);
+async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, IngestReport), ApiError> {
+    let (mut site_id, mut format, mut classes, mut repair) = (None, None, default_classes(), false);
+    let (mut fcd, mut tls, mut tracks, mut lights, mut meta) = (None, None, Vec::new(), None, None);
+    let mut track_names = Vec::new();
     let bad = |field: &str, e: &dyn std::fmt::Display| ApiError::invalid(field, e.to_string());
     while let Some(field) = form.next_field().await.map_err(|e| {
         ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) }
     })? {
         let name = field.name().unwrap_or("").to_string();
-        let file_name = field.file_name().unwrap_or("").to_ascii_lowercase();
+        let field_file_name = field.file_name().unwrap_or("").to_string();
+        let file_name = field_file_name.to_ascii_lowercase();
         let bytes = field.bytes().await.map_err(|e| bad(&name, &e))?;
         let text = || String::from_utf8(bytes.to_vec()).map(|s| s.trim().to_string()).map_err(|e| bad(&name, &e));
         match name.as_str() {
@@ -57,8 +64,16 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                 format = Some(match text()?.as_str() {
                     "sumo" => Format::Sumo,
                     "sind" => Format::Sind,
-                    other => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind)"))),
+                    "interaction" => Format::Interaction,
+                    other => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind, interaction)"))),
                 })
+            }
+            "repair" => {
+                repair = match text()?.as_str() {
+                    "true" => true,
+                    "false" => false,
+                    other => return Err(ApiError::invalid("repair", format!("must be true or false (got {other:?})"))),
+                }
             }
             "classes" => {
                 let extra: std::collections::BTreeMap<String, String> = super::routes::parse_field(&bytes)?;
@@ -67,48 +82,78 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                     classes.insert(k, class);
                 }
             }
-            "fcd" | "tls" | "tracks" | "lights" => {
+            "fcd" | "tls" | "tracks" | "lights" | "meta" => {
                 let parquet = file_name.ends_with(".parquet") || bytes.starts_with(b"PAR1");
                 let ext = match name.as_str() {
                     "fcd" if parquet => "parquet",
                     "fcd" | "tls" => "xml",
                     _ => "csv",
                 };
-                let path = dir.join(format!("{name}-{}.{ext}", tracks.len()));
+                // A track file keeps its own name (after its index), so that errors name it.
+                let own: String = field_file_name.chars().filter(|c| c.is_ascii_alphanumeric() || "_-.".contains(*c)).take(80).collect();
+                let path = match name.as_str() {
+                    "tracks" if !own.is_empty() => dir.join(format!("{}-{own}", tracks.len())),
+                    _ => dir.join(format!("{name}-{}.{ext}", tracks.len())),
+                };
                 std::fs::write(&path, &bytes).map_err(ApiError::internal)?;
                 match name.as_str() {
                     "fcd" => fcd = Some(path),
                     "tls" => tls = Some(path),
-                    "tracks" => tracks.push(path),
+                    "tracks" => {
+                        tracks.push(path);
+                        track_names.push(field_file_name);
+                    }
+                    "meta" => meta = Some(path),
                     _ => lights = Some(path),
                 }
             }
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights)")),
+            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, tracks, lights, meta)")),
         }
     }
     let site_id = site_id.ok_or_else(|| ApiError::invalid("site_id", "missing"))?;
     if !crate::registry::valid_id(&site_id) {
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
-    let format = format.ok_or_else(|| ApiError::invalid("format", "missing (sumo or sind)"))?;
-    let imported = match format {
+    let format = format.ok_or_else(|| ApiError::invalid("format", "missing (sumo, sind or interaction)"))?;
+    // The importer of the format, run on a blocking thread; its errors name the form field.
+    type Read = Box<dyn FnOnce() -> Result<Recording, (&'static str, ImportError)> + Send>;
+    let (read, main_field): (Read, &'static str) = match format {
         Format::Sumo => {
             let fcd = fcd.ok_or_else(|| ApiError::invalid("fcd", "missing: the SUMO FCD file (parquet or XML)"))?;
-            tokio::task::spawn_blocking(move || {
-                crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e))
-            })
-            .await
+            let read = move || crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e));
+            (Box::new(read) as Read, "fcd")
         }
         Format::Sind => {
             if tracks.is_empty() {
                 return Err(ApiError::invalid("tracks", "missing: at least one SinD track CSV"));
             }
-            tokio::task::spawn_blocking(move || {
-                crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map_err(|e| ("tracks", e))
-            })
-            .await
+            let read = move || crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map_err(|e| ("tracks", e));
+            (Box::new(read) as Read, "tracks")
+        }
+        Format::Interaction => {
+            if tracks.is_empty() {
+                return Err(ApiError::invalid("tracks", "missing: at least one track CSV (vehicle_tracks_NNN.csv)"));
+            }
+            let meta = meta.ok_or_else(|| ApiError::invalid("meta", "missing: the clips' meta_data.csv"))?;
+            let mut clips = Vec::with_capacity(tracks.len());
+            for (path, name) in tracks.into_iter().zip(&track_names) {
+                let id = interaction::clip_id(name).ok_or_else(|| {
+                    ApiError::invalid("tracks", format!("file name {name:?} does not end in its clip id (vehicle_tracks_000.csv)"))
+                })?;
+                clips.push((id, path));
+            }
+            let checks = if repair { RowChecks::KeepForRepair } else { RowChecks::Reject };
+            let read = move || {
+                let meta_name = meta.display().to_string();
+                interaction::read_recording(&site_id, &clips, &meta, checks)
+                    .map(|import| import.recording)
+                    .map_err(|e| (if e.location().source == meta_name { "meta" } else { "tracks" }, e))
+            };
+            (Box::new(read) as Read, "tracks")
         }
     };
+    let cfg = repair.then(RepairConfig::default);
+    let imported = tokio::task::spawn_blocking(move || repair::ingest(read()?, "upload", cfg).map_err(|e| (main_field, e))).await;
     let dir_text = dir.display().to_string();
     imported
         .map_err(ApiError::internal)?
