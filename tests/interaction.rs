@@ -52,11 +52,10 @@ fn set_cell(mut lines: Vec<String>, row: usize, column: &str, value: &str) -> Ve
     lines
 }
 
+/// Where a content error is (panics on an unreadable source).
 fn invalid_at(err: ImportError) -> Location {
-    match err {
-        ImportError::Invalid { at, .. } => at,
-        other => panic!("expected an Invalid error, got {other}"),
-    }
+    assert!(matches!(err, ImportError::Invalid { .. }), "expected an Invalid error, got {err}");
+    err.location().clone()
 }
 
 #[test]

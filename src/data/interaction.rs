@@ -39,7 +39,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::repair::RowChecks;
-use super::sind::{CsvFile, any_number};
+use super::sind::{CsvFile, any_number, number};
 use super::{AgentClass, DT_S, ImportError, Location, Recording, Sample, SignalMapping, Track};
 
 /// Seconds between the end of one clip and the start of the next where they would overlap.
@@ -140,8 +140,8 @@ fn read_meta(path: &Path) -> Result<Vec<ClipMeta>, ImportError> {
         let (row, line, record) = item?;
         let at = || Location::file_row(&name, row);
         let text = |c: usize| record.get(c).unwrap_or("").to_string();
-        let number = |c: usize| -> Result<f64, ImportError> {
-            match super::sind::number(&record, c, &headers[c], at, line)? {
+        let value = |c: usize| -> Result<f64, ImportError> {
+            match number(&record, c, &headers[c], at, line)? {
                 Some(v) => Ok(v),
                 None => Err(ImportError::invalid(at(), format!("column `{}` is empty (line {line})", headers[c]))),
             }
@@ -151,7 +151,7 @@ fn read_meta(path: &Path) -> Result<Vec<ClipMeta>, ImportError> {
             return Err(ImportError::invalid(at(), format!("empty or repeated clip id {id:?} (line {line})")));
         }
         if let Some(c) = c_rate
-            && number(c)? != 10.0
+            && value(c)? != 10.0
         {
             return Err(ImportError::invalid(at(), format!("frameRate_hz {:?} is not 10 (line {line})", text(c))));
         }
@@ -159,11 +159,11 @@ fn read_meta(path: &Path) -> Result<Vec<ClipMeta>, ImportError> {
         let start_s = wall_seconds(&date, &start).ok_or_else(|| {
             ImportError::invalid(at(), format!("date {date:?} / startTime {start:?} is not YYYY-MM-DD / H:M:S.fff (line {line})"))
         })?;
-        let duration_s = number(c_duration)?;
+        let duration_s = value(c_duration)?;
         if duration_s < 0.0 {
             return Err(ImportError::invalid(at(), format!("negative duration (line {line})")));
         }
-        let origin = (number(c_lat)?, number(c_lon)?);
+        let origin = (value(c_lat)?, value(c_lon)?);
         out.push(ClipMeta { id, row, wall_start: format!("{date} {start}"), start_s, duration_s, origin });
     }
     Ok(out)
@@ -192,11 +192,7 @@ fn read_clip(path: &Path, clip: &str, checks: RowChecks) -> Result<(Vec<Track>, 
         let at = || Location::row(&name, &id, row);
         let value = |c: Option<usize>| -> Result<Option<f64>, ImportError> {
             let Some(c) = c else { return Ok(None) };
-            let v = any_number(&record, c, &headers[c], at, line)?;
-            if strict && v.is_some_and(|v| !v.is_finite()) {
-                return Err(ImportError::invalid(at(), format!("column `{}` is not finite (line {line})", headers[c])));
-            }
-            Ok(v)
+            if strict { number(&record, c, &headers[c], at, line) } else { any_number(&record, c, &headers[c], at, line) }
         };
         let required = |c: usize| -> Result<f64, ImportError> {
             match value(Some(c))? {
