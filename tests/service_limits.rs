@@ -264,7 +264,7 @@ fn a_sumo_upload_registers_a_site_and_bad_uploads_name_the_part() {
     let tls = std::fs::read(fixtures.join("tls.xml")).unwrap();
     let key = format!("Bearer {KEY}");
     let post = |parts: &[(&str, Option<&str>, &[u8])]| {
-        let (ct, body) = multipart(parts);
+        let (ct, body) = common::multipart(parts);
         server.request("POST", "/v1/sites", &[("content-type", &ct), ("authorization", &key)], Some(&body))
     };
     let r = post(&[("site_id", None, b"sumo-small"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("tls", Some("tls.xml"), &tls)]);

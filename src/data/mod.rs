@@ -7,10 +7,13 @@
 pub mod atspm;
 pub mod clock;
 mod error;
+pub mod hints;
+pub mod interaction;
 pub mod interaction_signals;
 pub mod j2735;
 pub mod json;
 pub mod partition;
+pub mod repair;
 pub mod signals;
 pub mod sind;
 pub mod store;
