@@ -437,6 +437,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     use phaseshift::train::dataset::load_sites;
     use phaseshift::train::regimes::{Budget, Corpus, Regime, RunSpec, execute};
     let regime: Regime = args.regime.parse().map_err(anyhow::Error::msg)?;
+    if regime == Regime::Physics {
+        anyhow::bail!("--regime physics names the non-learned baselines the registry serves; there is nothing to train");
+    }
     let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset)
         .with_context(|| format!("unknown preset {}", args.preset))?;
     let sites = load_sites(&args.data, None)?;

@@ -11,6 +11,8 @@
 //!   [`target_seed`]`(s, j)`, so a request's trajectories do not depend on which other requests
 //!   share its batch.
 
+pub mod physics;
+
 use std::collections::HashSet;
 use std::sync::Arc;
 

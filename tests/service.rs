@@ -147,7 +147,8 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     let server = Server::start(data.path(), models.path(), &["--max-wait-ms", "300"]);
     let ready = server.get("/ready");
     assert_eq!(ready.status, 200, "{}", ready.text());
-    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 1);
+    let listed = server.get("/v1/checkpoints").json();
+    assert_eq!(listed.as_array().unwrap().iter().filter(|c| c["regime"] != "physics").count(), 1, "{listed}");
     let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
     assert!(routing["decisions"].as_array().unwrap().iter().all(|d| d["checkpoint_id"] == "pooled-test"), "{routing}");
 

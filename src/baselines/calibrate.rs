@@ -26,7 +26,8 @@
 //! run in parallel with rayon and each uses its own stream of the seed, so a seed gives the same
 //! draws on any number of threads. Reported: posterior mean, sd and 5/50/95 % quantiles of each
 //! parameter, per-chain acceptance rates, split R-hat and the multi-chain effective sample
-//! size per parameter. With the earlier 2,000 + 1,000 the chains had not mixed at s8 (split
+//! size per parameter, and up to [`POSTERIOR_DRAWS_KEPT`] thinned draws for the sampled IDM
+//! ([`super::sampled`]). With the earlier 2,000 + 1,000 the chains had not mixed at s8 (split
 //! R-hat 1.62) and s22 (2.51); with 6,000 + 2,000 every parameter's R-hat is ≤ 1.02 there
 //! (ESS ≥ 210), at 36 s (s8) and 407 s (s22, the densest site) of a loaded 2-core machine.
 
@@ -54,7 +55,7 @@ pub struct Prior {
 }
 
 /// Dimensions of the sampled vector: the five IDM parameters, then the noise scale σ.
-const DIM: usize = 6;
+pub const DIM: usize = 6;
 
 /// The priors, in (v0, s0, T, a, b, σ) order.
 pub const PRIORS: [Prior; DIM] = [
@@ -192,6 +193,22 @@ pub struct Calibration {
     pub config: CalibrationConfig,
     /// Sampler diagnostics.
     pub diagnostics: Diagnostics,
+    /// Up to [`POSTERIOR_DRAWS_KEPT`] kept draws of (v0, s0, T, a, b, σ) in natural units,
+    /// thinned evenly over every chain: what the sampled IDM candidate draws its parameter sets
+    /// from. Empty in a calibration stored before draws were kept.
+    #[serde(default)]
+    pub posterior_draws: Vec<[f64; DIM]>,
+}
+
+/// Most posterior draws a [`Calibration`] keeps (enough for 64 samples per request to use
+/// distinct parameter sets, small enough to store with the site).
+pub const POSTERIOR_DRAWS_KEPT: usize = 256;
+
+/// Up to `kept` of `draws` (log-parameter space), evenly spaced, in natural units.
+fn thinned_natural(draws: &[Vec<[f64; DIM]>], kept: usize) -> Vec<[f64; DIM]> {
+    let all: Vec<&[f64; DIM]> = draws.iter().flatten().collect();
+    let stride = all.len().div_ceil(kept.max(1)).max(1);
+    all.iter().step_by(stride).map(|x| std::array::from_fn(|d| x[d].exp())).collect()
 }
 
 /// One training window: its scene and the observed arc positions at the observation steps.
@@ -252,6 +269,7 @@ pub fn calibrate(
         posterior_mean: IdmParams::from_array(std::array::from_fn(|d| parameters[d].mean)),
         noise_sd_m: parameters[DIM - 1].mean,
         config: *config,
+        posterior_draws: thinned_natural(&chains.draws, POSTERIOR_DRAWS_KEPT),
         diagnostics: Diagnostics {
             chains: config.chains,
             warmup_iterations: config.warmup_iterations,

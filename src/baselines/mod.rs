@@ -9,7 +9,9 @@
 //! baselines::cv::predict(&scene, horizon_steps) -> Vec<Pose>
 //! baselines::idm::predict(&scene, &IdmParams, horizon_steps) -> Vec<Pose>
 //! baselines::calibrate::calibrate(&train_recording, &geometry, &CalibrationConfig)
-//!     -> Result<Calibration, CalibrationError>     // Calibration { posterior_mean: IdmParams, diagnostics, .. }
+//!     -> Result<Calibration, CalibrationError>     // Calibration { posterior_mean: IdmParams, posterior_draws, diagnostics, .. }
+//! baselines::sampled::sample(&scene, PhysicsModel, horizon_steps, samples, &mut rng)
+//!     -> SampledRollout                           // N trajectories with step densities and log-likelihoods
 //! ```
 //!
 //! `harmonizer` must be `Harmonizer::new(&recording, &SceneMap::from_geometry(&geometry, _), _)`:
@@ -52,6 +54,7 @@ pub mod cli;
 pub mod cv;
 pub mod idm;
 mod mcmc;
+pub mod sampled;
 
 use crate::data::windows::HISTORY_STEPS;
 use crate::data::{CanonicalSignal, DT_S, Recording, Sample};
@@ -66,6 +69,10 @@ pub const SCENE_CONTEXT_STEPS: usize = 100;
 pub const MATCH_POINTS: usize = 24;
 /// A track whose mean distance to every movement polyline exceeds this has no movement, metres.
 pub const MAX_MATCH_DISTANCE_M: f64 = 6.0;
+/// The movement id of a [`Scene::new_or_straight_ahead`] scene whose track matches no movement.
+pub const STRAIGHT_AHEAD: &str = "straight_ahead";
+/// Length of the straight-ahead lane, metres (farther than 10 s at any urban speed).
+pub const STRAIGHT_AHEAD_LENGTH_M: f64 = 1000.0;
 
 /// Why a scene could not be built for a (track, anchor).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -229,6 +236,19 @@ impl Scene {
         Scene::with_context_steps(recording, geometry, harmonizer, track, anchor, SCENE_CONTEXT_STEPS)
     }
 
+    /// [`Scene::new`] for a track that may match no movement (a served request sees only the
+    /// history: a queued car that has not moved matches none): such a track drives along
+    /// [`STRAIGHT_AHEAD`], a straight lane along its anchor heading with no stop line.
+    pub fn new_or_straight_ahead(
+        recording: &Recording,
+        geometry: &SiteGeometry,
+        harmonizer: &Harmonizer<'_>,
+        track: usize,
+        anchor: usize,
+    ) -> Result<Scene, SceneError> {
+        Scene::build(recording, geometry, harmonizer, track, anchor, SCENE_CONTEXT_STEPS, true)
+    }
+
     /// [`Scene::new`] with `context_steps` future steps of replayed context (calibration, which
     /// simulates only a few seconds, gathers less).
     pub fn with_context_steps(
@@ -238,6 +258,18 @@ impl Scene {
         track: usize,
         anchor: usize,
         context_steps: usize,
+    ) -> Result<Scene, SceneError> {
+        Scene::build(recording, geometry, harmonizer, track, anchor, context_steps, false)
+    }
+
+    fn build(
+        recording: &Recording,
+        geometry: &SiteGeometry,
+        harmonizer: &Harmonizer<'_>,
+        track: usize,
+        anchor: usize,
+        context_steps: usize,
+        straight_fallback: bool,
     ) -> Result<Scene, SceneError> {
         let ego = recording
             .tracks
@@ -264,14 +296,20 @@ impl Scene {
             })
             .collect::<Result<Vec<_>, SceneError>>()?;
 
-        let movement = assign_movement(geometry, samples)
-            .ok_or_else(|| SceneError::NoMovement { track_id: ego.id.clone() })?;
-        let lane = Lane::new(&movement.polyline).expect("validated geometry has lanes of two points");
         let at = [samples[anchor].x_m, samples[anchor].y_m];
+        let (movement_id, lane) = match assign_movement(geometry, samples) {
+            Some(m) => (m.id.clone(), Lane::new(&m.polyline).expect("validated geometry has lanes of two points")),
+            None if straight_fallback => {
+                let heading = history.last().expect("a history").pose.heading_rad;
+                let ahead = [at[0] + STRAIGHT_AHEAD_LENGTH_M * heading.cos(), at[1] + STRAIGHT_AHEAD_LENGTH_M * heading.sin()];
+                (STRAIGHT_AHEAD.to_string(), Lane::new(&[at, ahead]).expect("a lane of positive length"))
+            }
+            None => return Err(SceneError::NoMovement { track_id: ego.id.clone() }),
+        };
         let start_s_m = lane.project(at).0;
         let anchor_step = samples[anchor].step();
 
-        let line = geometry.stop_lines.iter().position(|l| l.movement_ids.iter().any(|m| m == &movement.id));
+        let line = geometry.stop_lines.iter().position(|l| l.movement_ids.iter().any(|m| m == &movement_id));
         let stop_line_s_m = line.map(|i| stop_line_arc_m(&lane, geometry.stop_lines[i].segment));
         let mut signal_by_step = Vec::new();
         if let Some(i) = line {
@@ -294,7 +332,7 @@ impl Scene {
             anchor_step,
             history,
             ego_half_length_m: half_length_m(ego.class),
-            movement_id: movement.id.clone(),
+            movement_id,
             lane,
             start_s_m,
             stop_line_s_m,

@@ -375,3 +375,126 @@ fn seeded_calibration_is_reproducible() {
     let err = calibrate(&rec, &geometry, &CalibrationConfig { chains: 1, ..config }).unwrap_err();
     assert!(err.to_string().starts_with("chains:"), "{err}");
 }
+
+// ---------------------------------------------------------------------- sampled baselines
+
+/// A car at 10 m/s along +x whose first 20 positions carry alternating ±`jitter_m` sensing
+/// noise (along x) and whose future is exact; its scene at sample 19.
+fn jittered_cruise(jitter_m: f64) -> (Recording, SiteGeometry, Scene) {
+    let geometry = straight_site(None);
+    let positions: Vec<P> = (0..140)
+        .map(|i| {
+            let e = if i < HISTORY_STEPS { jitter_m * if i % 2 == 0 { 1.0 } else { -1.0 } } else { 0.0 };
+            [-60.0 + 1.0 * i as f64 + e, 0.0]
+        })
+        .collect();
+    let rec = recording(vec![car("ego", 0, &positions, &[10.0; 140])], vec![]);
+    let s = scene(&rec, &geometry, 100);
+    (rec, geometry, s)
+}
+
+/// The scene's logged future poses of track 0 (positions as logged, heading +x).
+fn future(rec: &Recording, s: &Scene, horizon: usize) -> Vec<Pose> {
+    rec.tracks[0].samples[s.anchor + 1..=s.anchor + horizon]
+        .iter()
+        .map(|x| Pose { x_m: x.x_m, y_m: x.y_m, heading_rad: 0.0 })
+        .collect()
+}
+
+#[test]
+fn a_constant_velocity_track_gives_the_truth_a_higher_likelihood_than_a_perturbed_future() {
+    use sampled::{PhysicsModel, sample};
+    let (rec, _, s) = jittered_cruise(0.03);
+    let horizon = 20;
+    let rollout = sample(&s, PhysicsModel::ConstantAcceleration, horizon, 6, &mut ChaCha8Rng::seed_from_u64(1));
+    let truth = future(&rec, &s, horizon);
+    let last = s.current().pose;
+    let nll_truth = rollout.nll(&last, &truth);
+    // The same start, 12 m/s instead of 10; and the truth drifting 5 cm a step sideways.
+    let faster: Vec<Pose> = truth.iter().enumerate().map(|(k, p)| Pose { x_m: p.x_m + 0.2 * (k + 1) as f64, ..*p }).collect();
+    let drifting: Vec<Pose> = truth.iter().enumerate().map(|(k, p)| Pose { y_m: 0.05 * (k + 1) as f64, ..*p }).collect();
+    assert!(nll_truth.is_finite());
+    assert!(nll_truth + 1.0 < rollout.nll(&last, &faster), "truth {nll_truth}, faster {}", rollout.nll(&last, &faster));
+    assert!(nll_truth + 1.0 < rollout.nll(&last, &drifting), "truth {nll_truth}, drifting {}", rollout.nll(&last, &drifting));
+    // Each sample's log-likelihood is the sum of its own displacements' step log-densities.
+    for (traj, (steps, ll)) in rollout.trajectories.iter().zip(rollout.steps.iter().zip(&rollout.log_likelihood)) {
+        let mut prev = last;
+        let mut sum = 0.0;
+        for (pose, step) in traj.iter().zip(steps) {
+            let d = crate::model::batch::displacement(&prev, pose);
+            sum += step.log_prob([d[0] as f64, d[1] as f64]);
+            prev = *pose;
+        }
+        assert!((sum - ll).abs() < 1e-3 * ll.abs().max(1.0), "{sum} vs {ll}");
+    }
+    // The mean follows the lane at the fitted speed from where the car is.
+    assert!(rollout.steps[0].iter().all(|g| (g.mean_m[0] - 1.0).abs() < 1e-9 && g.mean_m[1].abs() < 1e-9));
+}
+
+#[test]
+fn samples_spread_as_the_stated_noise_model() {
+    use sampled::{MIN_STEP_SD_M, PhysicsModel, constant_acceleration_sd_m, sample};
+    let (_, _, s) = jittered_cruise(0.03);
+    let horizon = 50;
+    let n = 4000;
+    let rollout = sample(&s, PhysicsModel::ConstantAcceleration, horizon, n, &mut ChaCha8Rng::seed_from_u64(2));
+    let long_sd = constant_acceleration_sd_m(&s, horizon);
+    // Alternating ±3 cm makes every history step 1 m ± 6 cm: σ_r = 0.06·√(19/17); the step
+    // midpoints −1.85 … −0.05 s have mean −0.95 s and Σ(τ − τ̄)² = 5.7 s², so the first future
+    // step (τ = 0.05 s) has the variance σ_r²·(1 + 1/19 + 1/5.7).
+    let sigma_r = 0.06 * (19.0f64 / 17.0).sqrt();
+    let want_first = sigma_r * (1.0 + 1.0 / 19.0 + 1.0 / 5.7f64).sqrt();
+    assert!((long_sd[0] / want_first - 1.0).abs() < 1e-6, "{} vs {want_first}", long_sd[0]);
+    assert!(long_sd.windows(2).all(|w| w[1] > w[0]), "the prediction variance grows with the lead time");
+    let lateral = rollout.steps[0][0].sd_m[1];
+    assert_eq!(lateral, MIN_STEP_SD_M, "a history without lateral motion sits on the floor");
+    let sd = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+    };
+    // On a straight lane along +x the steps add up: the final position's spread is the root of
+    // the summed step variances, along and across.
+    let x_end: Vec<f64> = rollout.trajectories.iter().map(|t| t[horizon - 1].x_m).collect();
+    let y_end: Vec<f64> = rollout.trajectories.iter().map(|t| t[horizon - 1].y_m).collect();
+    let want_x = long_sd.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let want_y = lateral * (horizon as f64).sqrt();
+    assert!((sd(&x_end) / want_x - 1.0).abs() < 0.05, "x spread {} vs {want_x}", sd(&x_end));
+    assert!((sd(&y_end) / want_y - 1.0).abs() < 0.05, "y spread {} vs {want_y}", sd(&y_end));
+    // A noise-free history is held at the floor: the density stays finite.
+    let (rec, _, exact) = jittered_cruise(0.0);
+    let r = sample(&exact, PhysicsModel::ConstantAcceleration, 20, 2, &mut ChaCha8Rng::seed_from_u64(3));
+    assert!(r.steps[0].iter().all(|g| g.sd_m == [MIN_STEP_SD_M, MIN_STEP_SD_M]));
+    assert!(r.nll(&exact.current().pose, &future(&rec, &exact, 20)).is_finite());
+}
+
+#[test]
+fn the_sampled_idm_draws_parameter_sets_from_the_stored_posterior() {
+    use calibrate::POSTERIOR_DRAWS_KEPT;
+    use sampled::{MIN_STEP_SD_M, PhysicsModel, sample};
+    let (rec, geometry) = idm_world(&IdmParams::default(), 6.0, 0.1, 5);
+    let config = CalibrationConfig { windows: 40, warmup_iterations: 200, sample_iterations: 200, ..CalibrationConfig::default() };
+    let cal = calibrate(&rec, &geometry, &config).expect("calibrates");
+    // 4 chains × 200 kept iterations, thinned by 4.
+    assert_eq!(cal.posterior_draws.len(), 200);
+    assert!(cal.posterior_draws.len() <= POSTERIOR_DRAWS_KEPT);
+    let mean_v0 = cal.posterior_draws.iter().map(|d| d[0]).sum::<f64>() / 200.0;
+    let v0 = &cal.diagnostics.parameters[0];
+    assert!((mean_v0 - v0.mean).abs() < 0.5 * v0.sd.max(1e-3), "draws' v0 {mean_v0} vs posterior {}", v0.mean);
+    let model = PhysicsModel::idm(&cal).expect("draws kept");
+    let PhysicsModel::Idm { step_scale, .. } = model else { unreachable!("an IDM model") };
+    assert!((step_scale - 1.0 / 17.5f64.sqrt()).abs() < 1e-12, "observed at 5, 10, …, 30 steps");
+    // A window of the recording: each sample's along-lane sd is one draw's σ over √k̄.
+    let map = SceneMap::from_geometry(&geometry, 15.0);
+    let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
+    let s = (0..rec.tracks.len()).find_map(|t| Scene::new(&rec, &geometry, &h, t, 40).ok()).expect("a scene");
+    let r = sample(&s, model, 30, 8, &mut ChaCha8Rng::seed_from_u64(4));
+    for steps in &r.steps {
+        let sd = steps[0].sd_m[0];
+        assert!(cal.posterior_draws.iter().any(|d| ((d[5] * step_scale).max(MIN_STEP_SD_M) - sd).abs() < 1e-12), "{sd}");
+        assert!(steps.iter().all(|g| g.sd_m[0] == sd));
+    }
+    assert!(r.log_likelihood.iter().all(|ll| ll.is_finite()));
+    // A calibration stored before draws were kept gives no sampled IDM.
+    let old = calibrate::Calibration { posterior_draws: vec![], ..cal };
+    assert!(PhysicsModel::idm(&old).is_none());
+}

@@ -17,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::baselines::Scene;
+use crate::baselines::sampled::{self, PhysicsModel};
 use crate::data::partition::Split;
 use crate::harmonize::Pose;
 use crate::model::batch::displacement;
@@ -33,10 +34,11 @@ pub struct ScenarioResult {
     pub ade_m: Vec<f64>,
     /// Final displacement error of each sample, metres.
     pub fde_m: Vec<f64>,
-    /// Log-likelihood of each sample's own trajectory under the model (None for baselines).
+    /// Log-likelihood of each sample's own trajectory under the model (None for deterministic
+    /// baselines).
     pub sample_log_lik: Option<Vec<f64>>,
     /// Mean NLL of the ground-truth displacements with each sample's state fed back, over
-    /// samples and steps (None for baselines).
+    /// samples and steps (None for deterministic baselines).
     pub nll: Option<f64>,
 }
 
@@ -338,7 +340,18 @@ pub fn validation_metrics(
     if set.windows.is_empty() {
         return Ok(None);
     }
-    let cell = summarize(&evaluate_model(model, set, SAMPLES, seed, VALIDATION_CHUNK)?, None, seed);
+    Ok(Some(routing_metrics(&evaluate_model(model, set, SAMPLES, seed, VALIDATION_CHUNK)?, seed)))
+}
+
+/// [`validation_metrics`] of a sampled physics baseline ([`sampled`]): the same scenarios,
+/// [`SAMPLES`] samples each, the same metric keys, its NLL under the stated noise model.
+pub fn physics_validation_metrics(model: PhysicsModel<'_>, set: &ScenarioSet<'_>, seed: u64) -> Option<(BTreeMap<String, f64>, usize)> {
+    (!set.windows.is_empty()).then(|| routing_metrics(&evaluate_physics(set, model, SAMPLES, seed), seed))
+}
+
+/// The metrics routing reads of scored scenarios, with their count.
+fn routing_metrics(results: &[ScenarioResult], seed: u64) -> (BTreeMap<String, f64>, usize) {
+    let cell = summarize(results, None, seed);
     let mut metrics = BTreeMap::from([
         ("min_ade_m".to_string(), cell.min_ade),
         ("min_fde_m".to_string(), cell.min_fde),
@@ -349,7 +362,26 @@ pub fn validation_metrics(
     if let Some(nll) = cell.nll {
         metrics.insert("nll".into(), nll);
     }
-    Ok(Some((metrics, cell.scenarios)))
+    (metrics, cell.scenarios)
+}
+
+/// Samples a physics baseline `samples` times on every scenario (seeded per scenario), with
+/// each sample's log-likelihood and the NLL of the ground truth under the sampler's step
+/// densities (see [`sampled`]): the learned model's definitions.
+pub fn evaluate_physics(set: &ScenarioSet<'_>, model: PhysicsModel<'_>, samples: usize, seed: u64) -> Vec<ScenarioResult> {
+    set.scenes
+        .iter()
+        .enumerate()
+        .map(|(i, scene)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+            let rollout = sampled::sample(scene, model, set.horizon_steps, samples, &mut rng);
+            let truth = set.truth(i);
+            let mut result = ScenarioResult::from_trajectories(&rollout.trajectories, truth);
+            result.nll = Some(rollout.nll(&set.windows[i].poses[crate::data::windows::HISTORY_STEPS - 1], truth));
+            result.sample_log_lik = Some(rollout.log_likelihood);
+            result
+        })
+        .collect()
 }
 
 /// The rollout seed of `site`'s scenarios at `horizon_steps` under the global `seed`: the

@@ -21,6 +21,7 @@
 
 pub mod db;
 pub mod jobs;
+pub mod physics;
 pub mod routing;
 pub mod store;
 pub mod work;
@@ -341,6 +342,7 @@ impl Registry {
         let blobs = BlobStore::open(object_store_url, dir)?;
         let registry = Registry { db, blobs, dir: dir.to_path_buf() };
         registry.hash_legacy_checkpoints().await?;
+        registry.register_physics().await?;
         Ok(registry)
     }
 
@@ -476,7 +478,7 @@ impl Registry {
 
     /// Every checkpoint, oldest first.
     pub async fn checkpoints(&self) -> Result<Vec<CheckpointRecord>, RegistryError> {
-        let rows = sqlx::query("SELECT id, meta_json, base_path, weights_sha256 FROM checkpoints ORDER BY created_unix_s, id")
+        let rows = sqlx::query("SELECT id, regime, meta_json, base_path, weights_sha256 FROM checkpoints ORDER BY created_unix_s, id")
             .fetch_all(self.pool())
             .await?;
         rows.iter().map(checkpoint_from_row).collect()
@@ -484,7 +486,7 @@ impl Registry {
 
     /// Checkpoint `id`.
     pub async fn checkpoint(&self, id: &str) -> Result<Option<CheckpointRecord>, RegistryError> {
-        let row = sqlx::query("SELECT id, meta_json, base_path, weights_sha256 FROM checkpoints WHERE id = $1")
+        let row = sqlx::query("SELECT id, regime, meta_json, base_path, weights_sha256 FROM checkpoints WHERE id = $1")
             .bind(id)
             .fetch_optional(self.pool())
             .await?;
@@ -495,6 +497,9 @@ impl Registry {
     /// verified against the registered SHA-256 (fetched into this replica's cache from a remote
     /// store), the metadata written from the database beside them. A corrupted object is refused.
     pub async fn checkpoint_files(&self, record: &CheckpointRecord) -> Result<PathBuf, RegistryError> {
+        if record.regime == Regime::Physics {
+            return Err(RegistryError::Corrupt(format!("{} is a physics candidate: it has no weights", record.id)));
+        }
         let weights = self.blobs.verified_file(&format!("{}.safetensors", record.base_path), &record.weights_sha256).await?;
         let json = weights.with_extension("json");
         if !json.exists() {
@@ -685,13 +690,15 @@ impl Registry {
     }
 
     /// Recomputes `site`'s routing at every horizon of `policy` from the registered checkpoints
-    /// and stored evaluations, stores the decisions and returns them.
+    /// (the physics candidates among them, IDM only where the site's calibration kept posterior
+    /// draws) and stored evaluations, stores the decisions and returns them.
     pub async fn reroute(&self, site: &str, policy: &RoutingPolicy) -> Result<Vec<Decision>, RegistryError> {
         let checkpoints = self.checkpoints().await?;
         let evaluations = self.evaluations(site).await?;
+        let idm = self.idm_calibration(site).await?.is_some_and(|c| !c.posterior_draws.is_empty());
         let mut out = Vec::new();
         for &h in &policy.horizons_steps {
-            if let Some(decision) = routing::decide(site, h, &checkpoints, &evaluations, policy, now_unix_s()) {
+            if let Some(decision) = routing::decide(site, h, &checkpoints, &evaluations, idm, policy, now_unix_s()) {
                 self.put_decision(&decision).await?;
                 out.push(decision);
             }
@@ -724,6 +731,10 @@ async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
 
 fn checkpoint_from_row(row: &AnyRow) -> Result<CheckpointRecord, RegistryError> {
     let id: String = row.get("id");
+    if row.get::<String, _>("regime") == Regime::Physics.as_str() {
+        let meta = serde_json::from_str(row.get("meta_json")).map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
+        return Ok(physics::record(&id, meta));
+    }
     let meta: CheckpointMeta = serde_json::from_str(row.get("meta_json"))
         .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
     let extra: CheckpointExtra = serde_json::from_value(meta.extra.clone())

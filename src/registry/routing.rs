@@ -1,17 +1,20 @@
 //! The routing policy (paper: "Specialization signal", "Operational consolidation"): per site
-//! and horizon, choose among the pooled backbone, the leave-this-site-out (zero-shot) model and
-//! the site's fine-tuned specialists by one fixed validation objective, and flag the site for
-//! inspection when the best candidate's residual against the pooled model is large.
+//! and horizon, choose among the pooled backbone, the leave-this-site-out (zero-shot) model,
+//! the site's fine-tuned specialists and the physics baselines ([`super::physics`]: sampled
+//! constant velocity/acceleration everywhere, the sampled IDM where the site is calibrated) by
+//! one fixed validation objective, and flag the site for inspection when the best candidate's
+//! residual against the pooled model is large.
 //!
 //! A candidate competes only with validation evidence *at this site and horizon* (an
 //! [`Evaluation`]); without any, the site is served zero-shot by the newest pooled checkpoint.
+//! The physics candidates follow the same rule: before evidence, pooled serves.
 
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::{CheckpointRecord, Evaluation, Regime};
+use super::{CheckpointRecord, Evaluation, Regime, physics};
 
 /// The validation objective routing minimises.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
@@ -132,13 +135,16 @@ impl Decision {
     }
 }
 
-/// Decides which checkpoint serves `site` at `horizon_steps`. `None` when no checkpoint can
-/// serve it (no pooled checkpoint and no evaluated specialist).
+/// Decides which checkpoint serves `site` at `horizon_steps`; `idm_calibrated` says whether
+/// the site's IDM calibration kept posterior draws (without, [`physics::IDM_ID`] is no
+/// candidate and the reason says so). `None` when no checkpoint can serve it (no pooled
+/// checkpoint and no evaluated candidate).
 pub fn decide(
     site: &str,
     horizon_steps: u32,
     checkpoints: &[CheckpointRecord],
     evaluations: &[Evaluation],
+    idm_calibrated: bool,
     policy: &RoutingPolicy,
     now_unix_s: i64,
 ) -> Option<Decision> {
@@ -149,9 +155,12 @@ pub fn decide(
     let specialists = checkpoints.iter().filter(|c| {
         matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site)
     });
+    let physics_ok = |c: &&CheckpointRecord| c.regime == Regime::Physics && (c.id != physics::IDM_ID || idm_calibrated);
+    let physics = checkpoints.iter().filter(physics_ok);
     let candidates: Vec<Candidate> = pooled
         .into_iter()
         .chain(specialists)
+        .chain(physics)
         .map(|c| {
             let eval = evaluations
                 .iter()
@@ -172,16 +181,25 @@ pub fn decide(
         .filter_map(|c| c.objective_value.map(|v| (v, c)))
         .min_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.checkpoint_id.cmp(&b.1.checkpoint_id)));
     let objective = policy.objective.as_str();
-    let (chosen, reason) = match (best, pooled) {
+    let (chosen, mut reason) = match (best, pooled) {
         (Some((value, c)), _) => {
             let evaluated = candidates.iter().filter(|c| c.objective_value.is_some()).count();
-            (
-                c.checkpoint_id.clone(),
-                format!(
-                    "lowest validation {objective} ({value:.4}) among {evaluated} evaluated candidate(s) of {} at {horizon_steps} steps",
-                    candidates.len()
-                ),
-            )
+            let mut reason = format!(
+                "lowest validation {objective} ({value:.4}) among {evaluated} evaluated candidate(s) of {} at {horizon_steps} steps",
+                candidates.len()
+            );
+            if c.regime == Regime::Physics {
+                let learned = candidates
+                    .iter()
+                    .filter(|c| c.regime != Regime::Physics)
+                    .filter_map(|c| c.objective_value.map(|v| (v, &c.checkpoint_id)))
+                    .min_by(|a, b| a.0.total_cmp(&b.0));
+                reason += &match learned {
+                    Some((v, id)) => format!("; the physics baseline {} beats every learned candidate (best: {id}, {v:.4})", c.checkpoint_id),
+                    None => format!("; the physics baseline {} is the only evaluated candidate", c.checkpoint_id),
+                };
+            }
+            (c.checkpoint_id.clone(), reason)
         }
         (None, Some(p)) => (
             p.id.clone(),
@@ -189,6 +207,9 @@ pub fn decide(
         ),
         (None, None) => return None,
     };
+    if !idm_calibrated && checkpoints.iter().any(|c| c.regime == Regime::Physics && c.id == physics::IDM_ID) {
+        reason += &format!("; {} is no candidate: the site has no IDM calibration with posterior draws", physics::IDM_ID);
+    }
     let decision = Decision {
         site_id: site.to_string(),
         horizon_steps,
@@ -263,12 +284,12 @@ mod tests {
 
     #[test]
     fn an_unseen_site_is_served_by_the_newest_pooled_model() {
-        let d = decide("new", 50, &zoo(), &[], &RoutingPolicy::default(), 9).unwrap();
+        let d = decide("new", 50, &zoo(), &[], false, &RoutingPolicy::default(), 9).unwrap();
         assert_eq!(d.checkpoint_id, "pool");
         assert!(d.reason.contains("zero-shot"), "{}", d.reason);
         assert!(!d.domain_flag);
         assert_eq!(d.candidates.len(), 1);
-        assert!(decide("new", 50, &[], &[], &RoutingPolicy::default(), 9).is_none());
+        assert!(decide("new", 50, &[], &[], false, &RoutingPolicy::default(), 9).is_none());
     }
 
     #[test]
@@ -284,28 +305,67 @@ mod tests {
             eval("local-a", "a", 20, 0.1),
         ];
         let policy = RoutingPolicy::default();
-        let d20 = decide("a", 20, &zoo(), &evals, &policy, 0).unwrap();
+        let d20 = decide("a", 20, &zoo(), &evals, false, &policy, 0).unwrap();
         assert_eq!(d20.checkpoint_id, "ft-a");
         assert_eq!(d20.candidates.iter().map(|c| c.checkpoint_id.as_str()).collect::<Vec<_>>(), ["pool", "loso-a", "ft-a"]);
         assert!((d20.residual.unwrap() - 0.2).abs() < 1e-12);
         assert!(!d20.domain_flag);
-        let d100 = decide("a", 100, &zoo(), &evals, &policy, 0).unwrap();
+        let d100 = decide("a", 100, &zoo(), &evals, false, &policy, 0).unwrap();
         assert_eq!(d100.checkpoint_id, "pool");
         assert_eq!(d100.residual, Some(0.0));
         // Another objective picks by its own metric.
         let ade = RoutingPolicy { objective: Objective::MinAde, ..policy.clone() };
-        assert_eq!(decide("a", 20, &zoo(), &evals, &ade, 0).unwrap().objective, Objective::MinAde);
+        assert_eq!(decide("a", 20, &zoo(), &evals, false, &ade, 0).unwrap().objective, Objective::MinAde);
     }
 
     #[test]
     fn a_large_residual_against_pooled_flags_the_site() {
         let evals = vec![eval("pool", "a", 50, 3.0), eval("loso-a", "a", 50, 2.9), eval("ft-a", "a", 50, 2.0)];
         let policy = RoutingPolicy { domain_threshold: 0.5, ..RoutingPolicy::default() };
-        let d = decide("a", 50, &zoo(), &evals, &policy, 0).unwrap();
+        let d = decide("a", 50, &zoo(), &evals, false, &policy, 0).unwrap();
         assert_eq!(d.checkpoint_id, "ft-a");
         assert!(d.domain_flag, "{d:?}");
         assert!(d.reason.contains("domain diagnosis"));
         let lax = RoutingPolicy { domain_threshold: 1.5, ..policy };
-        assert!(!decide("a", 50, &zoo(), &evals, &lax, 0).unwrap().domain_flag);
+        assert!(!decide("a", 50, &zoo(), &evals, false, &lax, 0).unwrap().domain_flag);
+    }
+
+    #[test]
+    fn a_physics_baseline_that_beats_the_learned_candidates_serves_and_keeps_its_evidence() {
+        let mut zoo = zoo();
+        zoo.push(crate::registry::physics::record(physics::CV_ID, serde_json::Value::Null));
+        zoo.push(crate::registry::physics::record(physics::IDM_ID, serde_json::Value::Null));
+        let evals = vec![
+            eval("pool", "a", 20, 1.0),
+            eval("ft-a", "a", 20, 0.8),
+            eval(physics::CV_ID, "a", 20, 0.3),
+            eval(physics::IDM_ID, "a", 20, 0.1),
+            eval("pool", "a", 50, 1.0),
+            eval(physics::CV_ID, "a", 50, 1.5),
+        ];
+        let policy = RoutingPolicy::default();
+        // Calibrated: IDM competes and wins at 20 steps; at 50 the pooled model beats CV.
+        let d = decide("a", 20, &zoo, &evals, true, &policy, 7).unwrap();
+        assert_eq!(d.checkpoint_id, physics::IDM_ID);
+        assert!(d.reason.contains("physics baseline physics-idm beats every learned candidate (best: ft-a, 0.8000)"), "{}", d.reason);
+        let idm = d.candidates.iter().find(|c| c.checkpoint_id == physics::IDM_ID).unwrap();
+        assert_eq!((idm.regime, idm.objective_value, idm.windows), (Regime::Physics, Some(0.1), 100));
+        assert_eq!(idm.evidence_source.as_deref(), Some("evaluate_job"));
+        assert!((d.residual.unwrap() - 0.9).abs() < 1e-12 && d.domain_flag, "{d:?}");
+        assert_eq!(d.decided_unix_s, 7);
+        assert_eq!(decide("a", 50, &zoo, &evals, true, &policy, 0).unwrap().checkpoint_id, "pool");
+        // Not calibrated: IDM is no candidate, whatever its stale evidence says; CV wins.
+        let d = decide("a", 20, &zoo, &evals, false, &policy, 0).unwrap();
+        assert_eq!(d.checkpoint_id, physics::CV_ID);
+        assert!(d.candidates.iter().all(|c| c.checkpoint_id != physics::IDM_ID));
+        assert!(d.reason.contains("physics-idm is no candidate: the site has no IDM calibration"), "{}", d.reason);
+        // minADE picks by its own metric (0.1 × nll here): still CV.
+        let ade = RoutingPolicy { objective: Objective::MinAde, ..policy.clone() };
+        assert_eq!(decide("a", 20, &zoo, &evals, false, &ade, 0).unwrap().checkpoint_id, physics::CV_ID);
+        // Without evidence at the site, the pooled model serves: physics is not the default.
+        let d = decide("new", 20, &zoo, &evals, true, &policy, 0).unwrap();
+        assert_eq!(d.checkpoint_id, "pool");
+        assert!(d.reason.contains("zero-shot"), "{}", d.reason);
+        assert_eq!(d.candidates.len(), 3, "pooled and both physics candidates, none evaluated");
     }
 }

@@ -56,7 +56,12 @@ fn shipped_models_import_once_and_feed_routing() {
         drop(reg);
         let reg = Registry::open(data.path()).await.unwrap();
         assert_eq!(reg.import_shipped(models.path()).await.unwrap(), ImportReport::default());
-        assert_eq!(reg.checkpoints().await.unwrap().len(), 2);
+        let all = reg.checkpoints().await.unwrap();
+        assert_eq!(all.iter().filter(|c| c.regime != Regime::Physics).count(), 2);
+        // The physics candidates are registered on every start, once, without weights.
+        let physics: Vec<&str> = all.iter().filter(|c| c.regime == Regime::Physics).map(|c| c.id.as_str()).collect();
+        assert_eq!(physics, [physics::CV_ID, physics::IDM_ID]);
+        assert!(reg.checkpoint_files(&all[0]).await.unwrap_err().to_string().contains("no weights"));
         // Checkpoints are immutable.
         let weights = std::fs::read(models.path().join("ft-a.safetensors")).unwrap();
         let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(models.path().join("ft-a.json")).unwrap()).unwrap();
@@ -125,7 +130,7 @@ fn a_checkpoint_without_a_regime_is_refused() {
         let reg = Registry::open(data.path()).await.unwrap();
         let err = reg.import_shipped(models.path()).await.unwrap_err();
         assert!(err.to_string().contains("regime"), "{err}");
-        assert!(reg.checkpoints().await.unwrap().is_empty());
+        assert!(reg.checkpoints().await.unwrap().iter().all(|c| c.regime == Regime::Physics));
     });
 }
 

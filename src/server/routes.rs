@@ -81,7 +81,8 @@ pub struct Readiness {
 pub async fn ready(State(state): St) -> Response {
     // A probe must answer fast: a registry that does not answer within 2 s is not ready.
     let registry_ok = tokio::time::timeout(std::time::Duration::from_secs(2), state.registry.ping()).await.unwrap_or(false);
-    let checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
+    let mut checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
+    checkpoints.retain(|c| c.regime != Regime::Physics);
     let mut reasons = Vec::new();
     if !registry_ok {
         reasons.push("the registry (database or object store) does not answer".to_string());
@@ -494,7 +495,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         .checkpoint(&decision.checkpoint_id)
         .await?
         .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
-    let batcher = batcher_for(&state, &checkpoint).await?;
+    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(&state, &checkpoint).await?) };
     let map = scene_map(&state, &site).await?;
     let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
     let history_steps = checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize;
@@ -505,11 +506,14 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         .map_err(ApiError::internal)?
         .map_err(|e| ApiError::invalid(e.field, e.message))?;
     let seed = prepared.seed;
-    let targets = batcher.predict(prepared, deadline).await.map_err(|e| match e {
-        BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
-        BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
-        BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
-    })?;
+    let targets = match batcher {
+        None => predict_physics(&state, &site, &checkpoint.id, prepared).await?,
+        Some(batcher) => batcher.predict(prepared, deadline).await.map_err(|e| match e {
+            BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
+            BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
+            BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
+        })?,
+    };
     Ok(Json(PredictResponse {
         site_id: site.id,
         horizon_steps,
@@ -523,6 +527,19 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         },
         targets,
     }))
+}
+
+/// Samples `prepared` with physics candidate `id` at `site` (its IDM calibration read when needed).
+async fn predict_physics(state: &AppState, site: &SiteRecord, id: &str, prepared: predict::Prepared) -> AppResult<Vec<TargetOutput>> {
+    let calibration = if id == registry::physics::IDM_ID { state.registry.idm_calibration(&site.id).await? } else { None };
+    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("ready site without geometry"))?;
+    let id = id.to_string();
+    tokio::task::spawn_blocking(move || {
+        let model = registry::physics::sampler(&id, calibration.as_ref()).map_err(ApiError::internal)?;
+        predict::physics::run(&prepared, &geometry, model).map_err(|e| ApiError::invalid(e.field, e.message))
+    })
+    .await
+    .map_err(ApiError::internal)?
 }
 
 /// Parses a JSON value (job parameters) as `T`, naming the offending field under `prefix`.

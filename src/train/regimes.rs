@@ -39,6 +39,8 @@ pub enum Regime {
     Scratch,
     /// A fixed-budget site mixture of the sweep.
     Mixture,
+    /// A non-learned physics baseline served as a candidate (CV/CA, calibrated IDM); never trained.
+    Physics,
 }
 
 impl Regime {
@@ -51,6 +53,7 @@ impl Regime {
             Regime::FineTuned => "fine_tuned",
             Regime::Scratch => "scratch",
             Regime::Mixture => "mixture",
+            Regime::Physics => "physics",
         }
     }
 }
@@ -59,7 +62,7 @@ impl std::str::FromStr for Regime {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         serde_json::from_value(serde_json::Value::String(s.to_string()))
-            .map_err(|_| format!("unknown regime {s:?} (local, pooled, zero_shot, fine_tuned, scratch, mixture)"))
+            .map_err(|_| format!("unknown regime {s:?} (local, pooled, zero_shot, fine_tuned, scratch, mixture, physics)"))
     }
 }
 
