@@ -9,7 +9,7 @@ mod common;
 use std::time::Duration;
 
 use common::{LANE_SITE, Server, lane_geometry, lane_history, lane_predict_request};
-use phaseshift::data::{AgentClass, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
+use phaseshift::data::{AgentClass, Recording, Sample, SignalChange, SignalLog, Track};
 use phaseshift::geometry::SiteGeometry;
 use phaseshift::registry::Registry;
 use serde_json::json;
@@ -85,6 +85,7 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
     let routing = server.get(&format!("/v1/sites/{LANE_SITE}/routing")).json();
     let decisions = routing["decisions"].as_array().unwrap();
     let d20 = decisions.iter().find(|d| d["horizon_steps"] == 20).unwrap();
+    eprintln!("routing at 20 steps: {} ({})", d20["checkpoint_id"], d20["reason"]);
     assert_eq!(d20["checkpoint_id"], "physics-cv", "{d20}");
     assert!(d20["reason"].as_str().unwrap().contains("the physics baseline physics-cv beats every learned candidate (best: pooled-lane"), "{d20}");
     let candidates = d20["candidates"].as_array().unwrap();

@@ -106,9 +106,9 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     let mut replicas = vec![("replica-a", a), ("replica-b", b)];
     for (_, r) in &replicas {
         assert_eq!(r.get("/ready").status, 200, "{}", r.get("/ready").text());
-        let checkpoints = r.get("/v1/checkpoints").json();
-        assert_eq!(checkpoints.as_array().unwrap().len(), 1, "{checkpoints}");
-        assert_eq!(checkpoints[0]["weights_sha256"].as_str().unwrap().len(), 64, "{checkpoints}");
+        let checkpoints = common::learned_checkpoints(&r.get("/v1/checkpoints").json());
+        assert_eq!(checkpoints.len(), 1, "{checkpoints:?}");
+        assert_eq!(checkpoints[0]["weights_sha256"].as_str().unwrap().len(), 64, "{checkpoints:?}");
     }
 
     // A site registered on one replica is predicted on the other.

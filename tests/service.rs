@@ -147,8 +147,7 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     let server = Server::start(data.path(), models.path(), &["--max-wait-ms", "300"]);
     let ready = server.get("/ready");
     assert_eq!(ready.status, 200, "{}", ready.text());
-    let listed = server.get("/v1/checkpoints").json();
-    assert_eq!(listed.as_array().unwrap().iter().filter(|c| c["regime"] != "physics").count(), 1, "{listed}");
+    assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 1);
     let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
     assert!(routing["decisions"].as_array().unwrap().iter().all(|d| d["checkpoint_id"] == "pooled-test"), "{routing}");
 
@@ -180,35 +179,8 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     eprintln!("held-out {served} cases, 2 s: minADE(6) {model_ade:.3} m, constant velocity ADE {cv_ade:.3} m, observed NLL {nll:.3}");
     assert!(model_ade < cv_ade, "minADE {model_ade} vs constant velocity {cv_ade}");
 
-    // 5. An evaluation job scores the checkpoint on the validation interval of the site's tracks
-    // (their last 20 %, 96 s here: long enough for 2-s and 5-s scenarios, too short for a track
-    // to hold a 10-s one); routing then rests on it where it exists.
-    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "max_windows": 32}}));
-    assert_eq!(r.status, 202, "{}", r.text());
-    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
-    assert_eq!(job["state"], "succeeded", "{job}");
-    let evaluations = job["result"]["evaluations"].as_array().unwrap();
-    let horizons: Vec<u64> = evaluations.iter().map(|e| e["horizon_steps"].as_u64().unwrap()).collect();
-    assert!(horizons.starts_with(&[20, 50]), "{job}");
-    for e in evaluations {
-        for metric in ["nll", "min_ade_m", "min_fde_m"] {
-            assert!(e["metrics"][metric].as_f64().unwrap().is_finite(), "{e}");
-        }
-        assert!(e["windows"].as_u64().unwrap() > 0, "{e}");
-    }
-    eprintln!("validation, 2 s: {}", evaluations[0]["metrics"]);
-    let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
-    for d in routing["decisions"].as_array().unwrap() {
-        if horizons.contains(&d["horizon_steps"].as_u64().unwrap()) {
-            assert!(d["reason"].as_str().unwrap().contains("lowest validation nll"), "{d}");
-            assert_eq!(d["candidates"][0]["evidence_source"], "evaluate_job", "{d}");
-            assert!(d["candidates"][0]["objective_value"].as_f64().unwrap().is_finite());
-        } else {
-            assert!(d["reason"].as_str().unwrap().contains("no validation evidence"), "{d}");
-        }
-    }
-
-    // 6. Concurrent predicts are batched, and equal the same requests served alone.
+    // 5. Concurrent predicts are batched, and equal the same requests served alone (while the
+    // pooled model serves: after the evaluation below a physics candidate may win the site).
     let before = server.get("/metrics").text();
     let batch: Vec<Value> = cases.iter().take(6).map(|(r, _)| r.clone()).collect();
     let concurrent: Vec<Value> = std::thread::scope(|s| {
@@ -225,6 +197,37 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
         let alone = server.post("/v1/predict", request).json();
         for (a, b) in trajectories(answer).iter().flatten().zip(trajectories(&alone).iter().flatten()) {
             assert!((a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4, "batched {a:?} vs alone {b:?}");
+        }
+    }
+
+    // 6. An evaluation job scores the checkpoint on the validation interval of the site's tracks
+    // (their last 20 %, 96 s here: long enough for 2-s and 5-s scenarios, too short for a track
+    // to hold a 10-s one); routing then rests on it where it exists.
+    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "max_windows": 32}}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let evaluations = job["result"]["evaluations"].as_array().unwrap();
+    let horizons: Vec<u64> = evaluations.iter().map(|e| e["horizon_steps"].as_u64().unwrap()).collect();
+    assert!(horizons.starts_with(&[20, 50]), "{job}");
+    for e in evaluations {
+        for metric in ["nll", "min_ade_m", "min_fde_m"] {
+            assert!(e["metrics"][metric].as_f64().unwrap().is_finite(), "{e}");
+        }
+        assert!(e["windows"].as_u64().unwrap() > 0, "{e}");
+    }
+    for e in evaluations {
+        eprintln!("validation, {} at {} steps: {}", e["checkpoint_id"], e["horizon_steps"], e["metrics"]);
+    }
+    let routing = server.get(&format!("/v1/sites/{SITE}/routing")).json();
+    for d in routing["decisions"].as_array().unwrap() {
+        eprintln!("routing at {} steps: {} ({})", d["horizon_steps"], d["checkpoint_id"], d["reason"]);
+        if horizons.contains(&d["horizon_steps"].as_u64().unwrap()) {
+            assert!(d["reason"].as_str().unwrap().contains("lowest validation nll"), "{d}");
+            assert_eq!(d["candidates"][0]["evidence_source"], "evaluate_job", "{d}");
+            assert!(d["candidates"][0]["objective_value"].as_f64().unwrap().is_finite());
+        } else {
+            assert!(d["reason"].as_str().unwrap().contains("no validation evidence"), "{d}");
         }
     }
 }

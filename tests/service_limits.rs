@@ -157,8 +157,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let server = Server::start(data.path(), models.path(), &[]);
     assert_eq!(server.get(&format!("/v1/sites/{SITE}")).json()["status"], "ready");
     assert!(server.get("/v1/sites/big").status == 200);
-    let checkpoints = server.get("/v1/checkpoints").json();
-    assert_eq!(checkpoints.as_array().unwrap().len(), 1);
+    assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 1);
     assert_eq!(std::fs::read_dir(data.path().join("checkpoints")).unwrap().count(), checkpoints_before);
     let job = server.wait_job(&job_id, Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
@@ -223,7 +222,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let job = server.wait_job(&cancel_id, Duration::from_secs(60));
     assert_eq!(job["state"], "cancelled", "{job}");
     assert!(!data.path().join("jobs").join(&cancel_id).exists(), "the run directory is removed");
-    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 2, "the pooled model and one specialist");
+    assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 2, "the pooled model and one specialist");
 }
 
 /// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models

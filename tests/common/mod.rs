@@ -280,3 +280,9 @@ pub fn train_tiny(
     }
     save_checkpoint(&dir.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, extra)).unwrap();
 }
+
+/// The learned checkpoints of a `/v1/checkpoints` answer: the physics candidates (regime
+/// `physics`, registered on every start) left out.
+pub fn learned_checkpoints(listed: &Value) -> Vec<Value> {
+    listed.as_array().expect("a list").iter().filter(|c| c["regime"] != "physics").cloned().collect()
+}
