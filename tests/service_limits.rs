@@ -208,6 +208,19 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let idm = &server.get("/v1/sites/big").json()["idm"];
     assert!(idm["posterior_mean"]["v0_mps"].as_f64().unwrap() > 0.0, "{idm}");
     assert!(idm["max_r_hat"].as_f64().unwrap().is_finite(), "{idm}");
+    // It keeps posterior draws: the sampled IDM is scored there and becomes a routing candidate.
+    let params = json!({"site_id": "big", "checkpoint_ids": ["physics-idm"], "horizons_steps": [20], "max_windows": 8});
+    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": params}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let evaluation = &job["result"]["evaluations"][0];
+    assert_eq!(evaluation["checkpoint_id"], "physics-idm", "{job}");
+    assert!(evaluation["metrics"]["nll"].as_f64().unwrap().is_finite(), "{evaluation}");
+    let routing = server.get("/v1/sites/big/routing").json();
+    let d20 = routing["decisions"].as_array().unwrap().iter().find(|d| d["horizon_steps"] == 20).unwrap();
+    assert!(d20["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == "physics-idm" && c["objective_value"].is_f64()), "{d20}");
+    assert!(!d20["reason"].as_str().unwrap().contains("physics-idm is no candidate"), "{d20}");
 
     // A running fine-tune stops at its next update when cancelled, leaving nothing behind.
     let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "validation_windows": 8, "max_epochs": 1000, "patience_epochs": 1000}}));
