@@ -157,8 +157,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let server = Server::start(data.path(), models.path(), &[]);
     assert_eq!(server.get(&format!("/v1/sites/{SITE}")).json()["status"], "ready");
     assert!(server.get("/v1/sites/big").status == 200);
-    let checkpoints = server.get("/v1/checkpoints").json();
-    assert_eq!(checkpoints.as_array().unwrap().len(), 1);
+    assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 1);
     assert_eq!(std::fs::read_dir(data.path().join("checkpoints")).unwrap().count(), checkpoints_before);
     let job = server.wait_job(&job_id, Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
@@ -209,6 +208,19 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let idm = &server.get("/v1/sites/big").json()["idm"];
     assert!(idm["posterior_mean"]["v0_mps"].as_f64().unwrap() > 0.0, "{idm}");
     assert!(idm["max_r_hat"].as_f64().unwrap().is_finite(), "{idm}");
+    // It keeps posterior draws: the sampled IDM is scored there and becomes a routing candidate.
+    let params = json!({"site_id": "big", "checkpoint_ids": ["physics-idm"], "horizons_steps": [20], "max_windows": 8});
+    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": params}));
+    assert_eq!(r.status, 202, "{}", r.text());
+    let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let evaluation = &job["result"]["evaluations"][0];
+    assert_eq!(evaluation["checkpoint_id"], "physics-idm", "{job}");
+    assert!(evaluation["metrics"]["nll"].as_f64().unwrap().is_finite(), "{evaluation}");
+    let routing = server.get("/v1/sites/big/routing").json();
+    let d20 = routing["decisions"].as_array().unwrap().iter().find(|d| d["horizon_steps"] == 20).unwrap();
+    assert!(d20["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == "physics-idm" && c["objective_value"].is_f64()), "{d20}");
+    assert!(!d20["reason"].as_str().unwrap().contains("physics-idm is no candidate"), "{d20}");
 
     // A running fine-tune stops at its next update when cancelled, leaving nothing behind.
     let r = server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": "big", "windows": 64, "validation_windows": 8, "max_epochs": 1000, "patience_epochs": 1000}}));
@@ -223,7 +235,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let job = server.wait_job(&cancel_id, Duration::from_secs(60));
     assert_eq!(job["state"], "cancelled", "{job}");
     assert!(!data.path().join("jobs").join(&cancel_id).exists(), "the run directory is removed");
-    assert_eq!(server.get("/v1/checkpoints").json().as_array().unwrap().len(), 2, "the pooled model and one specialist");
+    assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 2, "the pooled model and one specialist");
 }
 
 /// Not a test: writes an untrained checkpoint of the `cpu` preset (the size the shipped models
