@@ -38,6 +38,7 @@ use crate::baselines::calibrate::Calibration;
 use crate::baselines::idm::IdmParams;
 use crate::data::Recording;
 use crate::geometry::SiteGeometry;
+use crate::geometry::geo::GeoOrigin;
 use crate::model::CheckpointMeta;
 
 pub use db::{Backend, Db};
@@ -232,6 +233,8 @@ pub struct SiteRecord {
     pub updated_unix_s: i64,
     /// The latest IDM calibration of the site (a `calibrate_idm` job), if any.
     pub idm: Option<SiteIdm>,
+    /// The WGS84 origin of the site frame (east-north metres at it), when georeferenced.
+    pub origin: Option<GeoOrigin>,
     /// Object-store key of the stored recording.
     #[serde(skip)]
     pub recording_path: Option<String>,
@@ -525,6 +528,27 @@ impl Registry {
         Ok(())
     }
 
+    /// Registers the new site `geometry.site_id` as ready with its geometry and WGS84 origin (a
+    /// map or an uploaded geometry). Returns false, storing nothing, when the site exists.
+    pub async fn add_ready_site(&self, geometry: &SiteGeometry, origin: Option<GeoOrigin>, source: &str) -> Result<bool, RegistryError> {
+        let json = serde_json::to_string(geometry).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+        let now = now_unix_s();
+        let inserted = sqlx::query(
+            "INSERT INTO sites (id, status, geometry_json, source, origin_lat_deg, origin_lon_deg, created_unix_s, updated_unix_s)
+             VALUES ($1, 'ready', $2, $3, $4, $5, $6, $7) ON CONFLICT(id) DO NOTHING",
+        )
+        .bind(&geometry.site_id)
+        .bind(json)
+        .bind(source)
+        .bind(origin.map(|o| o.lat_deg))
+        .bind(origin.map(|o| o.lon_deg))
+        .bind(now)
+        .bind(now)
+        .execute(self.pool())
+        .await?;
+        Ok(inserted.rows_affected() == 1)
+    }
+
     /// Registers site `recording.site_id` as inducing: stores its recording (atomically) for the
     /// induction job. Returns false, storing nothing, when the site exists.
     pub async fn add_inducing_site(&self, recording: &Recording) -> Result<bool, RegistryError> {
@@ -550,6 +574,17 @@ impl Registry {
             }
         }
         Ok(inserted)
+    }
+
+    /// Records the WGS84 origin of site `id`'s frame (kept when tracks later refine its geometry).
+    pub async fn set_site_origin(&self, id: &str, origin: GeoOrigin) -> Result<(), RegistryError> {
+        sqlx::query("UPDATE sites SET origin_lat_deg = $1, origin_lon_deg = $2 WHERE id = $3")
+            .bind(origin.lat_deg)
+            .bind(origin.lon_deg)
+            .bind(id)
+            .execute(self.pool())
+            .await?;
+        Ok(())
     }
 
     /// Marks site `id`'s induction as failed with `error`.
@@ -760,8 +795,13 @@ fn site_from_row(row: &AnyRow) -> Result<SiteRecord, RegistryError> {
             Ok::<_, RegistryError>(SiteIdm::new(&calibration, &row.get::<String, _>("idm_job_id"), row.get("idm_unix_s")))
         })
         .transpose()?;
+    let origin = match (row.get::<Option<f64>, _>("origin_lat_deg"), row.get::<Option<f64>, _>("origin_lon_deg")) {
+        (Some(lat_deg), Some(lon_deg)) => Some(GeoOrigin { lat_deg, lon_deg }),
+        _ => None,
+    };
     Ok(SiteRecord {
         idm,
+        origin,
         status: SiteStatus::parse(row.get("status"))?,
         source: row.get("source"),
         geometry,

@@ -204,3 +204,24 @@ fn a_claim_is_exclusive_and_a_lapsed_lease_moves_the_job_to_another_replica() {
         assert!(failed.error.unwrap().contains("giving up"));
     });
 }
+
+#[test]
+fn a_site_keeps_its_origin_across_reopening_and_re_induction() {
+    let data = tempfile::tempdir().unwrap();
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        let geometry = SiteGeometry::from_json(geometry_json("geo").as_bytes()).unwrap();
+        let origin = GeoOrigin { lat_deg: 39.5952649, lon_deg: -105.0914122 };
+        assert!(reg.add_ready_site(&geometry, Some(origin), "map").await.unwrap());
+        assert!(!reg.add_ready_site(&geometry, None, "map").await.unwrap(), "a second registration stores nothing");
+        assert!(reg.add_ready_site(&SiteGeometry { site_id: "plain".into(), ..geometry.clone() }, None, "uploaded").await.unwrap());
+        drop(reg);
+        let reg = Registry::open(data.path()).await.unwrap();
+        let site = reg.site("geo").await.unwrap().unwrap();
+        assert_eq!((site.status, site.source.as_str(), site.origin), (SiteStatus::Ready, "map", Some(origin)));
+        assert_eq!(reg.site("plain").await.unwrap().unwrap().origin, None);
+        // Tracks refining the geometry later replace it and keep the origin.
+        reg.put_site_geometry(&geometry, "induced").await.unwrap();
+        assert_eq!(reg.site("geo").await.unwrap().unwrap().origin, Some(origin));
+    });
+}
