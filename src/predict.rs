@@ -95,6 +95,20 @@ pub struct PredictRequest {
     /// Replayed context.
     #[serde(default)]
     pub context: ContextInput,
+    /// Answer format: `json` (default) or `geojson` (RFC 7946 in WGS84, for a site with an
+    /// origin); `Accept: application/geo+json` asks for GeoJSON too.
+    #[serde(default)]
+    pub format: Option<AnswerFormat>,
+}
+
+/// The shape of a prediction answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AnswerFormat {
+    /// The JSON answer, site frame.
+    Json,
+    /// A GeoJSON FeatureCollection, WGS84.
+    Geojson,
 }
 
 /// A request that failed validation: the offending field (a JSON path) and why.

@@ -8,7 +8,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{KEY, Server, lane_geometry as geometry, lane_history as history, lane_predict_request as valid};
+use common::{KEY, Server, lane_geometry as geometry, lane_history as history, lane_predict_request as valid, multipart};
 use serde_json::{Value, json};
 
 const SITE: &str = common::LANE_SITE;
@@ -252,25 +252,6 @@ fn write_fixture_site() {
     let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
     recording.site_id = "big".into();
     std::fs::write(path, serde_json::to_vec(&json!({"site_id": "big", "recording": recording})).unwrap()).unwrap();
-}
-
-/// A `multipart/form-data` body of `(name, file name, bytes)` parts.
-fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
-    let boundary = "phaseshift-test-boundary-7d1f";
-    let mut body = Vec::new();
-    for (name, file, bytes) in parts {
-        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
-        match file {
-            Some(f) => body.extend_from_slice(
-                format!("Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes(),
-            ),
-            None => body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes()),
-        }
-        body.extend_from_slice(bytes);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
 }
 
 #[test]

@@ -8,6 +8,7 @@
 pub mod auth;
 pub mod batcher;
 pub mod error;
+pub mod geojson;
 pub mod openapi;
 pub mod routes;
 pub mod upload;

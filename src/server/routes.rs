@@ -4,7 +4,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::{Path, Request, State};
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -14,9 +14,11 @@ use utoipa::ToSchema;
 use super::auth::ApiKey;
 use super::batcher::{BatchError, Batcher};
 use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
+use super::geojson;
 use super::{AppState, Health};
 use crate::data::{ImportError, Recording};
 use crate::geometry::SiteGeometry;
+use crate::geometry::geo::GeoOrigin;
 use crate::harmonize::HarmonizeConfig;
 use crate::harmonize::map::SceneMap;
 use crate::predict::{self, PredictRequest, TargetOutput};
@@ -123,6 +125,9 @@ pub struct RegisterSite {
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub recording: Option<serde_json::Value>,
+    /// The WGS84 origin of the site frame (metres east and north of it), for GeoJSON answers.
+    #[serde(default)]
+    pub origin: Option<GeoOrigin>,
 }
 
 /// Answer of a registration.
@@ -152,10 +157,11 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
     }
 }
 
-/// Registers a site: JSON `{site_id, geometry}` (ready at once) or `{site_id, recording}`
-/// (a job induces the geometry), or a `multipart/form-data` upload of SUMO (`format=sumo`,
-/// files `fcd` and optional `tls`) or SinD (`format=sind`, files `tracks` (repeatable) and
-/// optional `lights`) files with a `site_id` field.
+/// Registers a site: JSON `{site_id, geometry, origin?}` (ready at once) or `{site_id,
+/// recording, origin?}` (a job induces the geometry), or a `multipart/form-data` upload of SUMO
+/// (`format=sumo`, files `fcd` and optional `tls`) or SinD (`format=sind`, files `tracks`
+/// (repeatable) and optional `lights`) files, or of a map (`format=j2735_map|lanelet2`, file
+/// `map`, optional `origin_lat_deg`/`origin_lon_deg`; ready at once), with a `site_id` field.
 #[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
     security(("api_key" = [])),
     responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
@@ -164,11 +170,21 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
-        let recording = super::upload::recording_from_multipart(req, &state).await?;
-        return register_recording(&state, recording).await;
+        return match super::upload::site_from_multipart(req, &state).await? {
+            super::upload::Upload::Recording(recording) => register_recording(&state, recording, None).await,
+            super::upload::Upload::Map(import) => {
+                for note in &import.notes {
+                    tracing::info!(site = %import.geometry.site_id, "map import: {note}");
+                }
+                register_geometry(&state, &import.geometry, import.origin, "map").await
+            }
+        };
     }
     let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
     check_site_id(&body.site_id, "site_id")?;
+    if let Some(origin) = &body.origin {
+        origin.validate("origin").map_err(|e| ApiError::invalid(e.field, e.message))?;
+    }
     match (body.geometry, body.recording) {
         (Some(g), None) => {
             let mut geometry = SiteGeometry::from_json(g.to_string().as_bytes()).map_err(|e| ApiError::invalid(format!("geometry.{}", e.field), e.message))?;
@@ -176,13 +192,7 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
                 return Err(ApiError::invalid("geometry.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
             geometry.site_id = body.site_id.clone();
-            if state.registry.site(&body.site_id).await?.is_some() {
-                return Err(conflict("site_id", format!("site {} is already registered", body.site_id)));
-            }
-            state.registry.put_site_geometry(&geometry, "uploaded").await?;
-            state.registry.reroute(&body.site_id, &state.policy).await?;
-            let site = state.registry.site(&body.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
-            Ok((StatusCode::CREATED, Json(Registered { site, job: None })).into_response())
+            register_geometry(&state, &geometry, body.origin, "uploaded").await
         }
         (None, Some(r)) => {
             let mut recording = crate::data::json::from_json_str("recording", &r.to_string())
@@ -191,7 +201,7 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
                 return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
             recording.site_id = body.site_id.clone();
-            register_recording(&state, recording).await
+            register_recording(&state, recording, body.origin).await
         }
         (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
         (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
@@ -202,13 +212,26 @@ fn conflict(field: &str, message: String) -> ApiError {
     ApiError { field: Some(field.into()), ..ApiError::new(StatusCode::CONFLICT, "conflict", message) }
 }
 
-/// Stores a recording for a new site and queues its induction job.
-pub(super) async fn register_recording(state: &AppState, recording: Recording) -> AppResult<Response> {
+/// Stores a new site's geometry (ready at once, with its origin) and routes it.
+async fn register_geometry(state: &AppState, geometry: &SiteGeometry, origin: Option<GeoOrigin>, source: &str) -> AppResult<Response> {
+    if !state.registry.add_ready_site(geometry, origin, source).await? {
+        return Err(conflict("site_id", format!("site {} is already registered", geometry.site_id)));
+    }
+    state.registry.reroute(&geometry.site_id, &state.policy).await?;
+    let site = state.registry.site(&geometry.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    Ok((StatusCode::CREATED, Json(Registered { site, job: None })).into_response())
+}
+
+/// Stores a recording (and the origin of its frame) for a new site and queues its induction job.
+pub(super) async fn register_recording(state: &AppState, recording: Recording, origin: Option<GeoOrigin>) -> AppResult<Response> {
     if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to induce movements from"));
     }
     if !state.registry.add_inducing_site(&recording).await? {
         return Err(conflict("site_id", format!("site {} is already registered", recording.site_id)));
+    }
+    if let Some(origin) = origin {
+        state.registry.set_site_origin(&recording.site_id, origin).await?;
     }
     let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": recording.site_id })).await?;
     let site = state.registry.site(&recording.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
@@ -231,11 +254,20 @@ async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteR
     state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
 }
 
-/// One site.
+/// One site; with `Accept: application/geo+json` its geometry as a GeoJSON FeatureCollection
+/// (movement and stop-line LineStrings, WGS84), 409 when it has no origin or no geometry yet.
 #[utoipa::path(get, path = "/v1/sites/{id}", tag = "sites", params(("id" = String, Path, description = "Site id")),
-    responses((status = 200, body = SiteRecord), (status = 404, body = ErrorBody)))]
-pub async fn get_site(State(state): St, Path(id): Path<String>) -> AppResult<Json<SiteRecord>> {
-    Ok(Json(site_or_404(&state, &id, "id").await?))
+    responses((status = 200, description = "The site, or with `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84)",
+            content((SiteRecord = "application/json"), ("application/geo+json"))),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+pub async fn get_site(State(state): St, Path(id): Path<String>, headers: HeaderMap) -> AppResult<Response> {
+    let site = site_or_404(&state, &id, "id").await?;
+    if !geojson::wants_geojson(&headers) {
+        return Ok(Json(site).into_response());
+    }
+    let origin = geojson::origin_of(&site, "id")?;
+    let geometry = site.geometry.as_ref().ok_or_else(|| conflict("id", format!("site {id} has no geometry yet ({})", site.status.as_str())))?;
+    Ok(geojson::response(geojson::site(geometry, &origin)))
 }
 
 /// A site's routing.
@@ -468,16 +500,26 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
 /// Samples future trajectories for one or more targets at a site, with each sample's
 /// log-likelihood and, given the observed future, its NLL; routed per site and horizon.
 #[utoipa::path(post, path = "/v1/predict", tag = "predict", request_body = PredictRequest,
-    responses((status = 200, body = PredictResponse), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+    responses((status = 200, description = "The prediction, or with `\"format\": \"geojson\"` or `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84, one LineString per sample)",
+            content((PredictResponse = "application/json"), ("application/geo+json"))), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
         (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full, deadline passed or registry unavailable; see Retry-After")))]
-pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<PredictResponse>> {
+pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response> {
     let deadline = Instant::now() + state.predict_deadline;
+    let accept_geojson = geojson::wants_geojson(req.headers());
     let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
     let site = site_or_404(&state, &request.site_id, "site_id").await?;
     if site.status != SiteStatus::Ready {
         return Err(conflict("site_id", format!("site {} is not ready ({})", site.id, site.status.as_str())));
     }
+    let geo = match request.format {
+        Some(predict::AnswerFormat::Geojson) => true,
+        Some(predict::AnswerFormat::Json) => false,
+        None => accept_geojson,
+    };
+    let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
+    let starts: Vec<(f64, [f64; 2])> =
+        request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
     let routed = routed_horizon(&state.policy, request.horizon_steps);
     let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
         Some(d) => d,
@@ -510,7 +552,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
         BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
         BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
     })?;
-    Ok(Json(PredictResponse {
+    let answer = PredictResponse {
         site_id: site.id,
         horizon_steps,
         samples,
@@ -522,7 +564,11 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Json<Pre
             reason: decision.reason,
         },
         targets,
-    }))
+    };
+    Ok(match geo {
+        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
+        None => Json(answer).into_response(),
+    })
 }
 
 /// Parses a JSON value (job parameters) as `T`, naming the offending field under `prefix`.

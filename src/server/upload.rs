@@ -2,7 +2,8 @@
 //! `tls` state file, optional `classes` JSON of SUMO type id → class) or SinD (`format=sind`:
 //! one or more `tracks` CSV files, optional `lights` CSV). The files are written to a private
 //! directory under `uploads/`, read by the crate's importers on a blocking thread, and removed;
-//! the site keeps the resulting recording in the JSON form.
+//! the site keeps the resulting recording in the JSON form. A map (`format=j2735_map|lanelet2`,
+//! file `map`, optional `origin_lat_deg`/`origin_lon_deg`) is read in memory into a geometry.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -13,10 +14,21 @@ use super::AppState;
 use super::error::ApiError;
 use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, Recording};
+use crate::geometry::geo::GeoOrigin;
+use crate::geometry::maps::{self, MapFormat, MapImport, MapOptions};
 
 enum Format {
     Sumo,
     Sind,
+    Map(MapFormat),
+}
+
+/// What a registration form holds: tracks to induce a geometry from, or a map read into one.
+pub enum Upload {
+    /// A validated recording.
+    Recording(Recording),
+    /// A map's geometry and origin.
+    Map(MapImport),
 }
 
 /// The SUMO type ids mapped by default: the class names themselves and SUMO's default types.
@@ -28,8 +40,8 @@ fn default_classes() -> ClassMap {
     m
 }
 
-/// Reads the multipart form of `req` into a validated recording.
-pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Result<Recording, ApiError> {
+/// Reads the multipart form of `req` into a validated recording or map.
+pub async fn site_from_multipart(req: Request, state: &Arc<AppState>) -> Result<Upload, ApiError> {
     let mut form = Multipart::from_request(req, state)
         .await
         .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?;
@@ -40,9 +52,10 @@ pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Re
     result
 }
 
-async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiError> {
+async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiError> {
     let (mut site_id, mut format, mut classes) = (None, None, default_classes());
     let (mut fcd, mut tls, mut tracks, mut lights) = (None, None, Vec::new(), None);
+    let (mut map, mut origin_lat, mut origin_lon) = (None, None, None);
     let bad = |field: &str, e: &dyn std::fmt::Display| ApiError::invalid(field, e.to_string());
     while let Some(field) = form.next_field().await.map_err(|e| {
         ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) }
@@ -57,8 +70,16 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                 format = Some(match text()?.as_str() {
                     "sumo" => Format::Sumo,
                     "sind" => Format::Sind,
-                    other => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind)"))),
+                    other => match MapFormat::parse(other) {
+                        Some(f) => Format::Map(f),
+                        None => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind, {})", MapFormat::names()))),
+                    },
                 })
+            }
+            "map" => map = Some((if file_name.is_empty() { "map".to_string() } else { file_name.clone() }, bytes.to_vec())),
+            "origin_lat_deg" | "origin_lon_deg" => {
+                let value = text()?.parse::<f64>().map_err(|e| bad(&name, &e))?;
+                *(if name == "origin_lat_deg" { &mut origin_lat } else { &mut origin_lon }) = Some(value);
             }
             "classes" => {
                 let extra: std::collections::BTreeMap<String, String> = super::routes::parse_field(&bytes)?;
@@ -83,15 +104,30 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                     _ => lights = Some(path),
                 }
             }
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights)")),
+            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights, map, origin_lat_deg, origin_lon_deg)")),
         }
     }
     let site_id = site_id.ok_or_else(|| ApiError::invalid("site_id", "missing"))?;
     if !crate::registry::valid_id(&site_id) {
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
-    let format = format.ok_or_else(|| ApiError::invalid("format", "missing (sumo or sind)"))?;
+    let format = format.ok_or_else(|| ApiError::invalid("format", format!("missing (sumo, sind, {})", MapFormat::names())))?;
     let imported = match format {
+        Format::Map(map_format) => {
+            let (file, bytes) = map.ok_or_else(|| ApiError::invalid("map", "missing: the map file"))?;
+            let origin = match (origin_lat, origin_lon) {
+                (Some(lat), Some(lon)) => Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?),
+                (None, None) => None,
+                (Some(_), None) => return Err(ApiError::invalid("origin_lon_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+                (None, Some(_)) => return Err(ApiError::invalid("origin_lat_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+            };
+            let options = MapOptions { origin };
+            return tokio::task::spawn_blocking(move || maps::import(map_format, &site_id, &file, &bytes, options))
+                .await
+                .map_err(ApiError::internal)?
+                .map(Upload::Map)
+                .map_err(|e| ApiError::invalid("map", e.to_string()));
+        }
         Format::Sumo => {
             let fcd = fcd.ok_or_else(|| ApiError::invalid("fcd", "missing: the SUMO FCD file (parquet or XML)"))?;
             tokio::task::spawn_blocking(move || {
@@ -112,5 +148,6 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
     let dir_text = dir.display().to_string();
     imported
         .map_err(ApiError::internal)?
+        .map(Upload::Recording)
         .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))
 }
