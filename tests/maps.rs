@@ -182,6 +182,16 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert!(r.json()["error"]["message"].as_str().unwrap().starts_with("j.osm: relation 10: unknown lanelet subtype"), "{}", r.text());
     let r = post(&[("site_id", None, b"m1"), ("format", None, b"lanelet2"), ("origin_lat_deg", None, b"49"), ("map", Some("k.osm"), &taf)]);
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("origin_lon_deg")), "{}", r.text());
+    let r = post(&[("site_id", None, b"m1"), ("format", None, b"j2735_map"), ("origin_lat_deg", None, b"49"), ("origin_lon_deg", None, b"8"),
+                   ("map", Some("valid.map.json"), &map)]);
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("carries its own origin"), "{}", r.text());
+    // Tracks uploaded with an origin keep it (their induced geometry is then georeferenced).
+    let fcd = std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sumo/fcd.parquet")).unwrap();
+    let r = post(&[("site_id", None, b"sumo-geo"), ("format", None, b"sumo"), ("origin_lat_deg", None, b"49.0"),
+                   ("origin_lon_deg", None, b"8.0"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 202, "{}", r.text());
+    assert_eq!(r.json()["site"]["origin"], json!({"lat_deg": 49.0, "lon_deg": 8.0}));
     // A map site registered twice is a conflict.
     let r = post(&[("site_id", None, b"k12110"), ("format", None, b"j2735_map"), ("map", Some("valid.map.json"), &map)]);
     assert_eq!(r.status, 409, "{}", r.text());

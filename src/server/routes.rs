@@ -161,7 +161,7 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 /// recording, origin?}` (a job induces the geometry), or a `multipart/form-data` upload of SUMO
 /// (`format=sumo`, files `fcd` and optional `tls`) or SinD (`format=sind`, files `tracks`
 /// (repeatable) and optional `lights`) files, or of a map (`format=j2735_map|lanelet2`, file
-/// `map`, optional `origin_lat_deg`/`origin_lon_deg`; ready at once), with a `site_id` field.
+/// `map`; ready at once), with a `site_id` field and optional `origin_lat_deg`/`origin_lon_deg`.
 #[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
     security(("api_key" = [])),
     responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
@@ -171,7 +171,7 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
         return match super::upload::site_from_multipart(req, &state).await? {
-            super::upload::Upload::Recording(recording) => register_recording(&state, recording, None).await,
+            super::upload::Upload::Recording(recording, origin) => register_recording(&state, recording, origin).await,
             super::upload::Upload::Map(import) => {
                 for note in &import.notes {
                     tracing::info!(site = %import.geometry.site_id, "map import: {note}");

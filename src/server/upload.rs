@@ -3,7 +3,8 @@
 //! one or more `tracks` CSV files, optional `lights` CSV). The files are written to a private
 //! directory under `uploads/`, read by the crate's importers on a blocking thread, and removed;
 //! the site keeps the resulting recording in the JSON form. A map (`format=j2735_map|lanelet2`,
-//! file `map`, optional `origin_lat_deg`/`origin_lon_deg`) is read in memory into a geometry.
+//! file `map`) is read in memory into a geometry. With any format, `origin_lat_deg` and
+//! `origin_lon_deg` give the WGS84 origin of the site frame.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -25,8 +26,8 @@ enum Format {
 
 /// What a registration form holds: tracks to induce a geometry from, or a map read into one.
 pub enum Upload {
-    /// A validated recording.
-    Recording(Recording),
+    /// A validated recording and the origin of its frame, when the form gave one.
+    Recording(Recording, Option<GeoOrigin>),
     /// A map's geometry and origin.
     Map(MapImport),
 }
@@ -112,15 +113,15 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
     let format = format.ok_or_else(|| ApiError::invalid("format", format!("missing (sumo, sind, {})", MapFormat::names())))?;
+    let origin = match (origin_lat, origin_lon) {
+        (Some(lat), Some(lon)) => Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?),
+        (None, None) => None,
+        (Some(_), None) => return Err(ApiError::invalid("origin_lon_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+        (None, Some(_)) => return Err(ApiError::invalid("origin_lat_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+    };
     let imported = match format {
         Format::Map(map_format) => {
             let (file, bytes) = map.ok_or_else(|| ApiError::invalid("map", "missing: the map file"))?;
-            let origin = match (origin_lat, origin_lon) {
-                (Some(lat), Some(lon)) => Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?),
-                (None, None) => None,
-                (Some(_), None) => return Err(ApiError::invalid("origin_lon_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
-                (None, Some(_)) => return Err(ApiError::invalid("origin_lat_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
-            };
             let options = MapOptions { origin };
             return tokio::task::spawn_blocking(move || maps::import(map_format, &site_id, &file, &bytes, options))
                 .await
@@ -148,6 +149,6 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
     let dir_text = dir.display().to_string();
     imported
         .map_err(ApiError::internal)?
-        .map(Upload::Recording)
+        .map(|recording| Upload::Recording(recording, origin))
         .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))
 }

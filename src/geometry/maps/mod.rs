@@ -80,9 +80,13 @@ pub struct MapImport {
     pub notes: Vec<String>,
 }
 
-/// Reads `bytes` (the file `file`) in `format` as site `site_id`'s geometry.
+/// Reads `bytes` (the file `file`) in `format` as site `site_id`'s geometry. A J2735 MAP carries
+/// its own origin (`refPoint`): giving another is an error.
 pub fn import(format: MapFormat, site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> Result<MapImport, MapError> {
     match format {
+        MapFormat::J2735Map if options.origin.is_some() => {
+            Err(MapError::new(file, "origin", "a J2735 MAP carries its own origin (refPoint); give no other"))
+        }
         MapFormat::J2735Map => j2735::import(site_id, file, bytes),
         MapFormat::Lanelet2 => lanelet2::import(site_id, file, bytes, options),
     }
