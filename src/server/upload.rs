@@ -8,7 +8,9 @@
 //! `repair` field (`true`/`false`) asks for forgiving ingest. The files
 //! are written to a private directory under `uploads/`, read by the crate's importers and
 //! [`crate::data::repair::ingest`] on a blocking thread, and removed; the site keeps the
-//! resulting recording in the JSON form.
+//! resulting recording in the JSON form. A map (`format=j2735_map|lanelet2`, file `map`) is read
+//! in memory into a geometry. With any format, `origin_lat_deg` and `origin_lon_deg` give the
+//! WGS84 origin of the site frame.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -21,12 +23,22 @@ use crate::data::repair::{self, IngestReport, RepairConfig, RowChecks};
 use crate::data::signals::{Epoch, SignalFormat};
 use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, ImportError, Recording, interaction};
+use crate::geometry::geo::GeoOrigin;
+use crate::geometry::maps::{self, MapFormat, MapImport, MapOptions};
 
 enum Format {
     Sumo,
     Sind,
     Interaction,
+    Map(MapFormat),
 }
+
+/// What a registration form holds: tracks to induce a geometry from, or a map read into one.
+pub enum Upload {
+    /// A validated recording, its ingest report and the origin of its frame, when the form gave one.
+    Recording(Recording, IngestReport, Option<GeoOrigin>),
+    /// A map's geometry and origin.
+    Map(MapImport),
 
 /// The SUMO type ids mapped by default: the class names themselves and SUMO's default types.
 fn default_classes() -> ClassMap {
@@ -37,8 +49,8 @@ fn default_classes() -> ClassMap {
     m
 }
 
-/// Reads the multipart form of `req` into a validated recording and its ingest report.
-pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Result<(Recording, IngestReport), ApiError> {
+/// Reads the multipart form of `req` into a validated recording (with its ingest report) or map.
+pub async fn site_from_multipart(req: Request, state: &Arc<AppState>) -> Result<Upload, ApiError> {
     let mut form = Multipart::from_request(req, state)
         .await
         .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?;
@@ -49,10 +61,11 @@ pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Re
     result
 }
 
-async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, IngestReport), ApiError> {
+async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiError> {
     let (mut site_id, mut format, mut classes, mut repair) = (None, None, default_classes(), false);
     let (mut fcd, mut tls, mut tracks, mut lights, mut meta) = (None, None, Vec::new(), None, None);
     let mut track_names = Vec::new();
+    let (mut map, mut origin_lat, mut origin_lon) = (None, None, None);
     let (mut signals, mut signals_format, mut signals_epoch) = (None, None, None);
     let bad = |field: &str, e: &dyn std::fmt::Display| ApiError::invalid(field, e.to_string());
     while let Some(field) = form.next_field().await.map_err(|e| {
@@ -70,7 +83,10 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
                     "sumo" => Format::Sumo,
                     "sind" => Format::Sind,
                     "interaction" => Format::Interaction,
-                    other => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind, interaction)"))),
+                    other => match MapFormat::parse(other) {
+                        Some(f) => Format::Map(f),
+                        None => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind, interaction, {})", MapFormat::names()))),
+                    },
                 })
             }
             "repair" => {
@@ -86,6 +102,11 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
                     let class = AgentClass::parse(&v).ok_or_else(|| ApiError::invalid(format!("classes.{k}"), format!("unknown class {v:?}")))?;
                     classes.insert(k, class);
                 }
+            }
+            "map" => map = Some((if file_name.is_empty() { "map".to_string() } else { file_name.clone() }, bytes.to_vec())),
+            "origin_lat_deg" | "origin_lon_deg" => {
+                let value = text()?.parse::<f64>().map_err(|e| bad(&name, &e))?;
+                *(if name == "origin_lat_deg" { &mut origin_lat } else { &mut origin_lon }) = Some(value);
             }
             "signals_format" => {
                 signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?)
@@ -118,14 +139,20 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
                     _ => lights = Some(path),
                 }
             }
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, tracks, lights, meta, signals, signals_format, signals_epoch)")),
+            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)")),
         }
     }
     let site_id = site_id.ok_or_else(|| ApiError::invalid("site_id", "missing"))?;
     if !crate::registry::valid_id(&site_id) {
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
-    let format = format.ok_or_else(|| ApiError::invalid("format", "missing (sumo, sind or interaction)"))?;
+    let format = format.ok_or_else(|| ApiError::invalid("format", format!("missing (sumo, sind, interaction, {})", MapFormat::names())))?;
+    let origin = match (origin_lat, origin_lon) {
+        (Some(lat), Some(lon)) => Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?),
+        (None, None) => None,
+        (Some(_), None) => return Err(ApiError::invalid("origin_lon_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+        (None, Some(_)) => return Err(ApiError::invalid("origin_lat_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
+    };
     let signals = match (signals, signals_format) {
         (Some(path), Some(format)) => Some((path, format, signals_epoch)),
         (None, None) if signals_epoch.is_none() => None,
@@ -133,18 +160,28 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
         (None, _) => return Err(ApiError::invalid("signals", "missing: signals_format and signals_epoch need a signals file")),
     };
     // The importer of the format, run on a blocking thread; its errors name the form field.
-    type Read = Box<dyn FnOnce() -> Result<Recording, (&'static str, ImportError)> + Send>;
+    // A TAF-BW recording carries its own origin (`meta`); a form's origin fields override it.
+    type Read = Box<dyn FnOnce() -> Result<(Recording, Option<(f64, f64)>), (&'static str, ImportError)> + Send>;
     let (read, main_field): (Read, &'static str) = match format {
+        Format::Map(map_format) => {
+            let (file, bytes) = map.ok_or_else(|| ApiError::invalid("map", "missing: the map file"))?;
+            let options = MapOptions { origin };
+            return tokio::task::spawn_blocking(move || maps::import(map_format, &site_id, &file, &bytes, options))
+                .await
+                .map_err(ApiError::internal)?
+                .map(Upload::Map)
+                .map_err(|e| ApiError::invalid("map", e.to_string()));
+        }
         Format::Sumo => {
             let fcd = fcd.ok_or_else(|| ApiError::invalid("fcd", "missing: the SUMO FCD file (parquet or XML)"))?;
-            let read = move || crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e));
+            let read = move || crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map(|r| (r, None)).map_err(|e| ("fcd", e));
             (Box::new(read) as Read, "fcd")
         }
         Format::Sind => {
             if tracks.is_empty() {
                 return Err(ApiError::invalid("tracks", "missing: at least one SinD track CSV"));
             }
-            let read = move || crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map_err(|e| ("tracks", e));
+            let read = move || crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map(|r| (r, None)).map_err(|e| ("tracks", e));
             (Box::new(read) as Read, "tracks")
         }
         Format::Interaction => {
@@ -163,7 +200,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
             let read = move || {
                 let meta_name = meta.display().to_string();
                 interaction::read_recording(&site_id, &clips, &meta, checks)
-                    .map(|import| import.recording)
+                    .map(|import| (import.recording, Some((import.origin_lat_deg, import.origin_lon_deg))))
                     .map_err(|e| (if e.location().source == meta_name { "meta" } else { "tracks" }, e))
             };
             (Box::new(read) as Read, "tracks")
@@ -171,14 +208,21 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<(Recording, Ing
     };
     let cfg = repair.then(RepairConfig::default);
     let imported = tokio::task::spawn_blocking(move || {
-        let recording = with_signals(read()?, signals)?;
-        repair::ingest(recording, "upload", cfg).map_err(|e| (main_field, e))
+        let (recording, own_origin) = read()?;
+        let recording = with_signals(recording, signals)?;
+        repair::ingest(recording, "upload", cfg).map(|(r, report)| (r, report, own_origin)).map_err(|e| (main_field, e))
     })
     .await;
     let dir_text = dir.display().to_string();
-    imported
+    let (recording, report, own_origin) = imported
         .map_err(ApiError::internal)?
-        .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))
+        .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))?;
+    let origin = match (origin, own_origin) {
+        (Some(o), _) => Some(o),
+        (None, Some((lat, lon))) => Some(GeoOrigin::new(lat, lon, "meta.origin").map_err(|e| ApiError::invalid("meta", e.message))?),
+        (None, None) => None,
+    };
+    Ok(Upload::Recording(recording, report, origin))
 }
 
 /// The recording with its signal logs and mapping replaced by those of the `signals` file, when
