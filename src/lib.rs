@@ -16,3 +16,4 @@ pub mod predict;
 pub mod registry;
 pub mod server;
 pub mod train;
+pub mod util;

@@ -48,6 +48,8 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
     let mut decreasing = valid()["context"]["tracks"][0].clone();
     decreasing["samples"][3]["t_s"] = json!(0.0);
     let big = vec![b' '; 5 << 20];
+    // Over the JSON registration limit (64 MiB), though multipart uploads may be larger.
+    let big_site = vec![b' '; (64 << 20) + 1];
     // (what, answer, expected status, expected field)
     let cases: Vec<(&str, common::Response, u16, &str)> = vec![
         ("malformed JSON", raw("/v1/predict", "application/json", b"{\"site_id\": "), 400, "body"),
@@ -75,6 +77,7 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
         ("future not next step", server.post("/v1/predict", &with(valid(), "/targets/0/observed_future", json!(history(5, 2.5)))), 422, "targets[0].observed_future[0].t_s"),
         ("context time decreasing", server.post("/v1/predict", &with(valid(), "/context/tracks/0", decreasing)), 422, "context.tracks[0].samples[3]"),
         ("body over the limit", raw("/v1/predict", "application/json", &big), 413, "body"),
+        ("site JSON over its limit", raw("/v1/sites", "application/json", &big_site), 413, "body"),
         ("geometry without movements", server.post("/v1/sites", &json!({"site_id": "g2", "geometry": with(with(geometry(), "/movements", json!([])), "/site_id", json!("g2"))})), 422, "geometry.movements"),
         ("site id with a path", server.post("/v1/sites", &json!({"site_id": "../x", "geometry": geometry()})), 422, "site_id"),
         ("site already registered", server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()})), 409, "site_id"),

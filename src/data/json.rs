@@ -44,11 +44,22 @@ pub fn from_json_slice(source: &str, bytes: &[u8]) -> Result<Recording, ImportEr
     finish(source, parse(source, &mut de))
 }
 
+/// As [`from_json_str`], streamed from `reader` (a file), so the text is never held whole.
+pub fn from_json_reader(source: &str, reader: impl std::io::Read) -> Result<Recording, ImportError> {
+    let mut de = serde_json::Deserializer::from_reader(reader);
+    finish(source, parse(source, &mut de))
+}
+
 /// Reads, parses and validates a recording from a JSON file.
 pub fn from_json_file(path: impl AsRef<Path>) -> Result<Recording, ImportError> {
     let name = path.as_ref().display().to_string();
-    let bytes = std::fs::read(path.as_ref()).map_err(|e| ImportError::unreadable(&name, e))?;
-    from_json_slice(&name, &bytes)
+    let file = std::fs::File::open(path.as_ref()).map_err(|e| ImportError::unreadable(&name, e))?;
+    from_json_reader(&name, std::io::BufReader::with_capacity(1 << 16, file))
+}
+
+/// Writes the recording as compact JSON (what [`to_json_string`] returns) to `writer`.
+pub fn write_json(recording: &Recording, writer: impl std::io::Write) -> std::io::Result<()> {
+    serde_json::to_writer(writer, recording).map_err(std::io::Error::other)
 }
 
 /// The recording as compact JSON, which [`from_json_str`] reads back to an equal recording.

@@ -531,6 +531,7 @@ impl JobRunner {
             }
         };
         self.running.lock().expect("job table").remove(id);
+        crate::util::release_freed_memory();
         if lost {
             tracing::warn!(job = %id, "lost the job's lease to another replica; dropped this run");
             return Ok(());

@@ -85,13 +85,31 @@ pub fn now_unix_s() -> i64 {
 /// Writes `bytes` to `path` through a temporary sibling, fsync and rename.
 pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
     use std::io::Write;
+    write_atomically_with(path, |w| w.write_all(bytes))
+}
+
+/// As [`write_file_atomically`], with the content streamed by `write` into a buffered writer,
+/// so a large object (a registered recording) is never held in memory whole.
+pub fn write_atomically_with(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> std::io::Result<()>,
+) -> Result<(), RegistryError> {
+    use std::io::Write;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     }
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    let mut file = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-    file.write_all(bytes).and_then(|()| file.sync_all()).map_err(|e| io_err(&tmp, e))?;
+    let tmp = path.with_file_name(format!(".{name}.tmp-{}-{:08x}", std::process::id(), rand::random::<u32>()));
+    let file = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 16, file);
+    let written = write(&mut w)
+        .and_then(|()| w.flush())
+        .and_then(|()| w.get_ref().sync_all())
+        .map_err(|e| io_err(&tmp, e));
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
     std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
 }
 
@@ -543,8 +561,7 @@ impl Registry {
         .rows_affected()
             == 1;
         if inserted {
-            let text = crate::data::json::to_json_string(recording);
-            if let Err(e) = self.blobs.put(&key, text.into_bytes()).await {
+            if let Err(e) = self.blobs.put_streamed(&key, |w| crate::data::json::write_json(recording, w)).await {
                 sqlx::query("DELETE FROM sites WHERE id = $1").bind(&recording.site_id).execute(self.pool()).await?;
                 return Err(e);
             }
@@ -566,9 +583,12 @@ impl Registry {
     /// The recording site `id` was registered with, if it has one (from the object store).
     pub async fn site_recording(&self, site: &SiteRecord) -> Result<Option<Recording>, RegistryError> {
         let Some(key) = &site.recording_path else { return Ok(None) };
-        let bytes = self.blobs.get(key).await?;
+        let path = self.blobs.file(key).await?;
         let source = key.clone();
-        tokio::task::spawn_blocking(move || crate::data::json::from_json_slice(&source, &bytes))
+        tokio::task::spawn_blocking(move || {
+            let file = std::fs::File::open(&path).map_err(|e| crate::data::ImportError::unreadable(&source, e))?;
+            crate::data::json::from_json_reader(&source, std::io::BufReader::with_capacity(1 << 16, file))
+        })
             .await
             .map_err(|e| RegistryError::Corrupt(e.to_string()))?
             .map(Some)

@@ -16,7 +16,7 @@ use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
 use sha2::{Digest, Sha256};
 
-use super::{RegistryError, write_file_atomically};
+use super::{RegistryError, write_atomically_with, write_file_atomically};
 
 /// Lower-case hex SHA-256 of `bytes`.
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -82,6 +82,58 @@ impl BlobStore {
         }
         self.store.put(&ObjectPath::from(key), PutPayload::from(bytes)).await.map_err(|e| store_err(key, e))?;
         Ok(())
+    }
+
+    /// Writes object `key` atomically from what `write` streams, without holding it in memory:
+    /// straight into a local store, or through a file in this replica's cache that is then
+    /// uploaded in parts to a remote one (and kept as the cached copy).
+    pub async fn put_streamed(
+        &self,
+        key: &str,
+        write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> std::io::Result<()>,
+    ) -> Result<(), RegistryError> {
+        let Some(root) = &self.local_root else {
+            let cached = self.cache_dir.join(key);
+            write_atomically_with(&cached, write)?;
+            return self.upload_file(key, &cached).await;
+        };
+        write_atomically_with(&root.join(key), write)
+    }
+
+    async fn upload_file(&self, key: &str, path: &Path) -> Result<(), RegistryError> {
+        use tokio::io::AsyncWriteExt;
+        let mut file = tokio::fs::File::open(path).await.map_err(|e| store_err(key, e))?;
+        let mut upload = object_store::buffered::BufWriter::new(self.store.clone(), ObjectPath::from(key));
+        tokio::io::copy(&mut file, &mut upload).await.map_err(|e| store_err(key, e))?;
+        upload.shutdown().await.map_err(|e| store_err(key, e))
+    }
+
+    /// A local file holding object `key`: the object itself in a local store, else a fresh copy
+    /// streamed from the remote store into this replica's cache (never whole in memory).
+    pub async fn file(&self, key: &str) -> Result<PathBuf, RegistryError> {
+        use futures_util::StreamExt;
+        use std::io::Write;
+        if let Some(root) = &self.local_root {
+            let path = root.join(key);
+            return match path.exists() {
+                true => Ok(path),
+                false => Err(RegistryError::Io { path: key.to_string(), message: "missing from the object store".into() }),
+            };
+        }
+        let mut stream = self.store.get(&ObjectPath::from(key)).await.map_err(|e| store_err(key, e))?.into_stream();
+        let path = self.cache_dir.join(key);
+        let part = path.with_file_name(format!(".{}.part-{:08x}", path.file_name().unwrap_or_default().to_string_lossy(), rand::random::<u32>()));
+        if let Some(dir) = part.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| store_err(key, e))?;
+        }
+        let mut out = std::fs::File::create(&part).map_err(|e| store_err(key, e))?;
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|e| store_err(key, e))?;
+            out.write_all(&chunk).map_err(|e| store_err(key, e))?;
+        }
+        out.sync_all().map_err(|e| store_err(key, e))?;
+        std::fs::rename(&part, &path).map_err(|e| store_err(key, e))?;
+        Ok(path)
     }
 
     /// The bytes of object `key`.

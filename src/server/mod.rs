@@ -12,7 +12,6 @@ pub mod openapi;
 pub mod routes;
 pub mod upload;
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -31,6 +30,13 @@ use crate::registry::jobs::{JobRunner, JobStore, QueueConfig};
 use crate::registry::work::{self, Work};
 use crate::registry::{Registry, RoutingPolicy};
 use batcher::{BatchConfig, Batcher};
+use lru::LruCache;
+
+/// Most checkpoints whose model a replica keeps loaded (a `cpu`-preset model is about 0.6 MB,
+/// a `paper` one about 25 MB).
+pub const MODEL_CACHE_CAPACITY: std::num::NonZeroUsize = std::num::NonZeroUsize::new(32).unwrap();
+/// Most sites whose scene map a replica keeps built (a few hundred kilobytes each).
+pub const MAP_CACHE_CAPACITY: std::num::NonZeroUsize = std::num::NonZeroUsize::new(256).unwrap();
 
 /// Everything `serve` is configured with.
 #[derive(Debug, Clone)]
@@ -105,10 +111,12 @@ pub struct AppState {
     pub batch: BatchConfig,
     /// Prediction deadline.
     pub predict_deadline: Duration,
-    /// Loaded checkpoints' queues.
-    pub models: tokio::sync::Mutex<HashMap<String, Arc<Batcher>>>,
-    /// Site maps by site id, with the site's `updated_unix_s` they were built from.
-    pub maps: Mutex<HashMap<String, (i64, Arc<SceneMap>)>>,
+    /// Loaded checkpoints' queues, the [`MODEL_CACHE_CAPACITY`] most recently used (an evicted
+    /// one finishes its queued requests, then its thread and weights go).
+    pub models: tokio::sync::Mutex<LruCache<String, Arc<Batcher>>>,
+    /// Site maps by site id, with the site's `updated_unix_s` they were built from; the
+    /// [`MAP_CACHE_CAPACITY`] most recently used.
+    pub maps: Mutex<LruCache<String, (i64, Arc<SceneMap>)>>,
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
 }
@@ -157,8 +165,8 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         policy: config.policy.clone(),
         batch: config.batch,
         predict_deadline: config.predict_deadline,
-        models: tokio::sync::Mutex::new(HashMap::new()),
-        maps: Mutex::new(HashMap::new()),
+        models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
+        maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
     }))
 }

@@ -24,8 +24,10 @@ use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, Obje
 
 /// Body limits per route.
 pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
-/// Site registration carries tracks (JSON or SUMO/SinD files).
+/// Site registration in JSON carries its tracks in the body, parsed in memory.
 pub const SITES_BODY_LIMIT: usize = 64 << 20;
+/// Site registration as a multipart form (SUMO, SinD files): streamed to disk, so larger.
+pub const UPLOAD_BODY_LIMIT: usize = 1 << 30;
 /// Job submissions are small.
 pub const JOBS_BODY_LIMIT: usize = 64 << 10;
 
@@ -39,7 +41,7 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/health", get(health))
         .route("/ready", get(ready))
         .route("/metrics", get(metrics_text))
-        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(SITES_BODY_LIMIT)))
+        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
         .route("/v1/sites/{id}", get(get_site))
         .route("/v1/sites/{id}/routing", get(get_routing))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
@@ -165,8 +167,11 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
         let recording = super::upload::recording_from_multipart(req, &state).await?;
-        return register_recording(&state, recording).await;
+        let registered = register_recording(&state, recording).await;
+        crate::util::release_freed_memory();
+        return registered;
     }
+    let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
     let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
     check_site_id(&body.site_id, "site_id")?;
     match (body.geometry, body.recording) {
@@ -191,7 +196,9 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
                 return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
             recording.site_id = body.site_id.clone();
-            register_recording(&state, recording).await
+            let registered = register_recording(&state, recording).await;
+            crate::util::release_freed_memory();
+            registered
         }
         (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
         (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
@@ -210,8 +217,11 @@ pub(super) async fn register_recording(state: &AppState, recording: Recording) -
     if !state.registry.add_inducing_site(&recording).await? {
         return Err(conflict("site_id", format!("site {} is already registered", recording.site_id)));
     }
-    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": recording.site_id })).await?;
-    let site = state.registry.site(&recording.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    let site_id = recording.site_id.clone();
+    // Stored: free it before the induction job loads its own copy.
+    drop(recording);
+    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": site_id })).await?;
+    let site = state.registry.site(&site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
     Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job) })).into_response())
 }
 
@@ -444,7 +454,7 @@ async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMa
     let map = tokio::task::spawn_blocking(move || Arc::new(SceneMap::from_geometry(&geometry, HarmonizeConfig::default().map_radius_m)))
         .await
         .map_err(ApiError::internal)?;
-    state.maps.lock().expect("map cache").insert(site.id.clone(), (site.updated_unix_s, map.clone()));
+    state.maps.lock().expect("map cache").put(site.id.clone(), (site.updated_unix_s, map.clone()));
     Ok(map)
 }
 
@@ -461,7 +471,7 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
         ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
     })?;
     let batcher = Arc::new(Batcher::start(&checkpoint.id, model, state.batch).map_err(ApiError::internal)?);
-    models.insert(checkpoint.id.clone(), batcher.clone());
+    models.put(checkpoint.id.clone(), batcher.clone());
     Ok(batcher)
 }
 

@@ -40,6 +40,27 @@ pub async fn recording_from_multipart(req: Request, state: &Arc<AppState>) -> Re
     result
 }
 
+/// Streams one uploaded file to `path` chunk by chunk, so an upload's size costs disk, not
+/// memory. Returns the file's first bytes (up to 8), for sniffing its format.
+/// A body over the route's limit is 413, naming the field being read.
+async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, path: &std::path::Path) -> Result<Vec<u8>, ApiError> {
+    use tokio::io::AsyncWriteExt;
+    let mut file = tokio::fs::File::create(path).await.map_err(ApiError::internal)?;
+    let mut head = Vec::new();
+    while let Some(chunk) = field
+        .chunk()
+        .await
+        .map_err(|e| ApiError { field: Some(name.into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?
+    {
+        if head.len() < 8 {
+            head.extend(chunk.iter().take(8 - head.len()));
+        }
+        file.write_all(&chunk).await.map_err(ApiError::internal)?;
+    }
+    file.flush().await.map_err(ApiError::internal)?;
+    Ok(head)
+}
+
 async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiError> {
     let (mut site_id, mut format, mut classes) = (None, None, default_classes());
     let (mut fcd, mut tls, mut tracks, mut lights) = (None, None, Vec::new(), None);
@@ -49,6 +70,26 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
     })? {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().unwrap_or("").to_ascii_lowercase();
+        if matches!(name.as_str(), "fcd" | "tls" | "tracks" | "lights") {
+            let path = dir.join(format!("{name}-{}", tracks.len()));
+            let head = save_field(field, &name, &path).await?;
+            let parquet = file_name.ends_with(".parquet") || head.starts_with(b"PAR1");
+            let ext = match name.as_str() {
+                "fcd" if parquet => "parquet",
+                "fcd" | "tls" => "xml",
+                _ => "csv",
+            };
+            // The importers pick their parser by extension.
+            let named = path.with_extension(ext);
+            std::fs::rename(&path, &named).map_err(ApiError::internal)?;
+            match name.as_str() {
+                "fcd" => fcd = Some(named),
+                "tls" => tls = Some(named),
+                "tracks" => tracks.push(named),
+                _ => lights = Some(named),
+            }
+            continue;
+        }
         let bytes = field.bytes().await.map_err(|e| bad(&name, &e))?;
         let text = || String::from_utf8(bytes.to_vec()).map(|s| s.trim().to_string()).map_err(|e| bad(&name, &e));
         match name.as_str() {
@@ -65,22 +106,6 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Recording, ApiE
                 for (k, v) in extra {
                     let class = AgentClass::parse(&v).ok_or_else(|| ApiError::invalid(format!("classes.{k}"), format!("unknown class {v:?}")))?;
                     classes.insert(k, class);
-                }
-            }
-            "fcd" | "tls" | "tracks" | "lights" => {
-                let parquet = file_name.ends_with(".parquet") || bytes.starts_with(b"PAR1");
-                let ext = match name.as_str() {
-                    "fcd" if parquet => "parquet",
-                    "fcd" | "tls" => "xml",
-                    _ => "csv",
-                };
-                let path = dir.join(format!("{name}-{}.{ext}", tracks.len()));
-                std::fs::write(&path, &bytes).map_err(ApiError::internal)?;
-                match name.as_str() {
-                    "fcd" => fcd = Some(path),
-                    "tls" => tls = Some(path),
-                    "tracks" => tracks.push(path),
-                    _ => lights = Some(path),
                 }
             }
             other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, classes, fcd, tls, tracks, lights)")),
