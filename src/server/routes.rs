@@ -28,8 +28,10 @@ use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, Obje
 
 /// Body limits per route.
 pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
-/// Site registration carries tracks (JSON or SUMO/SinD files).
+/// Site registration in JSON carries its tracks in the body, parsed in memory.
 pub const SITES_BODY_LIMIT: usize = 64 << 20;
+/// Site registration as a multipart form (SUMO, SinD files): streamed to disk, so larger.
+pub const UPLOAD_BODY_LIMIT: usize = 1 << 30;
 /// Job submissions are small.
 pub const JOBS_BODY_LIMIT: usize = 64 << 10;
 
@@ -43,7 +45,7 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/health", get(health))
         .route("/ready", get(ready))
         .route("/metrics", get(metrics_text))
-        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(SITES_BODY_LIMIT)))
+        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
         .route("/v1/sites/{id}", get(get_site))
         .route("/v1/sites/{id}/routing", get(get_routing))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
@@ -183,7 +185,7 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
-        return match super::upload::site_from_multipart(req, &state).await? {
+        let registered = match super::upload::site_from_multipart(req, &state).await? {
             super::upload::Upload::Recording(recording, report, origin) => register_recording(&state, recording, report, origin).await,
             super::upload::Upload::Map(import) => {
                 for note in &import.notes {
@@ -192,7 +194,10 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
                 register_geometry(&state, &import.geometry, import.origin, "map").await
             }
         };
+        crate::util::release_freed_memory();
+        return registered;
     }
+    let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
     let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
     check_site_id(&body.site_id, "site_id")?;
     if let Some(origin) = &body.origin {
@@ -216,7 +221,9 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
             }
             recording.site_id = body.site_id.clone();
             let (recording, report) = repair::ingest(recording, "recording", body.repair.then(RepairConfig::default)).map_err(invalid)?;
-            register_recording(&state, recording, report, body.origin).await
+            let registered = register_recording(&state, recording, report, body.origin).await;
+            crate::util::release_freed_memory();
+            registered
         }
         (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
         (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
@@ -246,11 +253,14 @@ pub(super) async fn register_recording(state: &AppState, recording: Recording, r
     if !state.registry.add_inducing_site(&recording).await? {
         return Err(conflict("site_id", format!("site {} is already registered", recording.site_id)));
     }
+    let site_id = recording.site_id.clone();
+    // Stored: free it before the induction job loads its own copy.
+    drop(recording);
     if let Some(origin) = origin {
-        state.registry.set_site_origin(&recording.site_id, origin).await?;
+        state.registry.set_site_origin(&site_id, origin).await?;
     }
-    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": recording.site_id })).await?;
-    let site = state.registry.site(&recording.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": site_id })).await?;
+    let site = state.registry.site(&site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
     Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job), ingest_report: Some(report) })).into_response())
 }
 
@@ -496,7 +506,7 @@ async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMa
     let map = tokio::task::spawn_blocking(move || Arc::new(SceneMap::from_geometry(&geometry, HarmonizeConfig::default().map_radius_m)))
         .await
         .map_err(ApiError::internal)?;
-    state.maps.lock().expect("map cache").insert(site.id.clone(), (site.updated_unix_s, map.clone()));
+    state.maps.lock().expect("map cache").put(site.id.clone(), (site.updated_unix_s, map.clone()));
     Ok(map)
 }
 
@@ -513,7 +523,7 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
         ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
     })?;
     let batcher = Arc::new(Batcher::start(&checkpoint.id, model, state.batch).map_err(ApiError::internal)?);
-    models.insert(checkpoint.id.clone(), batcher.clone());
+    models.put(checkpoint.id.clone(), batcher.clone());
     Ok(batcher)
 }
 

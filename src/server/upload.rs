@@ -61,6 +61,27 @@ pub async fn site_from_multipart(req: Request, state: &Arc<AppState>) -> Result<
     result
 }
 
+/// Streams one uploaded file to `path` chunk by chunk, so an upload's size costs disk, not
+/// memory. Returns the file's first bytes (up to 8), for sniffing its format. A body over the
+/// route's limit is 413, naming the field being read.
+async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, path: &std::path::Path) -> Result<Vec<u8>, ApiError> {
+    use tokio::io::AsyncWriteExt;
+    let mut file = tokio::fs::File::create(path).await.map_err(ApiError::internal)?;
+    let mut head = Vec::new();
+    while let Some(chunk) = field
+        .chunk()
+        .await
+        .map_err(|e| ApiError { field: Some(name.into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?
+    {
+        if head.len() < 8 {
+            head.extend(chunk.iter().take(8 - head.len()));
+        }
+        file.write_all(&chunk).await.map_err(ApiError::internal)?;
+    }
+    file.flush().await.map_err(ApiError::internal)?;
+    Ok(head)
+}
+
 async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiError> {
     let (mut site_id, mut format, mut classes, mut repair) = (None, None, default_classes(), false);
     let (mut fcd, mut tls, mut tracks, mut lights, mut meta) = (None, None, Vec::new(), None, None);
@@ -74,6 +95,38 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         let name = field.name().unwrap_or("").to_string();
         let field_file_name = field.file_name().unwrap_or("").to_string();
         let file_name = field_file_name.to_ascii_lowercase();
+        if matches!(name.as_str(), "fcd" | "tls" | "tracks" | "lights" | "meta" | "signals") {
+            // Files are streamed to disk; a track file keeps its own name (after its index), so
+            // that errors name it, the others are named by field, with the extension the
+            // importers pick their parser by.
+            let own: String = field_file_name.chars().filter(|c| c.is_ascii_alphanumeric() || "_-.".contains(*c)).take(80).collect();
+            let part = dir.join(format!("{name}-{}.part", tracks.len()));
+            let head = save_field(field, &name, &part).await?;
+            let parquet = file_name.ends_with(".parquet") || head.starts_with(b"PAR1");
+            let ext = match name.as_str() {
+                "fcd" if parquet => "parquet",
+                "fcd" | "tls" => "xml",
+                "signals" => "data",
+                _ => "csv",
+            };
+            let path = match name.as_str() {
+                "tracks" if !own.is_empty() => dir.join(format!("{}-{own}", tracks.len())),
+                _ => dir.join(format!("{name}-{}.{ext}", tracks.len())),
+            };
+            std::fs::rename(&part, &path).map_err(ApiError::internal)?;
+            match name.as_str() {
+                "fcd" => fcd = Some(path),
+                "tls" => tls = Some(path),
+                "tracks" => {
+                    tracks.push(path);
+                    track_names.push(field_file_name);
+                }
+                "meta" => meta = Some(path),
+                "signals" => signals = Some(path),
+                _ => lights = Some(path),
+            }
+            continue;
+        }
         let bytes = field.bytes().await.map_err(|e| bad(&name, &e))?;
         let text = || String::from_utf8(bytes.to_vec()).map(|s| s.trim().to_string()).map_err(|e| bad(&name, &e));
         match name.as_str() {
@@ -112,33 +165,6 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
                 signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?)
             }
             "signals_epoch" => signals_epoch = Some(Epoch::parse(&text()?).map_err(|e| ApiError::invalid("signals_epoch", e))?),
-            "fcd" | "tls" | "tracks" | "lights" | "meta" | "signals" => {
-                let parquet = file_name.ends_with(".parquet") || bytes.starts_with(b"PAR1");
-                let ext = match name.as_str() {
-                    "fcd" if parquet => "parquet",
-                    "fcd" | "tls" => "xml",
-                    "signals" => "data",
-                    _ => "csv",
-                };
-                // A track file keeps its own name (after its index), so that errors name it.
-                let own: String = field_file_name.chars().filter(|c| c.is_ascii_alphanumeric() || "_-.".contains(*c)).take(80).collect();
-                let path = match name.as_str() {
-                    "tracks" if !own.is_empty() => dir.join(format!("{}-{own}", tracks.len())),
-                    _ => dir.join(format!("{name}-{}.{ext}", tracks.len())),
-                };
-                std::fs::write(&path, &bytes).map_err(ApiError::internal)?;
-                match name.as_str() {
-                    "fcd" => fcd = Some(path),
-                    "tls" => tls = Some(path),
-                    "tracks" => {
-                        tracks.push(path);
-                        track_names.push(field_file_name);
-                    }
-                    "meta" => meta = Some(path),
-                    "signals" => signals = Some(path),
-                    _ => lights = Some(path),
-                }
-            }
             other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)")),
         }
     }
