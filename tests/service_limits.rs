@@ -8,7 +8,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{KEY, Server, lane_geometry as geometry, lane_history as history, lane_predict_request as valid, multipart};
+use common::{KEY, Server, lane_geometry as geometry, lane_history as history, lane_predict_request as valid};
 use serde_json::{Value, json};
 
 const SITE: &str = common::LANE_SITE;

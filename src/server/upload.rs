@@ -39,6 +39,7 @@ pub enum Upload {
     Recording(Recording, IngestReport, Option<GeoOrigin>),
     /// A map's geometry and origin.
     Map(MapImport),
+}
 
 /// The SUMO type ids mapped by default: the class names themselves and SUMO's default types.
 fn default_classes() -> ClassMap {
