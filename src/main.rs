@@ -225,9 +225,12 @@ enum BenchCommand {
         /// Output directory (one sub-directory per site).
         #[arg(long)]
         out: PathBuf,
-        /// Comma-separated site ids (default: all five).
+        /// Comma-separated site ids (default: all five, or none with --random).
         #[arg(long, value_delimiter = ',')]
         sites: Option<Vec<String>>,
+        /// Also build N domain-randomized sites (`r<seed>-001` ...; docs/randomized-benchmark.md).
+        #[arg(long, default_value_t = 0)]
+        random: usize,
         /// Simulated minutes per site.
         #[arg(long, default_value_t = 90.0)]
         minutes: f64,
@@ -373,14 +376,16 @@ fn main() -> anyhow::Result<()> {
         Command::Experiment(args) => experiment(args)?,
         Command::Baselines { command } => phaseshift::baselines::cli::run(command)?,
         Command::Bench { command } => match command {
-            BenchCommand::Generate { out, sites, minutes, seed } => {
+            BenchCommand::Generate { out, sites, random, minutes, seed } => {
                 let sites = match sites {
                     Some(ids) => ids,
+                    None if random > 0 => Vec::new(),
                     None => bench::sites::SITE_IDS.iter().map(|s| s.to_string()).collect(),
                 };
                 bench::generate::generate(&bench::generate::GenerateOptions {
                     out,
                     sites,
+                    random,
                     minutes,
                     seed,
                 })?;

@@ -8,7 +8,10 @@
 //! runs SUMO at 0.1 s with FCD parquet and TLS switch-state output. The roadside-sensing layer
 //! ([`super::sensing`]) then turns SUMO's truth into the site's recording, in the site's own
 //! frame, track ids and signal labels; the truth sidecar ([`super::truth`]) goes beside it.
-//! SUMO's intermediate files stay under `DIR/<site>/sumo/`.
+//! SUMO's intermediate files stay under `DIR/<site>/sumo/`. Every site also gets its clean
+//! tracks (`truth_tracks.parquet`). Randomized sites ([`super::random`]) bring their own
+//! network (written into `sumo/`), population, control (fixed time or SUMO actuated), camera
+//! ([`super::camera`]) and signal-log completeness, and declare them in `site.json`.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
@@ -24,12 +27,14 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use super::sensing::{SensingParams, TruthSample, box_centre, sense_track};
+use super::camera::{self, Reference, SignalLogMode};
+use super::random::{self, ControlDecl, RandomSite};
+use super::sensing::{SensingParams, TruthSample, box_centre, sense_track, sense_track_with};
 use super::sites::{self, IdStyle, Labels, Region, Release, SiteSpec};
-use super::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn};
+use super::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn, write_clean_tracks};
 use crate::data::sumo::{ClassMap, read_fcd_parquet_data, read_tls_states};
 use crate::data::{
-    AgentClass, CanonicalSignal, DT_S, ImportError, Recording, SignalChange, SignalLog,
+    AgentClass, CanonicalSignal, DT_S, ImportError, Recording, Sample, SignalChange, SignalLog,
     SignalMapping, Track, store,
 };
 
@@ -37,8 +42,10 @@ use crate::data::{
 pub struct GenerateOptions {
     /// Output directory; one sub-directory per site.
     pub out: PathBuf,
-    /// Site ids to build.
+    /// Site ids to build (of the paper's five).
     pub sites: Vec<String>,
+    /// Randomized sites to build besides them ([`super::random`]): `r<seed>-001` ...
+    pub random: usize,
     /// Simulated minutes per site.
     pub minutes: f64,
     /// Global seed.
@@ -68,7 +75,7 @@ pub enum BenchError {
     Import(#[from] ImportError),
 }
 
-fn io_err(path: &Path, e: impl std::fmt::Display) -> BenchError {
+pub(super) fn io_err(path: &Path, e: impl std::fmt::Display) -> BenchError {
     BenchError::Io { path: path.display().to_string(), message: e.to_string() }
 }
 
@@ -95,12 +102,17 @@ pub fn generate(opts: &GenerateOptions) -> Result<Vec<SiteSummary>, BenchError> 
     if !(opts.minutes > 0.0 && opts.minutes.is_finite()) {
         return Err(BenchError::InvalidOptions(format!("--minutes must be positive, got {}", opts.minutes)));
     }
-    let specs = opts
+    let mut jobs = opts
         .sites
         .iter()
-        .map(|id| sites::site(id).ok_or_else(|| BenchError::UnknownSite(id.clone())))
+        .map(|id| sites::site(id).map(Job::Paper).ok_or_else(|| BenchError::UnknownSite(id.clone())))
         .collect::<Result<Vec<_>, _>>()?;
+    jobs.extend((1..=opts.random).map(|i| Job::Random(Box::new(random::draw(opts.seed, i)))));
+    if jobs.is_empty() {
+        return Err(BenchError::InvalidOptions("no sites: give --sites or --random N".into()));
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
+    let specs: Vec<&SiteSpec> = jobs.iter().map(Job::spec).collect();
     let multi = MultiProgress::new();
     let style = ProgressStyle::with_template("{prefix:>4} [{elapsed_precise}] {bar:24} {pos}/{len} {msg}")
         .expect("valid template");
@@ -109,7 +121,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<Vec<SiteSummary>, BenchError> 
         .map(|s| {
             let bar = multi.add(ProgressBar::new(STEPS));
             bar.set_style(style.clone());
-            bar.set_prefix(s.id);
+            bar.set_prefix(s.id.clone());
             bar.set_message("queued");
             bar
         })
@@ -121,8 +133,14 @@ pub fn generate(opts: &GenerateOptions) -> Result<Vec<SiteSummary>, BenchError> 
         .par_iter()
         .with_max_len(1)
         .map(|&i| {
-            let (spec, bar) = (&specs[i], &bars[i]);
-            let r = generate_site(spec, &opts.out.join(spec.id), opts.minutes, site_seed(spec.id, opts.seed), bar);
+            let (job, bar) = (&jobs[i], &bars[i]);
+            let spec = job.spec();
+            let random = match job {
+                Job::Paper(_) => None,
+                Job::Random(site) => Some(&**site),
+            };
+            let dir = opts.out.join(&spec.id);
+            let r = generate_site(spec, random, &dir, opts.minutes, site_seed(&spec.id, opts.seed), bar);
             match &r {
                 Ok(s) => bar.finish_with_message(format!(
                     "done: {} vehicle / {} pedestrian tracks, {} signal groups, {:.0} s",
@@ -138,6 +156,21 @@ pub fn generate(opts: &GenerateOptions) -> Result<Vec<SiteSummary>, BenchError> 
 }
 
 const STEPS: u64 = 6;
+
+/// One site to build: one of the paper's five, or a randomized one.
+enum Job {
+    Paper(SiteSpec),
+    Random(Box<RandomSite>),
+}
+
+impl Job {
+    fn spec(&self) -> &SiteSpec {
+        match self {
+            Job::Paper(spec) => spec,
+            Job::Random(site) => &site.spec,
+        }
+    }
+}
 
 /// The site's own seed: FNV-1a of the site id, mixed with the global seed.
 pub fn site_seed(site: &str, seed: u64) -> u64 {
@@ -455,12 +488,18 @@ fn build_program(spec: &SiteSpec, states: &[Vec<u8>], net: &Net, cycles: &[f64])
 }
 
 /// The program as a `tlLogic` (inside `<additional>`, with the switch-state output, for SUMO;
-/// inside `<tlLogics>` for netconvert).
-fn tl_logic_xml(program: &[Phase], program_id: &str, for_sumo: bool) -> String {
+/// inside `<tlLogics>` for netconvert). With `bounds` (the same program at its minimum and
+/// maximum greens) it is SUMO `actuated`: each phase runs between the two, gapping out on the
+/// detectors SUMO places itself.
+fn tl_logic_xml(program: &[Phase], program_id: &str, for_sumo: bool, bounds: Option<(&[Phase], &[Phase])>) -> String {
     let root = if for_sumo { "additional" } else { "tlLogics" };
-    let mut x = format!("<{root}>\n    <tlLogic id=\"C\" type=\"static\" programID=\"{program_id}\" offset=\"0\">\n");
-    for (dur, state) in program {
-        let _ = writeln!(x, "        <phase duration=\"{dur:.1}\" state=\"{}\"/>", String::from_utf8_lossy(state));
+    let kind = if bounds.is_some() { "actuated" } else { "static" };
+    let mut x = format!("<{root}>\n    <tlLogic id=\"C\" type=\"{kind}\" programID=\"{program_id}\" offset=\"0\">\n");
+    for (k, (dur, state)) in program.iter().enumerate() {
+        let range = bounds
+            .map(|(lo, hi)| format!(" minDur=\"{:.1}\" maxDur=\"{:.1}\"", lo[k].0, hi[k].0))
+            .unwrap_or_default();
+        let _ = writeln!(x, "        <phase duration=\"{dur:.1}\"{range} state=\"{}\"/>", String::from_utf8_lossy(state));
     }
     x.push_str("    </tlLogic>\n");
     if for_sumo {
@@ -654,8 +693,23 @@ fn vtype_table(region: Region) -> (&'static [VType], &'static str) {
     }
 }
 
-/// The SUMO vType XML, the type → class map and the class → body length of a region.
-fn vtypes(region: Region) -> (String, ClassMap, BTreeMap<AgentClass, f64>) {
+/// A site's road users as SUMO types: the vType XML (with a vehicle distribution and a
+/// pedestrian type), the type → class map and the class → body length.
+pub struct Population {
+    /// `<vType>` and `<vTypeDistribution>` elements.
+    pub xml: String,
+    /// Id of the vehicle distribution.
+    pub mix_id: String,
+    /// Id of the pedestrian type.
+    pub ped_id: String,
+    /// SUMO type → class.
+    pub classes: ClassMap,
+    /// Class → body length, m.
+    pub lengths: BTreeMap<AgentClass, f64>,
+}
+
+/// The population of one of the paper's regions.
+fn vtypes(region: Region) -> Population {
     let (table, mix) = vtype_table(region);
     let mut xml = String::new();
     for v in table {
@@ -665,29 +719,25 @@ fn vtypes(region: Region) -> (String, ClassMap, BTreeMap<AgentClass, f64>) {
     let _ = writeln!(xml, "    {mix}");
     let classes = table.iter().map(|v| (v.id.to_string(), v.class)).collect();
     let lengths = table.iter().filter_map(|v| Some((v.class, v.length_m?))).collect();
-    (xml, classes, lengths)
+    let prefix = if region == Region::R1 { "r1" } else { "r2" };
+    Population { xml, mix_id: format!("{prefix}_mix"), ped_id: format!("{prefix}_ped"), classes, lengths }
 }
 
-/// The demand file of a site, its type → class map and its class → body length.
-fn routes_xml(
-    spec: &SiteSpec,
-    end_s: f64,
-    def_dir: &Path,
-) -> Result<(String, ClassMap, BTreeMap<AgentClass, f64>), BenchError> {
+/// The demand file of a site.
+fn routes_xml(spec: &SiteSpec, end_s: f64, def_dir: &Path, population: &Population) -> Result<String, BenchError> {
     let edg_path = def_dir.join(format!("{}.edg.xml", spec.id));
     let edges = std::fs::read_to_string(&edg_path).map_err(|e| io_err(&edg_path, e))?;
     let entry_edge = |leg: &str| {
         if edges.contains(&format!("id=\"{leg}_up\"")) { format!("{leg}_up") } else { format!("{leg}_in") }
     };
-    let (types, classes, lengths) = vtypes(spec.region);
-    let region = if spec.region == Region::R1 { "r1" } else { "r2" };
+    let (mix, ped) = (&population.mix_id, &population.ped_id);
     let mut x = String::from("<routes>\n");
-    x.push_str(&types);
+    x.push_str(&population.xml);
     for &(a, b, flow) in &spec.demand {
         let rate = flow * spec.demand_scale / 3600.0;
         let _ = writeln!(
             x,
-            r#"    <flow id="{a}-{b}" type="{region}_mix" begin="0" end="{end_s:.1}" period="exp({rate:.6})" from="{}" to="{b}_out" departLane="best" departSpeed="desired"/>"#,
+            r#"    <flow id="{a}-{b}" type="{mix}" begin="0" end="{end_s:.1}" period="exp({rate:.6})" from="{}" to="{b}_out" departLane="best" departSpeed="desired"/>"#,
             entry_edge(a)
         );
     }
@@ -695,11 +745,11 @@ fn routes_xml(
         let rate = flow / 3600.0;
         let _ = writeln!(
             x,
-            r#"    <personFlow id="p{a}-{b}" type="{region}_ped" begin="0" end="{end_s:.1}" period="exp({rate:.6})" departPos="random"><walk from="{a}_out" to="{b}_out" arrivalPos="random"/></personFlow>"#
+            r#"    <personFlow id="p{a}-{b}" type="{ped}" begin="0" end="{end_s:.1}" period="exp({rate:.6})" departPos="random"><walk from="{a}_out" to="{b}_out" arrivalPos="random"/></personFlow>"#
         );
     }
     x.push_str("</routes>\n");
-    Ok((x, classes, lengths))
+    Ok(x)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -723,13 +773,32 @@ fn write_file(path: &Path, text: &str) -> Result<(), BenchError> {
     std::fs::write(path, text).map_err(|e| io_err(path, e))
 }
 
-fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &ProgressBar) -> Result<SiteSummary, BenchError> {
+fn generate_site(
+    spec: &SiteSpec,
+    random: Option<&RandomSite>,
+    dir: &Path,
+    minutes: f64,
+    seed: u64,
+    bar: &ProgressBar,
+) -> Result<SiteSummary, BenchError> {
     let started = std::time::Instant::now();
     let sumo_dir = dir.join("sumo");
     std::fs::create_dir_all(&sumo_dir).map_err(|e| io_err(&sumo_dir, e))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let def = spec.definition_dir();
-    let id = spec.id;
+    let id = spec.id.as_str();
+    let def = match random {
+        None => spec.definition_dir(),
+        Some(r) => {
+            r.write_definitions(&sumo_dir)?;
+            let json = serde_json::to_vec_pretty(&r.declaration).expect("declaration serialises");
+            std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+            crate::data::store::write_atomically(&dir.join(random::DECLARATION_FILE), |file| {
+                use std::io::Write;
+                file.write_all(&json).map_err(|e| e.to_string())
+            })?;
+            sumo_dir.clone()
+        }
+    };
 
     bar.set_message("netconvert");
     let net_path = sumo_dir.join("net.net.xml");
@@ -748,6 +817,9 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
         if let Some(tll) = tll {
             cmd.arg("--tllogic-files").arg(tll);
         }
+        if random.is_some_and(|r| r.declaration.lefthand) {
+            cmd.args(["--lefthand", "true"]);
+        }
         run_tool("netconvert", id, &mut cmd)
     };
     netconvert(None)?;
@@ -756,7 +828,7 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
     // computed for the states the plan uses (no mutual conflicts between permissive links).
     let base = build_program(spec, &stage_states(spec, &first)?, &first, &[spec.cycle_s]);
     let tll_path = sumo_dir.join("base.tll.xml");
-    write_file(&tll_path, &tl_logic_xml(&base, "0", false))?;
+    write_file(&tll_path, &tl_logic_xml(&base, "0", false, None))?;
     netconvert(Some(&tll_path))?;
     let net = read_net(&net_path, id)?;
     if net.links.len() != first.links.len() {
@@ -795,8 +867,35 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
             amp = (amp * spec.cycle_cov / cov).clamp(0.5 * spec.cycle_cov, 2.0 * spec.cycle_cov);
         }
     }
-    write_file(&sumo_dir.join("signals.add.xml"), &tl_logic_xml(&program, "bench", true))?;
-    let (routes, classes, lengths) = routes_xml(spec, end, &def)?;
+    let actuated = random.and_then(|r| match r.control {
+        ControlDecl::Actuated { cycle_min_s, cycle_max_s, .. } => Some((cycle_min_s, cycle_max_s)),
+        ControlDecl::FixedTime { .. } => None,
+    });
+    let signals_xml = match actuated {
+        None => tl_logic_xml(&program, "bench", true, None),
+        Some((min_c, max_c)) => {
+            program = build_program(spec, &states, &net, &[spec.cycle_s]);
+            let lo = build_program(spec, &states, &net, &[min_c]);
+            let hi = build_program(spec, &states, &net, &[max_c]);
+            if lo.len() != program.len() || hi.len() != program.len() {
+                return Err(BenchError::Network { site: id.to_string(), message: "actuated bounds change the phase sequence".into() });
+            }
+            tl_logic_xml(&program, "bench", true, Some((&lo, &hi)))
+        }
+    };
+    write_file(&sumo_dir.join("signals.add.xml"), &signals_xml)?;
+    let paper_population;
+    let population = match (random, spec.region) {
+        (Some(r), _) => &r.population,
+        (None, Some(region)) => {
+            paper_population = vtypes(region);
+            &paper_population
+        }
+        (None, None) => {
+            return Err(BenchError::InvalidOptions(format!("site {id} has neither a region nor a drawn population")));
+        }
+    };
+    let routes = routes_xml(spec, end, &def, population)?;
     write_file(&sumo_dir.join("demand.rou.xml"), &routes)?;
     bar.inc(1);
 
@@ -816,7 +915,7 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
     bar.inc(1);
 
     bar.set_message("reading FCD");
-    let fcd = read_fcd_parquet_data(&sumo_dir.join("fcd.parquet"), &classes)?;
+    let fcd = read_fcd_parquet_data(&sumo_dir.join("fcd.parquet"), &population.classes)?;
     let link_logs = read_tls_states(&sumo_dir.join("tls.xml"), Some("C"))?;
     bar.inc(1);
 
@@ -828,54 +927,97 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
         sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0),
         sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0),
     ];
-    let params = SensingParams {
-        center,
-        radius_m: spec.fov_radius_m,
-        noise_sigma_m: spec.noise_sigma_m,
-        noise_tau_s: 0.8,
-        miss_rate: 0.004,
-        max_miss_len: 12,
-        late_start_prob: 0.03,
-        early_end_prob: 0.03,
-        fragment_prob: 0.03,
-        reports_speed: spec.reports_speed,
-        rotation_rad: rotation,
-        offset_m: offset,
+    let sensor = random.map(|r| r.declaration.sensing);
+    let params = match sensor {
+        None => SensingParams {
+            center,
+            radius_m: spec.fov_radius_m,
+            noise_sigma_m: spec.noise_sigma_m,
+            noise_tau_s: 0.8,
+            miss_rate: 0.004,
+            max_miss_len: 12,
+            late_start_prob: 0.03,
+            early_end_prob: 0.03,
+            fragment_prob: 0.03,
+            reports_speed: spec.reports_speed,
+            rotation_rad: rotation,
+            offset_m: offset,
+        },
+        Some(c) => SensingParams {
+            center,
+            radius_m: c.fov_radius_m,
+            noise_sigma_m: c.noise_sigma_m,
+            noise_tau_s: c.noise_tau_s,
+            miss_rate: c.miss_rate,
+            max_miss_len: c.max_miss_frames,
+            late_start_prob: c.late_start_prob,
+            early_end_prob: c.early_end_prob,
+            fragment_prob: c.fragment_prob,
+            reports_speed: spec.reports_speed,
+            rotation_rad: rotation,
+            offset_m: offset,
+        },
     };
-    // (start time, sumo id, piece) of every sensed piece, in SUMO's order first.
-    let mut pieces: Vec<(f64, String, AgentClass, Vec<crate::data::Sample>)> = Vec::new();
+    let front_bumper = sensor.is_some_and(|c| c.reference == Reference::FrontBumper);
+    // (start time, sumo id, class, piece, clean piece) of every sensed piece.
+    let mut pieces: Vec<(f64, String, AgentClass, Vec<Sample>, Vec<Sample>)> = Vec::new();
     for track in &fcd.tracks {
-        let length_m = lengths.get(&track.class).copied().unwrap_or(0.0);
-        let truth: Vec<TruthSample> = track
-            .samples
+        let length_m = population.lengths.get(&track.class).copied().unwrap_or(0.0);
+        let kept: Vec<&Sample> = track.samples.iter().filter(|s| s.t_s >= start - 1e-9 && s.t_s < end - 1e-9).collect();
+        let truth: Vec<TruthSample> = kept
             .iter()
-            .filter(|s| s.t_s >= start - 1e-9 && s.t_s < end - 1e-9)
             .map(|s| TruthSample {
                 t_s: ((s.t_s - start) / DT_S).round() * DT_S,
-                p: box_centre([s.x_m, s.y_m], s.heading_rad, length_m),
+                p: if front_bumper { [s.x_m, s.y_m] } else { box_centre([s.x_m, s.y_m], s.heading_rad, length_m) },
             })
             .collect();
-        for piece in sense_track(track.class, &truth, &params, &mut rng) {
-            pieces.push((piece[0].t_s, track.id.clone(), track.class, piece));
+        let sensed = match sensor {
+            None => sense_track(track.class, &truth, &params, &mut rng),
+            Some(c) => sense_track_with(track.class, &truth, &params, &mut rng, |piece, rng| {
+                camera::observe(track.class, piece, &params, &c, rng)
+            }),
+        };
+        for piece in sensed {
+            let clean = clean_piece(&piece, &truth, &kept, &params);
+            pieces.push((piece[0].t_s, track.id.clone(), track.class, piece, clean));
         }
     }
     pieces.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
     let ids = track_ids(spec.id_style, &pieces, &mut rng);
     let mut track_map = BTreeMap::new();
     let mut tracks = Vec::with_capacity(pieces.len());
-    for ((_, sumo_id, class, samples), sensed) in pieces.into_iter().zip(ids) {
+    let mut clean_tracks = Vec::with_capacity(pieces.len());
+    for ((_, sumo_id, class, samples, clean), sensed) in pieces.into_iter().zip(ids) {
         track_map.insert(sensed.clone(), sumo_id);
+        clean_tracks.push(Track { id: sensed.clone(), class, samples: clean });
         tracks.push(Track { id: sensed, class, samples });
     }
-    let signals = head_logs(spec.labels, &heads, &link_logs, start, end);
+    let mut signals = head_logs(spec.labels, &heads, &link_logs, start, end);
+    let mut mapping = mapping;
+    match sensor.map(|c| c.signal_log) {
+        None | Some(SignalLogMode::Complete) => {}
+        Some(SignalLogMode::Absent) => signals.clear(),
+        Some(SignalLogMode::Gaps { outages, outage_s }) => {
+            let dark = dark_label(spec.labels);
+            mapping.default.insert(dark.to_string(), CanonicalSignal::Unknown);
+            let windows: Vec<(f64, f64)> = (0..outages)
+                .map(|_| {
+                    let a = (rng.random_range(0.0..(end - start - outage_s).max(1.0)) * 10.0).round() / 10.0;
+                    (a, a + outage_s)
+                })
+                .collect();
+            signals = signals.iter().map(|log| with_outages(log, &windows, dark)).collect();
+        }
+    }
     let recording = Recording { site_id: id.to_string(), tracks, signals, signal_mapping: mapping };
     recording.validate(&format!("{}/{}", dir.display(), store::TRACKS_FILE))?;
     bar.inc(1);
 
     bar.set_message("writing");
-    let truth = site_truth(spec, &net, &fcd.internal_lanes, &heads, &params, track_map);
+    let truth = site_truth(spec, &net, &fcd.internal_lanes, &heads, &params, track_map, random.is_some());
     store::write_dir(&recording, dir)?;
     truth.write(dir)?;
+    write_clean_tracks(dir, &clean_tracks)?;
     bar.inc(1);
     let pedestrians = recording.tracks.iter().filter(|t| !t.class.is_vehicle()).count();
     Ok(SiteSummary {
@@ -887,9 +1029,58 @@ fn generate_site(spec: &SiteSpec, dir: &Path, minutes: f64, seed: u64, bar: &Pro
     })
 }
 
+/// The clean counterpart of a sensed piece: for each sensed sample, SUMO's reference point
+/// (`truth`, SUMO frame) at the same step, SUMO's heading and speed (`fcd`), in the site frame.
+fn clean_piece(piece: &[Sample], truth: &[TruthSample], fcd: &[&Sample], params: &SensingParams) -> Vec<Sample> {
+    let step = |t: f64| (t / DT_S).round() as i64;
+    piece
+        .iter()
+        .filter_map(|s| {
+            let i = truth.partition_point(|tr| step(tr.t_s) < step(s.t_s));
+            let tr = truth.get(i).filter(|tr| step(tr.t_s) == step(s.t_s))?;
+            let p = params.to_site(tr.p);
+            Some(Sample {
+                t_s: s.t_s,
+                x_m: p[0],
+                y_m: p[1],
+                heading_rad: fcd[i].heading_rad.map(|h| camera::rotate_heading(h, params.rotation_rad)),
+                speed_mps: fcd[i].speed_mps,
+            })
+        })
+        .collect()
+}
+
+/// The label a site's convention shows while its signal log has an outage.
+fn dark_label(labels: Labels) -> &'static str {
+    match labels {
+        Labels::SumoLetters => "o",
+        Labels::SindCodes => "-1",
+        Labels::Nema => "DARK",
+    }
+}
+
+/// `log` with every change inside an outage window removed: the dark label from the window's
+/// start, the state in force at its end from its end.
+fn with_outages(log: &SignalLog, windows: &[(f64, f64)], dark: &str) -> SignalLog {
+    let inside = |t: f64| windows.iter().any(|&(a, b)| t >= a && t < b);
+    let mut events: Vec<SignalChange> = log.changes.iter().filter(|c| !inside(c.t_s)).cloned().collect();
+    for &(a, b) in windows {
+        events.push(SignalChange { t_s: a, raw_state: dark.to_string() });
+        if !inside(b)
+            && let Some(state) = log.raw_state_at(b)
+            && !log.changes.iter().any(|c| c.t_s == b)
+        {
+            events.push(SignalChange { t_s: b, raw_state: state.to_string() });
+        }
+    }
+    events.sort_by(|x, y| x.t_s.total_cmp(&y.t_s));
+    events.dedup_by(|later, earlier| later.t_s == earlier.t_s || later.raw_state == earlier.raw_state);
+    SignalLog { group_id: log.group_id.clone(), changes: events }
+}
+
 fn track_ids(
     style: IdStyle,
-    pieces: &[(f64, String, AgentClass, Vec<crate::data::Sample>)],
+    pieces: &[(f64, String, AgentClass, Vec<Sample>, Vec<Sample>)],
     rng: &mut ChaCha8Rng,
 ) -> Vec<String> {
     let base: u64 = rng.random_range(100..9000);
@@ -920,6 +1111,7 @@ fn site_truth(
     heads: &[HeadDef],
     params: &SensingParams,
     track_ids: BTreeMap<String, String>,
+    randomized: bool,
 ) -> SiteTruth {
     // vehicles per link, by the first junction-internal lane they drove
     let mut via_to_link: HashMap<&str, usize> = HashMap::new();
@@ -988,7 +1180,10 @@ fn site_truth(
         .collect();
     SiteTruth {
         site_id: spec.id.to_string(),
-        region: spec.region.as_str().to_string(),
+        region: match (randomized, spec.region) {
+            (false, Some(region)) => region.as_str().to_string(),
+            _ => "random".to_string(),
+        },
         field_of_view: FieldOfView { center: params.to_site(params.center), radius_m: params.radius_m },
         movements,
         signal_groups,
@@ -1004,6 +1199,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn outages_replace_changes_with_the_dark_label_and_restore_the_state() {
+        let log = SignalLog {
+            group_id: "1".into(),
+            changes: [(0.0, "G"), (30.0, "y"), (34.0, "r"), (80.0, "G"), (110.0, "y")]
+                .iter()
+                .map(|&(t, s)| SignalChange { t_s: t, raw_state: s.into() })
+                .collect(),
+        };
+        let out = with_outages(&log, &[(20.0, 50.0), (100.0, 105.0)], "o");
+        let got: Vec<(f64, &str)> = out.changes.iter().map(|c| (c.t_s, c.raw_state.as_str())).collect();
+        assert_eq!(got, vec![(0.0, "G"), (20.0, "o"), (50.0, "r"), (80.0, "G"), (100.0, "o"), (105.0, "G"), (110.0, "y")]);
+    }
+
+    #[test]
     fn site_seeds_differ_and_repeat() {
         assert_eq!(site_seed("s7", 7), site_seed("s7", 7));
         assert_ne!(site_seed("s7", 7), site_seed("s8", 7));
@@ -1016,10 +1225,12 @@ mod tests {
         let opts = |sites: &[&str], minutes| GenerateOptions {
             out: dir.path().to_path_buf(),
             sites: sites.iter().map(|s| s.to_string()).collect(),
+            random: 0,
             minutes,
             seed: 1,
         };
         assert!(matches!(generate(&opts(&["s99"], 1.0)), Err(BenchError::UnknownSite(_))));
+        assert!(matches!(generate(&opts(&[], 1.0)), Err(BenchError::InvalidOptions(_))));
         assert!(matches!(generate(&opts(&["s7"], 0.0)), Err(BenchError::InvalidOptions(_))));
         assert!(matches!(generate(&opts(&["s7"], f64::NAN)), Err(BenchError::InvalidOptions(_))));
     }

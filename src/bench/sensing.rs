@@ -80,12 +80,28 @@ pub fn box_centre(front_m: [f64; 2], heading_rad: Option<f64>, length_m: f64) ->
 /// Shortest sensed track kept, samples.
 pub const MIN_TRACK_SAMPLES: usize = 10;
 
-/// Senses one simulated road user: returns zero or more tracks (samples in the site frame).
+/// Senses one simulated road user with the paper sites' camera ([`observe`]: AR(1) noise on
+/// 10-Hz samples, centred-chord heading and speed): returns zero or more tracks (samples in the
+/// site frame). The five sites' recordings, and the checkpoints trained on them, depend on this
+/// exact output; randomized sites use [`super::camera`] instead.
 pub fn sense_track(
     class: AgentClass,
     truth: &[TruthSample],
     params: &SensingParams,
     rng: &mut ChaCha8Rng,
+) -> Vec<Vec<Sample>> {
+    sense_track_with(class, truth, params, rng, |piece, rng| observe(class, piece, params, rng))
+}
+
+/// Senses one simulated road user: field of view, late pick-up, early loss and fragmentation
+/// cut its truth into contiguous pieces, and `observe` turns each piece into a track. Random
+/// draws happen in one fixed order per piece, so a seed reproduces the same recording.
+pub fn sense_track_with(
+    class: AgentClass,
+    truth: &[TruthSample],
+    params: &SensingParams,
+    rng: &mut ChaCha8Rng,
+    mut observe: impl FnMut(&[TruthSample], &mut ChaCha8Rng) -> Vec<Sample>,
 ) -> Vec<Vec<Sample>> {
     // 1. Field of view: contiguous runs of in-view, consecutive-step samples.
     let inside = |p: [f64; 2]| {
@@ -139,7 +155,10 @@ pub fn sense_track(
         }
         for piece in pieces {
             if piece.len() >= MIN_TRACK_SAMPLES {
-                out.push(observe(class, &piece, params, rng));
+                let track = observe(&piece, rng);
+                if !track.is_empty() {
+                    out.push(track);
+                }
             }
         }
     }

@@ -92,10 +92,11 @@ pub struct Head {
 /// Everything the generator needs about one site besides its road layout.
 #[derive(Debug, Clone)]
 pub struct SiteSpec {
-    /// Site id (`s7`, ...).
-    pub id: &'static str,
-    /// Driver population.
-    pub region: Region,
+    /// Site id (`s7`, ...; `r7-001` for a randomized site).
+    pub id: String,
+    /// Driver population; `None` for a randomized site, whose population is drawn per site
+    /// ([`super::random`]).
+    pub region: Option<Region>,
     /// Demand, veh/h per (entry leg, exit leg).
     pub demand: Vec<(&'static str, &'static str, f64)>,
     /// Factor on `demand` that compensates what the sensing layer loses (fragmented, late and
@@ -137,7 +138,7 @@ impl SiteSpec {
 
     /// Directory of the site's netconvert inputs inside the repository.
     pub fn definition_dir(&self) -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/sites").join(self.id)
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/sites").join(&self.id)
     }
 }
 
@@ -156,8 +157,8 @@ pub fn site(id: &str) -> Option<SiteSpec> {
     Some(match id {
         // 4-leg arterial × arterial, left-turn bays, protected lefts; 12 + 4 U-turns.
         "s7" => SiteSpec {
-            id: "s7",
-            region: Region::R1,
+            id: "s7".into(),
+            region: Some(Region::R1),
             demand: four_leg(&[
                 // entry: (through, right, left, u-turn)
                 ("N", 470.0, 120.0, 115.0, 18.0),
@@ -193,8 +194,8 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         },
         // 4-leg, permissive lefts on the E–W street, split phasing N/S, S→W banned; 11 movements.
         "s8" => SiteSpec {
-            id: "s8",
-            region: Region::R1,
+            id: "s8".into(),
+            region: Some(Region::R1),
             demand: four_leg(&[
                 ("N", 190.0, 55.0, 50.0, 0.0),
                 ("S", 215.0, 70.0, 0.0, 0.0),
@@ -227,8 +228,8 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         },
         // T junction: main road W–E (permissive left E→S), minor road S; 6 + 2 U-turns.
         "s9" => SiteSpec {
-            id: "s9",
-            region: Region::R1,
+            id: "s9".into(),
+            region: Some(Region::R1),
             demand: vec![
                 ("W", "E", 345.0),
                 ("W", "S", 85.0),
@@ -264,8 +265,8 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // 4-leg, main street W–E with a protected WB left (NEMA 1), a protected-permissive EB
         // left (NEMA 5, flashing yellow arrow), split-phased side street; 12 + 2 U-turns.
         "s10" => SiteSpec {
-            id: "s10",
-            region: Region::R1,
+            id: "s10".into(),
+            region: Some(Region::R1),
             demand: four_leg(&[
                 ("W", 330.0, 60.0, 90.0, 12.0),
                 ("E", 320.0, 55.0, 85.0, 12.0),
@@ -301,8 +302,8 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         },
         // 5-leg high-volume arterial junction, dual lefts, fixed-time; 25 − 1 movements.
         "s22" => SiteSpec {
-            id: "s22",
-            region: Region::R2,
+            id: "s22".into(),
+            region: Some(Region::R2),
             demand: vec![
                 ("N", "S", 1180.0),
                 ("N", "W", 150.0),
@@ -394,7 +395,7 @@ fn four_leg(rows: &[(&'static str, f64, f64, f64, f64)]) -> Vec<(&'static str, &
 }
 
 /// Pedestrians between neighbouring legs around the junction, both directions.
-fn ped_ring(legs: &[&'static str], per_pair: f64) -> Vec<(&'static str, &'static str, f64)> {
+pub(super) fn ped_ring(legs: &[&'static str], per_pair: f64) -> Vec<(&'static str, &'static str, f64)> {
     let mut out = Vec::new();
     for i in 0..legs.len() {
         let (a, b) = (legs[i], legs[(i + 1) % legs.len()]);

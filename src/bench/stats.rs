@@ -8,6 +8,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::random::DECLARATION_FILE;
+use super::random_stats::{self, RandomSiteStats};
 use super::truth::{FieldOfView, SiteTruth};
 use crate::data::partition::{PartitionSpec, Split, partition};
 use crate::data::windows::{TRAIN_FUTURE_STEPS, count_eligible_windows};
@@ -43,6 +45,9 @@ pub struct SiteStats {
 pub struct SiteTable {
     /// One row per site, in directory order of the benchmark.
     pub sites: Vec<SiteStats>,
+    /// The randomized sites (those with a `site.json`), declared against measured.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub randomized: Vec<RandomSiteStats>,
 }
 
 /// A benchmark target row (BENCHMARK.md).
@@ -140,6 +145,10 @@ impl SiteTable {
                 verdict
             ));
         }
+        if !self.randomized.is_empty() {
+            out.push_str("\nRandomized sites, declared (site.json) against measured:\n\n");
+            out.push_str(&random_stats::to_markdown(&self.randomized));
+        }
         out
     }
 }
@@ -159,15 +168,19 @@ pub fn measure_dir(dir: &Path) -> Result<SiteTable, ImportError> {
         (order, id)
     };
     site_dirs.sort_by_key(rank);
+    let mut randomized = Vec::new();
     let sites = site_dirs
         .iter()
         .map(|site_dir| {
             let recording = store::read_dir(site_dir)?;
             let truth = SiteTruth::read(site_dir)?;
+            if site_dir.join(DECLARATION_FILE).exists() {
+                randomized.push(random_stats::measure(site_dir, &recording, &truth)?);
+            }
             Ok(measure_site(&recording, &truth))
         })
         .collect::<Result<Vec<_>, ImportError>>()?;
-    Ok(SiteTable { sites })
+    Ok(SiteTable { sites, randomized })
 }
 
 /// One site's row.
@@ -245,10 +258,33 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
+/// Intervals `[start, end)` in which a group's state is unknown (a log outage); the last one
+/// runs to the end of time.
+fn unknown_intervals(log: &SignalLog, mapping: &SignalMapping) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    let mut open: Option<f64> = None;
+    for change in &log.changes {
+        let unknown = mapping.canonical(&log.group_id, &change.raw_state) == crate::data::CanonicalSignal::Unknown;
+        match (unknown, open) {
+            (true, None) => open = Some(change.t_s),
+            (false, Some(start)) => {
+                out.push((start, change.t_s));
+                open = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(start) = open {
+        out.push((start, f64::INFINITY));
+    }
+    out
+}
+
 /// Measures cycles from green onsets: the reference group is the one whose median interval
 /// between green onsets is longest (a group that greens twice per cycle has a shorter one);
 /// its onset-to-onset intervals are the cycles, and each group's green time inside each cycle,
-/// divided by the cycle length, averages to the mean green split.
+/// divided by the cycle length, averages to the mean green split. A cycle that overlaps or
+/// starts at the end of an outage of any group (a state the log does not know) is left out.
 pub fn signal_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> CycleStats {
     let greens: Vec<Vec<(f64, f64)>> =
         signals.iter().map(|log| green_intervals(log, mapping)).filter(|g| !g.is_empty()).collect();
@@ -260,7 +296,15 @@ pub fn signal_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> CycleSta
             gap(a).total_cmp(&gap(b))
         });
     let Some(reference) = reference else { return CycleStats::default() };
-    let cycles: Vec<(f64, f64)> = reference.windows(2).map(|w| (w[0].0, w[1].0)).collect();
+    let outages: Vec<(f64, f64)> = signals.iter().flat_map(|log| unknown_intervals(log, mapping)).collect();
+    let cycles: Vec<(f64, f64)> = reference
+        .windows(2)
+        .map(|w| (w[0].0, w[1].0))
+        .filter(|&(a, b)| !outages.iter().any(|&(u0, u1)| u0 < b && u1 >= a))
+        .collect();
+    if cycles.is_empty() {
+        return CycleStats::default();
+    }
     let lengths: Vec<f64> = cycles.iter().map(|(a, b)| b - a).collect();
     let mean = lengths.iter().sum::<f64>() / lengths.len() as f64;
     let var = lengths.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / lengths.len() as f64;
@@ -312,6 +356,18 @@ mod tests {
         assert!((stats.mean_s - 100.0).abs() < 1e-9);
         assert!(stats.cov.abs() < 1e-9);
         assert!((stats.mean_green_split - 0.4).abs() < 1e-9, "{}", stats.mean_green_split);
+    }
+
+    #[test]
+    fn cycles_across_an_outage_are_left_out() {
+        // 100-s cycles; the log is dark ("o": unknown) from 250 s to 330 s.
+        let a = [
+            (0.0, "G"), (40.0, "r"), (100.0, "G"), (140.0, "r"), (200.0, "G"), (240.0, "r"), (250.0, "o"),
+            (330.0, "G"), (340.0, "r"), (400.0, "G"), (440.0, "r"), (500.0, "G"), (540.0, "r"),
+        ];
+        let stats = signal_cycles(&[log("A", &a)], &SignalMapping::sumo_letters());
+        assert_eq!(stats.cycles, 3);
+        assert!((stats.mean_s - 100.0).abs() < 1e-9 && stats.cov.abs() < 1e-9, "{stats:?}");
     }
 
     #[test]

@@ -2,8 +2,11 @@
 //!
 //! It holds what SUMO knows and a roadside camera does not: the lane shapes that serve each
 //! movement, the true signal-group ↔ movement mapping, the true vehicle ids behind the sensed
-//! track ids, and the field of view. It is for checks (geometry accuracy, association accuracy,
-//! stats), never for training. All coordinates are in the site's own (recording) frame.
+//! track ids, and the field of view. Beside it, `truth_tracks.parquet` ([`CLEAN_TRACKS_FILE`])
+//! holds every sensed track's clean positions, so that a metric can be read against the clean
+//! future as well as the recorded one. Both are for checks (geometry accuracy, association
+//! accuracy, stats, noise floors), never for training. All coordinates are in the site's own
+//! (recording) frame.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -17,6 +20,22 @@ use crate::data::Location;
 
 /// File name of the sidecar inside a site directory.
 pub const TRUTH_FILE: &str = "truth.json";
+
+/// File of the clean tracks inside a site directory: for every sensed track, SUMO's own
+/// position of the point the camera reports (box centre, or front bumper where a randomized
+/// site's camera reports that), SUMO's heading and speed, at exactly the sensed track's
+/// timestamps and under its id, in the site frame. Same layout as `tracks.parquet`.
+pub const CLEAN_TRACKS_FILE: &str = "truth_tracks.parquet";
+
+/// Writes the clean tracks of a site to `dir/truth_tracks.parquet` atomically.
+pub fn write_clean_tracks(dir: &Path, tracks: &[crate::data::Track]) -> Result<(), ImportError> {
+    crate::data::store::write_tracks(&dir.join(CLEAN_TRACKS_FILE), tracks)
+}
+
+/// Reads `dir/truth_tracks.parquet`.
+pub fn read_clean_tracks(dir: &Path) -> Result<Vec<crate::data::Track>, ImportError> {
+    crate::data::store::read_tracks(&dir.join(CLEAN_TRACKS_FILE))
+}
 
 /// One SUMO lane path (incoming lane → junction-internal lane(s) → outgoing lane) serving a
 /// movement, with how many simulated vehicles drove it.
@@ -62,7 +81,7 @@ pub struct FieldOfView {
 pub struct SiteTruth {
     /// The site.
     pub site_id: String,
-    /// Region of the driver population (`R1`, `R2`).
+    /// Region of the driver population (`R1`, `R2`; `random` for a randomized site).
     pub region: String,
     /// Field of view of the sensing layer.
     pub field_of_view: FieldOfView,

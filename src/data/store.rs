@@ -61,13 +61,18 @@ pub fn write_dir(recording: &Recording, dir: &Path) -> Result<(), ImportError> {
         file.write_all(&meta_json).map_err(|e| e.to_string())
     })?;
 
-    write_atomically(&dir.join(TRACKS_FILE), |file| {
+    write_tracks(&dir.join(TRACKS_FILE), &recording.tracks)
+}
+
+/// Writes `tracks` as a samples file in [`TRACKS_FILE`]'s layout at `path`, atomically.
+pub fn write_tracks(path: &Path, tracks: &[Track]) -> Result<(), ImportError> {
+    write_atomically(path, |file| {
         let props = WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
             .build();
         let mut writer = ArrowWriter::try_new(file, tracks_schema(), Some(props))
             .map_err(|e| e.to_string())?;
-        for chunk in recording.tracks.chunks(2048) {
+        for chunk in tracks.chunks(2048) {
             let batch = tracks_batch(chunk).map_err(|e| e.to_string())?;
             writer.write(&batch).map_err(|e| e.to_string())?;
         }
@@ -142,7 +147,8 @@ pub fn read_dir(dir: &Path) -> Result<Recording, ImportError> {
     Ok(recording)
 }
 
-fn read_tracks(path: &Path) -> Result<Vec<Track>, ImportError> {
+/// Reads a samples file written by [`write_tracks`] (tracks in file order, not validated).
+pub fn read_tracks(path: &Path) -> Result<Vec<Track>, ImportError> {
     let name = path.display().to_string();
     let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)

@@ -1,0 +1,110 @@
+//! End-to-end: `phaseshift bench generate --random` with SUMO, then `bench stats` against each
+//! site's declared parameters (`site.json`), the clean-truth sidecar against the sensed tracks,
+//! and determinism for a seed.
+//!
+//! Needs `sumo` and `netconvert` on PATH (`pip install eclipse-sumo`). Set
+//! `PHASESHIFT_SKIP_SUMO=1` to skip these tests on a machine without SUMO.
+
+use std::path::Path;
+use std::process::Command;
+
+use phaseshift::bench::random::SiteDeclaration;
+use phaseshift::bench::truth::{SiteTruth, read_clean_tracks};
+use phaseshift::data::store;
+
+fn skip() -> bool {
+    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
+        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping the SUMO end-to-end test");
+        return true;
+    }
+    false
+}
+
+fn generate(out: &Path, random: &str, minutes: &str, seed: &str) {
+    let status = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+        .args(["bench", "generate", "--out"])
+        .arg(out)
+        .args(["--random", random, "--minutes", minutes, "--seed", seed])
+        .status()
+        .expect("run phaseshift");
+    assert!(status.success(), "bench generate failed: {status}");
+}
+
+#[test]
+fn random_sites_meet_their_declared_parameters() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    // 8 simulated minutes: at least three cycles of the longest drawn plan.
+    generate(dir.path(), "2", "8", "5");
+    let out = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+        .args(["bench", "stats", "--json"])
+        .arg(dir.path())
+        .output()
+        .expect("run bench stats");
+    assert!(out.status.success(), "bench stats failed: {}", String::from_utf8_lossy(&out.stderr));
+    let table: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stats JSON");
+    let rows = table["randomized"].as_array().expect("randomized rows");
+    assert_eq!(rows.len(), 2);
+    for row in rows {
+        let site = row["site"].as_str().unwrap();
+        let site_dir = dir.path().join(site);
+        let decl = SiteDeclaration::read(&site_dir).unwrap();
+        assert_eq!(row["legs_declared"].as_u64().unwrap() as usize, decl.legs.len());
+        let misses = row["misses"].as_array().unwrap();
+        assert!(misses.is_empty(), "{site} misses its declaration: {row}");
+        // where the site keeps a complete signal log, the cycle was measured (and so checked)
+        if decl.sensing.signal_log == phaseshift::bench::camera::SignalLogMode::Complete {
+            assert!(row["cycles"].as_u64().unwrap() >= 1, "{site}: {row}");
+        }
+
+        // clean truth: one clean track per sensed track, same id, class and timestamps, and
+        // within the noise and tracker lag of the sensed positions
+        let rec = store::read_dir(&site_dir).unwrap();
+        let truth = SiteTruth::read(&site_dir).unwrap();
+        assert_eq!(truth.region, "random");
+        let clean = read_clean_tracks(&site_dir).unwrap();
+        assert_eq!(clean.len(), rec.tracks.len(), "{site}");
+        let mut errors = Vec::new();
+        for (c, t) in clean.iter().zip(&rec.tracks) {
+            assert_eq!((c.id.as_str(), c.class), (t.id.as_str(), t.class));
+            assert_eq!(c.samples.len(), t.samples.len(), "{site} {}", t.id);
+            for (cs, ts) in c.samples.iter().zip(&t.samples) {
+                assert_eq!(cs.t_s, ts.t_s);
+                errors.push((cs.x_m - ts.x_m).hypot(cs.y_m - ts.y_m));
+            }
+        }
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        assert!(median < 0.3 + 0.5, "{site}: median sensed-vs-clean {median} m");
+        // sensed tracks stay inside the declared field of view (noise allowed)
+        let fov = truth.field_of_view;
+        assert_eq!(fov.radius_m, decl.sensing.fov_radius_m);
+        assert!(rec.tracks.iter().flat_map(|t| &t.samples).all(|s| (s.x_m - fov.center[0]).hypot(s.y_m - fov.center[1]) < fov.radius_m + 3.0));
+    }
+    let text = Command::new(env!("CARGO_BIN_EXE_phaseshift")).args(["bench", "stats"]).arg(dir.path()).output().unwrap();
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("Randomized sites") && text.contains("r5-001") && text.contains("r5-002"), "{text}");
+}
+
+#[test]
+fn random_generation_is_deterministic_for_a_seed() {
+    if skip() {
+        return;
+    }
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let c = tempfile::tempdir().unwrap();
+    generate(a.path(), "1", "2", "21");
+    generate(b.path(), "1", "2", "21");
+    generate(c.path(), "1", "2", "22");
+    for file in ["site.json", "tracks.parquet", "recording.json", "truth.json", "truth_tracks.parquet"] {
+        let fa = std::fs::read(a.path().join("r21-001").join(file)).unwrap();
+        let fb = std::fs::read(b.path().join("r21-001").join(file)).unwrap();
+        assert!(fa == fb, "{file} differs between two runs with the same seed");
+    }
+    let da = SiteDeclaration::read(&a.path().join("r21-001")).unwrap();
+    let dc = SiteDeclaration::read(&c.path().join("r22-001")).unwrap();
+    assert_ne!(da.legs, dc.legs, "a different seed draws the same site");
+}
