@@ -113,10 +113,12 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
         let trajectory = s["trajectory"].as_array().unwrap();
         assert_eq!(trajectory.len(), 20);
         assert!(s["log_likelihood"].as_f64().unwrap().is_finite(), "{s}");
-        // 8 m/s from x = −4.8 m at t = 1.9 s: x = 11.2 m at t = 3.9 s, on the lane.
+        // 8 m/s from x = −4.8 m at t = 1.9 s: x = 11.2 m at t = 3.9 s, on the lane, within 3 sd
+        // of the unmodelled acceleration's spread at 2 s: √Σ(σ_a·τ_k·dt)² over τ_k = 0.05 … 1.95 s
+        // is 0.52 m along (σ_a 1 m/s²) and 0.26 m across (0.5 m/s²).
         let last = &trajectory[19];
         assert!((last["t_s"].as_f64().unwrap() - 3.9).abs() < 1e-9, "{last}");
-        assert!((last["x_m"].as_f64().unwrap() - 11.2).abs() < 0.5 && last["y_m"].as_f64().unwrap().abs() < 0.5, "{last}");
+        assert!((last["x_m"].as_f64().unwrap() - 11.2).abs() < 1.6 && last["y_m"].as_f64().unwrap().abs() < 0.8, "{last}");
     }
     let observed_nll = target["observed_future_nll"].as_f64().unwrap();
     assert!(observed_nll.is_finite() && observed_nll < 0.0, "an exact constant-speed future is likely: {observed_nll}");

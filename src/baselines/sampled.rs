@@ -18,13 +18,20 @@
 //!   start at the observed anchor position rather than jumping onto the centreline at the first
 //!   step (a deterministic jump would have no density). A sample's heading is the lane tangent
 //!   at s_k; at step 1 the frame is the observed anchor pose.
-//! * **Lateral** σ_lat: the standard deviation of the history's 19 step displacements across
-//!   their previous pose's heading.
+//! * **Unmodelled acceleration**: the fit says nothing about a car that will brake or start, and
+//!   a smooth (real, tracked) history makes its residuals tiny. Each step therefore also carries
+//!   the displacement error of an unknown acceleration a ~ N(0, σ_a²) held since the anchor,
+//!   a·τ_k·dt at the step midpoint's lead time τ_k = (k − ½)·dt: variance (σ_a·τ_k·dt)², with
+//!   σ_a = [`LONGITUDINAL_ACCELERATION_SD_MPS2`] along the heading and
+//!   [`LATERAL_ACCELERATION_SD_MPS2`] across it (chosen, not fitted: urban longitudinal
+//!   accelerations mostly lie within ±2 m/s²; drift off the lane path is smaller).
+//! * **Lateral** σ_lat,k² = s_lat² + (σ_a,lat·τ_k·dt)², s_lat the standard deviation of the
+//!   history's 19 step displacements across their previous pose's heading.
 //! * **Longitudinal, constant acceleration** σ_long,k: the history's along-heading step
 //!   displacements have residuals r_i about the fitted line's step, dt·(v̂ + â·τ_i) at the step
 //!   midpoints τ_i; with σ_r² = Σ r_i² / (m − 2) over the m = 19 steps, the OLS prediction
-//!   variance carries it over the horizon:
-//!   σ_long,k² = σ_r² · (1 + 1/m + (τ_k − τ̄)² / Σ(τ_i − τ̄)²), τ_k = (k − ½)·dt.
+//!   variance carries it over the horizon, plus the unmodelled acceleration:
+//!   σ_long,k² = σ_r² · (1 + 1/m + (τ_k − τ̄)² / Σ(τ_i − τ̄)²) + (σ_a,long·τ_k·dt)².
 //! * **Longitudinal, IDM** σ_long: each sample draws one parameter set (v0, s0, T, a, b, σ)
 //!   from the site's stored posterior draws. σ is the sd of the calibration's along-lane
 //!   position residuals observed at steps j·stride up to its horizon; read as a random walk of
@@ -51,6 +58,18 @@ use super::{Scene, cv, travel};
 /// Smallest per-step sd of either axis, metres: positions are sensed to about a centimetre,
 /// and a noise-free history must not give a density without bound.
 pub const MIN_STEP_SD_M: f64 = 0.01;
+
+/// σ_a along the heading, m/s²: the sd of the acceleration the constant-acceleration fit cannot
+/// see coming (see the module documentation).
+pub const LONGITUDINAL_ACCELERATION_SD_MPS2: f64 = 1.0;
+
+/// σ_a across the heading, m/s²: the sd of an unmodelled drift off the lane path.
+pub const LATERAL_ACCELERATION_SD_MPS2: f64 = 0.5;
+
+/// (σ_a·τ_k·dt)² for step k (1-based): the variance an unknown acceleration adds to its displacement.
+fn acceleration_variance_m2(sd_mps2: f64, k: usize) -> f64 {
+    (sd_mps2 * (k as f64 - 0.5) * DT_S * DT_S).powi(2)
+}
 
 const LOG_2PI: f64 = 1.837_877_066_409_345_5;
 
@@ -142,12 +161,15 @@ fn history_steps(scene: &Scene) -> Vec<[f64; 2]> {
     scene.history.windows(2).map(|w| local_step(&w[0].pose, &w[1].pose)).collect()
 }
 
-/// σ_lat: the sd of the history's steps across the heading (at least [`MIN_STEP_SD_M`]).
-fn lateral_sd_m(steps: &[[f64; 2]]) -> f64 {
+/// σ_lat,k for k = 1..=H: the history's step spread across the heading plus the unmodelled
+/// lateral acceleration (each at least [`MIN_STEP_SD_M`]).
+fn lateral_sd_m(steps: &[[f64; 2]], horizon_steps: usize) -> Vec<f64> {
     let m = steps.len() as f64;
     let mean = steps.iter().map(|d| d[1]).sum::<f64>() / m;
     let var = steps.iter().map(|d| (d[1] - mean).powi(2)).sum::<f64>() / (m - 1.0).max(1.0);
-    var.sqrt().max(MIN_STEP_SD_M)
+    (1..=horizon_steps)
+        .map(|k| (var + acceleration_variance_m2(LATERAL_ACCELERATION_SD_MPS2, k)).sqrt().max(MIN_STEP_SD_M))
+        .collect()
 }
 
 /// σ_long,k for k = 1..=H under the constant-acceleration fit (see the module documentation).
@@ -165,7 +187,8 @@ pub fn constant_acceleration_sd_m(scene: &Scene, horizon_steps: usize) -> Vec<f6
     (1..=horizon_steps)
         .map(|k| {
             let tau = (k as f64 - 0.5) * DT_S;
-            (var_r * (1.0 + 1.0 / m + (tau - tau_mean).powi(2) / s_tt)).sqrt().max(MIN_STEP_SD_M)
+            let fit = var_r * (1.0 + 1.0 / m + (tau - tau_mean).powi(2) / s_tt);
+            (fit + acceleration_variance_m2(LONGITUDINAL_ACCELERATION_SD_MPS2, k)).sqrt().max(MIN_STEP_SD_M)
         })
         .collect()
 }
@@ -178,7 +201,7 @@ pub fn sample<R: Rng>(
     samples: usize,
     rng: &mut R,
 ) -> SampledRollout {
-    let lateral = lateral_sd_m(&history_steps(scene));
+    let lateral = lateral_sd_m(&history_steps(scene), horizon_steps);
     let mut out = SampledRollout { trajectories: Vec::new(), steps: Vec::new(), log_likelihood: Vec::new() };
     let mut arc = Vec::with_capacity(horizon_steps);
     for _ in 0..samples {
@@ -196,7 +219,7 @@ pub fn sample<R: Rng>(
                 vec![(theta[5] * step_scale).max(MIN_STEP_SD_M); horizon_steps]
             }
         };
-        let (trajectory, steps, ll) = walk(scene, &arc, &long_sd, lateral, rng);
+        let (trajectory, steps, ll) = walk(scene, &arc, &long_sd, &lateral, rng);
         out.trajectories.push(trajectory);
         out.steps.push(steps);
         out.log_likelihood.push(ll);
@@ -209,17 +232,17 @@ fn walk<R: Rng>(
     scene: &Scene,
     arc: &[f64],
     long_sd_m: &[f64],
-    lateral_sd_m: f64,
+    lateral_sd_m: &[f64],
     rng: &mut R,
 ) -> (Vec<Pose>, Vec<StepGaussian>, f64) {
     let mut prev = scene.current().pose;
     let mut prev_lane = scene.lane.pose_at(scene.start_s_m);
     let (mut poses, mut steps, mut ll) = (Vec::with_capacity(arc.len()), Vec::with_capacity(arc.len()), 0.0);
-    for (&s_m, &sd_long) in arc.iter().zip(long_sd_m) {
+    for ((&s_m, &sd_long), &sd_lat) in arc.iter().zip(long_sd_m).zip(lateral_sd_m) {
         let lane = scene.lane.pose_at(s_m);
         let (sin, cos) = prev.heading_rad.sin_cos();
         let (wx, wy) = (lane.x_m - prev_lane.x_m, lane.y_m - prev_lane.y_m);
-        let step = StepGaussian { mean_m: [cos * wx + sin * wy, -sin * wx + cos * wy], sd_m: [sd_long, lateral_sd_m] };
+        let step = StepGaussian { mean_m: [cos * wx + sin * wy, -sin * wx + cos * wy], sd_m: [sd_long, sd_lat] };
         let z: [f64; 2] = [StandardNormal.sample(rng), StandardNormal.sample(rng)];
         let d = [step.mean_m[0] + step.sd_m[0] * z[0], step.mean_m[1] + step.sd_m[1] * z[1]];
         ll += step.log_prob(d);

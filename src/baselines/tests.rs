@@ -433,7 +433,7 @@ fn a_constant_velocity_track_gives_the_truth_a_higher_likelihood_than_a_perturbe
 
 #[test]
 fn samples_spread_as_the_stated_noise_model() {
-    use sampled::{MIN_STEP_SD_M, PhysicsModel, constant_acceleration_sd_m, sample};
+    use sampled::{LONGITUDINAL_ACCELERATION_SD_MPS2, MIN_STEP_SD_M, PhysicsModel, constant_acceleration_sd_m, sample};
     let (_, _, s) = jittered_cruise(0.03);
     let horizon = 50;
     let n = 4000;
@@ -441,13 +441,16 @@ fn samples_spread_as_the_stated_noise_model() {
     let long_sd = constant_acceleration_sd_m(&s, horizon);
     // Alternating ±3 cm makes every history step 1 m ± 6 cm: σ_r = 0.06·√(19/17); the step
     // midpoints −1.85 … −0.05 s have mean −0.95 s and Σ(τ − τ̄)² = 5.7 s², so the first future
-    // step (τ = 0.05 s) has the variance σ_r²·(1 + 1/19 + 1/5.7).
+    // step (τ = 0.05 s) has the variance σ_r²·(1 + 1/19 + 1/5.7), plus (σ_a·τ·dt)² for the
+    // unmodelled acceleration.
     let sigma_r = 0.06 * (19.0f64 / 17.0).sqrt();
-    let want_first = sigma_r * (1.0 + 1.0 / 19.0 + 1.0 / 5.7f64).sqrt();
+    let unmodelled = LONGITUDINAL_ACCELERATION_SD_MPS2 * 0.05 * 0.1;
+    let want_first = (sigma_r.powi(2) * (1.0 + 1.0 / 19.0 + 1.0 / 5.7) + unmodelled.powi(2)).sqrt();
     assert!((long_sd[0] / want_first - 1.0).abs() < 1e-6, "{} vs {want_first}", long_sd[0]);
     assert!(long_sd.windows(2).all(|w| w[1] > w[0]), "the prediction variance grows with the lead time");
-    let lateral = rollout.steps[0][0].sd_m[1];
-    assert_eq!(lateral, MIN_STEP_SD_M, "a history without lateral motion sits on the floor");
+    let lateral: Vec<f64> = rollout.steps[0].iter().map(|g| g.sd_m[1]).collect();
+    assert_eq!(lateral[0], MIN_STEP_SD_M, "a history without lateral motion starts on the floor");
+    assert!(lateral.windows(2).all(|w| w[1] >= w[0]) && lateral[horizon - 1] > 10.0 * MIN_STEP_SD_M, "then the unmodelled drift widens it");
     let sd = |v: &[f64]| {
         let m = v.iter().sum::<f64>() / v.len() as f64;
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
@@ -457,13 +460,15 @@ fn samples_spread_as_the_stated_noise_model() {
     let x_end: Vec<f64> = rollout.trajectories.iter().map(|t| t[horizon - 1].x_m).collect();
     let y_end: Vec<f64> = rollout.trajectories.iter().map(|t| t[horizon - 1].y_m).collect();
     let want_x = long_sd.iter().map(|v| v * v).sum::<f64>().sqrt();
-    let want_y = lateral * (horizon as f64).sqrt();
+    let want_y = lateral.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!((sd(&x_end) / want_x - 1.0).abs() < 0.05, "x spread {} vs {want_x}", sd(&x_end));
     assert!((sd(&y_end) / want_y - 1.0).abs() < 0.05, "y spread {} vs {want_y}", sd(&y_end));
-    // A noise-free history is held at the floor: the density stays finite.
+    // A noise-free history is held at the floor where the unmodelled term is smaller: the
+    // density stays finite.
     let (rec, _, exact) = jittered_cruise(0.0);
     let r = sample(&exact, PhysicsModel::ConstantAcceleration, 20, 2, &mut ChaCha8Rng::seed_from_u64(3));
-    assert!(r.steps[0].iter().all(|g| g.sd_m == [MIN_STEP_SD_M, MIN_STEP_SD_M]));
+    assert_eq!(r.steps[0][0].sd_m, [MIN_STEP_SD_M, MIN_STEP_SD_M]);
+    assert!(r.steps[0].iter().all(|g| g.sd_m[0] >= MIN_STEP_SD_M && g.sd_m[1] >= MIN_STEP_SD_M));
     assert!(r.nll(&exact.current().pose, &future(&rec, &exact, 20)).is_finite());
 }
 
