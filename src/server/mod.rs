@@ -35,9 +35,17 @@ use lru::LruCache;
 
 /// Most checkpoints whose model a replica keeps loaded (a `cpu`-preset model is about 0.6 MB,
 /// a `paper` one about 25 MB).
-pub const MODEL_CACHE_CAPACITY: std::num::NonZeroUsize = std::num::NonZeroUsize::new(32).unwrap();
+pub const MODEL_CACHE_CAPACITY: std::num::NonZeroUsize = nonzero(32);
 /// Most sites whose scene map a replica keeps built (a few hundred kilobytes each).
-pub const MAP_CACHE_CAPACITY: std::num::NonZeroUsize = std::num::NonZeroUsize::new(256).unwrap();
+pub const MAP_CACHE_CAPACITY: std::num::NonZeroUsize = nonzero(256);
+
+/// `n` as a cache capacity, evaluated at compile time (0 would become 1).
+const fn nonzero(n: usize) -> std::num::NonZeroUsize {
+    match std::num::NonZeroUsize::new(n) {
+        Some(n) => n,
+        None => std::num::NonZeroUsize::MIN,
+    }
+}
 
 /// Everything `serve` is configured with.
 #[derive(Debug, Clone)]
