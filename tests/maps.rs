@@ -197,3 +197,89 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert_eq!(r.status, 409, "{}", r.text());
     assert_eq!(server.get("/health").status, 200);
 }
+
+fn opendrive_fixture(name: &str) -> Vec<u8> {
+    std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/opendrive").join(name)).unwrap()
+}
+
+#[test]
+fn opendrive_and_sumo_networks_bring_their_georeference_and_tracks_confirm_a_map() {
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    common::ship_untrained(models.path(), "pooled-untrained");
+    let server = Server::start(data.path(), models.path(), &[]);
+    let key = format!("Bearer {KEY}");
+    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| {
+        let (ct, body) = multipart(parts);
+        server.request("POST", path, &[("content-type", &ct), ("authorization", &key)], Some(&body))
+    };
+    let fcd = std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sumo/fcd.parquet")).unwrap();
+
+    // netconvert's OpenDRIVE of the SUMO fixture network: 20 movements, each with its own signal.
+    let local = opendrive_fixture("local.xodr");
+    let r = post("/v1/sites", &[("site_id", None, b"od-local"), ("format", None, b"opendrive"), ("map", Some("local.xodr"), &local)]);
+    assert_eq!(r.status, 201, "{}", r.text());
+    let site = r.json()["site"].clone();
+    assert_eq!((site["source"].as_str(), site["origin"].is_null()), (Some("map"), true));
+    assert_eq!(site["geometry"]["movements"].as_array().unwrap().len(), 20);
+    assert_eq!(site["geometry"]["stop_lines"].as_array().unwrap().len(), 20);
+
+    // The same network built from lon/lat nodes is georeferenced: stop lines by junction C.
+    let geo = opendrive_fixture("geo.xodr");
+    let r = post("/v1/sites", &[("site_id", None, b"od-geo"), ("format", None, b"opendrive"), ("map", Some("geo.xodr"), &geo)]);
+    assert_eq!(r.status, 201, "{}", r.text());
+    let origin = r.json()["site"]["origin"].clone();
+    assert!((origin["lat_deg"].as_f64().unwrap() - 49.0098).abs() < 2e-5, "{origin}");
+    let doc = geo_get(&server, "/v1/sites/od-geo").json();
+    for f in check_rfc7946(&doc).iter().filter(|f| f["properties"]["kind"] == "stop_line") {
+        let p = &f["geometry"]["coordinates"][0];
+        // 16 m is about 2.2e-4° of longitude and 1.5e-4° of latitude here.
+        let (dlon, dlat) = (p[0].as_f64().unwrap() - 8.4386, p[1].as_f64().unwrap() - 49.0116);
+        assert!(dlon.abs() < 2.2e-4 && dlat.abs() < 1.5e-4, "{p}");
+    }
+    let r = post("/v1/sites", &[("site_id", None, b"od-bad"), ("format", None, b"opendrive"), ("map", Some("x.xodr"), b"<OpenDRIVE><road")]);
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("map")), "{}", r.text());
+
+    // A SUMO network's <location> georeferences the tracks uploaded with it.
+    let geo_net = opendrive_fixture("geo.net.xml");
+    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-geo"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("geo.net.xml"), &geo_net)]);
+    assert_eq!(r.status, 202, "{}", r.text());
+    let own = r.json()["site"]["origin"].clone();
+    assert!((own["lat_deg"].as_f64().unwrap() - 49.0098).abs() < 2e-5 && (own["lon_deg"].as_f64().unwrap() - 8.4359).abs() < 3e-5, "{own}");
+    let local_net = opendrive_fixture("local.net.xml");
+    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-local"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("local.net.xml"), &local_net)]);
+    assert_eq!(r.status, 202, "{}", r.text());
+    assert!(r.json()["site"]["origin"].is_null(), "projParameter \"!\": no georeference");
+    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-both"), ("format", None, b"sumo"), ("origin_lat_deg", None, b"49"), ("origin_lon_deg", None, b"8"),
+                                ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("geo.net.xml"), &geo_net)]);
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("net")), "{}", r.text());
+
+    // Tracks added to the map site confirm the movements its flows use (N→S and W→E through,
+    // E→N right) and none other; the map's stop lines stay.
+    let r = post("/v1/sites/od-local/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 200, "{}", r.text());
+    let body = r.json();
+    let refinement = &body["refinement"];
+    let matched = refinement["matched_tracks"].as_u64().unwrap();
+    assert!(matched >= 3 && matched <= refinement["vehicle_tracks"].as_u64().unwrap(), "{refinement}");
+    let movements = body["site"]["geometry"]["movements"].as_array().unwrap();
+    let support: u64 = movements.iter().map(|m| m["support"].as_u64().unwrap()).sum();
+    assert_eq!(support, matched);
+    for m in movements.iter().filter(|m| m["support"].as_u64().unwrap() > 0) {
+        assert!(m["turn"] == "through" || m["turn"] == "right", "{} confirmed as {}", m["id"], m["turn"]);
+    }
+    assert_eq!(refinement["unconfirmed_movements"].as_array().unwrap().len(), movements.iter().filter(|m| m["support"] == 0).count());
+    assert_eq!(body["site"]["geometry"]["stop_lines"].as_array().unwrap().len(), 20);
+    // Once only; not for sites registered from tracks; the site must exist.
+    let r = post("/v1/sites/od-local/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 409, "{}", r.text());
+    let r = post("/v1/sites/sumo-net-local/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 409, "{}", r.text());
+    let r = post("/v1/sites/nowhere/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 404, "{}", r.text());
+    let r = post("/v1/sites/od-geo/tracks", &[("site_id", None, b"other"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("site_id")), "{}", r.text());
+    // The JSON form checks the recording's site id.
+    let r = server.post("/v1/sites/od-geo/tracks", &json!({"recording": {"site_id": "other", "tracks": []}}));
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("recording.site_id")), "{}", r.text());
+}

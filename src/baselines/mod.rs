@@ -422,7 +422,7 @@ fn difference_pair(samples: &[Sample], i: usize, steps: usize) -> Option<(&Sampl
 }
 
 /// The movement whose polyline best matches the whole track (see the module documentation).
-fn assign_movement<'g>(geometry: &'g SiteGeometry, samples: &[Sample]) -> Option<&'g crate::geometry::Movement> {
+pub fn assign_movement<'g>(geometry: &'g SiteGeometry, samples: &[Sample]) -> Option<&'g crate::geometry::Movement> {
     let points: Vec<P> = samples.iter().map(|s| [s.x_m, s.y_m]).collect();
     let probe = path::resample_n(&points, MATCH_POINTS);
     let (first, last) = (probe[0], *probe.last()?);

@@ -487,6 +487,50 @@ pub fn read_fcd_xml_data(path: &Path, classes: &ClassMap) -> Result<FcdData, Imp
     Ok(tracks.finish())
 }
 
+/// A SUMO network's georeference, from its `<location>` element: a network point is its
+/// projected point plus `net_offset_m`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NetLocation {
+    /// `netOffset`, metres.
+    pub net_offset_m: [f64; 2],
+    /// `projParameter` as a PROJ string; `None` for `!` (the network is not georeferenced).
+    pub proj: Option<String>,
+}
+
+/// Reads the `<location>` element of a SUMO network file (`.net.xml`), stopping there.
+pub fn read_location(path: &Path) -> Result<NetLocation, ImportError> {
+    let name = path.display().to_string();
+    let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
+    let mut reader = quick_xml::Reader::from_reader(BufReader::new(file));
+    let mut buf = Vec::new();
+    loop {
+        let event = reader
+            .read_event_into(&mut buf)
+            .map_err(|e| ImportError::invalid(Location::file(&name), format!("malformed XML at byte {}: {e}", reader.buffer_position())))?;
+        match event {
+            Event::Start(ref e) | Event::Empty(ref e) if e.name().as_ref() == b"location" => {
+                let attrs = attr_map(e, &name, 0)?;
+                let at = || Location::file(&name);
+                let offset = attrs.get("netOffset").ok_or_else(|| ImportError::invalid(at(), "<location> has no netOffset"))?;
+                let parts: Vec<f64> = offset.split(',').map(|v| v.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| {
+                    ImportError::invalid(at(), format!("<location> netOffset {offset:?}: {e}"))
+                })?;
+                let [x, y] = parts[..] else {
+                    return Err(ImportError::invalid(at(), format!("<location> netOffset {offset:?} is not x,y")));
+                };
+                if !(x.is_finite() && y.is_finite()) {
+                    return Err(ImportError::invalid(at(), format!("<location> netOffset {offset:?} is not finite")));
+                }
+                let proj = attrs.get("projParameter").map(|p| p.trim().to_string()).filter(|p| !p.is_empty() && p != "!");
+                return Ok(NetLocation { net_offset_m: [x, y], proj });
+            }
+            Event::Eof => return Err(ImportError::invalid(Location::file(&name), "no <location> element: not a SUMO network")),
+            _ => {}
+        }
+        buf.clear();
+    }
+}
+
 /// Reads SUMO's traffic-light state output (`SaveTLSSwitchStates` or `SaveTLSStates`) for one
 /// traffic light (`tls_id`, or the only one in the file when `None`) into one [`SignalLog`] per
 /// link index (group id = the index as text, raw state = SUMO's letter). Only changes are kept.

@@ -22,6 +22,7 @@
 pub mod db;
 pub mod jobs;
 pub mod physics;
+pub mod refine;
 pub mod routing;
 pub mod store;
 pub mod work;
@@ -239,7 +240,7 @@ pub struct SiteRecord {
     pub id: String,
     /// Lifecycle state.
     pub status: SiteStatus,
-    /// `uploaded`, `induced` or `shipped`.
+    /// `uploaded` (a geometry), `induced` (from tracks), `map` (from a map) or `shipped`.
     pub source: String,
     /// The geometry (movements, stop lines, signal mapping) once known.
     #[schema(value_type = Option<Object>)]
@@ -596,6 +597,30 @@ impl Registry {
             }
         }
         Ok(inserted)
+    }
+
+    /// Stores `recording` as the tracks of site `recording.site_id`, registered from a map
+    /// without tracks, and its geometry refined by them ([`refine::confirm_movements`]). Returns
+    /// false, storing nothing, when the site is not a map site or already has tracks.
+    pub async fn attach_map_tracks(&self, recording: &Recording, geometry: &SiteGeometry) -> Result<bool, RegistryError> {
+        let key = format!("recordings/{}.json", recording.site_id);
+        // Claim the site first, so that of two concurrent uploads only one writes the recording.
+        let claimed = sqlx::query("UPDATE sites SET recording_path = $1 WHERE id = $2 AND source = 'map' AND recording_path IS NULL")
+            .bind(&key)
+            .bind(&recording.site_id)
+            .execute(self.pool())
+            .await?
+            .rows_affected()
+            == 1;
+        if !claimed {
+            return Ok(false);
+        }
+        if let Err(e) = self.blobs.put_streamed(&key, |w| crate::data::json::write_json(recording, w)).await {
+            sqlx::query("UPDATE sites SET recording_path = NULL WHERE id = $1").bind(&recording.site_id).execute(self.pool()).await?;
+            return Err(e);
+        }
+        self.put_site_geometry(geometry, "map").await?;
+        Ok(true)
     }
 
     /// Records the WGS84 origin of site `id`'s frame (kept when tracks later refine its geometry).

@@ -28,7 +28,7 @@ impl Modify for Security {
     info(title = "PhaseShift", description = "Trajectory prediction at signalized intersections: sites, predictions, checkpoints, per-site routing, jobs."),
     paths(
         routes::health, routes::ready, routes::metrics_text,
-        routes::register_site, routes::list_sites, routes::get_site, routes::get_routing,
+        routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing,
         routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
         routes::submit_job, routes::get_job, routes::cancel_job,
     ),

@@ -47,6 +47,7 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/metrics", get(metrics_text))
         .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
         .route("/v1/sites/{id}", get(get_site))
+        .route("/v1/sites/{id}/tracks", post(add_site_tracks).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
         .route("/v1/sites/{id}/routing", get(get_routing))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
         .route("/v1/checkpoints", get(list_checkpoints))
@@ -177,7 +178,8 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 /// (`format=j2735_map|lanelet2`, file `map`; ready at once), with a `site_id` field and optional
 /// `origin_lat_deg`/`origin_lon_deg`. `repair` (a JSON field or a form field `true`) repairs
 /// instead of refusing; tracks come back with an `ingest_report`.
-#[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
+#[utoipa::path(post, path = "/v1/sites", tag = "sites",
+    request_body(content((RegisterSite = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
     security(("api_key" = [])),
     responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
         (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
@@ -185,7 +187,7 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
-        let registered = match super::upload::site_from_multipart(req, &state).await? {
+        let registered = match super::upload::site_from_multipart(req, &state, None).await? {
             super::upload::Upload::Recording(recording, report, origin) => register_recording(&state, recording, report, origin).await,
             super::upload::Upload::Map(import) => {
                 for note in &import.notes {
@@ -228,6 +230,94 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
         (Some(_), Some(_)) => Err(ApiError::invalid("geometry", "give either geometry or recording, not both")),
         (None, None) => Err(ApiError::invalid("geometry", "give a geometry or a recording to induce one from")),
     }
+}
+
+/// Tracks for a site registered from a map, in the JSON form.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SiteTracks {
+    /// A recording in the JSON form (tracks, signals, signal mapping), in the site's frame; its
+    /// `site_id` must be the site's.
+    #[schema(value_type = Object)]
+    pub recording: serde_json::Value,
+    /// Repair the recording instead of refusing it (as at registration).
+    #[serde(default)]
+    pub repair: bool,
+}
+
+/// Answer of adding tracks to a map site.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TracksAdded {
+    /// The site as stored, its movements' `support` counted from the tracks.
+    pub site: SiteRecord,
+    /// What the tracks confirmed.
+    pub refinement: crate::registry::refine::Refinement,
+    /// What ingest checked, repaired and kept.
+    pub ingest_report: IngestReport,
+}
+
+/// Adds tracks to a site registered from a map: they become the site's recording (for
+/// `evaluate`, `calibrate_idm` and `fine_tune` jobs) and count each movement's `support`; the
+/// map's paths, stop lines and signal groups are kept. The body is the JSON form
+/// (`{"recording", "repair"}`) or the registration's multipart form for tracks (`format=sumo`,
+/// `sind` or `interaction`; `site_id` may be left out). Tracks are taken to be in the site's
+/// frame: a form origin other than the site's is refused.
+#[utoipa::path(post, path = "/v1/sites/{id}/tracks", tag = "sites",
+    request_body(content((SiteTracks = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
+    params(("id" = String, Path, description = "A site registered from a map")),
+    responses((status = 200, body = TracksAdded), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, description = "Not a map site, or it already has tracks", body = ErrorBody),
+        (status = 413, body = ErrorBody), (status = 422, body = ErrorBody)),
+    security(("api_key" = [])))]
+pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<String>, req: Request) -> AppResult<Response> {
+    let site = site_or_404(&state, &id, "id").await?;
+    let taken = |why: String| conflict("id", format!("site {id} {why}"));
+    if site.source != "map" {
+        return Err(taken(format!("was registered from {} data, not a map: its tracks are its registration", site.source)));
+    }
+    if site.recording_path.is_some() {
+        return Err(taken("already has tracks".into()));
+    }
+    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("a map site without geometry"))?;
+    let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
+    let (recording, report) = if content_type.starts_with("multipart/form-data") {
+        match super::upload::site_from_multipart(req, &state, Some(&id)).await? {
+            super::upload::Upload::Recording(recording, report, origin) => {
+                if origin.is_some() && origin != site.origin {
+                    return Err(ApiError::invalid("origin_lat_deg", "the tracks' origin differs from the site's: send them in the site's frame"));
+                }
+                (recording, report)
+            }
+            super::upload::Upload::Map(_) => return Err(ApiError::invalid("format", "a map: this route takes tracks (sumo, sind, interaction)")),
+        }
+    } else {
+        let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
+        let JsonBody(body) = JsonBody::<SiteTracks>::from_request_checked(req, &state).await?;
+        let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
+        let read: fn(&str, &str) -> Result<Recording, ImportError> = if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
+        let recording = read("recording", &body.recording.to_string()).map_err(invalid)?;
+        if recording.site_id != id {
+            return Err(ApiError::invalid("recording.site_id", format!("must equal the site in the path ({id:?})")));
+        }
+        repair::ingest(recording, "recording", body.repair.then(RepairConfig::default)).map_err(invalid)?
+    };
+    if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
+        return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to confirm movements with"));
+    }
+    let (refined, refinement, recording) = tokio::task::spawn_blocking(move || {
+        let (g, r) = crate::registry::refine::confirm_movements(geometry, &recording);
+        (g, r, recording)
+    })
+    .await
+    .map_err(ApiError::internal)?;
+    if !state.registry.attach_map_tracks(&recording, &refined).await? {
+        return Err(taken("already has tracks".into()));
+    }
+    drop(recording);
+    crate::util::release_freed_memory();
+    state.registry.reroute(&id, &state.policy).await?;
+    let site = site_or_404(&state, &id, "id").await?;
+    Ok(Json(TracksAdded { site, refinement, ingest_report: report }).into_response())
 }
 
 fn conflict(field: &str, message: String) -> ApiError {

@@ -1,5 +1,6 @@
 //! `multipart/form-data` site registration: SUMO (`format=sumo`: `fcd` parquet or XML, optional
-//! `tls` state file, optional `classes` JSON of SUMO type id → class), SinD (`format=sind`:
+//! `tls` state file, optional `classes` JSON of SUMO type id → class, optional `net` network
+//! whose `<location>` georeferences the tracks), SinD (`format=sind`:
 //! one or more `tracks` CSV files, optional `lights` CSV) or TAF-BW/INTERACTION
 //! (`format=interaction`: one or more `tracks` clip CSVs named `*_NNN.csv` by clip id, and the
 //! `meta` CSV). Any of them may bring its signal states in a standard form instead: a `signals`
@@ -8,7 +9,7 @@
 //! `repair` field (`true`/`false`) asks for forgiving ingest. The files
 //! are written to a private directory under `uploads/`, read by the crate's importers and
 //! [`crate::data::repair::ingest`] on a blocking thread, and removed; the site keeps the
-//! resulting recording in the JSON form. A map (`format=j2735_map|lanelet2`, file `map`) is read
+//! resulting recording in the JSON form. A map (`format=j2735_map|lanelet2|opendrive`, file `map`) is read
 //! in memory into a geometry. With any format, `origin_lat_deg` and `origin_lon_deg` give the
 //! WGS84 origin of the site frame.
 
@@ -23,7 +24,7 @@ use crate::data::repair::{self, IngestReport, RepairConfig, RowChecks};
 use crate::data::signals::{Epoch, SignalFormat};
 use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, ImportError, Recording, interaction};
-use crate::geometry::geo::GeoOrigin;
+use crate::geometry::geo::{GeoOrigin, ProjectedFrame, georeference_recording};
 use crate::geometry::maps::{self, MapFormat, MapImport, MapOptions};
 
 enum Format {
@@ -50,14 +51,70 @@ fn default_classes() -> ClassMap {
     m
 }
 
+/// The registration form (`multipart/form-data`), part by part, for the OpenAPI document; the
+/// reader is [`site_from_multipart`]. Which parts a format needs is said on each.
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct SiteForm {
+    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters); optional on `/v1/sites/{id}/tracks`.
+    #[schema(pattern = "^[A-Za-z0-9_.-]{1,64}$")]
+    site_id: Option<String>,
+    /// `sumo`, `sind`, `interaction` (tracks) or `j2735_map`, `lanelet2`, `opendrive` (a map).
+    #[schema(pattern = "^(sumo|sind|interaction|j2735_map|lanelet2|opendrive)$")]
+    format: String,
+    /// `true` repairs the tracks instead of refusing them (default `false`).
+    #[schema(pattern = "^(true|false)$")]
+    repair: Option<String>,
+    /// `sumo`: JSON object of SUMO type id → class (`car`, `truck`, `bus`, `motorcycle`, `bicycle`, `pedestrian`).
+    classes: Option<String>,
+    /// `sumo`: the FCD output, parquet or XML.
+    #[schema(format = Binary)]
+    fcd: Option<String>,
+    /// `sumo`: traffic-light states (`SaveTLSStates`/`SaveTLSSwitchStates` output).
+    #[schema(format = Binary)]
+    tls: Option<String>,
+    /// `sumo`: the network (`.net.xml`); a `<location>` with a projection georeferences the tracks.
+    #[schema(format = Binary)]
+    net: Option<String>,
+    /// `sind`: one or more track CSVs; `interaction`: one or more clip CSVs named `*_NNN.csv`.
+    #[schema(format = Binary)]
+    tracks: Option<Vec<String>>,
+    /// `sind`: the traffic-light CSV.
+    #[schema(format = Binary)]
+    lights: Option<String>,
+    /// `interaction`: `meta_data.csv` (clip times, WGS84 origin).
+    #[schema(format = Binary)]
+    meta: Option<String>,
+    /// Signal states in a standard form, replacing the recording's own.
+    #[schema(format = Binary)]
+    signals: Option<String>,
+    /// The form of `signals`: `j2735_spat`, `atspm` or `interaction_signals`.
+    #[schema(pattern = "^(j2735_spat|atspm|interaction_signals)$")]
+    signals_format: Option<String>,
+    /// The recording time 0 s on the `signals` clock: `first` (its first event), seconds on that
+    /// clock, or a date-time (`2024-04-15 12:00:00`).
+    signals_epoch: Option<String>,
+    /// A map: J2735 MAP JSON, Lanelet2 OSM XML or OpenDRIVE XML.
+    #[schema(format = Binary)]
+    map: Option<String>,
+    /// WGS84 latitude of the site frame's origin (with `origin_lon_deg`).
+    #[schema(minimum = -90.0, maximum = 90.0)]
+    origin_lat_deg: Option<f64>,
+    /// WGS84 longitude of the site frame's origin (with `origin_lat_deg`).
+    #[schema(minimum = -180.0, maximum = 180.0)]
+    origin_lon_deg: Option<f64>,
+}
+
 /// Reads the multipart form of `req` into a validated recording (with its ingest report) or map.
-pub async fn site_from_multipart(req: Request, state: &Arc<AppState>) -> Result<Upload, ApiError> {
+/// With `known_site` (tracks for a registered site) the form's `site_id` may be left out, and
+/// must name that site when given.
+pub async fn site_from_multipart(req: Request, state: &Arc<AppState>, known_site: Option<&str>) -> Result<Upload, ApiError> {
     let mut form = Multipart::from_request(req, state)
         .await
         .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?;
     let dir = state.registry.dir().join("uploads").join(format!("form-{:016x}", rand::random::<u64>()));
     std::fs::create_dir_all(&dir).map_err(ApiError::internal)?;
-    let result = read_form(&mut form, dir.clone()).await;
+    let result = read_form(&mut form, dir.clone(), known_site).await;
     let _ = std::fs::remove_dir_all(&dir);
     result
 }
@@ -83,9 +140,9 @@ async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, 
     Ok(head)
 }
 
-async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiError> {
+async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>) -> Result<Upload, ApiError> {
     let (mut site_id, mut format, mut classes, mut repair) = (None, None, default_classes(), false);
-    let (mut fcd, mut tls, mut tracks, mut lights, mut meta) = (None, None, Vec::new(), None, None);
+    let (mut fcd, mut tls, mut tracks, mut lights, mut meta, mut net) = (None, None, Vec::new(), None, None, None);
     let mut track_names = Vec::new();
     let (mut map, mut origin_lat, mut origin_lon) = (None, None, None);
     let (mut signals, mut signals_format, mut signals_epoch) = (None, None, None);
@@ -96,7 +153,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         let name = field.name().unwrap_or("").to_string();
         let field_file_name = field.file_name().unwrap_or("").to_string();
         let file_name = field_file_name.to_ascii_lowercase();
-        if matches!(name.as_str(), "fcd" | "tls" | "tracks" | "lights" | "meta" | "signals") {
+        if matches!(name.as_str(), "fcd" | "tls" | "net" | "tracks" | "lights" | "meta" | "signals") {
             // Files are streamed to disk; a track file keeps its own name (after its index), so
             // that errors name it, the others are named by field, with the extension the
             // importers pick their parser by.
@@ -106,7 +163,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
             let parquet = file_name.ends_with(".parquet") || head.starts_with(b"PAR1");
             let ext = match name.as_str() {
                 "fcd" if parquet => "parquet",
-                "fcd" | "tls" => "xml",
+                "fcd" | "tls" | "net" => "xml",
                 "signals" => "data",
                 _ => "csv",
             };
@@ -118,6 +175,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
             match name.as_str() {
                 "fcd" => fcd = Some(path),
                 "tls" => tls = Some(path),
+                "net" => net = Some(path),
                 "tracks" => {
                     tracks.push(path);
                     track_names.push(field_file_name);
@@ -166,10 +224,15 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
                 signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?)
             }
             "signals_epoch" => signals_epoch = Some(Epoch::parse(&text()?).map_err(|e| ApiError::invalid("signals_epoch", e))?),
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)")),
+            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, net, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)")),
         }
     }
-    let site_id = site_id.ok_or_else(|| ApiError::invalid("site_id", "missing"))?;
+    let site_id = match (site_id, known_site) {
+        (Some(id), Some(known)) if id != known => return Err(ApiError::invalid("site_id", format!("must equal the site in the path ({known:?})"))),
+        (Some(id), _) => id,
+        (None, Some(known)) => known.to_string(),
+        (None, None) => return Err(ApiError::invalid("site_id", "missing")),
+    };
     if !crate::registry::valid_id(&site_id) {
         return Err(ApiError::invalid("site_id", "must be 1–64 characters of A-Z a-z 0-9 _ . -"));
     }
@@ -187,8 +250,9 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         (None, _) => return Err(ApiError::invalid("signals", "missing: signals_format and signals_epoch need a signals file")),
     };
     // The importer of the format, run on a blocking thread; its errors name the form field.
-    // A TAF-BW recording carries its own origin (`meta`); a form's origin fields override it.
-    type Read = Box<dyn FnOnce() -> Result<(Recording, Option<(f64, f64)>), (&'static str, ImportError)> + Send>;
+    // A TAF-BW recording carries its own origin (`meta`), which a form's origin fields override;
+    // a georeferenced SUMO network (`net`) moves the tracks onto the plane at its own origin.
+    type Read = Box<dyn FnOnce() -> Result<(Recording, Option<OwnOrigin>), (&'static str, ImportError)> + Send>;
     let (read, main_field): (Read, &'static str) = match format {
         Format::Map(map_format) => {
             let (file, bytes) = map.ok_or_else(|| ApiError::invalid("map", "missing: the map file"))?;
@@ -201,7 +265,15 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         }
         Format::Sumo => {
             let fcd = fcd.ok_or_else(|| ApiError::invalid("fcd", "missing: the SUMO FCD file (parquet or XML)"))?;
-            let read = move || crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map(|r| (r, None)).map_err(|e| ("fcd", e));
+            let form_origin = origin.is_some();
+            let read = move || {
+                let mut recording = crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e))?;
+                let own = match net {
+                    Some(net) => georeference_sumo(&mut recording, &net, form_origin).map_err(|e| ("net", e))?,
+                    None => None,
+                };
+                Ok((recording, own))
+            };
             (Box::new(read) as Read, "fcd")
         }
         Format::Sind => {
@@ -227,7 +299,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
             let read = move || {
                 let meta_name = meta.display().to_string();
                 interaction::read_recording(&site_id, &clips, &meta, checks)
-                    .map(|import| (import.recording, Some((import.origin_lat_deg, import.origin_lon_deg))))
+                    .map(|import| (import.recording, Some(OwnOrigin { lat_deg: import.origin_lat_deg, lon_deg: import.origin_lon_deg, field: "meta" })))
                     .map_err(|e| (if e.location().source == meta_name { "meta" } else { "tracks" }, e))
             };
             (Box::new(read) as Read, "tracks")
@@ -246,10 +318,33 @@ async fn read_form(form: &mut Multipart, dir: PathBuf) -> Result<Upload, ApiErro
         .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))?;
     let origin = match (origin, own_origin) {
         (Some(o), _) => Some(o),
-        (None, Some((lat, lon))) => Some(GeoOrigin::new(lat, lon, "meta.origin").map_err(|e| ApiError::invalid("meta", e.message))?),
+        (None, Some(own)) => Some(GeoOrigin::new(own.lat_deg, own.lon_deg, "origin").map_err(|e| ApiError::invalid(own.field, e.message))?),
         (None, None) => None,
     };
     Ok(Upload::Recording(recording, report, origin))
+}
+
+/// The origin a recording's own files give, and the form field that gave it.
+struct OwnOrigin {
+    lat_deg: f64,
+    lon_deg: f64,
+    field: &'static str,
+}
+
+/// Reads the SUMO network's `<location>`; when it names a projection, moves `recording` onto the
+/// east-north plane at the network's (0, 0) and returns that origin. A form origin beside a
+/// georeferenced network is an error (the tracks' frame is the network's).
+fn georeference_sumo(recording: &mut Recording, net: &std::path::Path, form_origin: bool) -> Result<Option<OwnOrigin>, ImportError> {
+    let location = crate::data::sumo::read_location(net)?;
+    let Some(proj) = location.proj else { return Ok(None) };
+    let at = || crate::data::Location::file(&net.display().to_string());
+    if form_origin {
+        return Err(ImportError::invalid(at(), "the network is georeferenced (projParameter); give no origin_lat_deg/origin_lon_deg"));
+    }
+    let [x, y] = location.net_offset_m;
+    let frame = ProjectedFrame::new(&proj, [-x, -y], 0.0).map_err(|e| ImportError::invalid(at(), e))?;
+    let origin = georeference_recording(recording, frame).map_err(|e| ImportError::invalid(at(), e))?;
+    Ok(Some(OwnOrigin { lat_deg: origin.lat_deg, lon_deg: origin.lon_deg, field: "net" }))
 }
 
 /// The recording with its signal logs and mapping replaced by those of the `signals` file, when

@@ -7,6 +7,7 @@
 
 pub mod j2735;
 pub mod lanelet2;
+pub mod opendrive;
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -24,11 +25,14 @@ pub enum MapFormat {
     J2735Map,
     /// Lanelet2 map in OSM XML.
     Lanelet2,
+    /// ASAM OpenDRIVE (`.xodr`).
+    OpenDrive,
 }
 
 impl MapFormat {
     /// Every format with its name in forms and files.
-    pub const ALL: [(MapFormat, &'static str); 2] = [(MapFormat::J2735Map, "j2735_map"), (MapFormat::Lanelet2, "lanelet2")];
+    pub const ALL: [(MapFormat, &'static str); 3] =
+        [(MapFormat::J2735Map, "j2735_map"), (MapFormat::Lanelet2, "lanelet2"), (MapFormat::OpenDrive, "opendrive")];
 
     /// The format named `name`, if any.
     pub fn parse(name: &str) -> Option<MapFormat> {
@@ -81,7 +85,8 @@ pub struct MapImport {
 }
 
 /// Reads `bytes` (the file `file`) in `format` as site `site_id`'s geometry. A J2735 MAP carries
-/// its own origin (`refPoint`): giving another is an error.
+/// its own origin (`refPoint`), and so does a georeferenced OpenDRIVE map: giving another is an
+/// error.
 pub fn import(format: MapFormat, site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> Result<MapImport, MapError> {
     match format {
         MapFormat::J2735Map if options.origin.is_some() => {
@@ -89,6 +94,7 @@ pub fn import(format: MapFormat, site_id: &str, file: &str, bytes: &[u8], option
         }
         MapFormat::J2735Map => j2735::import(site_id, file, bytes),
         MapFormat::Lanelet2 => lanelet2::import(site_id, file, bytes, options),
+        MapFormat::OpenDrive => opendrive::import(site_id, file, bytes, options),
     }
 }
 
@@ -112,6 +118,11 @@ impl MapPath {
     /// The movement id: `<entry lane>-<exit lane>`.
     pub fn id(&self) -> String {
         format!("{}-{}", self.entry_lane, self.exit_lane)
+    }
+
+    /// The turn, from the heading change between the path's first and last [`HEADING_SPAN_M`].
+    pub fn turn(&self) -> Turn {
+        Turn::from_heading_change(path::heading_change(&dedup_points(self.polyline.iter().copied()), HEADING_SPAN_M), false)
     }
 }
 
@@ -172,7 +183,7 @@ pub fn assemble(
         ] {
             zones.entry(id.clone()).or_insert_with(|| Zone { id, kind, leg: leg.clone(), polygon: square(at) });
         }
-        let turn = Turn::from_heading_change(path::heading_change(&polyline, HEADING_SPAN_M), false);
+        let turn = p.turn();
         movements.push(Movement {
             id: p.id(),
             entry_zone: format!("{}.in", p.entry_lane),
