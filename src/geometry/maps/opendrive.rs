@@ -16,7 +16,8 @@
 //! entry lane stops it where the signal takes effect, across the lane, as wide as the lane. When
 //! several dynamic signals are valid for one lane, a turn arrow (`type` 1000011, `subtype` 10
 //! left, 20 right, 30 straight, 40 straight or left, 50 straight or right) that matches the
-//! movement's turn wins over a plain light; a U-turn takes the plain light. The signal group is
+//! movement's turn wins over a plain light (`type` 1000001, else any other dynamic signal but a
+//! pedestrian's, 1000002, or a cyclist's, 1000007); a U-turn takes the plain light. The signal group is
 //! the signal's `id` (netconvert writes `<traffic light>_<link index>`, one per SUMO link).
 //! Controllers group signals that switch together, but exporters put a whole intersection in
 //! one, so they are reported in the notes, not used as groups.
@@ -43,6 +44,10 @@ use crate::geometry::path;
 pub const APPROACH_M: f64 = 50.0;
 /// OpenDRIVE's catalogue type of a turn-arrow traffic light.
 const ARROW_LIGHT: &str = "1000011";
+/// Its type of a plain three-light vehicle signal.
+const VEHICLE_LIGHT: &str = "1000001";
+/// Its types of lights for pedestrians and cyclists, which govern no vehicle movement.
+const NON_VEHICLE_LIGHTS: [&str; 2] = ["1000002", "1000007"];
 
 /// A drivable lane's travel-order centreline (site frame) and what the importer needs of it.
 struct LaneInfo {
@@ -214,9 +219,11 @@ fn arrow_matches(subtype: &str, turn: Turn) -> bool {
 
 /// The dynamic signal that governs a movement entering by a lane valid for `candidates`.
 fn governing<'a>(candidates: &[&'a Signal], turn: Turn) -> Option<&'a Signal> {
-    let arrow = candidates.iter().find(|s| s.kind.trim() == ARROW_LIGHT && arrow_matches(&s.subtype, turn));
-    let plain = candidates.iter().find(|s| s.kind.trim() != ARROW_LIGHT);
-    arrow.or(plain).or(if candidates.len() == 1 { candidates.first() } else { None }).copied()
+    let kind = |s: &&&Signal| s.kind.trim().to_string();
+    let arrow = candidates.iter().find(|s| kind(s) == ARROW_LIGHT && arrow_matches(&s.subtype, turn));
+    let vehicle = candidates.iter().find(|s| kind(s) == VEHICLE_LIGHT);
+    let other = candidates.iter().find(|s| kind(s) != ARROW_LIGHT && !NON_VEHICLE_LIGHTS.contains(&kind(s).as_str()));
+    arrow.or(vehicle).or(other).copied()
 }
 
 /// One stop line per (entry lane, governing signal), across the lane where the signal takes effect.
@@ -234,7 +241,7 @@ fn stop_lines(
     for (k, p) in paths.iter().enumerate() {
         let on_lane: Vec<&Signal> = dynamic.iter().copied().filter(|s| s.lanes.contains(&p.entry)).collect();
         let Some(signal) = governing(&on_lane, p.turn) else {
-            if !on_lane.is_empty() {
+            if on_lane.iter().any(|s| !NON_VEHICLE_LIGHTS.contains(&s.kind.trim())) {
                 unsignalled.insert(p.path.id());
             }
             continue;
@@ -332,6 +339,23 @@ mod tests {
         assert_eq!(m.geometry.movements.len(), 20);
         let given = MapOptions { origin: Some(origin) };
         assert_eq!(import("od", "geo.xodr", &fixture("geo.xodr"), given).unwrap_err().element, "origin");
+    }
+
+    #[test]
+    fn a_hand_modelled_real_junction_gives_its_turns_and_its_one_signalised_approach() {
+        // Fabriksgatan (esmini): 4 legs of one lane each way, 12 connecting roads; a vehicle light
+        // (id 1) and two pedestrian lights (2, 3) on road 3 only.
+        let m = import("fab", "fabriksgatan_traffic_lights.xodr", &fixture("fabriksgatan_traffic_lights.xodr"), MapOptions::default()).unwrap();
+        let g = &m.geometry;
+        assert_eq!(g.movements.len(), 12, "{:?}", g.movements.iter().map(|m| &m.id).collect::<Vec<_>>());
+        let turns = |t: Turn| g.movements.iter().filter(|m| m.turn == t).count();
+        assert_eq!((turns(Turn::Left), turns(Turn::Through), turns(Turn::Right), turns(Turn::UTurn)), (4, 4, 4, 0));
+        assert_eq!(g.stop_lines.len(), 1);
+        let stop = &g.stop_lines[0];
+        assert_eq!(stop.signal_group.as_deref(), Some("1"));
+        assert_eq!(stop.movement_ids.len(), 3);
+        assert!(stop.movement_ids.iter().all(|id| id.starts_with("3:")), "{:?}", stop.movement_ids);
+        assert_eq!(m.origin, None);
     }
 
     #[test]
