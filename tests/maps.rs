@@ -283,3 +283,57 @@ fn opendrive_and_sumo_networks_bring_their_georeference_and_tracks_confirm_a_map
     let r = server.post("/v1/sites/od-geo/tracks", &json!({"recording": {"site_id": "other", "tracks": []}}));
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("recording.site_id")), "{}", r.text());
 }
+
+#[test]
+fn a_map_site_with_sumo_tracks_is_evaluated_by_an_evaluate_job() {
+    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
+        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping");
+        return;
+    }
+    // Ten minutes of the SUMO fixture's three flows on the fixture network (the recording reaches
+    // 200 m out along each leg, four times the map's 50 m approaches).
+    let dir = tempfile::tempdir().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let routes = std::fs::read_to_string(root.join("sumo/routes.rou.xml")).unwrap().replace("end=\"40\"", "end=\"600\"");
+    std::fs::write(dir.path().join("r.rou.xml"), routes).unwrap();
+    let status = std::process::Command::new("sumo")
+        .arg("-n")
+        .arg(root.join("opendrive/local.net.xml"))
+        .args(["-r", "r.rou.xml", "--step-length", "0.1", "--end", "600", "--seed", "3", "--fcd-output", "fcd.parquet", "--no-step-log"])
+        .current_dir(dir.path())
+        .status()
+        .expect("run sumo (pip install eclipse-sumo)");
+    assert!(status.success());
+    let fcd = std::fs::read(dir.path().join("fcd.parquet")).unwrap();
+
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    common::ship_untrained(models.path(), "pooled-untrained");
+    let server = Server::start(data.path(), models.path(), &[]);
+    let key = format!("Bearer {KEY}");
+    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| {
+        let (ct, body) = multipart(parts);
+        server.request("POST", path, &[("content-type", &ct), ("authorization", &key)], Some(&body))
+    };
+    let map = opendrive_fixture("local.xodr");
+    assert_eq!(post("/v1/sites", &[("site_id", None, b"od"), ("format", None, b"opendrive"), ("map", Some("local.xodr"), &map)]).status, 201);
+    let r = post("/v1/sites/od/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    assert_eq!(r.status, 200, "{}", r.text());
+    let refinement = r.json()["refinement"].clone();
+    // Cut to the map's extent, nearly every vehicle track follows one of its movements.
+    let (kept, matched) = (refinement["vehicle_tracks"].as_u64().unwrap(), refinement["matched_tracks"].as_u64().unwrap());
+    assert!(kept >= 50 && matched * 100 >= kept * 95, "{refinement}");
+    assert!(refinement["samples_outside_dropped"].as_u64().unwrap() > 0);
+
+    let job = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": "od", "max_windows": 8}}));
+    assert_eq!(job.status, 202, "{}", job.text());
+    let done = server.wait_job(job.json()["id"].as_str().unwrap(), std::time::Duration::from_secs(300));
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let evaluations = done["result"]["evaluations"].as_array().unwrap();
+    // Every candidate (the untrained backbone and physics-cv) at every horizon, on real scenarios.
+    assert_eq!(evaluations.len(), 6, "{done}");
+    for e in evaluations {
+        let ade = e["metrics"]["min_ade_m"].as_f64().unwrap();
+        assert!(ade.is_finite() && ade > 0.0, "{e}");
+    }
+}

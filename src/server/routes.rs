@@ -256,9 +256,9 @@ pub struct TracksAdded {
     pub ingest_report: IngestReport,
 }
 
-/// Adds tracks to a site registered from a map: they become the site's recording (for
-/// `evaluate`, `calibrate_idm` and `fine_tune` jobs) and count each movement's `support`; the
-/// map's paths, stop lines and signal groups are kept. The body is the JSON form
+/// Adds tracks to a site registered from a map: cut to the map's extent, they become the site's
+/// recording (for `evaluate`, `calibrate_idm` and `fine_tune` jobs) and count each movement's
+/// `support`; the map's paths, stop lines and signal groups are kept. The body is the JSON form
 /// (`{"recording", "repair"}`) or the registration's multipart form for tracks (`format=sumo`,
 /// `sind` or `interaction`; `site_id` may be left out). Tracks are taken to be in the site's
 /// frame: a form origin other than the site's is refused.
@@ -304,12 +304,11 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
     if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to confirm movements with"));
     }
-    let (refined, refinement, recording) = tokio::task::spawn_blocking(move || {
-        let (g, r) = crate::registry::refine::confirm_movements(geometry, &recording);
-        (g, r, recording)
-    })
-    .await
-    .map_err(ApiError::internal)?;
+    let (refined, recording, refinement) =
+        tokio::task::spawn_blocking(move || crate::registry::refine::confirm_movements(geometry, recording)).await.map_err(ApiError::internal)?;
+    if refinement.vehicle_tracks == 0 {
+        return Err(ApiError::invalid("recording.tracks", "no vehicle track runs inside the map's extent"));
+    }
     if !state.registry.attach_map_tracks(&recording, &refined).await? {
         return Err(taken("already has tracks".into()));
     }
