@@ -50,7 +50,9 @@ pub struct TargetInput {
     #[schema(value_type = String, example = "car")]
     pub class: AgentClass,
     /// Observed states at 10 Hz, oldest first, site frame; at least 20, the last 20 on
-    /// consecutive steps. The last one is the current state.
+    /// consecutive steps. The last one is the current state. Each of the last 20 needs a
+    /// heading: `heading_rad`, or one derived from the step before it (without `heading_rad`,
+    /// send at least 21).
     #[schema(value_type = Vec<Object>)]
     pub history: Vec<Sample>,
     /// The observed future after the history (consecutive steps, at most the horizon): when
@@ -314,9 +316,11 @@ pub fn prepare(
         };
         field_err(field, e.to_string())
     })?;
-    // Hints are checked against the history's positions; a dropped one stays dropped over the
-    // observed future too.
-    let dropped = hints::check_tracks(&mut recording.tracks, &HintTolerance::default()).verdicts;
+    // Hints are checked against positions up to the present (the targets' earliest last history
+    // step): the context's replayed future must not decide what the history's tokens hold. A
+    // dropped hint stays dropped over the observed future too.
+    let present_step = request.targets.iter().filter_map(|t| t.history.last()).map(Sample::step).min().unwrap_or(i64::MAX);
+    let dropped = hints::check_tracks_through_step(&mut recording.tracks, &HintTolerance::default(), present_step).verdicts;
     let observed = request.targets.iter().any(|t| t.observed_future.is_some()).then(|| {
         let mut with_future = recording.clone();
         for (i, t) in request.targets.iter().enumerate() {
@@ -353,7 +357,7 @@ pub fn prepare(
         if let Some(s) = (len - min_history..len).find(|&s| h.pose(track, s).is_none()) {
             return Err(field_err(
                 format!("targets[{j}].history[{s}]"),
-                "no heading can be derived here (give heading_rad or a moving history)",
+                "no heading can be derived here: give heading_rad, or a moving history with a sample before this one (a heading is derived from a past position only)",
             ));
         }
     }

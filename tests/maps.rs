@@ -90,7 +90,7 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert_eq!(server.get("/v1/sites/k12110").header("content-type"), Some("application/json"));
 
     // A prediction on lane 2 (approach 1, from the east, westbound) as one LineString per sample.
-    let history: Vec<Value> = (0..20).map(|k| json!({"t_s": k as f64 * 0.1, "x_m": 70.0 - 0.8 * k as f64, "y_m": 8.0, "speed_mps": 8.0})).collect();
+    let history: Vec<Value> = (-1..20).map(|k: i32| json!({"t_s": k as f64 * 0.1, "x_m": 70.0 - 0.8 * k as f64, "y_m": 8.0, "speed_mps": 8.0})).collect();
     let request = json!({"site_id": "k12110", "horizon_steps": 10, "samples": 3, "seed": 5, "format": "geojson",
                          "targets": [{"id": "ego", "class": "car", "history": history}]});
     let r = server.post("/v1/predict", &request);

@@ -42,10 +42,12 @@ fn cases(test: &Recording, horizon: usize, count: usize) -> Vec<(Value, Vec<[f64
             continue;
         }
         let s = &track.samples;
-        let need = 20 + horizon;
-        let mut a = 19;
+        // 21 samples: the fixture gives no headings, and the first sample's cannot be derived
+        // (a heading comes from the step before), so the model's 20 are the last ones.
+        let need = 21 + horizon;
+        let mut a = 20;
         while a + horizon < s.len() && out.len() < count * 4 {
-            let first = a + 1 - 20;
+            let first = a + 1 - 21;
             let steps_ok = s[a + horizon].step() - s[first].step() == need as i64 - 1;
             let moving = (s[a].x_m - s[first].x_m).hypot(s[a].y_m - s[first].y_m) > 3.0;
             if steps_ok && moving {

@@ -203,9 +203,18 @@ fn comparisons(samples: &[Sample], tol: &HintTolerance) -> (Vec<(f64, f64)>, Vec
 /// Checks every track's speed and heading hints against its positions and removes a
 /// disagreeing field from all samples of that track. Samples must be in increasing time.
 pub fn check_tracks(tracks: &mut [Track], tol: &HintTolerance) -> HintCheck {
+    check_tracks_through_step(tracks, tol, i64::MAX)
+}
+
+/// [`check_tracks`] judging each track on its samples at or before the 10-Hz step `last_step`
+/// only; a verdict still removes the field from the whole track. A prediction request's replayed
+/// context runs past the present: judged this way, where the context goes after the present
+/// cannot change what the model is given at or before it.
+pub fn check_tracks_through_step(tracks: &mut [Track], tol: &HintTolerance, last_step: i64) -> HintCheck {
     let mut out = HintCheck::default();
     for track in tracks.iter_mut() {
-        let (speeds, mut heading_errs) = comparisons(&track.samples, tol);
+        let judged = track.samples.partition_point(|s| s.step() <= last_step);
+        let (speeds, mut heading_errs) = comparisons(&track.samples[..judged], tol);
         let judge_speed = speeds.len() >= tol.min_pairs;
         let judge_heading = heading_errs.len() >= tol.min_pairs;
         if !(judge_speed || judge_heading) {

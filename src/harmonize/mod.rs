@@ -527,23 +527,20 @@ fn write_agent_descriptor(
 }
 
 /// Heading, speed and yaw rate per sample: the source's values where given, otherwise derived
-/// from positions of adjacent 10-Hz steps (never across a gap).
+/// from the backward difference to the previous 10-Hz step (never across a gap, never from a
+/// later sample). A track's first sample, or the first after a gap, has no past position: what
+/// the source did not give there is invalid (its `*_valid` flag is false), not guessed from the
+/// next sample, so nothing the model sees at a step depends on positions after it.
 fn track_kinematics(samples: &[crate::data::Sample]) -> Vec<Kinematics> {
     let adjacent = |i: usize, j: usize| samples[j].step() - samples[i].step() == 1;
     let mut out: Vec<Kinematics> = samples
         .iter()
         .enumerate()
         .map(|(i, s)| {
-            let derived = [(i.checked_sub(1), Some(i)), (Some(i), (i + 1 < samples.len()).then_some(i + 1))]
-                .into_iter()
-                .find_map(|(a, b)| {
-                    let (a, b) = (a?, b?);
-                    if !adjacent(a, b) {
-                        return None;
-                    }
-                    let (dx, dy) = (samples[b].x_m - samples[a].x_m, samples[b].y_m - samples[a].y_m);
-                    Some((dy.atan2(dx), dx.hypot(dy) / DT_S))
-                });
+            let derived = i.checked_sub(1).filter(|&a| adjacent(a, i)).map(|a| {
+                let (dx, dy) = (s.x_m - samples[a].x_m, s.y_m - samples[a].y_m);
+                (dy.atan2(dx), dx.hypot(dy) / DT_S)
+            });
             let heading = s.heading_rad.or(derived.map(|d| d.0));
             let speed = s.speed_mps.or(derived.map(|d| d.1));
             let h = heading.unwrap_or(0.0);

@@ -28,16 +28,22 @@ pub fn lane_geometry() -> Value {
     })
 }
 
-/// `n` samples at 10 Hz from `t0` of a car at 8 m/s along the lane.
+/// `n` samples at 10 Hz from `t0` (a multiple of 0.1 s) of a car at 8 m/s along the lane, at
+/// x = −20 m at time 0.
 pub fn lane_history(n: usize, t0: f64) -> Vec<Value> {
-    (0..n).map(|k| serde_json::json!({"t_s": t0 + k as f64 * 0.1, "x_m": -20.0 + 0.8 * k as f64, "y_m": 0.0, "speed_mps": 8.0})).collect()
+    let k0 = (t0 / 0.1).round() as i64;
+    (k0..k0 + n as i64)
+        .map(|k| serde_json::json!({"t_s": k as f64 * 0.1, "x_m": -20.0 + 0.8 * k as f64, "y_m": 0.0, "speed_mps": 8.0}))
+        .collect()
 }
 
 /// A valid 10-step, 3-sample prediction request on the lane, with a leader and a green signal.
+/// The history has no headings, so it starts one step before the 20 the model reads (from −0.1 s):
+/// a heading is derived from the step before, never from the next one.
 pub fn lane_predict_request() -> Value {
     serde_json::json!({
         "site_id": LANE_SITE, "horizon_steps": 10, "samples": 3, "seed": 1,
-        "targets": [{"id": "ego", "class": "car", "history": lane_history(20, 0.0)}],
+        "targets": [{"id": "ego", "class": "car", "history": lane_history(21, -0.1)}],
         "context": {"tracks": [{"id": "lead", "class": "car", "samples": lane_history(30, 0.0).iter().map(|s| {
             let mut s = s.clone(); s["x_m"] = serde_json::json!(s["x_m"].as_f64().unwrap() + 10.0); s }).collect::<Vec<_>>()}],
             "signals": [{"group_id": "1", "changes": [{"t_s": 0.0, "raw_state": "G"}]}]}
