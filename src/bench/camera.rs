@@ -448,6 +448,74 @@ mod tests {
         }
     }
 
+    /// The steady-state error (truth − estimate) of a filter's velocity on a target braking at
+    /// `a_mps2`, from the filter's own noise settings: its gain K after the covariance has
+    /// settled (the Riccati recursion run by the filter itself, 10-Hz frames), then the fixed
+    /// point of the error recursion e' = (I − K H)(F e + u), u the part of the truth's step that
+    /// the model's transition F leaves out: (a T²/2, a T) for the constant-velocity model (a
+    /// lag), nothing for the constant-acceleration one, whose state holds the deceleration.
+    fn steady_state_velocity_error(tracker: Tracker, r: f64, sigma_a: f64, sigma_j: f64, a_mps2: f64) -> f64 {
+        let mut f = Filter::start(tracker, 0.0, r);
+        for _ in 0..2000 {
+            f.predict(DT_S, sigma_a, sigma_j);
+            f.update(0.0, r);
+        }
+        f.predict(DT_S, sigma_a, sigma_j);
+        let s = f.p[0][0] + r * r;
+        let k = [f.p[0][0] / s, f.p[1][0] / s, f.p[2][0] / s];
+        let tr = Filter { model: tracker, x: [0.0; 3], p: [[0.0; 3]; 3] }.transition(DT_S);
+        let u = match tracker {
+            Tracker::ConstantAcceleration => [0.0; 3],
+            _ => [0.5 * a_mps2 * DT_S * DT_S, a_mps2 * DT_S, 0.0],
+        };
+        let mut e = [0.0; 3];
+        // The error recursion is a contraction (a stable filter): iterate it to its fixed point.
+        for _ in 0..20_000 {
+            let fe = mat_vec(&tr, &e);
+            let pre: [f64; 3] = [0, 1, 2].map(|i| fe[i] + u[i]);
+            e = [0, 1, 2].map(|i| pre[i] - k[i] * pre[0]);
+        }
+        e[1]
+    }
+
+    #[test]
+    fn a_braking_car_s_tracked_speed_lags_by_what_the_filter_implies_and_no_more() {
+        // 15 m/s, braking at 2 m/s² from 1 s on, observed at 10 Hz. The noise is a constant
+        // offset (correlation time of days): it sets the filter's measurement σ (0.3 m) without
+        // adding velocity noise, so the speed error is the filter's lag alone.
+        let a = -2.0;
+        let v_true = |t: f64| if t < 1.0 { 15.0 } else { 15.0 + a * (t - 1.0) };
+        let mut x = 0.0;
+        let truth: Vec<TruthSample> = (0..70)
+            .map(|i| {
+                let t = i as f64 * DT_S;
+                let s = TruthSample { t_s: t, p: [x, 0.0] };
+                x += 0.5 * (v_true(t) + v_true(t + DT_S)) * DT_S;
+                s
+            })
+            .collect();
+        let mut p = params(0.3);
+        p.noise_tau_s = 1e9;
+        for tracker in [Tracker::ConstantVelocity, Tracker::ConstantAcceleration] {
+            let out = observe(AgentClass::Car, &truth, &p, &camera(10.0, tracker), &mut ChaCha8Rng::seed_from_u64(4));
+            // Vehicles' filter settings in `observe`: σ_a 2 m/s², σ_j 4 m/s³, r = the noise σ.
+            let expected = steady_state_velocity_error(tracker, 0.3, 2.0, 4.0, a);
+            // After 3.5 s of braking the filter has settled (its time constant is under 1 s).
+            for s in out.iter().filter(|s| s.t_s >= 4.5) {
+                let error = v_true(s.t_s) - s.speed_mps.unwrap();
+                assert!(
+                    (error - expected).abs() < 0.05,
+                    "{tracker:?} at {:.1} s: speed error {error:.3} m/s, the filter implies {expected:.3}",
+                    s.t_s
+                );
+            }
+            if tracker == Tracker::ConstantVelocity {
+                // The CV filter reads 1.0 m/s fast while braking at 2 m/s²: a 0.5-s lag.
+                assert!((expected + 1.0).abs() < 0.01, "{expected}");
+            }
+        }
+    }
+
     #[test]
     fn tracker_smooths_noise_and_speed_field_follows_config() {
         let truth = drive();
