@@ -38,7 +38,8 @@ enum Command {
     },
     /// Train one run of a regime (resumable).
     Train(TrainArgs),
-    /// Evaluate one (method, site, horizon) cell, on the test split unless told the validation one.
+    /// Evaluate one (method, site, horizon) cell, on the test split unless told the validation one;
+    /// where the site has clean tracks (`truth_tracks.parquet`), also against the clean future.
     Eval(EvalArgs),
     /// Run the whole protocol and write the report.
     Experiment(ExperimentArgs),
@@ -498,7 +499,11 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "validation" => Split::Validation,
         other => anyhow::bail!("unknown --split {other} (test, validation)"),
     };
-    let set = ScenarioSet::draw(&site, split, horizon_steps, args.scenarios, args.seed);
+    let mut set = ScenarioSet::draw(&site, split, horizon_steps, args.scenarios, args.seed);
+    let site_dir = args.data.join(&args.site);
+    if site_dir.join(phaseshift::bench::truth::CLEAN_TRACKS_FILE).exists() {
+        set.attach_clean_truth(&phaseshift::bench::truth::read_clean_tracks(&site_dir)?)?;
+    }
     let (results, coverage) = match args.method.as_str() {
         "model" => {
             let base = args.checkpoint.context("--checkpoint is required for --method model")?;
@@ -531,6 +536,12 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
             "{} {} {} s: minADE {:.3} m, minFDE {:.3} m, NLL {:?} over {} scenarios",
             args.site, args.method, args.horizon_s, metrics.min_ade, metrics.min_fde, metrics.nll, metrics.scenarios
         );
+        if let Some(c) = &metrics.clean {
+            println!(
+                "  against clean truth: minADE {:.3} m, minFDE {:.3} m; noise floor (recorded vs clean ADE) {:.3} m",
+                c.min_ade, c.min_fde, c.noise_floor_ade_m
+            );
+        }
         for c in classes.iter().flatten() {
             let to = c.to_m.map_or("∞".to_string(), |m| format!("{m}"));
             println!(

@@ -1,6 +1,6 @@
 //! End-to-end: `phaseshift bench generate --random` with SUMO, then `bench stats` against each
 //! site's declared parameters (`site.json`), the clean-truth sidecar against the sensed tracks,
-//! and determinism for a seed.
+//! determinism for a seed, and `phaseshift eval` against the clean future with its noise floor.
 //!
 //! Needs `sumo` and `netconvert` on PATH (`pip install eclipse-sumo`). Set
 //! `PHASESHIFT_SKIP_SUMO=1` to skip these tests on a machine without SUMO.
@@ -107,4 +107,71 @@ fn random_generation_is_deterministic_for_a_seed() {
     let da = SiteDeclaration::read(&a.path().join("r21-001")).unwrap();
     let dc = SiteDeclaration::read(&c.path().join("r22-001")).unwrap();
     assert_ne!(da.legs, dc.legs, "a different seed draws the same site");
+}
+
+/// The first seed from 100 on whose first randomized site has no position noise and whose
+/// second has at least 0.15 m (drawn without SUMO: the draw is the declaration).
+fn seed_with_clean_then_noisy_site() -> u64 {
+    use phaseshift::bench::random::draw;
+    (100..)
+        .find(|&seed| draw(seed, 1).declaration.sensing.noise_sigma_m == 0.0 && draw(seed, 2).declaration.sensing.noise_sigma_m >= 0.15)
+        .expect("some seed")
+}
+
+#[test]
+fn eval_scores_against_the_clean_future_with_the_noise_floor_beside_it() {
+    use phaseshift::data::partition::Split;
+    use phaseshift::eval::{CleanMetrics, ScenarioSet, evaluate_baseline};
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let seed = seed_with_clean_then_noisy_site();
+    generate(dir.path(), "2", "12", &seed.to_string());
+    for (index, noisy) in [(1, false), (2, true)] {
+        let site = phaseshift::bench::random::site_id(seed, index);
+        let site_dir = dir.path().join(&site);
+        let sigma = SiteDeclaration::read(&site_dir).unwrap().sensing.noise_sigma_m;
+
+        // The CLI: `clean` beside the recorded-truth metrics.
+        let out = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+            .args(["eval", "--method", "cv", "--horizon-s", "2", "--scenarios", "400", "--json", "--site", &site, "--data"])
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
+        let cell: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let clean = &cell["clean"];
+        for key in ["min_ade", "min_fde", "noise_floor_ade_m"] {
+            assert!(clean[key].as_f64().is_some_and(f64::is_finite), "{site}: no clean {key}: {cell}");
+        }
+
+        // Stationary egos (moved under 1 m in the 2 s): the recorded future is clean truth plus
+        // the sensing error, so there the floor is the noise alone.
+        let data = phaseshift::train::dataset::SiteData::load(&site_dir).unwrap();
+        let mut set = ScenarioSet::draw(&data, Split::Test, 20, 400, 0);
+        set.attach_clean_truth(&read_clean_tracks(&site_dir).unwrap()).unwrap();
+        // CV, and holding the last observed pose: (recorded, clean, floor) ADE over standing egos.
+        let standing = |results: Vec<phaseshift::eval::ScenarioResult>| {
+            let picked: Vec<_> = (0..results.len()).filter(|&i| set.true_displacement_m(i) < 1.0).map(|i| results[i].clone()).collect();
+            assert!(picked.len() >= 10, "{site}: only {} standing egos", picked.len());
+            let recorded = picked.iter().map(|r| r.ade_m[0]).sum::<f64>() / picked.len() as f64;
+            let c = CleanMetrics::of(&picked).unwrap();
+            (picked.len(), recorded, c.min_ade, c.noise_floor_ade_m)
+        };
+        let cv = standing(evaluate_baseline(&set, phaseshift::baselines::cv::predict));
+        let hold = standing(evaluate_baseline(&set, |scene, steps| vec![scene.current().pose; steps]));
+        eprintln!("{site} (σ {sigma} m), standing egos (n, recorded ADE, clean ADE, floor): CV {cv:.3?}, hold {hold:.3?}; cell {cell}");
+        let (_, recorded, clean, floor) = cv;
+        if noisy {
+            assert!(floor > 0.5 * sigma, "{site}: floor {floor} m for σ {sigma} m");
+            assert!(clean < recorded, "{site}: CV scores {clean} m on clean truth, {recorded} m on recorded");
+            // Holding the last observed position is off the clean one by the sensing error at
+            // that sample, as each recorded future sample is: it scores about the floor.
+            assert!((hold.2 - floor).abs() < 0.1, "{site}: holding still scores {} m on clean truth, floor {floor} m", hold.2);
+        } else {
+            assert!(floor < 0.02, "{site}: floor {floor} m without noise");
+            assert!((clean - recorded).abs() < 0.02, "{site}: {clean} m on clean truth, {recorded} m on recorded");
+        }
+    }
 }

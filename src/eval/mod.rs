@@ -6,6 +6,11 @@
 //! Scenarios are test windows with a valid history and future at the horizon, drawn as a prefix
 //! of the site's balanced test pool under a fixed seed, so every method sees the same ones. Each
 //! horizon is a separate rollout.
+//!
+//! Where the site keeps clean tracks beside its recording (a benchmark site's
+//! `truth_tracks.parquet`), [`ScenarioSet::attach_clean_truth`] makes every scenario also scored
+//! against the ego's clean future, with the noise floor (the recorded future's ADE against the
+//! clean one) beside it: [`CleanErrors`], [`CleanMetrics`].
 
 pub mod report;
 
@@ -18,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::baselines::Scene;
 use crate::baselines::sampled::{self, PhysicsModel};
+use crate::data::Track;
 use crate::data::partition::Split;
 use crate::harmonize::Pose;
 use crate::model::batch::displacement;
@@ -40,19 +46,43 @@ pub struct ScenarioResult {
     /// Mean NLL of the ground-truth displacements with each sample's state fed back, over
     /// samples and steps (None for deterministic baselines).
     pub nll: Option<f64>,
+    /// The same samples against the clean future, where the site has clean tracks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clean: Option<CleanErrors>,
+}
+
+/// One scenario's errors against the ego's clean future (the simulator's positions of the
+/// point the sensor reports, at the recorded future's times).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CleanErrors {
+    /// Average displacement error of each sample against the clean future, metres.
+    pub ade_m: Vec<f64>,
+    /// Final displacement error of each sample against the clean future, metres.
+    pub fde_m: Vec<f64>,
+    /// The recorded future's average distance from the clean one over the same steps, metres:
+    /// the noise floor, what a perfect forecast of the clean motion scores on recorded truth.
+    pub noise_floor_ade_m: f64,
+}
+
+/// ADE and FDE, metres, of each trajectory against `truth` (positions, metres), over the
+/// steps both have.
+fn displacement_errors(trajectories: &[Vec<Pose>], truth: &[[f64; 2]]) -> (Vec<f64>, Vec<f64>) {
+    let (mut ade_m, mut fde_m) = (Vec::new(), Vec::new());
+    for t in trajectories {
+        let errors: Vec<f64> = t.iter().zip(truth).map(|(p, g)| (p.x_m - g[0]).hypot(p.y_m - g[1])).collect();
+        ade_m.push(errors.iter().sum::<f64>() / errors.len().max(1) as f64);
+        fde_m.push(errors.last().copied().unwrap_or(f64::NAN));
+    }
+    (ade_m, fde_m)
 }
 
 impl ScenarioResult {
-    /// Errors of `trajectories` (each `horizon` poses) against the ground truth.
+    /// Errors of `trajectories` (each `horizon` poses, at most `truth.len()`) against the
+    /// ground truth.
     pub fn from_trajectories(trajectories: &[Vec<Pose>], truth: &[Pose]) -> Self {
-        let (mut ade_m, mut fde_m) = (Vec::new(), Vec::new());
-        for t in trajectories {
-            let errors: Vec<f64> =
-                t.iter().zip(truth).map(|(p, g)| (p.x_m - g.x_m).hypot(p.y_m - g.y_m)).collect();
-            ade_m.push(errors.iter().sum::<f64>() / errors.len().max(1) as f64);
-            fde_m.push(errors.last().copied().unwrap_or(f64::NAN));
-        }
-        ScenarioResult { ade_m, fde_m, sample_log_lik: None, nll: None }
+        let truth: Vec<[f64; 2]> = truth.iter().map(|g| [g.x_m, g.y_m]).collect();
+        let (ade_m, fde_m) = displacement_errors(trajectories, &truth);
+        ScenarioResult { ade_m, fde_m, sample_log_lik: None, nll: None, clean: None }
     }
 
     fn min_ade(&self) -> f64 {
@@ -121,6 +151,37 @@ pub struct CellMetrics {
     pub coverage_50: Option<f64>,
     /// … inside the 90 % region.
     pub coverage_90: Option<f64>,
+    /// The cell against clean truth, where every scenario has it; absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clean: Option<CleanMetrics>,
+}
+
+/// A cell scored against the clean future, with the noise floor beside it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CleanMetrics {
+    /// Mean over scenarios of the best sample's ADE against the clean future, metres.
+    pub min_ade: f64,
+    /// Mean over scenarios of the best sample's FDE against the clean future, metres.
+    pub min_fde: f64,
+    /// Mean over scenarios of the recorded future's ADE against the clean one, metres.
+    pub noise_floor_ade_m: f64,
+}
+
+impl CleanMetrics {
+    /// The clean-truth means of `results`; `None` unless every one of them (at least one) has
+    /// clean errors.
+    pub fn of(results: &[ScenarioResult]) -> Option<CleanMetrics> {
+        let clean: Option<Vec<&CleanErrors>> = results.iter().map(|r| r.clean.as_ref()).collect();
+        let clean = clean.filter(|c| !c.is_empty())?;
+        let n = clean.len() as f64;
+        let mean = |f: &dyn Fn(&CleanErrors) -> f64| clean.iter().map(|c| f(c)).sum::<f64>() / n;
+        let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+        Some(CleanMetrics {
+            min_ade: mean(&|c| min(&c.ade_m)),
+            min_fde: mean(&|c| min(&c.fde_m)),
+            noise_floor_ade_m: mean(&|c| c.noise_floor_ade_m),
+        })
+    }
 }
 
 /// Aggregates scenario results (with `coverage` when measured) into a cell.
@@ -142,6 +203,7 @@ pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed:
         min_fde_ci: bootstrap_mean(&min_fdes, seed ^ 1),
         coverage_50: coverage.map(|c| c.0),
         coverage_90: coverage.map(|c| c.1),
+        clean: CleanMetrics::of(results),
     }
 }
 
@@ -160,6 +222,9 @@ pub struct ScenarioSet<'a> {
     pub windows: Vec<TokenWindow>,
     /// The baselines' view of each window.
     pub scenes: Vec<Scene>,
+    /// Each scenario's clean future positions (metres, one per future step), once
+    /// [`ScenarioSet::attach_clean_truth`] has found them.
+    pub clean_futures: Option<Vec<Vec<[f64; 2]>>>,
 }
 
 impl<'a> ScenarioSet<'a> {
@@ -189,7 +254,51 @@ impl<'a> ScenarioSet<'a> {
         }
         windows.truncate(count);
         scenes.truncate(count);
-        ScenarioSet { site, split, horizon_steps, windows, scenes }
+        ScenarioSet { site, split, horizon_steps, windows, scenes, clean_futures: None }
+    }
+
+    /// Makes every scenario also scored against its ego's clean future, from `clean` (the
+    /// site's clean tracks: one per recorded track, under the same id, on the recorded
+    /// samples' 10-Hz steps; the splits keep track ids). An error names the first scenario
+    /// whose clean future is missing.
+    pub fn attach_clean_truth(&mut self, clean: &[Track]) -> anyhow::Result<()> {
+        let by_id: BTreeMap<&str, &Track> = clean.iter().map(|t| (t.id.as_str(), t)).collect();
+        let recording = self.site.recording(self.split);
+        let mut futures = Vec::with_capacity(self.windows.len());
+        for w in &self.windows {
+            let track = &recording.tracks[w.window.track as usize];
+            let clean = by_id
+                .get(track.id.as_str())
+                .ok_or_else(|| anyhow::anyhow!("no clean track for recorded track {}", track.id))?;
+            let anchor = w.window.anchor as usize;
+            let future = track.samples[anchor + 1..=anchor + self.horizon_steps]
+                .iter()
+                .map(|s| {
+                    let at = clean.samples.partition_point(|c| c.step() < s.step());
+                    match clean.samples.get(at) {
+                        Some(c) if c.step() == s.step() => Ok([c.x_m, c.y_m]),
+                        _ => anyhow::bail!("clean track {} has no sample at {} s", track.id, s.t_s),
+                    }
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            futures.push(future);
+        }
+        self.clean_futures = Some(futures);
+        Ok(())
+    }
+
+    /// Scores `trajectories` of scenario `i` against its recorded future and, where attached,
+    /// its clean one.
+    pub fn score(&self, i: usize, trajectories: &[Vec<Pose>]) -> ScenarioResult {
+        let truth = self.truth(i);
+        let mut result = ScenarioResult::from_trajectories(trajectories, truth);
+        result.clean = self.clean_futures.as_ref().map(|futures| {
+            let clean = &futures[i];
+            let (ade_m, fde_m) = displacement_errors(trajectories, clean);
+            let floor: f64 = truth.iter().zip(clean).map(|(g, c)| (g.x_m - c[0]).hypot(g.y_m - c[1])).sum();
+            CleanErrors { ade_m, fde_m, noise_floor_ade_m: floor / clean.len().max(1) as f64 }
+        });
+        result
     }
 
     /// Ground-truth future poses of scenario `i`.
@@ -264,7 +373,7 @@ pub fn evaluate_baseline(set: &ScenarioSet<'_>, predict: impl Fn(&Scene, usize) 
     set.scenes
         .iter()
         .enumerate()
-        .map(|(i, scene)| ScenarioResult::from_trajectories(&[predict(scene, set.horizon_steps)], set.truth(i)))
+        .map(|(i, scene)| set.score(i, &[predict(scene, set.horizon_steps)]))
         .collect()
 }
 
@@ -280,7 +389,8 @@ pub fn evaluate_model(
     let harmonizer = set.site.harmonizer(set.split);
     let recording = set.site.recording(set.split);
     let mut out = Vec::with_capacity(set.windows.len());
-    for (ci, windows) in set.windows.chunks(chunk.max(1)).enumerate() {
+    let chunk = chunk.max(1);
+    for (ci, windows) in set.windows.chunks(chunk).enumerate() {
         let scenarios: Vec<Scenario> = windows
             .iter()
             .map(|w| {
@@ -305,7 +415,7 @@ pub fn evaluate_model(
             let truth = &w.poses[crate::data::windows::HISTORY_STEPS..];
             let last_observed = w.poses[crate::data::windows::HISTORY_STEPS - 1];
             let trajectories = &rolled.trajectories[si];
-            let mut result = ScenarioResult::from_trajectories(trajectories, truth);
+            let mut result = set.score(ci * chunk + si, trajectories);
             let (mut nll_sum, mut lik) = (0.0, vec![0.0; samples]);
             for (k, mixture) in rolled.mixtures.iter().enumerate() {
                 let gt_prev = if k == 0 { last_observed } else { truth[k - 1] };
@@ -376,7 +486,7 @@ pub fn evaluate_physics(set: &ScenarioSet<'_>, model: PhysicsModel<'_>, samples:
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
             let rollout = sampled::sample(scene, model, set.horizon_steps, samples, &mut rng);
             let truth = set.truth(i);
-            let mut result = ScenarioResult::from_trajectories(&rollout.trajectories, truth);
+            let mut result = set.score(i, &rollout.trajectories);
             result.nll = Some(rollout.nll(&set.windows[i].poses[crate::data::windows::HISTORY_STEPS - 1], truth));
             result.sample_log_lik = Some(rollout.log_likelihood);
             result
@@ -436,7 +546,7 @@ mod tests {
     use super::*;
 
     fn result(ade_m: &[f64], fde_m: &[f64]) -> ScenarioResult {
-        ScenarioResult { ade_m: ade_m.to_vec(), fde_m: fde_m.to_vec(), sample_log_lik: None, nll: None }
+        ScenarioResult { ade_m: ade_m.to_vec(), fde_m: fde_m.to_vec(), sample_log_lik: None, nll: None, clean: None }
     }
 
     #[test]
