@@ -5,12 +5,15 @@
 //! tracks start, pause and carry no kinematics, and through the service's request
 //! preparation (`predict::prepare`), where the replayed context runs past the present.
 
+mod common;
+
 use std::sync::Arc;
 
 use candle_core::{DType, Device};
 use phaseshift::data::{AgentClass, Recording, Sample, SignalMapping, Track};
 use phaseshift::harmonize::map::{MapMovement, MapStopLine, SceneMap};
-use phaseshift::harmonize::{HarmonizeConfig, Harmonizer, SceneTokens};
+use common::flat;
+use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
 use phaseshift::model::{ModelConfig, PhaseShift};
 use phaseshift::predict::{self, PredictRequest, TargetOutput};
 
@@ -62,15 +65,6 @@ fn changed_after(recording: &Recording, t: i64) -> Recording {
         s.speed_mps = s.speed_mps.map(|v| 3.0 * v);
     }
     out
-}
-
-fn flat(tokens: &SceneTokens) -> Vec<f32> {
-    let mut v = tokens.ego.to_vec();
-    v.extend(tokens.neighbors.iter().flatten());
-    v.extend(tokens.pedestrians.iter().flatten());
-    v.extend(tokens.lanes.iter().flatten().flatten());
-    v.extend(tokens.stop_lines.iter().flatten());
-    v
 }
 
 /// Poses and tokens of every track at every sample, keyed by (track, step).

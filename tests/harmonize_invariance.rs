@@ -1,9 +1,12 @@
 //! Global-pose invariance of the harmonizer: rotating and translating a whole site (recording
 //! and geometry) leaves every token of every scene unchanged.
 
+mod common;
+
+use common::flat;
 use phaseshift::data::{AgentClass, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
 use phaseshift::harmonize::map::{MapMovement, MapStopLine, SceneMap};
-use phaseshift::harmonize::{HarmonizeConfig, Harmonizer, SceneTokens};
+use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
 use proptest::prelude::*;
 
 /// A small random site: vehicles and pedestrians wandering near the origin with headings, gaps
@@ -93,15 +96,6 @@ fn moved_site(
         .map(|s| MapStopLine { segment: [f(s.segment[0]), f(s.segment[1])], ..s.clone() })
         .collect();
     (recording, movements, stops)
-}
-
-fn flat(tokens: &SceneTokens) -> Vec<f32> {
-    let mut v = tokens.ego.to_vec();
-    v.extend(tokens.neighbors.iter().flatten());
-    v.extend(tokens.pedestrians.iter().flatten());
-    v.extend(tokens.lanes.iter().flatten().flatten());
-    v.extend(tokens.stop_lines.iter().flatten());
-    v
 }
 
 proptest! {

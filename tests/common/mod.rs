@@ -1,5 +1,6 @@
 //! Shared by the service tests: the real binary on a random loopback port, a minimal HTTP/1.1
-//! client over `std::net`, and a tiny checkpoint trained on a recording.
+//! client over `std::net`, and a tiny checkpoint trained on a recording; and, for the
+//! harmonizer's tests, a scene's tokens as one feature list.
 
 #![allow(dead_code)]
 
@@ -310,4 +311,14 @@ pub fn train_tiny(
 /// `physics`, registered on every start) left out.
 pub fn learned_checkpoints(listed: &Value) -> Vec<Value> {
     listed.as_array().expect("a list").iter().filter(|c| c["regime"] != "physics").cloned().collect()
+}
+
+/// Every feature of a scene's tokens, in a fixed order (masked slots are zeros).
+pub fn flat(tokens: &phaseshift::harmonize::SceneTokens) -> Vec<f32> {
+    let mut v = tokens.ego.to_vec();
+    v.extend(tokens.neighbors.iter().flatten());
+    v.extend(tokens.pedestrians.iter().flatten());
+    v.extend(tokens.lanes.iter().flatten().flatten());
+    v.extend(tokens.stop_lines.iter().flatten());
+    v
 }
