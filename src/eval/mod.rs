@@ -259,8 +259,8 @@ impl<'a> ScenarioSet<'a> {
 
     /// Makes every scenario also scored against its ego's clean future, from `clean` (the
     /// site's clean tracks: one per recorded track, under the same id, on the recorded
-    /// samples' 10-Hz steps; the splits keep track ids). An error names the first scenario
-    /// whose clean future is missing.
+    /// samples' 10-Hz steps; the splits keep track ids). An error names the recorded track of
+    /// the first scenario whose clean future is missing.
     pub fn attach_clean_truth(&mut self, clean: &[Track]) -> anyhow::Result<()> {
         let by_id: BTreeMap<&str, &Track> = clean.iter().map(|t| (t.id.as_str(), t)).collect();
         let recording = self.site.recording(self.split);
