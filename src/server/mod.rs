@@ -3,12 +3,14 @@
 //! * [`routes`]: the handlers, utoipa-annotated; [`openapi`]: the spec and the docs page;
 //! * [`error`]: the `{error: {code, message, field}}` shape and the strict JSON extractor;
 //! * [`auth`]: API keys on every mutating route (401 missing, 403 wrong);
-//! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads.
+//! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads;
+//! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core.
 
 pub mod auth;
 pub mod batcher;
 pub mod error;
 pub mod geojson;
+pub mod oip;
 pub mod openapi;
 pub mod routes;
 pub mod upload;
@@ -197,6 +199,7 @@ async fn track_metrics(req: Request, next: Next) -> Response {
 /// The service's routes over `state`, with limits, timeouts and metrics.
 pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
     routes::routes()
+        .merge(oip::routes())
         .merge(openapi::docs())
         .fallback(routes::not_found)
         .layer(axum::middleware::from_fn(track_metrics))

@@ -10,7 +10,7 @@ use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
 use super::AppState;
-use super::routes;
+use super::{oip, routes};
 
 struct Security;
 
@@ -25,12 +25,14 @@ impl Modify for Security {
 /// The service's OpenAPI document.
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "PhaseShift", description = "Trajectory prediction at signalized intersections: sites, predictions, checkpoints, per-site routing, jobs."),
+    info(title = "PhaseShift", description = "Trajectory prediction at signalized intersections: sites, predictions, checkpoints, per-site routing, jobs; the Open Inference Protocol v2 under /v2."),
     paths(
         routes::health, routes::ready, routes::metrics_text,
         routes::register_site, routes::list_sites, routes::get_site, routes::get_routing,
         routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
         routes::submit_job, routes::get_job, routes::cancel_job,
+        oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
+        oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),
     modifiers(&Security),
     tags(
@@ -39,6 +41,7 @@ impl Modify for Security {
         (name = "checkpoints", description = "Registered model checkpoints"),
         (name = "jobs", description = "Background work"),
         (name = "operations", description = "Health, readiness, metrics"),
+        (name = "open inference", description = "The Open Inference Protocol v2 (KServe v2) over REST: checkpoints and `site-{id}` as models"),
     )
 )]
 pub struct ApiDoc;

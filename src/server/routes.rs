@@ -85,6 +85,14 @@ pub struct Readiness {
 /// loaded on the first readiness check).
 #[utoipa::path(get, path = "/ready", tag = "operations", responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn ready(State(state): St) -> Response {
+    let readiness = readiness(&state).await;
+    let status = if readiness.ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(readiness)).into_response()
+}
+
+/// Whether predictions can be served: the registry answers and a model is loaded (the newest
+/// pooled checkpoint is loaded on the first check). Shared by `/ready` and `/v2/health/ready`.
+pub(super) async fn readiness(state: &AppState) -> Readiness {
     // A probe must answer fast: a registry that does not answer within 2 s is not ready.
     let registry_ok = tokio::time::timeout(std::time::Duration::from_secs(2), state.registry.ping()).await.unwrap_or(false);
     let mut checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
@@ -96,14 +104,13 @@ pub async fn ready(State(state): St) -> Response {
         reasons.push("no checkpoint is registered (ship one under models/)".to_string());
     } else if state.models.lock().await.is_empty() {
         let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
-        if let Err(e) = batcher_for(&state, default).await {
+        if let Err(e) = batcher_for(state, default).await {
             reasons.push(format!("checkpoint {} does not load: {}", default.id, e.message));
         }
     }
     let loaded_models = state.models.lock().await.len();
     let ready = reasons.is_empty() && loaded_models > 0;
-    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons })).into_response()
+    Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons }
 }
 
 /// Prometheus metrics.
@@ -276,7 +283,7 @@ pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
     Ok(Json(state.registry.sites().await?))
 }
 
-async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+pub(super) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
     state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
 }
 
@@ -538,10 +545,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
     let deadline = Instant::now() + state.predict_deadline;
     let accept_geojson = geojson::wants_geojson(req.headers());
     let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
-    let site = site_or_404(&state, &request.site_id, "site_id").await?;
-    if site.status != SiteStatus::Ready {
-        return Err(conflict("site_id", format!("site {} is not ready ({})", site.id, site.status.as_str())));
-    }
+    let site = ready_site(&state, &request.site_id, "site_id").await?;
     let geo = match request.format {
         Some(predict::AnswerFormat::Geojson) => true,
         Some(predict::AnswerFormat::Json) => false,
@@ -550,26 +554,61 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
     let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
     let starts: Vec<(f64, [f64; 2])> =
         request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
+    let answer = predict_at(&state, site, request, Serving::Routed, deadline).await?;
+    Ok(match geo {
+        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
+        None => Json(answer).into_response(),
+    })
+}
+
+/// A registered site that is ready to predict at: 404 naming `field` when unknown, 409 while
+/// its geometry is being induced or failed.
+pub(super) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+    let site = site_or_404(state, id, field).await?;
+    if site.status != SiteStatus::Ready {
+        return Err(conflict(field, format!("site {} is not ready ({})", site.id, site.status.as_str())));
+    }
+    Ok(site)
+}
+
+/// How a prediction's checkpoint is chosen.
+pub(super) enum Serving {
+    /// The site's routing decision for the request's horizon (`/v1/predict`, OIP `site-{id}`).
+    Routed,
+    /// This checkpoint, whatever routing says (OIP models named by checkpoint).
+    Named(CheckpointRecord),
+}
+
+/// The prediction core behind `/v1/predict` and the OIP infer routes: picks the checkpoint,
+/// validates and prepares `request` at the ready `site`, and samples it on the batching queue
+/// (or the physics sampler) before `deadline`.
+pub(super) async fn predict_at(state: &AppState, site: SiteRecord, request: PredictRequest, serving: Serving, deadline: Instant) -> AppResult<PredictResponse> {
     let routed = routed_horizon(&state.policy, request.horizon_steps);
-    let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
-        Some(d) => d,
-        None => state
-            .registry
-            .reroute(&site.id, &state.policy)
-            .await?
-            .into_iter()
-            .find(|d| d.horizon_steps == routed)
-            .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
+    let (checkpoint, reason) = match serving {
+        Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),
+        Serving::Routed => {
+            let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
+                Some(d) => d,
+                None => state
+                    .registry
+                    .reroute(&site.id, &state.policy)
+                    .await?
+                    .into_iter()
+                    .find(|d| d.horizon_steps == routed)
+                    .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
+            };
+            let checkpoint = state
+                .registry
+                .checkpoint(&decision.checkpoint_id)
+                .await?
+                .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
+            (checkpoint, decision.reason)
+        }
     };
-    let checkpoint = state
-        .registry
-        .checkpoint(&decision.checkpoint_id)
-        .await?
-        .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
-    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(&state, &checkpoint).await?) };
-    let map = scene_map(&state, &site).await?;
+    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(state, &checkpoint).await?) };
+    let map = scene_map(state, &site).await?;
     let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
-    let history_steps = checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize;
+    let history_steps = checkpoint_history_steps(&checkpoint);
     let drawn: u64 = rand::random();
     let (horizon_steps, samples) = (request.horizon_steps, request.samples);
     let prepared = tokio::task::spawn_blocking(move || predict::prepare(request, map, &mapping, history_steps, drawn))
@@ -578,31 +617,32 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
         .map_err(|e| ApiError::invalid(e.field, e.message))?;
     let (seed, warnings) = (prepared.seed, prepared.warnings.clone());
     let targets = match batcher {
-        None => predict_physics(&state, &site, &checkpoint.id, prepared).await?,
+        None => predict_physics(state, &site, &checkpoint.id, prepared).await?,
         Some(batcher) => batcher.predict(prepared, deadline).await.map_err(|e| match e {
             BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
             BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
             BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
         })?,
     };
-    let answer = PredictResponse {
+    Ok(PredictResponse {
         site_id: site.id,
         horizon_steps,
         samples,
         seed,
-        served_by: ServedBy {
-            checkpoint_id: checkpoint.id,
-            regime: checkpoint.regime,
-            routed_horizon_steps: routed,
-            reason: decision.reason,
-        },
+        served_by: ServedBy { checkpoint_id: checkpoint.id, regime: checkpoint.regime, routed_horizon_steps: routed, reason },
         targets,
         warnings,
-    };
-    Ok(match geo {
-        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
-        None => Json(answer).into_response(),
     })
+}
+
+/// The history length T_h a checkpoint was trained with (20 steps when its metadata is silent).
+pub(super) fn checkpoint_history_steps(checkpoint: &CheckpointRecord) -> usize {
+    checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize
+}
+
+/// The queue of `checkpoint`, loaded if need be (503 when its weights do not load).
+pub(super) async fn loaded(state: &AppState, checkpoint: &CheckpointRecord) -> AppResult<()> {
+    batcher_for(state, checkpoint).await.map(|_| ())
 }
 
 /// Samples `prepared` with physics candidate `id` at `site` (its IDM calibration read when needed).
