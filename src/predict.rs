@@ -45,18 +45,19 @@ pub const MAX_COORDINATE_M: f64 = 1.0e6;
 pub struct TargetInput {
     /// The target's id (unique in the request, distinct from context track ids).
     pub id: String,
-    /// Road-user class; a vehicle class (default `car`).
+    /// Road-user class; a vehicle class (default `car`; `pedestrian` is refused: pedestrians
+    /// are context only).
     #[serde(default = "default_class")]
-    #[schema(value_type = String, example = "car")]
     pub class: AgentClass,
-    /// Observed states at 10 Hz, oldest first, site frame; at least 20, the last 20 on
-    /// consecutive steps. The last one is the current state.
-    #[schema(value_type = Vec<Object>)]
+    /// Observed states at 10 Hz, oldest first, site frame; at least the checkpoint's history
+    /// length (20 for every shipped one), the last that many on consecutive 10 Hz steps. The
+    /// last one is the current state.
+    #[schema(min_items = 20, max_items = 600)]
     pub history: Vec<Sample>,
-    /// The observed future after the history (consecutive steps, at most the horizon): when
-    /// given, its teacher-forced NLL is returned.
+    /// The observed future after the history (consecutive steps from one step after the last
+    /// history sample, at most the horizon): when given, its teacher-forced NLL is returned.
     #[serde(default)]
-    #[schema(value_type = Option<Vec<Object>>)]
+    #[schema(min_items = 1, max_items = 100)]
     pub observed_future: Option<Vec<Sample>>,
 }
 
@@ -69,13 +70,14 @@ fn default_class() -> AgentClass {
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ContextInput {
-    /// Neighbour and pedestrian tracks.
+    /// Neighbour and pedestrian tracks (at most 256; ids distinct from each other and from
+    /// the targets', samples strictly increasing in time).
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
+    #[schema(max_items = 256)]
     pub tracks: Vec<Track>,
-    /// Signal groups' state changes (the controller's raw labels; the site maps them).
+    /// Signal groups' state changes (the controller's raw labels; the site maps them), in
+    /// increasing time.
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
     pub signals: Vec<SignalLog>,
 }
 
@@ -86,14 +88,17 @@ pub struct PredictRequest {
     /// A registered, ready site.
     pub site_id: String,
     /// Steps to generate at 10 Hz, 1–100 (≤ 10 s).
+    #[schema(minimum = 1, maximum = 100)]
     pub horizon_steps: u32,
     /// Samples per target, 1–64.
+    #[schema(minimum = 1, maximum = 64)]
     pub samples: u32,
     /// Sampling seed; the same seed gives the same trajectories. Drawn when absent (and
     /// returned).
     #[serde(default)]
     pub seed: Option<u64>,
     /// The targets (1–16).
+    #[schema(min_items = 1, max_items = 16)]
     pub targets: Vec<TargetInput>,
     /// Replayed context.
     #[serde(default)]

@@ -88,10 +88,10 @@ fn bad_input_gets_the_right_4xx_and_mutations_need_a_key() {
         ("job for an unknown site", server.post("/v1/jobs", &json!({"kind": "reroute", "params": {"site_id": "nowhere"}})), 404, "params.site_id"),
         ("evaluate at horizon 0", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "horizons_steps": [20, 0]}})), 422, "params.horizons_steps[1]"),
         ("evaluate an unknown checkpoint", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE, "checkpoint_ids": ["nope"]}})), 404, "params.checkpoint_ids[0]"),
-        ("evaluate a site without tracks", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE}})), 422, "params.site_id"),
+        ("evaluate a site without tracks", server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": SITE}})), 409, "params.site_id"),
         ("unknown job parameter", server.post("/v1/jobs", &json!({"kind": "reroute", "params": {"site_id": SITE, "colour": 1}})), 422, "params.colour"),
         ("calibrate on no windows", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE, "windows": 0}})), 422, "params.windows"),
-        ("calibrate a site without tracks", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE}})), 422, "params.site_id"),
+        ("calibrate a site without tracks", server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": SITE}})), 409, "params.site_id"),
         ("fine-tune zero epochs", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "max_epochs": 0}})), 422, "params.max_epochs"),
         ("fine-tune by steps", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "steps": 10}})), 422, "params.steps"),
         ("fine-tune learning rate", server.post("/v1/jobs", &json!({"kind": "fine_tune", "params": {"site_id": SITE, "learning_rate": -1.0}})), 422, "params.learning_rate"),
@@ -233,7 +233,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
         assert!(t0.elapsed() < Duration::from_secs(120), "the fine-tune never progressed");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let r = server.request("DELETE", &format!("/v1/jobs/{cancel_id}"), &[("authorization", &format!("Bearer {KEY}"))], None);
+    let r = server.request("POST", &format!("/v1/jobs/{cancel_id}/cancel"), &[("authorization", &format!("Bearer {KEY}"))], None);
     assert_eq!(r.status, 200, "{}", r.text());
     let job = server.wait_job(&cancel_id, Duration::from_secs(60));
     assert_eq!(job["state"], "cancelled", "{job}");

@@ -24,6 +24,7 @@ use std::collections::BTreeMap;
 use std::collections::HashSet;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 pub use error::{ImportError, Location};
 
@@ -31,7 +32,7 @@ pub use error::{ImportError, Location};
 pub const DT_S: f64 = 0.1;
 
 /// Road-user class as the recordings and the model know it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentClass {
     Car,
@@ -83,19 +84,24 @@ impl AgentClass {
 }
 
 /// One observation of a road user, in the recording's native frame.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Sample {
     /// Time since the recording's epoch, seconds.
+    #[schema(minimum = -1000000.0, maximum = 1000000.0)]
     pub t_s: f64,
     /// Position, metres.
+    #[schema(minimum = -1000000.0, maximum = 1000000.0)]
     pub x_m: f64,
     /// Position, metres.
+    #[schema(minimum = -1000000.0, maximum = 1000000.0)]
     pub y_m: f64,
     /// Counter-clockwise heading from the +x axis, radians, when the source gives one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = -1000000.0, maximum = 1000000.0)]
     pub heading_rad: Option<f64>,
     /// Speed, metres per second, when the source gives one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.0, maximum = 1000000.0)]
     pub speed_mps: Option<f64>,
 }
 
@@ -107,7 +113,7 @@ impl Sample {
 }
 
 /// The samples of one tracked road user, strictly increasing in time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Track {
     /// The source's own track id.
     pub id: String,
@@ -143,16 +149,17 @@ impl CanonicalSignal {
 }
 
 /// One state change of a signal group: from `t_s` on, the group shows `raw_state`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct SignalChange {
     /// Time of the change, seconds since the recording's epoch.
+    #[schema(minimum = -1000000.0, maximum = 1000000.0)]
     pub t_s: f64,
     /// The controller's own label (a SUMO letter, a SinD integer code, a NEMA colour, ...).
     pub raw_state: String,
 }
 
 /// The state changes of one signal group, in increasing time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct SignalLog {
     /// The controller's own label for the group.
     pub group_id: String,

@@ -104,10 +104,16 @@ impl IntoResponse for ApiError {
 #[derive(Debug, Clone)]
 pub struct JsonBody<T>(pub T);
 
-/// Parses `bytes` as `T`, reporting the path of the first offending field.
+/// Parses `bytes` as `T`, reporting the path of the first offending field. A number with no
+/// fractional part counts as an integer (`16.0` for a window count), as JSON Schema's
+/// `integer` says.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(de).map_err(|e| {
+    let mut value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| ApiError {
+        field: Some("body".into()),
+        ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", e.to_string())
+    })?;
+    integral_floats_as_integers(&mut value);
+    serde_path_to_error::deserialize(value).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
         match inner.classify() {
@@ -118,6 +124,22 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
             },
         }
     })
+}
+
+/// Rewrites every float with no fractional part (and exactly representable, |x| < 2^53) as an
+/// integer, so that integer fields accept it; float fields read integers as well.
+fn integral_floats_as_integers(value: &mut serde_json::Value) {
+    use serde_json::Value;
+    match value {
+        Value::Number(n) if n.is_f64() => {
+            if let Some(x) = n.as_f64().filter(|x| x.fract() == 0.0 && x.abs() < 9.007_199_254_740_992e15) {
+                *value = Value::from(x as i64);
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(integral_floats_as_integers),
+        Value::Object(map) => map.values_mut().for_each(integral_floats_as_integers),
+        _ => {}
+    }
 }
 
 /// The JSON path to blame: serde's path, extended by the key a "missing field" or "unknown

@@ -410,6 +410,7 @@ pub struct RequestInput {
     /// Tensor name (see the model's metadata).
     pub name: String,
     /// Shape; the data holds their product of elements.
+    #[schema(min_items = 1, max_items = 3)]
     pub shape: Vec<u64>,
     /// Element type: `FP32` for positions and headings, `BOOL` for `context_valid`, `BYTES`
     /// (strings) for classes and signals.
@@ -527,8 +528,10 @@ pub async fn infer_version(State(state): St, Path((name, version)): Path<(String
 
 async fn run_infer(state: &Arc<AppState>, name: String, version: Option<String>, req: Request) -> OipResult<Json<InferenceResponse>> {
     let deadline = Instant::now() + state.predict_deadline;
+    // The model first: an unknown one is 404 whatever the body.
+    let model = resolve(state, &name, version.as_deref()).await?;
     let JsonBody(body) = <JsonBody<InferenceRequest> as axum::extract::FromRequest<Arc<AppState>>>::from_request(req, state).await?;
-    let (site_id, serving) = match resolve(state, &name, version.as_deref()).await? {
+    let (site_id, serving) = match model {
         Model::Site(site, pinned) => {
             if let Some(given) = body.parameters.site_id.as_deref().filter(|s| *s != site.id) {
                 return Err(OipError::bad("parameters.site_id", format!("{given:?} differs from the model's site {:?}", site.id)));

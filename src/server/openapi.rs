@@ -22,6 +22,25 @@ impl Modify for Security {
     }
 }
 
+/// Closes every variant of `JobSubmission` (`additionalProperties: false`), as the handler
+/// refuses unknown members; utoipa does not carry `deny_unknown_fields` into enum variants.
+struct ClosedJobVariants;
+
+impl Modify for ClosedJobVariants {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::RefOr;
+        use utoipa::openapi::schema::{AdditionalProperties, Schema};
+        let Some(components) = openapi.components.as_mut() else { return };
+        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut("JobSubmission") {
+            for item in &mut one_of.items {
+                if let RefOr::T(Schema::Object(object)) = item {
+                    object.additional_properties = Some(Box::new(AdditionalProperties::FreeForm(false)));
+                }
+            }
+        }
+    }
+}
+
 /// The service's OpenAPI document.
 #[derive(OpenApi)]
 #[openapi(
@@ -30,11 +49,11 @@ impl Modify for Security {
         routes::health, routes::ready, routes::metrics_text,
         routes::register_site, routes::list_sites, routes::get_site, routes::get_routing,
         routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
-        routes::submit_job, routes::get_job, routes::cancel_job,
+        routes::submit_job, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),
-    modifiers(&Security),
+    modifiers(&Security, &ClosedJobVariants),
     tags(
         (name = "predict", description = "Sampled futures with likelihoods"),
         (name = "sites", description = "Intersections and their routing"),

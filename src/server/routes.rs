@@ -39,6 +39,7 @@ type AppResult<T> = Result<T, ApiError>;
 type St = State<Arc<AppState>>;
 
 /// The `/health`, `/ready`, `/metrics` and `/v1` routes.
+#[allow(deprecated)] // `DELETE /v1/jobs/{id}` is still served.
 pub fn routes() -> Router<Arc<AppState>> {
     use axum::extract::DefaultBodyLimit;
     Router::new()
@@ -52,7 +53,8 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/v1/checkpoints", get(list_checkpoints))
         .route("/v1/checkpoints/{id}", get(get_checkpoint))
         .route("/v1/jobs", post(submit_job).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
-        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job_deprecated))
+        .route("/v1/jobs/{id}/cancel", post(cancel_job))
 }
 
 /// JSON 404 for every unknown path.
@@ -127,7 +129,8 @@ pub async fn metrics_text(state: St) -> Response {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RegisterSite {
-    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters).
+    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters, not starting with a dot).
+    #[schema(min_length = 1, max_length = 64, pattern = r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}$")]
     pub site_id: String,
     /// A `SiteGeometry` (movements, stop lines, signal mapping) to register as is.
     #[serde(default)]
@@ -186,9 +189,10 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 /// instead of refusing; tracks come back with an `ingest_report`.
 #[utoipa::path(post, path = "/v1/sites", tag = "sites", request_body = RegisterSite,
     security(("api_key" = [])),
-    responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
-        (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
-        (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+    responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 400, body = ErrorBody),
+        (status = 401, body = ErrorBody), (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
+        (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (ids that must match or exist, times that must increase)"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
@@ -278,7 +282,7 @@ impl<T: serde::de::DeserializeOwned> JsonBody<T> {
 }
 
 /// Every site.
-#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>)))]
+#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
     Ok(Json(state.registry.sites().await?))
 }
@@ -292,7 +296,7 @@ pub(super) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppR
 #[utoipa::path(get, path = "/v1/sites/{id}", tag = "sites", params(("id" = String, Path, description = "Site id")),
     responses((status = 200, description = "The site, or with `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84)",
             content((SiteRecord = "application/json"), ("application/geo+json"))),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_site(State(state): St, Path(id): Path<String>, headers: HeaderMap) -> AppResult<Response> {
     let site = site_or_404(&state, &id, "id").await?;
     if !geojson::wants_geojson(&headers) {
@@ -320,7 +324,7 @@ pub struct RoutingView {
 
 /// The serving checkpoint per horizon with its evidence and the domain-diagnosis flag.
 #[utoipa::path(get, path = "/v1/sites/{id}/routing", tag = "sites", params(("id" = String, Path, description = "Site id")),
-    responses((status = 200, body = RoutingView), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = RoutingView), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<Json<RoutingView>> {
     site_or_404(&state, &id, "id").await?;
     let mut decisions = state.registry.decisions(&id).await?;
@@ -339,14 +343,14 @@ pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<
 // ---------------------------------------------------------------------- checkpoints
 
 /// Every checkpoint with its metadata and validation metrics.
-#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>)))]
+#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn list_checkpoints(State(state): St) -> AppResult<Json<Vec<CheckpointRecord>>> {
     Ok(Json(state.registry.checkpoints().await?))
 }
 
 /// One checkpoint.
 #[utoipa::path(get, path = "/v1/checkpoints/{id}", tag = "checkpoints", params(("id" = String, Path, description = "Checkpoint id")),
-    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_checkpoint(State(state): St, Path(id): Path<String>) -> AppResult<Json<CheckpointRecord>> {
     state.registry.checkpoint(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no checkpoint {id:?}")))
 }
@@ -368,10 +372,29 @@ pub struct SubmitJob {
     pub params: serde_json::Value,
 }
 
+/// `POST /v1/jobs`'s body as the document states it: each kind with its parameters' schema
+/// (the handler reads [`SubmitJob`] and checks the same ranges, naming the field).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(tag = "kind", content = "params", rename_all = "snake_case", deny_unknown_fields)]
+pub enum JobSubmission {
+    /// Induce a site's geometry from its registered tracks.
+    InduceGeometry(registry::work::SiteParams),
+    /// Re-route a site from the evidence held.
+    Reroute(registry::work::SiteParams),
+    /// Score checkpoints on a site's validation interval.
+    Evaluate(registry::work::EvaluateParams),
+    /// Fine-tune a specialist for a site.
+    FineTune(registry::work::FineTuneParams),
+    /// Calibrate the site's IDM.
+    CalibrateIdm(registry::work::CalibrateParams),
+}
+
 /// Submits a job; it runs on the worker pool.
-#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = SubmitJob, security(("api_key" = [])),
-    responses((status = 202, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = JobSubmission, security(("api_key" = [])),
+    responses((status = 202, body = JobRecord), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "the site lacks the tracks or the readiness the job needs"),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a parameter out of range"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
     let site_id = match body.kind {
         JobKind::Evaluate => {
@@ -432,10 +455,10 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
     };
     let site = site_or_404(&state, &site_id, "params.site_id").await?;
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
-        return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
+        return Err(conflict("params.site_id", "the site was registered without tracks: nothing to induce from".into()));
     }
     if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
-        return Err(ApiError::invalid("params.site_id", "this job needs a ready site registered with tracks"));
+        return Err(conflict("params.site_id", "this job needs a ready site registered with tracks".into()));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
@@ -443,21 +466,33 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
 
 /// A job's state, progress and result.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_job(State(state): St, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
     state.jobs.store().get(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))
 }
 
-/// Cancels a job (a running one stops at its next checkpoint of work).
-#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
+/// Cancels a job (a running one stops at its next checkpoint of work); the job stays readable
+/// with state `cancelled`.
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
     responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn cancel_job(State(state): St, _key: ApiKey, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
     let job = state.jobs.store().get(&id).await?.ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))?;
     if job.state.is_final() {
         return Err(conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
     }
     Ok(Json(state.jobs.cancel(&id).await?.ok_or_else(|| ApiError::internal("job vanished"))?))
+}
+
+/// The former spelling of [`cancel_job`]: `DELETE` cancels but does not remove the job, which a
+/// `DELETE` promises, so the document lists the `POST …/cancel` route and marks this one
+/// deprecated.
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
+    responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+#[deprecated = "use POST /v1/jobs/{id}/cancel"]
+pub async fn cancel_job_deprecated(state: St, key: ApiKey, id: Path<String>) -> AppResult<Json<JobRecord>> {
+    cancel_job(state, key, id).await
 }
 
 // ---------------------------------------------------------------------- predict
@@ -540,7 +575,8 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
     responses((status = 200, description = "The prediction, or with `\"format\": \"geojson\"` or `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84, one LineString per sample)",
             content((PredictResponse = "application/json"), ("application/geo+json"))), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full, deadline passed or registry unavailable; see Retry-After")))]
+        (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (consecutive 10 Hz history, distinct ids, a derivable heading)"),
+        (status = 503, body = ErrorBody, description = "queue full, deadline passed, a checkpoint that does not load, or registry unavailable; see Retry-After")))]
 pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response> {
     let deadline = Instant::now() + state.predict_deadline;
     let accept_geojson = geojson::wants_geojson(req.headers());

@@ -4,6 +4,7 @@
 //! of its own: the job reports its start and end, and honours cancellation before sampling.
 
 use serde::Deserialize;
+use utoipa::ToSchema;
 
 use super::{Stop, Work, params, site_with_tracks, split};
 use crate::baselines::calibrate::{CalibrationConfig, calibrate};
@@ -11,7 +12,7 @@ use crate::data::partition::{Split, partition};
 use crate::registry::jobs::{JobContext, JobRecord};
 
 /// Parameters of `calibrate_idm`; omitted sizes take the calibrator's defaults.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrateParams {
     /// The site (ready, registered with tracks).
@@ -21,12 +22,15 @@ pub struct CalibrateParams {
     pub seed: Option<u64>,
     /// Training windows simulated.
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 1000)]
     pub windows: Option<usize>,
     /// Adaptation iterations per chain.
     #[serde(default)]
+    #[schema(minimum = 100, maximum = 20000)]
     pub warmup_iterations: Option<usize>,
     /// Kept iterations per chain.
     #[serde(default)]
+    #[schema(minimum = 10, maximum = 20000)]
     pub sample_iterations: Option<usize>,
 }
 

@@ -4,6 +4,7 @@
 //! horizon) and re-routes the site.
 
 use serde::Deserialize;
+use utoipa::ToSchema;
 
 use super::{Stop, Work, params, site_with_tracks, split};
 use crate::registry::jobs::{JobContext, JobRecord};
@@ -12,7 +13,7 @@ use crate::eval::{ScenarioSet, physics_validation_metrics, validation_metrics};
 use crate::registry::{Evaluation, Regime, now_unix_s, physics, routing};
 
 /// Parameters of `evaluate`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluateParams {
     /// The site whose registered tracks are scored (their validation interval).
@@ -22,11 +23,19 @@ pub struct EvaluateParams {
     pub checkpoint_ids: Vec<String>,
     /// Horizons, steps (1–100); empty: the routing policy's.
     #[serde(default)]
+    #[schema(inline, value_type = Vec<HorizonSteps>)]
     pub horizons_steps: Vec<u32>,
-    /// Most validation scenarios per horizon (default [`split::DEFAULT_SCENARIOS`]).
+    /// Most validation scenarios per horizon, 1–1000 (default 64, [`split::DEFAULT_SCENARIOS`]).
     #[serde(default = "default_max_windows")]
+    #[schema(minimum = 1, maximum = 1000)]
     pub max_windows: usize,
 }
+
+/// One horizon of an evaluation, steps (the document's item schema of `horizons_steps`).
+#[derive(ToSchema)]
+#[schema(minimum = 1, maximum = 100)]
+#[allow(dead_code)]
+struct HorizonSteps(u32);
 
 fn default_max_windows() -> usize {
     split::DEFAULT_SCENARIOS

@@ -13,6 +13,7 @@
 use std::path::Path;
 
 use serde::Deserialize;
+use utoipa::ToSchema;
 
 use super::mirror::RunMirror;
 use super::{Stop, Work, params, site_with_tracks, split};
@@ -26,7 +27,7 @@ use crate::train::{FitOutcome, TrainConfig, fit};
 
 /// Parameters of `fine_tune`; omitted optimisation fields take the paper's fine-tune table
 /// ([`TrainConfig::fine_tune`]).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FineTuneParams {
     /// The site to specialise for (ready, registered with tracks).
@@ -38,18 +39,23 @@ pub struct FineTuneParams {
     /// Training windows drawn from the site's training interval (default 1,000, the paper's
     /// budget; fewer when the interval has fewer).
     #[serde(default = "default_windows")]
+    #[schema(minimum = 16, maximum = 100000)]
     pub windows: usize,
     /// Validation windows that select the epoch (default 200).
     #[serde(default = "default_validation_windows")]
+    #[schema(minimum = 1, maximum = 12000)]
     pub validation_windows: usize,
     /// Upper bound on epochs (table: 100).
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 1000)]
     pub max_epochs: Option<usize>,
     /// Epochs without a lower validation NLL before stopping (table: 10).
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 1000)]
     pub patience_epochs: Option<usize>,
     /// Peak learning rate (table: 1e-5).
     #[serde(default)]
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub learning_rate: Option<f64>,
 }
 

@@ -17,6 +17,7 @@ pub mod split;
 use std::sync::Arc;
 
 use serde::Deserialize;
+use utoipa::ToSchema;
 
 use super::jobs::{JobBody, JobContext, JobKind, JobOutcome, JobRecord};
 use super::{Registry, RoutingPolicy, SiteStatus};
@@ -32,7 +33,7 @@ pub struct Work {
 }
 
 /// Parameters of `induce_geometry` and `reroute`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SiteParams {
     /// The site.
