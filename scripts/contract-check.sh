@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The OpenAPI document against the running service: schemathesis with every check
+# (`--checks all`) on a fresh `phaseshift serve` with the shipped models, on a free loopback
+# port, with a temporary data directory and an API key. Exits non-zero on any failure.
+#
+#   scripts/contract-check.sh [BIN]        (BIN defaults to target/release/phaseshift)
+#
+# CONTRACT_EXAMPLES (default 60) bounds the generated cases per operation and phase;
+# CONTRACT_SEED (default 1) makes a run repeatable. Needs schemathesis (`st`, from
+# `pip install schemathesis`) and curl. What the fuzzer is told beyond the document (the
+# statuses a rule JSON Schema cannot state may answer) is in schemathesis.toml.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${1:-target/release/phaseshift}
+ST=${ST:-st}
+EXAMPLES=${CONTRACT_EXAMPLES:-60}
+SEED=${CONTRACT_SEED:-1}
+KEY=contract-key
+DIR=$(mktemp -d)
+PORT=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+URL=http://127.0.0.1:$PORT
+RUST_LOG=warn "$BIN" serve --addr 127.0.0.1:$PORT --data-dir "$DIR/data" --models-dir models --api-keys $KEY > "$DIR/serve.log" 2>&1 &
+PID=$!
+trap 'kill $PID 2> /dev/null || true; rm -rf "$DIR"' EXIT
+for _ in $(seq 300); do curl -fs $URL/health > /dev/null && break; sleep 0.2; done
+curl -fs $URL/health > /dev/null || { echo "the service did not start:" >&2; cat "$DIR/serve.log" >&2; exit 1; }
+
+status=0
+"$ST" run "$URL/openapi.json" --checks all -H "Authorization: Bearer $KEY" \
+    --max-examples "$EXAMPLES" --seed "$SEED" --workers 2 --exclude-deprecated --no-color || status=$?
+if ! kill -0 $PID 2> /dev/null; then
+    echo "the service died during the run:" >&2
+    cat "$DIR/serve.log" >&2
+    exit 1
+fi
+exit $status
