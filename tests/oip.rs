@@ -226,6 +226,12 @@ fn bad_input_is_400_naming_the_field_and_unknown_models_404() {
         assert_eq!(r.status, 404, "{p}: {}", r.text());
         error_of(&r);
     }
-    // Still serving.
+    // Still serving; a number with no fractional part is an integer, as JSON Schema says.
     assert_eq!(server.post(&path, &base).status, 200);
+    let r = server.post(&path, &infer_body(json!({"samples": 2.0, "horizon_steps": 5.0})));
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(output(&r.json(), "trajectories_m")["shape"], json!([1, 2, 5, 2]));
+    let r = server.post(&path, &infer_body(json!({"samples": 2.5})));
+    assert_eq!(r.status, 400, "{}", r.text());
+    assert!(error_of(&r).starts_with("parameters.samples"), "{}", error_of(&r));
 }
