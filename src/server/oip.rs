@@ -419,8 +419,9 @@ pub struct RequestInput {
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub parameters: Option<serde_json::Map<String, Value>>,
-    /// The elements in row-major order, flat or nested.
-    #[schema(value_type = Vec<Object>)]
+    /// The elements in row-major order, flat or nested: numbers for `FP32`, `true`/`false`
+    /// for `BOOL`, strings for `BYTES`.
+    #[schema(value_type = Vec<Value>)]
     pub data: Vec<Value>,
 }
 

@@ -41,6 +41,47 @@ impl Modify for ClosedJobVariants {
     }
 }
 
+/// Gives every response without a description (OpenAPI requires one) what its status means
+/// on this service.
+struct DescribedResponses;
+
+/// What a status means on this service, for responses that do not say more.
+fn status_meaning(status: &str) -> &'static str {
+    match status {
+        "200" => "Success",
+        "201" => "Created",
+        "202" => "Accepted: queued as a job",
+        "400" => "Malformed JSON, or on /v2 any bad input; the offending field is named",
+        "401" => "No API key (Authorization: Bearer <key> or X-API-Key)",
+        "403" => "The API key is not accepted",
+        "404" => "Unknown id, model or path",
+        "409" => "Conflicts with the resource's state",
+        "413" => "Body over the route's limit",
+        "415" => "Body is not application/json",
+        "422" => "A field out of range or otherwise invalid, named in `field`",
+        "503" => "Not ready, overloaded or the registry does not answer; see Retry-After",
+        _ => "See the operation's description",
+    }
+}
+
+impl Modify for DescribedResponses {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::RefOr;
+        for item in openapi.paths.paths.values_mut() {
+            let operations = [&mut item.get, &mut item.put, &mut item.post, &mut item.delete, &mut item.options, &mut item.head, &mut item.patch, &mut item.trace];
+            for operation in operations.into_iter().flatten() {
+                for (status, response) in operation.responses.responses.iter_mut() {
+                    if let RefOr::T(response) = response
+                        && response.description.is_empty()
+                    {
+                        response.description = status_meaning(status).to_string();
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// The service's OpenAPI document.
 #[derive(OpenApi)]
 #[openapi(
@@ -53,7 +94,7 @@ impl Modify for ClosedJobVariants {
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),
-    modifiers(&Security, &ClosedJobVariants),
+    modifiers(&Security, &ClosedJobVariants, &DescribedResponses),
     tags(
         (name = "predict", description = "Sampled futures with likelihoods"),
         (name = "sites", description = "Intersections and their routing"),

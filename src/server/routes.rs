@@ -372,8 +372,9 @@ pub struct SubmitJob {
     pub params: serde_json::Value,
 }
 
-/// `POST /v1/jobs`'s body as the document states it: each kind with its parameters' schema
-/// (the handler reads [`SubmitJob`] and checks the same ranges, naming the field).
+/// `POST /v1/jobs`'s body: a job kind and its parameters, each kind with its own schema.
+// The document's form of the body; the handler reads `SubmitJob` and checks the same ranges,
+// naming the field.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(tag = "kind", content = "params", rename_all = "snake_case", deny_unknown_fields)]
 pub enum JobSubmission {

@@ -25,13 +25,15 @@ pub struct EvaluateParams {
     #[serde(default)]
     #[schema(inline, value_type = Vec<HorizonSteps>)]
     pub horizons_steps: Vec<u32>,
-    /// Most validation scenarios per horizon, 1–1000 (default 64, [`split::DEFAULT_SCENARIOS`]).
+    /// Most validation scenarios per horizon, 1–1000 (default 64).
+    // The default is `split::DEFAULT_SCENARIOS`.
     #[serde(default = "default_max_windows")]
     #[schema(minimum = 1, maximum = 1000)]
     pub max_windows: usize,
 }
 
-/// One horizon of an evaluation, steps (the document's item schema of `horizons_steps`).
+/// A horizon to evaluate, steps (1–100).
+// The item schema of `horizons_steps` in the OpenAPI document.
 #[derive(ToSchema)]
 #[schema(minimum = 1, maximum = 100)]
 #[allow(dead_code)]
