@@ -1,18 +1,23 @@
 #!/usr/bin/env bash
 # The OpenAPI document against the running service: schemathesis with every check
 # (`--checks all`) on a fresh `phaseshift serve` with the shipped models, on a free loopback
-# port, with a temporary data directory and an API key. Exits non-zero on any failure.
+# port, with a temporary data directory and an API key; then a Python client generated from
+# the served document (openapi-python-client) is compiled and driven against the same service
+# (scripts/client_smoke.py). Exits non-zero on any failure.
 #
 #   scripts/contract-check.sh [BIN]        (BIN defaults to target/release/phaseshift)
 #
 # CONTRACT_EXAMPLES (default 60) bounds the generated cases per operation and phase;
 # CONTRACT_SEED (default 1) makes a run repeatable. Needs schemathesis (`st`, from
-# `pip install schemathesis`) and curl. What the fuzzer is told beyond the document (the
+# `pip install schemathesis`), openapi-python-client (`pip install openapi-python-client`) and
+# curl. What the fuzzer is told beyond the document (the
 # statuses a rule JSON Schema cannot state may answer) is in schemathesis.toml.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${1:-target/release/phaseshift}
 ST=${ST:-st}
+GEN=${GEN:-openapi-python-client}
+PYTHON=${PYTHON:-python3}
 EXAMPLES=${CONTRACT_EXAMPLES:-60}
 SEED=${CONTRACT_SEED:-1}
 KEY=contract-key
@@ -33,4 +38,11 @@ if ! kill -0 $PID 2> /dev/null; then
     cat "$DIR/serve.log" >&2
     exit 1
 fi
-exit $status
+[ $status -eq 0 ] || exit $status
+
+# A client generated from the document compiles and talks to the service.
+curl -fs $URL/openapi.json > "$DIR/openapi.json"
+"$GEN" generate --path "$DIR/openapi.json" --output-path "$DIR/client/phaseshift_client" --meta none > "$DIR/generate.log" 2>&1 \
+    || { cat "$DIR/generate.log" >&2; exit 1; }
+"$PYTHON" -m compileall -q "$DIR/client/phaseshift_client"
+"$PYTHON" scripts/client_smoke.py "$DIR/client" "$URL" $KEY
