@@ -23,14 +23,14 @@ fn lane_points(n: usize, x0: f64) -> Vec<[f64; 2]> {
     (0..n).map(|k| [x0 + 0.8 * k as f64, 0.0]).collect()
 }
 
-/// An infer body: one target with 20 history steps, a leader 10 m ahead over 30 steps, signal
+/// An infer body: one target with 21 history steps (a heading is derived from the step before), a leader 10 m ahead over 30 steps, signal
 /// group 1 green; `parameters` as given.
 fn infer_body(parameters: Value) -> Value {
     json!({
         "id": "req-7",
         "parameters": parameters,
         "inputs": [
-            {"name": "history_m", "datatype": "FP32", "shape": [1, 20, 2], "data": [lane_points(20, -20.0)]},
+            {"name": "history_m", "datatype": "FP32", "shape": [1, 21, 2], "data": [lane_points(21, -20.0)]},
             {"name": "context_m", "datatype": "FP32", "shape": [1, 30, 2], "data": lane_points(30, -10.0).concat()},
             {"name": "signal_groups", "datatype": "BYTES", "shape": [1], "data": ["1"]},
             {"name": "signal_states", "datatype": "BYTES", "shape": [1, 1], "data": [["G"]]}
@@ -45,7 +45,7 @@ fn v1_body(horizon_steps: u32, samples: u32, seed: u64) -> Value {
     };
     json!({
         "site_id": LANE_SITE, "horizon_steps": horizon_steps, "samples": samples, "seed": seed,
-        "targets": [{"id": "ego", "history": samples_of(lane_points(20, -20.0))}],
+        "targets": [{"id": "ego", "history": samples_of(lane_points(21, -20.0))}],
         "context": {"tracks": [{"id": "lead", "class": "car", "samples": samples_of(lane_points(30, -10.0))}],
                     "signals": [{"group_id": "1", "changes": [{"t_s": 0.0, "raw_state": "G"}]}]}
     })
@@ -144,7 +144,7 @@ fn infer_samples_what_v1_predict_samples() {
     // A checkpoint model with its site, only the outputs asked for, an observed future.
     let mut body = infer_body(json!({"site_id": LANE_SITE, "horizon_steps": 5, "samples": 2}));
     body["inputs"].as_array_mut().unwrap().push(json!({"name": "observed_future_m", "datatype": "FP32", "shape": [1, 5, 2],
-        "data": lane_points(25, -20.0)[20..].concat()}));
+        "data": lane_points(26, -20.0)[21..].concat()}));
     body["outputs"] = json!([{"name": "log_likelihood_nats"}, {"name": "observed_future_nll_nats"}]);
     let r = server.post("/v2/models/pooled/versions/1/infer", &body);
     assert_eq!(r.status, 200, "{}", r.text());
@@ -176,11 +176,11 @@ fn bad_input_is_400_naming_the_field_and_unknown_models_404() {
     };
     let mut cases: Vec<(&str, Value, &str)> = vec![
         ("wrong rank", with_input(0, "shape", json!([20, 2])), "inputs[0].shape"),
-        ("three coordinates", with_input(0, "shape", json!([1, 10, 4])), "inputs[0].shape"),
-        ("shape and data disagree", with_input(0, "shape", json!([2, 20, 2])), "inputs[0].data"),
+        ("three coordinates", with_input(0, "shape", json!([1, 21, 2, 1])), "inputs[0].shape"),
+        ("shape and data disagree", with_input(0, "shape", json!([2, 21, 2])), "inputs[0].data"),
         ("a huge shape", with_input(0, "shape", json!([u64::MAX, 2, 2])), "inputs[0].shape"),
-        ("NaN as a string", with_input(0, "data", json!([[[f64::NAN.to_string(), 0.0]], lane_points(19, -19.2)])), "inputs[0].data[0]"),
-        ("out of range", with_input(0, "data", json!([[[1.0e9, 0.0]], lane_points(19, -19.2)])), "inputs[0].data[0]"),
+        ("NaN as a string", with_input(0, "data", json!([[[f64::NAN.to_string(), 0.0]], lane_points(20, -19.2)])), "inputs[0].data[0]"),
+        ("out of range", with_input(0, "data", json!([[[1.0e9, 0.0]], lane_points(20, -19.2)])), "inputs[0].data[0]"),
         ("wrong datatype", with_input(0, "datatype", json!("INT64")), "inputs[0].datatype"),
         ("an unknown input", with_input(1, "name", json!("lidar")), "inputs[1].name"),
         ("a context tensor of 3 coordinates", with_input(1, "shape", json!([1, 20, 3])), "inputs[1].shape"),
