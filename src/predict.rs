@@ -45,20 +45,20 @@ pub const MAX_COORDINATE_M: f64 = 1.0e6;
 pub struct TargetInput {
     /// The target's id (unique in the request, distinct from context track ids).
     pub id: String,
-    /// Road-user class; a vehicle class (default `car`).
+    /// Road-user class; a vehicle class (default `car`; `pedestrian` is refused: pedestrians
+    /// are context only).
     #[serde(default = "default_class")]
-    #[schema(value_type = String, example = "car")]
     pub class: AgentClass,
     /// Observed states at 10 Hz, oldest first, site frame; at least 20, the last 20 on
     /// consecutive steps. The last one is the current state. Each of the last 20 needs a
     /// heading: `heading_rad`, or one derived from the step before it (without `heading_rad`,
     /// send at least 21).
-    #[schema(value_type = Vec<Object>)]
+    #[schema(min_items = 20, max_items = 600)]
     pub history: Vec<Sample>,
-    /// The observed future after the history (consecutive steps, at most the horizon): when
-    /// given, its teacher-forced NLL is returned.
+    /// The observed future after the history (consecutive steps from one step after the last
+    /// history sample, at most the horizon): when given, its teacher-forced NLL is returned.
     #[serde(default)]
-    #[schema(value_type = Option<Vec<Object>>)]
+    #[schema(min_items = 1, max_items = 100)]
     pub observed_future: Option<Vec<Sample>>,
 }
 
@@ -71,13 +71,14 @@ fn default_class() -> AgentClass {
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ContextInput {
-    /// Neighbour and pedestrian tracks.
+    /// Neighbour and pedestrian tracks (at most 256; ids distinct from each other and from
+    /// the targets', samples strictly increasing in time).
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
+    #[schema(max_items = 256)]
     pub tracks: Vec<Track>,
-    /// Signal groups' state changes (the controller's raw labels; the site maps them).
+    /// Signal groups' state changes (the controller's raw labels; the site maps them), in
+    /// increasing time.
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
     pub signals: Vec<SignalLog>,
 }
 
@@ -88,14 +89,17 @@ pub struct PredictRequest {
     /// A registered, ready site.
     pub site_id: String,
     /// Steps to generate at 10 Hz, 1–100 (≤ 10 s).
+    #[schema(minimum = 1, maximum = 100)]
     pub horizon_steps: u32,
     /// Samples per target, 1–64.
+    #[schema(minimum = 1, maximum = 64)]
     pub samples: u32,
     /// Sampling seed; the same seed gives the same trajectories. Drawn when absent (and
     /// returned).
     #[serde(default)]
     pub seed: Option<u64>,
     /// The targets (1–16).
+    #[schema(min_items = 1, max_items = 16)]
     pub targets: Vec<TargetInput>,
     /// Replayed context.
     #[serde(default)]

@@ -39,6 +39,7 @@ type AppResult<T> = Result<T, ApiError>;
 type St = State<Arc<AppState>>;
 
 /// The `/health`, `/ready`, `/metrics` and `/v1` routes.
+#[allow(deprecated)] // `DELETE /v1/jobs/{id}` is still served.
 pub fn routes() -> Router<Arc<AppState>> {
     use axum::extract::DefaultBodyLimit;
     Router::new()
@@ -53,7 +54,8 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/v1/checkpoints", get(list_checkpoints))
         .route("/v1/checkpoints/{id}", get(get_checkpoint))
         .route("/v1/jobs", post(submit_job).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
-        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job_deprecated))
+        .route("/v1/jobs/{id}/cancel", post(cancel_job))
 }
 
 /// JSON 404 for every unknown path.
@@ -86,6 +88,14 @@ pub struct Readiness {
 /// loaded on the first readiness check).
 #[utoipa::path(get, path = "/ready", tag = "operations", responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn ready(State(state): St) -> Response {
+    let readiness = readiness(&state).await;
+    let status = if readiness.ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(readiness)).into_response()
+}
+
+/// Whether predictions can be served: the registry answers and a model is loaded (the newest
+/// pooled checkpoint is loaded on the first check). Shared by `/ready` and `/v2/health/ready`.
+pub(super) async fn readiness(state: &AppState) -> Readiness {
     // A probe must answer fast: a registry that does not answer within 2 s is not ready.
     let registry_ok = tokio::time::timeout(std::time::Duration::from_secs(2), state.registry.ping()).await.unwrap_or(false);
     let mut checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
@@ -97,14 +107,13 @@ pub async fn ready(State(state): St) -> Response {
         reasons.push("no checkpoint is registered (ship one under models/)".to_string());
     } else if state.models.lock().await.is_empty() {
         let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
-        if let Err(e) = batcher_for(&state, default).await {
+        if let Err(e) = batcher_for(state, default).await {
             reasons.push(format!("checkpoint {} does not load: {}", default.id, e.message));
         }
     }
     let loaded_models = state.models.lock().await.len();
     let ready = reasons.is_empty() && loaded_models > 0;
-    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons })).into_response()
+    Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons }
 }
 
 /// Prometheus metrics.
@@ -121,7 +130,8 @@ pub async fn metrics_text(state: St) -> Response {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RegisterSite {
-    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters).
+    /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters, not starting with a dot).
+    #[schema(min_length = 1, max_length = 64, pattern = r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}$")]
     pub site_id: String,
     /// A `SiteGeometry` (movements, stop lines, signal mapping) to register as is.
     #[serde(default)]
@@ -181,9 +191,10 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 #[utoipa::path(post, path = "/v1/sites", tag = "sites",
     request_body(content((RegisterSite = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
     security(("api_key" = [])),
-    responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 401, body = ErrorBody),
-        (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
-        (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+    responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 400, body = ErrorBody),
+        (status = 401, body = ErrorBody), (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
+        (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (ids that must match or exist, times that must increase)"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
@@ -265,9 +276,12 @@ pub struct TracksAdded {
 #[utoipa::path(post, path = "/v1/sites/{id}/tracks", tag = "sites",
     request_body(content((SiteTracks = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
     params(("id" = String, Path, description = "A site registered from a map")),
-    responses((status = 200, body = TracksAdded), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+    responses((status = 200, body = TracksAdded), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, description = "Not a map site, or it already has tracks", body = ErrorBody),
-        (status = 413, body = ErrorBody), (status = 422, body = ErrorBody)),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+        (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (ids that must match, times that must increase)"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")),
     security(("api_key" = [])))]
 pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<String>, req: Request) -> AppResult<Response> {
     let site = site_or_404(&state, &id, "id").await?;
@@ -360,12 +374,12 @@ impl<T: serde::de::DeserializeOwned> JsonBody<T> {
 }
 
 /// Every site.
-#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>)))]
+#[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
     Ok(Json(state.registry.sites().await?))
 }
 
-async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+pub(super) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
     state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
 }
 
@@ -374,7 +388,7 @@ async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteR
 #[utoipa::path(get, path = "/v1/sites/{id}", tag = "sites", params(("id" = String, Path, description = "Site id")),
     responses((status = 200, description = "The site, or with `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84)",
             content((SiteRecord = "application/json"), ("application/geo+json"))),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_site(State(state): St, Path(id): Path<String>, headers: HeaderMap) -> AppResult<Response> {
     let site = site_or_404(&state, &id, "id").await?;
     if !geojson::wants_geojson(&headers) {
@@ -402,7 +416,7 @@ pub struct RoutingView {
 
 /// The serving checkpoint per horizon with its evidence and the domain-diagnosis flag.
 #[utoipa::path(get, path = "/v1/sites/{id}/routing", tag = "sites", params(("id" = String, Path, description = "Site id")),
-    responses((status = 200, body = RoutingView), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = RoutingView), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<Json<RoutingView>> {
     site_or_404(&state, &id, "id").await?;
     let mut decisions = state.registry.decisions(&id).await?;
@@ -421,14 +435,14 @@ pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<
 // ---------------------------------------------------------------------- checkpoints
 
 /// Every checkpoint with its metadata and validation metrics.
-#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>)))]
+#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn list_checkpoints(State(state): St) -> AppResult<Json<Vec<CheckpointRecord>>> {
     Ok(Json(state.registry.checkpoints().await?))
 }
 
 /// One checkpoint.
 #[utoipa::path(get, path = "/v1/checkpoints/{id}", tag = "checkpoints", params(("id" = String, Path, description = "Checkpoint id")),
-    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_checkpoint(State(state): St, Path(id): Path<String>) -> AppResult<Json<CheckpointRecord>> {
     state.registry.checkpoint(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no checkpoint {id:?}")))
 }
@@ -450,10 +464,30 @@ pub struct SubmitJob {
     pub params: serde_json::Value,
 }
 
+/// `POST /v1/jobs`'s body: a job kind and its parameters, each kind with its own schema.
+// The document's form of the body; the handler reads `SubmitJob` and checks the same ranges,
+// naming the field.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(tag = "kind", content = "params", rename_all = "snake_case", deny_unknown_fields)]
+pub enum JobSubmission {
+    /// Induce a site's geometry from its registered tracks.
+    InduceGeometry(registry::work::SiteParams),
+    /// Re-route a site from the evidence held.
+    Reroute(registry::work::SiteParams),
+    /// Score checkpoints on a site's validation interval.
+    Evaluate(registry::work::EvaluateParams),
+    /// Fine-tune a specialist for a site.
+    FineTune(registry::work::FineTuneParams),
+    /// Calibrate the site's IDM.
+    CalibrateIdm(registry::work::CalibrateParams),
+}
+
 /// Submits a job; it runs on the worker pool.
-#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = SubmitJob, security(("api_key" = [])),
-    responses((status = 202, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = JobSubmission, security(("api_key" = [])),
+    responses((status = 202, body = JobRecord), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "the site lacks the tracks or the readiness the job needs"),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a parameter out of range"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
     let site_id = match body.kind {
         JobKind::Evaluate => {
@@ -514,10 +548,10 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
     };
     let site = site_or_404(&state, &site_id, "params.site_id").await?;
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
-        return Err(ApiError::invalid("params.site_id", "the site was registered without tracks: nothing to induce from"));
+        return Err(conflict("params.site_id", "the site was registered without tracks: nothing to induce from".into()));
     }
     if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
-        return Err(ApiError::invalid("params.site_id", "this job needs a ready site registered with tracks"));
+        return Err(conflict("params.site_id", "this job needs a ready site registered with tracks".into()));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
@@ -525,21 +559,33 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
 
 /// A job's state, progress and result.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn get_job(State(state): St, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
     state.jobs.store().get(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))
 }
 
-/// Cancels a job (a running one stops at its next checkpoint of work).
-#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
+/// Cancels a job (a running one stops at its next checkpoint of work); the job stays readable
+/// with state `cancelled`.
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
     responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn cancel_job(State(state): St, _key: ApiKey, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
     let job = state.jobs.store().get(&id).await?.ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))?;
     if job.state.is_final() {
         return Err(conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
     }
     Ok(Json(state.jobs.cancel(&id).await?.ok_or_else(|| ApiError::internal("job vanished"))?))
+}
+
+/// The former spelling of [`cancel_job`]: `DELETE` cancels but does not remove the job, which a
+/// `DELETE` promises, so the document lists the `POST …/cancel` route and marks this one
+/// deprecated.
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
+    responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+#[deprecated = "use POST /v1/jobs/{id}/cancel"]
+pub async fn cancel_job_deprecated(state: St, key: ApiKey, id: Path<String>) -> AppResult<Json<JobRecord>> {
+    cancel_job(state, key, id).await
 }
 
 // ---------------------------------------------------------------------- predict
@@ -622,15 +668,13 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
     responses((status = 200, description = "The prediction, or with `\"format\": \"geojson\"` or `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84, one LineString per sample)",
             content((PredictResponse = "application/json"), ("application/geo+json"))), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "queue full, deadline passed or registry unavailable; see Retry-After")))]
+        (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (consecutive 10 Hz history, distinct ids, a derivable heading)"),
+        (status = 503, body = ErrorBody, description = "queue full, deadline passed, a checkpoint that does not load, or registry unavailable; see Retry-After")))]
 pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response> {
     let deadline = Instant::now() + state.predict_deadline;
     let accept_geojson = geojson::wants_geojson(req.headers());
     let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
-    let site = site_or_404(&state, &request.site_id, "site_id").await?;
-    if site.status != SiteStatus::Ready {
-        return Err(conflict("site_id", format!("site {} is not ready ({})", site.id, site.status.as_str())));
-    }
+    let site = ready_site(&state, &request.site_id, "site_id").await?;
     let geo = match request.format {
         Some(predict::AnswerFormat::Geojson) => true,
         Some(predict::AnswerFormat::Json) => false,
@@ -639,26 +683,61 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
     let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
     let starts: Vec<(f64, [f64; 2])> =
         request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
+    let answer = predict_at(&state, site, request, Serving::Routed, deadline).await?;
+    Ok(match geo {
+        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
+        None => Json(answer).into_response(),
+    })
+}
+
+/// A registered site that is ready to predict at: 404 naming `field` when unknown, 409 while
+/// its geometry is being induced or failed.
+pub(super) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+    let site = site_or_404(state, id, field).await?;
+    if site.status != SiteStatus::Ready {
+        return Err(conflict(field, format!("site {} is not ready ({})", site.id, site.status.as_str())));
+    }
+    Ok(site)
+}
+
+/// How a prediction's checkpoint is chosen.
+pub(super) enum Serving {
+    /// The site's routing decision for the request's horizon (`/v1/predict`, OIP `site-{id}`).
+    Routed,
+    /// This checkpoint, whatever routing says (OIP models named by checkpoint).
+    Named(CheckpointRecord),
+}
+
+/// The prediction core behind `/v1/predict` and the OIP infer routes: picks the checkpoint,
+/// validates and prepares `request` at the ready `site`, and samples it on the batching queue
+/// (or the physics sampler) before `deadline`.
+pub(super) async fn predict_at(state: &AppState, site: SiteRecord, request: PredictRequest, serving: Serving, deadline: Instant) -> AppResult<PredictResponse> {
     let routed = routed_horizon(&state.policy, request.horizon_steps);
-    let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
-        Some(d) => d,
-        None => state
-            .registry
-            .reroute(&site.id, &state.policy)
-            .await?
-            .into_iter()
-            .find(|d| d.horizon_steps == routed)
-            .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
+    let (checkpoint, reason) = match serving {
+        Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),
+        Serving::Routed => {
+            let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
+                Some(d) => d,
+                None => state
+                    .registry
+                    .reroute(&site.id, &state.policy)
+                    .await?
+                    .into_iter()
+                    .find(|d| d.horizon_steps == routed)
+                    .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
+            };
+            let checkpoint = state
+                .registry
+                .checkpoint(&decision.checkpoint_id)
+                .await?
+                .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
+            (checkpoint, decision.reason)
+        }
     };
-    let checkpoint = state
-        .registry
-        .checkpoint(&decision.checkpoint_id)
-        .await?
-        .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
-    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(&state, &checkpoint).await?) };
-    let map = scene_map(&state, &site).await?;
+    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(state, &checkpoint).await?) };
+    let map = scene_map(state, &site).await?;
     let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
-    let history_steps = checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize;
+    let history_steps = checkpoint_history_steps(&checkpoint);
     let drawn: u64 = rand::random();
     let (horizon_steps, samples) = (request.horizon_steps, request.samples);
     let prepared = tokio::task::spawn_blocking(move || predict::prepare(request, map, &mapping, history_steps, drawn))
@@ -667,31 +746,32 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
         .map_err(|e| ApiError::invalid(e.field, e.message))?;
     let (seed, warnings) = (prepared.seed, prepared.warnings.clone());
     let targets = match batcher {
-        None => predict_physics(&state, &site, &checkpoint.id, prepared).await?,
+        None => predict_physics(state, &site, &checkpoint.id, prepared).await?,
         Some(batcher) => batcher.predict(prepared, deadline).await.map_err(|e| match e {
             BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
             BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
             BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
         })?,
     };
-    let answer = PredictResponse {
+    Ok(PredictResponse {
         site_id: site.id,
         horizon_steps,
         samples,
         seed,
-        served_by: ServedBy {
-            checkpoint_id: checkpoint.id,
-            regime: checkpoint.regime,
-            routed_horizon_steps: routed,
-            reason: decision.reason,
-        },
+        served_by: ServedBy { checkpoint_id: checkpoint.id, regime: checkpoint.regime, routed_horizon_steps: routed, reason },
         targets,
         warnings,
-    };
-    Ok(match geo {
-        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
-        None => Json(answer).into_response(),
     })
+}
+
+/// The history length T_h a checkpoint was trained with (20 steps when its metadata is silent).
+pub(super) fn checkpoint_history_steps(checkpoint: &CheckpointRecord) -> usize {
+    checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize
+}
+
+/// The queue of `checkpoint`, loaded if need be (503 when its weights do not load).
+pub(super) async fn loaded(state: &AppState, checkpoint: &CheckpointRecord) -> AppResult<()> {
+    batcher_for(state, checkpoint).await.map(|_| ())
 }
 
 /// Samples `prepared` with physics candidate `id` at `site` (its IDM calibration read when needed).

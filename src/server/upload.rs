@@ -65,7 +65,7 @@ pub struct SiteForm {
     /// `true` repairs the tracks instead of refusing them (default `false`).
     #[schema(pattern = "^(true|false)$")]
     repair: Option<String>,
-    /// `sumo`: JSON object of SUMO type id → class (`car`, `truck`, `bus`, `motorcycle`, `bicycle`, `pedestrian`).
+    /// `sumo`: JSON object of SUMO type id → class (empty: none) (`car`, `truck`, `bus`, `motorcycle`, `bicycle`, `pedestrian`).
     classes: Option<String>,
     /// `sumo`: the FCD output, parquet or XML.
     #[schema(format = Binary)]
@@ -208,6 +208,8 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
                     other => return Err(ApiError::invalid("repair", format!("must be true or false (got {other:?})"))),
                 }
             }
+            // An empty part is no mapping (form builders send empty fields).
+            "classes" if bytes.iter().all(u8::is_ascii_whitespace) => {}
             "classes" => {
                 let extra: std::collections::BTreeMap<String, String> = super::routes::parse_field(&bytes)?;
                 for (k, v) in extra {
