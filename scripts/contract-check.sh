@@ -44,5 +44,14 @@ fi
 curl -fs $URL/openapi.json > "$DIR/openapi.json"
 "$GEN" generate --path "$DIR/openapi.json" --output-path "$DIR/client/phaseshift_client" --meta none > "$DIR/generate.log" 2>&1 \
     || { cat "$DIR/generate.log" >&2; exit 1; }
+# openapi-python-client 0.29 types an operation with several request content types (JSON or
+# multipart/form-data, as POST /v1/sites) as `A | B | Unset` without importing `Unset`: add the
+# import where a module uses the name and lacks it, and say so.
+grep -rlw Unset "$DIR/client/phaseshift_client/api" | while read -r f; do
+    if ! grep -q "import.*\bUnset\b" "$f"; then
+        sed -i 's/^from \.\.\.types import UNSET, Response$/from ...types import UNSET, Response, Unset/' "$f"
+        echo "generated client: added the missing Unset import to ${f#"$DIR/client/"}"
+    fi
+done
 "$PYTHON" -m compileall -q "$DIR/client/phaseshift_client"
 "$PYTHON" scripts/client_smoke.py "$DIR/client" "$URL" $KEY

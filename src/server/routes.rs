@@ -797,8 +797,3 @@ fn parse_value<T: serde::de::DeserializeOwned>(prefix: &str, value: &serde_json:
         ..e
     })
 }
-
-/// Parses a JSON body that is already in memory (multipart fields).
-pub(super) fn parse_field<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> AppResult<T> {
-    parse_json(bytes)
-}

@@ -54,6 +54,7 @@ fn default_classes() -> ClassMap {
 /// The registration form (`multipart/form-data`), part by part, for the OpenAPI document; the
 /// reader is [`site_from_multipart`]. Which parts a format needs is said on each.
 #[derive(utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
 #[allow(dead_code)]
 pub struct SiteForm {
     /// The new site's id (`A-Za-z0-9_.-`, 1–64 characters); optional on `/v1/sites/{id}/tracks`.
@@ -211,7 +212,8 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
             // An empty part is no mapping (form builders send empty fields).
             "classes" if bytes.iter().all(u8::is_ascii_whitespace) => {}
             "classes" => {
-                let extra: std::collections::BTreeMap<String, String> = super::routes::parse_field(&bytes)?;
+                let extra: std::collections::BTreeMap<String, String> = serde_json::from_slice(&bytes)
+                    .map_err(|e| ApiError::invalid("classes", format!("must be a JSON object of SUMO type id → class name: {e}")))?;
                 for (k, v) in extra {
                     let class = AgentClass::parse(&v).ok_or_else(|| ApiError::invalid(format!("classes.{k}"), format!("unknown class {v:?}")))?;
                     classes.insert(k, class);
