@@ -198,21 +198,29 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert_eq!(server.get("/health").status, 200);
 }
 
+/// A server on fresh data and model directories (kept alive by the first value) with one untrained
+/// pooled checkpoint.
+fn untrained_server() -> ([tempfile::TempDir; 2], Server) {
+    let (data, models) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    common::ship_untrained(models.path(), "pooled-untrained");
+    let server = Server::start(data.path(), models.path(), &[]);
+    ([data, models], server)
+}
+
+/// POSTs a multipart form of `parts` to `path` with the test key.
+fn post_form(server: &Server, path: &str, parts: &[(&str, Option<&str>, &[u8])]) -> common::Response {
+    let (ct, body) = multipart(parts);
+    server.request("POST", path, &[("content-type", &ct), ("authorization", &format!("Bearer {KEY}"))], Some(&body))
+}
+
 fn opendrive_fixture(name: &str) -> Vec<u8> {
     std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/opendrive").join(name)).unwrap()
 }
 
 #[test]
 fn opendrive_and_sumo_networks_bring_their_georeference_and_tracks_confirm_a_map() {
-    let data = tempfile::tempdir().unwrap();
-    let models = tempfile::tempdir().unwrap();
-    common::ship_untrained(models.path(), "pooled-untrained");
-    let server = Server::start(data.path(), models.path(), &[]);
-    let key = format!("Bearer {KEY}");
-    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| {
-        let (ct, body) = multipart(parts);
-        server.request("POST", path, &[("content-type", &ct), ("authorization", &key)], Some(&body))
-    };
+    let (_dirs, server) = untrained_server();
+    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| post_form(&server, path, parts);
     let fcd = std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sumo/fcd.parquet")).unwrap();
 
     // netconvert's OpenDRIVE of the SUMO fixture network: 20 movements, each with its own signal.
@@ -306,15 +314,8 @@ fn a_map_site_with_sumo_tracks_is_evaluated_by_an_evaluate_job() {
     assert!(status.success());
     let fcd = std::fs::read(dir.path().join("fcd.parquet")).unwrap();
 
-    let data = tempfile::tempdir().unwrap();
-    let models = tempfile::tempdir().unwrap();
-    common::ship_untrained(models.path(), "pooled-untrained");
-    let server = Server::start(data.path(), models.path(), &[]);
-    let key = format!("Bearer {KEY}");
-    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| {
-        let (ct, body) = multipart(parts);
-        server.request("POST", path, &[("content-type", &ct), ("authorization", &key)], Some(&body))
-    };
+    let (_dirs, server) = untrained_server();
+    let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| post_form(&server, path, parts);
     let map = opendrive_fixture("local.xodr");
     assert_eq!(post("/v1/sites", &[("site_id", None, b"od"), ("format", None, b"opendrive"), ("map", Some("local.xodr"), &map)]).status, 201);
     let r = post("/v1/sites/od/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
