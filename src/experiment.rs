@@ -11,16 +11,16 @@ use anyhow::Context;
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
-use crate::data::partition::Split;
-use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
+use crate::data::partition::Split;
+use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
 use crate::eval::{SAMPLES, SCENARIOS_METRIC, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics};
 use crate::model::checkpoint::checkpoint_paths;
 use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
+use crate::train::FitOutcome;
 use crate::train::dataset::{SiteData, load_sites};
 use crate::train::regimes::{Budget, Corpus, Regime, RunResult, execute, protocol};
-use crate::train::FitOutcome;
 
 /// Everything an experiment needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,8 +141,9 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
     };
     let mut calibrations = Vec::new();
     for site in &sites {
-        let calibration = calibrate(site.recording(Split::Train), &site.geometry, &CalibrationConfig { seed: cfg.seed, ..CalibrationConfig::default() })
-            .with_context(|| format!("calibrating IDM at {}", site.site_id))?;
+        let calibration =
+            calibrate(site.recording(Split::Train), &site.geometry, &CalibrationConfig { seed: cfg.seed, ..CalibrationConfig::default() })
+                .with_context(|| format!("calibrating IDM at {}", site.site_id))?;
         tracing::info!(site = %site.site_id, params = ?calibration.posterior_mean, "IDM calibrated");
         evaluate_site(cfg, site, &calibration, &checkpoints, &results, &mut report)?;
         calibrations.push(calibration);
@@ -160,10 +161,8 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
 /// (never the test split), and records the figures in their metadata as `site_val_metrics`:
 /// site → horizon steps → [`validation_metrics`] with the scenario count.
 fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: &BTreeMap<String, RunResult>) -> anyhow::Result<()> {
-    let routed: Vec<&RunResult> = results
-        .values()
-        .filter(|r| matches!(r.spec.regime, Regime::Pooled | Regime::ZeroShot | Regime::FineTuned))
-        .collect();
+    let routed: Vec<&RunResult> =
+        results.values().filter(|r| matches!(r.spec.regime, Regime::Pooled | Regime::ZeroShot | Regime::FineTuned)).collect();
     let models = routed
         .iter()
         .map(|r| Ok((r.spec.name.as_str(), load_checkpoint(&r.checkpoint, DType::F32, &Device::Cpu)?.0)))
@@ -192,9 +191,7 @@ fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: 
         let mut meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json)?)?;
         let by_site = evidence.remove(run.spec.name.as_str()).unwrap_or_default();
         meta.extra["site_val_metrics"] = serde_json::Value::Object(by_site);
-        crate::data::store::write_atomically(&json, |f| {
-            serde_json::to_writer_pretty(f, &meta).map_err(|e| e.to_string())
-        })?;
+        crate::data::store::write_atomically(&json, |f| serde_json::to_writer_pretty(f, &meta).map_err(|e| e.to_string()))?;
     }
     Ok(())
 }
@@ -214,10 +211,8 @@ fn evaluate_site(
     report: &mut Report,
 ) -> anyhow::Result<()> {
     let id = &site.site_id;
-    let mut sweep_runs: Vec<&RunResult> = results
-        .values()
-        .filter(|r| r.spec.regime == Regime::Mixture && r.spec.target_site.as_deref() == Some(id.as_str()))
-        .collect();
+    let mut sweep_runs: Vec<&RunResult> =
+        results.values().filter(|r| r.spec.regime == Regime::Mixture && r.spec.target_site.as_deref() == Some(id.as_str())).collect();
     if id == &cfg.budget.sweep_site {
         if let Some(local) = results.get(&format!("local-{id}")) {
             sweep_runs.insert(0, local);
@@ -227,10 +222,8 @@ fn evaluate_site(
         let set = ScenarioSet::draw(site, Split::Test, h, cfg.scenarios_per_site, cfg.seed);
         let horizon_s = h as f64 * crate::data::DT_S;
         let seed = crate::eval::rollout_seed(cfg.seed, id, h);
-        let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] = [
-            ("cv", Box::new(cv::predict)),
-            ("idm", Box::new(|scene, steps| idm::predict(scene, &calibration.posterior_mean, steps))),
-        ];
+        let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] =
+            [("cv", Box::new(cv::predict)), ("idm", Box::new(|scene, steps| idm::predict(scene, &calibration.posterior_mean, steps)))];
         for (method, predict) in &baselines {
             let metrics = summarize(&evaluate_baseline(&set, predict), None, seed);
             report.main.push(MainRow {
@@ -249,11 +242,7 @@ fn evaluate_site(
             }
             let (model, _, _) = load_checkpoint(&checkpoints.join(&run), DType::F32, &Device::Cpu)?;
             let scenario_results = evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?;
-            let cov = if h == cfg.horizons_steps[0] {
-                Some(coverage(&model, &set.windows, COVERAGE_DRAWS, seed)?)
-            } else {
-                None
-            };
+            let cov = if h == cfg.horizons_steps[0] { Some(coverage(&model, &set.windows, COVERAGE_DRAWS, seed)?) } else { None };
             let metrics = summarize(&scenario_results, cov, seed);
             report.main.push(MainRow {
                 site: id.clone(),

@@ -332,10 +332,7 @@ fn main() -> anyhow::Result<()> {
     // SAFETY: no other thread exists yet.
     unsafe { phaseshift::model::configure_cpu_threads() };
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
@@ -363,13 +360,9 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Openapi => print!("{}", phaseshift::server::openapi::spec_json()),
         Command::Geometry { command } => phaseshift::geometry::cli::run(match command {
-            GeometryCommand::Check { dir, json, min_support } => {
-                phaseshift::geometry::cli::Action::Check { dir, json, min_support }
-            }
+            GeometryCommand::Check { dir, json, min_support } => phaseshift::geometry::cli::Action::Check { dir, json, min_support },
             GeometryCommand::Curve { dir, json } => phaseshift::geometry::cli::Action::Curve { dir, json },
-            GeometryCommand::Render { dir, site, out } => {
-                phaseshift::geometry::cli::Action::Render { dir, site, out }
-            }
+            GeometryCommand::Render { dir, site, out } => phaseshift::geometry::cli::Action::Render { dir, site, out },
             GeometryCommand::Induce { dir, out } => phaseshift::geometry::cli::Action::Induce { dir, out },
         })?,
         Command::Train(args) => train(args)?,
@@ -383,13 +376,7 @@ fn main() -> anyhow::Result<()> {
                     None if random > 0 => Vec::new(),
                     None => bench::sites::SITE_IDS.iter().map(|s| s.to_string()).collect(),
                 };
-                bench::generate::generate(&bench::generate::GenerateOptions {
-                    out,
-                    sites,
-                    random,
-                    minutes,
-                    seed,
-                })?;
+                bench::generate::generate(&bench::generate::GenerateOptions { out, sites, random, minutes, seed })?;
             }
             BenchCommand::Harmonize { dir, sites, json, digest } => {
                 let rows = harmonize_throughput(&dir, sites.as_deref(), digest)?;
@@ -446,8 +433,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     if regime == Regime::Physics {
         anyhow::bail!("--regime physics names the non-learned baselines the registry serves; there is nothing to train");
     }
-    let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset)
-        .with_context(|| format!("unknown preset {}", args.preset))?;
+    let model_cfg = phaseshift::model::ModelConfig::preset(&args.preset).with_context(|| format!("unknown preset {}", args.preset))?;
     let sites = load_sites(&args.data, None)?;
     let ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
     let target = args.site.clone();
@@ -478,10 +464,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         init_from: args.init.as_ref().map(|p| p.display().to_string()),
         train,
     };
-    let used: Vec<_> = sites
-        .into_iter()
-        .filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id))
-        .collect();
+    let used: Vec<_> = sites.into_iter().filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id)).collect();
     let corpus = Corpus::draw(&used, &sources, args.windows, args.validation, args.seed);
     let result = execute(&spec, &corpus, &used, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
     println!("{}", serde_json::to_string_pretty(&result)?);
@@ -613,18 +596,14 @@ fn harmonize_throughput(
         let Some(site) = site_dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
             continue;
         };
-        if !site_dir.join(phaseshift::data::store::META_FILE).exists()
-            || sites.is_some_and(|s| !s.contains(&site))
-        {
+        if !site_dir.join(phaseshift::data::store::META_FILE).exists() || sites.is_some_and(|s| !s.contains(&site)) {
             continue;
         }
         let recording = phaseshift::data::store::read_dir(&site_dir)?;
         let parts = partition(&recording, &PartitionSpec::default());
-        let geometry = phaseshift::geometry::induce(
-            &parts.get(Split::Geometry).recording,
-            &phaseshift::geometry::InduceConfig::default(),
-        );
-        let map = phaseshift::harmonize::map::SceneMap::from_geometry(&geometry, phaseshift::harmonize::HarmonizeConfig::default().map_radius_m);
+        let geometry = phaseshift::geometry::induce(&parts.get(Split::Geometry).recording, &phaseshift::geometry::InduceConfig::default());
+        let map =
+            phaseshift::harmonize::map::SceneMap::from_geometry(&geometry, phaseshift::harmonize::HarmonizeConfig::default().map_radius_m);
         let mut row = phaseshift::harmonize::throughput::measure(&recording, &map);
         if digest {
             row.tokens_digest = Some(phaseshift::harmonize::throughput::digest(&recording, &map));

@@ -213,7 +213,9 @@ pub fn target_seed(seed: u64, index: usize) -> u64 {
 
 fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
     for (i, s) in samples.iter().enumerate() {
-        for (name, v) in [("t_s", Some(s.t_s)), ("x_m", Some(s.x_m)), ("y_m", Some(s.y_m)), ("heading_rad", s.heading_rad), ("speed_mps", s.speed_mps)] {
+        for (name, v) in
+            [("t_s", Some(s.t_s)), ("x_m", Some(s.x_m)), ("y_m", Some(s.y_m)), ("heading_rad", s.heading_rad), ("speed_mps", s.speed_mps)]
+        {
             if let Some(v) = v
                 && (!v.is_finite() || v.abs() > MAX_COORDINATE_M)
             {
@@ -273,7 +275,10 @@ pub fn prepare(
             return Err(field_err(format!("{field}.id"), "is empty"));
         }
         if !ids.insert(t.id.as_str()) {
-            return Err(field_err(format!("{field}.id"), format!("duplicate id {:?} (targets and context tracks share one id space)", t.id)));
+            return Err(field_err(
+                format!("{field}.id"),
+                format!("duplicate id {:?} (targets and context tracks share one id space)", t.id),
+            ));
         }
         if !t.class.is_vehicle() {
             return Err(field_err(format!("{field}.class"), "pedestrians are context only: a target must be a vehicle"));
@@ -437,8 +442,7 @@ pub fn run_batch(model: &PhaseShift, items: &[&Prepared]) -> Vec<candle_core::Re
 
 fn run_group(model: &PhaseShift, items: &[&Prepared], samples: usize, horizon: usize) -> candle_core::Result<Vec<Vec<TargetOutput>>> {
     let w = model.config.history_steps;
-    let harmonizers: Vec<Harmonizer> =
-        items.iter().map(|p| Harmonizer::new(&p.recording, &p.map, HarmonizeConfig::default())).collect();
+    let harmonizers: Vec<Harmonizer> = items.iter().map(|p| Harmonizer::new(&p.recording, &p.map, HarmonizeConfig::default())).collect();
     // (item, target) of every scenario, with its owned history.
     let mut owners = Vec::new();
     let mut histories = Vec::new();
@@ -452,11 +456,8 @@ fn run_group(model: &PhaseShift, items: &[&Prepared], samples: usize, horizon: u
             seeds.push(p.seeds[j]);
         }
     }
-    let scenarios: Vec<Scenario> = histories
-        .iter()
-        .zip(&owners)
-        .map(|((tokens, poses), &(_, _, step, _, _))| Scenario { tokens, poses, step })
-        .collect();
+    let scenarios: Vec<Scenario> =
+        histories.iter().zip(&owners).map(|((tokens, poses), &(_, _, step, _, _))| Scenario { tokens, poses, step }).collect();
     let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
         let (i, track, ..) = owners[scenario];
         harmonizers[i].tokens_at_pose(pose, step, Some(track), out)

@@ -45,10 +45,7 @@ fn all_five_sites_generate_and_measure() {
         assert!(vehicles > 20, "{site}: {vehicles} vehicle tracks");
         assert!(peds > 0, "{site}: no pedestrians");
         assert!(!rec.signals.is_empty(), "{site}: no signal groups");
-        assert!(
-            rec.signals.iter().any(|s| s.changes.len() > 1),
-            "{site}: no signal changes"
-        );
+        assert!(rec.signals.iter().any(|s| s.changes.len() > 1), "{site}: no signal changes");
         // every raw label the site uses maps to a canonical state
         for log in &rec.signals {
             for c in &log.changes {

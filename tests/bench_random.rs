@@ -81,7 +81,9 @@ fn random_sites_meet_their_declared_parameters() {
         // sensed tracks stay inside the declared field of view (noise allowed)
         let fov = truth.field_of_view;
         assert_eq!(fov.radius_m, decl.sensing.fov_radius_m);
-        assert!(rec.tracks.iter().flat_map(|t| &t.samples).all(|s| (s.x_m - fov.center[0]).hypot(s.y_m - fov.center[1]) < fov.radius_m + 3.0));
+        assert!(
+            rec.tracks.iter().flat_map(|t| &t.samples).all(|s| (s.x_m - fov.center[0]).hypot(s.y_m - fov.center[1]) < fov.radius_m + 3.0)
+        );
     }
     let text = Command::new(env!("CARGO_BIN_EXE_phaseshift")).args(["bench", "stats"]).arg(dir.path()).output().unwrap();
     let text = String::from_utf8_lossy(&text.stdout);

@@ -10,17 +10,29 @@ mod common;
 use std::sync::Arc;
 
 use candle_core::{DType, Device};
+use common::flat;
 use phaseshift::data::{AgentClass, Recording, Sample, SignalMapping, Track};
 use phaseshift::harmonize::map::{MapMovement, MapStopLine, SceneMap};
-use common::flat;
 use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
 use phaseshift::model::{ModelConfig, PhaseShift};
 use phaseshift::predict::{self, PredictRequest, TargetOutput};
 
 fn map() -> SceneMap {
     let movements = vec![
-        MapMovement { id: "W-E".into(), entry_zone: "W".into(), exit_zone: "E".into(), turn_index: 1, polyline: vec![[-60.0, 0.0], [60.0, 0.0]] },
-        MapMovement { id: "S-N".into(), entry_zone: "S".into(), exit_zone: "N".into(), turn_index: 1, polyline: vec![[4.0, -60.0], [4.0, 60.0]] },
+        MapMovement {
+            id: "W-E".into(),
+            entry_zone: "W".into(),
+            exit_zone: "E".into(),
+            turn_index: 1,
+            polyline: vec![[-60.0, 0.0], [60.0, 0.0]],
+        },
+        MapMovement {
+            id: "S-N".into(),
+            entry_zone: "S".into(),
+            exit_zone: "N".into(),
+            turn_index: 1,
+            polyline: vec![[4.0, -60.0], [4.0, 60.0]],
+        },
     ];
     let stops = vec![MapStopLine { segment: [[20.0, -2.0], [20.0, 2.0]], movements: vec![0], signal_group: "A".into() }];
     SceneMap::new(&movements, &stops, 15.0)
@@ -165,8 +177,7 @@ fn context_track() -> Vec<Sample> {
 }
 
 fn served(model: &PhaseShift, request: PredictRequest) -> (Vec<TargetOutput>, usize) {
-    let prepared =
-        predict::prepare(request, Arc::new(map()), &SignalMapping::sind_codes(), model.config.history_steps, 0).unwrap();
+    let prepared = predict::prepare(request, Arc::new(map()), &SignalMapping::sind_codes(), model.config.history_steps, 0).unwrap();
     let warnings = prepared.warnings.len();
     let out = predict::run_batch(model, &[&prepared]).pop().unwrap().unwrap();
     (out, warnings)

@@ -41,10 +41,34 @@ fn site(seed: u64) -> (Recording, Vec<MapMovement>, Vec<MapStopLine>) {
         tracks.push(Track { id: format!("t{id}"), class, samples });
     }
     let movements = vec![
-        MapMovement { id: "S-N".into(), entry_zone: "S".into(), exit_zone: "N".into(), turn_index: 1, polyline: vec![[2.0, -40.0], [2.0, 40.0]] },
-        MapMovement { id: "N-S".into(), entry_zone: "N".into(), exit_zone: "S".into(), turn_index: 1, polyline: vec![[-2.0, 40.0], [-2.0, -40.0]] },
-        MapMovement { id: "N-E".into(), entry_zone: "N".into(), exit_zone: "E".into(), turn_index: 0, polyline: vec![[-2.0, 40.0], [-2.0, 5.0], [5.0, -2.0], [40.0, -2.0]] },
-        MapMovement { id: "W-E".into(), entry_zone: "W".into(), exit_zone: "E".into(), turn_index: 1, polyline: vec![[-40.0, -2.0], [40.0, -2.0]] },
+        MapMovement {
+            id: "S-N".into(),
+            entry_zone: "S".into(),
+            exit_zone: "N".into(),
+            turn_index: 1,
+            polyline: vec![[2.0, -40.0], [2.0, 40.0]],
+        },
+        MapMovement {
+            id: "N-S".into(),
+            entry_zone: "N".into(),
+            exit_zone: "S".into(),
+            turn_index: 1,
+            polyline: vec![[-2.0, 40.0], [-2.0, -40.0]],
+        },
+        MapMovement {
+            id: "N-E".into(),
+            entry_zone: "N".into(),
+            exit_zone: "E".into(),
+            turn_index: 0,
+            polyline: vec![[-2.0, 40.0], [-2.0, 5.0], [5.0, -2.0], [40.0, -2.0]],
+        },
+        MapMovement {
+            id: "W-E".into(),
+            entry_zone: "W".into(),
+            exit_zone: "E".into(),
+            turn_index: 1,
+            polyline: vec![[-40.0, -2.0], [40.0, -2.0]],
+        },
     ];
     let stops = vec![
         MapStopLine { segment: [[0.0, -10.0], [4.0, -10.0]], movements: vec![0], signal_group: "A".into() },
@@ -87,14 +111,8 @@ fn moved_site(
             s.heading_rad = s.heading_rad.map(|h| h + theta);
         }
     }
-    let movements = movements
-        .iter()
-        .map(|m| MapMovement { polyline: m.polyline.iter().map(|p| f(*p)).collect(), ..m.clone() })
-        .collect();
-    let stops = stops
-        .iter()
-        .map(|s| MapStopLine { segment: [f(s.segment[0]), f(s.segment[1])], ..s.clone() })
-        .collect();
+    let movements = movements.iter().map(|m| MapMovement { polyline: m.polyline.iter().map(|p| f(*p)).collect(), ..m.clone() }).collect();
+    let stops = stops.iter().map(|s| MapStopLine { segment: [f(s.segment[0]), f(s.segment[1])], ..s.clone() }).collect();
     (recording, movements, stops)
 }
 
@@ -161,4 +179,3 @@ fn scenes_see_neighbours_lanes_and_program_resolved_signals() {
     }
     assert_eq!(seen, [true; 3]);
 }
-

@@ -5,15 +5,10 @@
 
 use std::path::{Path, PathBuf};
 
-use phaseshift::data::json::{
-    from_json_file, from_json_str, to_json_string, to_json_string_pretty,
-};
-use phaseshift::data::sind::{
-    RAW_FRAME_RATE_HZ, read_recording, read_tracks, read_tracks_meta, read_traffic_lights,
-};
+use phaseshift::data::json::{from_json_file, from_json_str, to_json_string, to_json_string_pretty};
+use phaseshift::data::sind::{RAW_FRAME_RATE_HZ, read_recording, read_tracks, read_tracks_meta, read_traffic_lights};
 use phaseshift::data::{
-    AgentClass, CanonicalSignal, ImportError, Location, Recording, Sample, SignalChange, SignalLog,
-    SignalMapping, Track,
+    AgentClass, CanonicalSignal, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track,
 };
 
 const SIND: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/sind/");
@@ -53,10 +48,7 @@ fn sind_xian_pedestrian_tracks() {
     let ids: Vec<String> = (0..16).map(|i| format!("P{i}")).collect();
     assert_eq!(tracks.iter().map(|t| t.id.clone()).collect::<Vec<_>>(), ids);
     let lengths: Vec<usize> = tracks.iter().map(|t| t.samples.len()).collect();
-    assert_eq!(
-        lengths,
-        [11, 336, 198, 263, 80, 231, 274, 267, 312, 194, 145, 169, 319, 501, 88, 31]
-    );
+    assert_eq!(lengths, [11, 336, 198, 263, 80, 231, 274, 267, 312, 194, 145, 169, 319, 501, 88, 31]);
     assert!(tracks.iter().all(|t| t.class == AgentClass::Pedestrian));
     assert!(tracks.iter().flat_map(|t| &t.samples).all(|s| s.heading_rad.is_none()));
 
@@ -76,14 +68,7 @@ fn sind_tianjin_vehicle_meta_classes() {
     let count = |name: &str| meta.iter().filter(|m| m.sind_class == name).count();
     // The same numbers as tianjin_8_2_1_recording_metas.csv.
     assert_eq!(
-        [
-            count("car"),
-            count("truck"),
-            count("bus"),
-            count("bicycle"),
-            count("motorcycle"),
-            count("tricycle")
-        ],
+        [count("car"), count("truck"), count("bus"), count("bicycle"), count("motorcycle"), count("tricycle")],
         [268, 4, 4, 131, 171, 33]
     );
     let class = |c: AgentClass| meta.iter().filter(|m| m.class == c).count();
@@ -123,8 +108,7 @@ fn sind_tianjin_lights_negative_times() {
         assert_eq!(log.group_id, format!("Traffic light {}", i + 1));
         assert_eq!(log.changes.len(), 61, "{}", log.group_id);
         assert!(close(log.changes[0].t_s, -16.3163163163163));
-        let expected =
-            if [0, 3, 4, 7].contains(&i) { "130130130130130" } else { "013013013013013" };
+        let expected = if [0, 3, 4, 7].contains(&i) { "130130130130130" } else { "013013013013013" };
         assert_eq!(states(log, 15), expected, "{}", log.group_id);
     }
     assert!(close(logs[0].changes[1].t_s, 9.67634300967634));
@@ -192,12 +176,8 @@ fn sind_xian_recording_validates_and_maps_codes() {
 
 #[test]
 fn sind_recording_survives_json_round_trip() {
-    let rec = read_recording(
-        "xian_412",
-        &[sind("xian_412_m1_Ped_smoothed_tracks.csv")],
-        Some(&sind("xian_412_m1_Traffic_Lights.csv")),
-    )
-    .unwrap();
+    let rec =
+        read_recording("xian_412", &[sind("xian_412_m1_Ped_smoothed_tracks.csv")], Some(&sind("xian_412_m1_Traffic_Lights.csv"))).unwrap();
     let back = from_json_str("roundtrip", &to_json_string(&rec)).unwrap();
     assert_eq!(back, rec);
 }
@@ -224,15 +204,12 @@ fn tracks_error(body: &str) -> (PathBuf, Location, String) {
 #[test]
 fn sind_nan_and_infinite_values_name_track_and_row() {
     for bad in ["NaN", "nan", "inf", "-inf", "1e999"] {
-        let (path, at, msg) = tracks_error(&format!(
-            "P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2,200,pedestrian,{bad},2,0,0,0,0\n"
-        ));
+        let (path, at, msg) = tracks_error(&format!("P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2,200,pedestrian,{bad},2,0,0,0,0\n"));
         assert_eq!(at, Location::row(&name(&path), "P1", 1), "{bad}");
         assert!(msg.contains("not finite") && msg.contains("line 3"), "{bad}: {msg}");
     }
     // An optional column too (vy of a speed).
-    let (path, at, _) =
-        tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nP2,2,200,pedestrian,1,2,0,NaN,0,0\n");
+    let (path, at, _) = tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nP2,2,200,pedestrian,1,2,0,NaN,0,0\n");
     assert_eq!(at, Location::row(&name(&path), "P2", 1));
     // Not a number at all.
     let (path, at, msg) = tracks_error("P1,1,abc,pedestrian,1,2,0,0,0,0\n");
@@ -242,29 +219,25 @@ fn sind_nan_and_infinite_values_name_track_and_row() {
 
 #[test]
 fn sind_non_increasing_time_names_track_and_row() {
-    let (path, at, msg) = tracks_error(
-        "P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2,200,pedestrian,1,2,0,0,0,0\nP1,3,200,pedestrian,1,2,0,0,0,0\n",
-    );
+    let (path, at, msg) =
+        tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2,200,pedestrian,1,2,0,0,0,0\nP1,3,200,pedestrian,1,2,0,0,0,0\n");
     assert_eq!(at, Location::row(&name(&path), "P1", 2));
     assert!(msg.contains("does not increase"), "{msg}");
-    let (path, at, _) =
-        tracks_error("P1,2,200,pedestrian,1,2,0,0,0,0\nP1,1,100,pedestrian,1,2,0,0,0,0\n");
+    let (path, at, _) = tracks_error("P1,2,200,pedestrian,1,2,0,0,0,0\nP1,1,100,pedestrian,1,2,0,0,0,0\n");
     assert_eq!(at, Location::row(&name(&path), "P1", 1));
 }
 
 #[test]
 fn sind_non_contiguous_track_id_is_a_duplicate() {
-    let (path, at, msg) = tracks_error(
-        "P1,1,100,pedestrian,1,2,0,0,0,0\nP2,1,100,pedestrian,1,2,0,0,0,0\nP1,5,500,pedestrian,1,2,0,0,0,0\n",
-    );
+    let (path, at, msg) =
+        tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nP2,1,100,pedestrian,1,2,0,0,0,0\nP1,5,500,pedestrian,1,2,0,0,0,0\n");
     assert_eq!(at, Location::row(&name(&path), "P1", 2));
     assert!(msg.contains("duplicate track id"), "{msg}");
 }
 
 #[test]
 fn sind_unknown_class_names_track_and_row() {
-    let (path, at, msg) =
-        tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nV9,1,100,scooter,1,2,0,0,0,0\n");
+    let (path, at, msg) = tracks_error("P1,1,100,pedestrian,1,2,0,0,0,0\nV9,1,100,scooter,1,2,0,0,0,0\n");
     assert_eq!(at, Location::row(&name(&path), "V9", 1));
     assert!(msg.contains("scooter"), "{msg}");
     // A class that changes within a track.
@@ -287,11 +260,7 @@ fn sind_unreadable_files_name_the_file() {
     }
 
     // Binary garbage (not UTF-8), text that is not a SinD CSV, and an empty file.
-    let binary = temp_file(
-        &dir,
-        "binary.csv",
-        &[0x89, b'P', b'N', b'G', 0xff, 0xfe, 0, 1, b'\n', 0xc3, 0x28],
-    );
+    let binary = temp_file(&dir, "binary.csv", &[0x89, b'P', b'N', b'G', 0xff, 0xfe, 0, 1, b'\n', 0xc3, 0x28]);
     let text = temp_file(&dir, "text.csv", b"Lorem ipsum dolor sit amet\nconsectetur adipiscing\n");
     let empty = temp_file(&dir, "empty.csv", b"");
     for path in [&binary, &text, &empty] {
@@ -301,11 +270,7 @@ fn sind_unreadable_files_name_the_file() {
     }
 
     // A row with the wrong number of fields names its data row.
-    let ragged = temp_file(
-        &dir,
-        "ragged.csv",
-        format!("{PED_HEADER}P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2\n").as_bytes(),
-    );
+    let ragged = temp_file(&dir, "ragged.csv", format!("{PED_HEADER}P1,1,100,pedestrian,1,2,0,0,0,0\nP1,2\n").as_bytes());
     let err = read_tracks(&ragged).unwrap_err();
     assert_eq!(invalid_at(err), Location::file_row(&name(&ragged), 1));
 }
@@ -313,11 +278,8 @@ fn sind_unreadable_files_name_the_file() {
 #[test]
 fn sind_unknown_light_code_names_light_and_row() {
     let dir = tempfile::tempdir().unwrap();
-    let path = temp_file(
-        &dir,
-        "x_TrafficLight.csv",
-        b"RawFrameID,timestamp(ms),Traffic light 1,Traffic light 2\n30,1000,0,1\n60,2000,1,2\n",
-    );
+    let path =
+        temp_file(&dir, "x_TrafficLight.csv", b"RawFrameID,timestamp(ms),Traffic light 1,Traffic light 2\n30,1000,0,1\n60,2000,1,2\n");
     let err = read_traffic_lights(&path).unwrap_err();
     let msg = err.to_string();
     assert_eq!(invalid_at(err), Location::row(&name(&path), "Traffic light 2", 1));
@@ -331,11 +293,7 @@ fn sind_unknown_light_code_names_light_and_row() {
     }
 
     // A non-finite or missing time names the row.
-    let path = temp_file(
-        &dir,
-        "z_TrafficLight.csv",
-        b"RawFrameID,timestamp(ms),Traffic light 1\n30,1000,0\n,,1\n60,inf,1\n",
-    );
+    let path = temp_file(&dir, "z_TrafficLight.csv", b"RawFrameID,timestamp(ms),Traffic light 1\n30,1000,0\n,,1\n60,inf,1\n");
     let err = read_traffic_lights(&path).unwrap_err();
     assert_eq!(invalid_at(err), Location::file_row(&name(&path), 1));
 }
@@ -349,10 +307,7 @@ fn sample(t_s: f64, x_m: f64) -> Sample {
 
 fn example() -> Recording {
     let mut mapping = SignalMapping::sind_codes();
-    mapping.groups.insert(
-        "Traffic light 1".into(),
-        [("1".to_string(), CanonicalSignal::ProtectedGreen)].into_iter().collect(),
-    );
+    mapping.groups.insert("Traffic light 1".into(), [("1".to_string(), CanonicalSignal::ProtectedGreen)].into_iter().collect());
     Recording {
         site_id: "site/ä".into(),
         tracks: AgentClass::ALL
@@ -361,9 +316,7 @@ fn example() -> Recording {
             .map(|(i, &class)| Track {
                 id: format!("t{i}"),
                 class,
-                samples: (0..5)
-                    .map(|k| sample(k as f64 * 0.1 + i as f64 / 7.0, 1.0 / (k + 1) as f64))
-                    .collect(),
+                samples: (0..5).map(|k| sample(k as f64 * 0.1 + i as f64 / 7.0, 1.0 / (k + 1) as f64)).collect(),
             })
             .collect(),
         signals: vec![
@@ -415,8 +368,7 @@ fn json_infinite_and_nan_values_name_track_and_row() {
     let (at, msg) = json_error(&doc_with(r#"{"t_s": 0.1, "x_m": 1e999, "y_m": 2.0}"#));
     assert_eq!(at, Location::row("request", "a", 1));
     assert!(msg.contains("out of range") && msg.contains("line 5"), "{msg}");
-    let (at, _) =
-        json_error(&doc_with(r#"{"t_s": 0.1, "x_m": 1.0, "y_m": 2.0, "speed_mps": -1e400}"#));
+    let (at, _) = json_error(&doc_with(r#"{"t_s": 0.1, "x_m": 1.0, "y_m": 2.0, "speed_mps": -1e400}"#));
     assert_eq!(at, Location::row("request", "a", 1));
     let (at, msg) = json_error(&doc_with(r#"{"t_s": 0.1, "x_m": NaN, "y_m": 2.0}"#));
     assert_eq!(at, Location::row("request", "a", 1));
@@ -475,10 +427,7 @@ fn json_malformed_documents_name_the_source_and_position() {
         ("{\"site_id\": \"s\",\n \"tracks\": [] ,}", "line 2"),
         ("[1, 2, 3]", "line 1"),
         ("{\"tracks\": []}", "line 1"),
-        (
-            "{\"site_id\": \"s\", \"tracks\": [], \"signal_mapping\": {\"default\": {\"0\": \"purple\"}}}",
-            "line 1",
-        ),
+        ("{\"site_id\": \"s\", \"tracks\": [], \"signal_mapping\": {\"default\": {\"0\": \"purple\"}}}", "line 1"),
         ("{\"site_id\": \"s\", \"tracks\": []} trailing", "line 1"),
     ] {
         let (at, msg) = json_error(text);

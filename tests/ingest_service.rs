@@ -17,7 +17,8 @@ fn recording(site_id: &str, repeats: usize) -> (Value, usize) {
     for c in 0..4 {
         let mut samples = Vec::new();
         for k in 0..60 {
-            let s = json!({"t_s": k as f64 * 0.1, "x_m": -40.0 + 0.9 * k as f64, "y_m": 3.0 * c as f64, "speed_mps": 9.0, "heading_rad": 0.0});
+            let s =
+                json!({"t_s": k as f64 * 0.1, "x_m": -40.0 + 0.9 * k as f64, "y_m": 3.0 * c as f64, "speed_mps": 9.0, "heading_rad": 0.0});
             samples.push(s.clone());
             // Track c repeats samples 5, 7, 9, ... until its share is written.
             if k >= 5 && k % 2 == 1 && (k - 5) / 2 < repeats / 4 + usize::from(c < repeats % 4) {

@@ -183,7 +183,11 @@ fn real_k729_velocities_pass_the_hint_check_and_tampered_ones_are_rederived() {
     let tally = report.tally(RepairKind::SpeedRederived);
     assert_eq!(tally.count, 8);
     assert_eq!(tally.examples.len(), 5);
-    assert!(tally.examples.iter().all(|e| e.track_id.starts_with("000:") && e.detail.contains("speed_mps disagrees")), "{:?}", tally.examples);
+    assert!(
+        tally.examples.iter().all(|e| e.track_id.starts_with("000:") && e.detail.contains("speed_mps disagrees")),
+        "{:?}",
+        tally.examples
+    );
     for t in &recording.tracks {
         let kept = t.samples.iter().all(|s| s.speed_mps.is_some());
         let dropped = t.samples.iter().all(|s| s.speed_mps.is_none());

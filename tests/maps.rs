@@ -80,7 +80,8 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     let features = check_rfc7946(&doc);
     let kinds = |k: &str| features.iter().filter(|f| f["properties"]["kind"] == k).count();
     assert_eq!((kinds("movement"), kinds("stop_line")), (17, 17));
-    let stop = features.iter().find(|f| f["properties"]["kind"] == "stop_line" && f["properties"]["movement_ids"] == json!(["2-19"])).unwrap();
+    let stop =
+        features.iter().find(|f| f["properties"]["kind"] == "stop_line" && f["properties"]["movement_ids"] == json!(["2-19"])).unwrap();
     assert_eq!(stop["properties"]["signal_group"], "4");
     let c = &stop["geometry"]["coordinates"];
     let mid = |i: usize| (c[0][i].as_f64().unwrap() + c[1][i].as_f64().unwrap()) / 2.0;
@@ -90,7 +91,8 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert_eq!(server.get("/v1/sites/k12110").header("content-type"), Some("application/json"));
 
     // A prediction on lane 2 (approach 1, from the east, westbound) as one LineString per sample.
-    let history: Vec<Value> = (-1..20).map(|k: i32| json!({"t_s": k as f64 * 0.1, "x_m": 70.0 - 0.8 * k as f64, "y_m": 8.0, "speed_mps": 8.0})).collect();
+    let history: Vec<Value> =
+        (-1..20).map(|k: i32| json!({"t_s": k as f64 * 0.1, "x_m": 70.0 - 0.8 * k as f64, "y_m": 8.0, "speed_mps": 8.0})).collect();
     let request = json!({"site_id": "k12110", "horizon_steps": 10, "samples": 3, "seed": 5, "format": "geojson",
                          "targets": [{"id": "ego", "class": "car", "history": history}]});
     let r = server.post("/v1/predict", &request);
@@ -116,7 +118,8 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
         r
     })
     .unwrap();
-    let r = server.request("POST", "/v1/predict", &[("content-type", "application/json"), ("accept", "application/geo+json")], Some(&bytes));
+    let r =
+        server.request("POST", "/v1/predict", &[("content-type", "application/json"), ("accept", "application/geo+json")], Some(&bytes));
     assert_eq!(r.header("content-type"), Some("application/geo+json"), "{}", r.text());
     let mut as_json = request.clone();
     as_json["format"] = json!("json");
@@ -128,15 +131,19 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("format")), "{}", r.text());
 
     // A JSON geometry with an origin: the vertex at (0, 0) is the origin, longitude first.
-    let r = server.post("/v1/sites", &json!({"site_id": "lane-geo", "geometry": {"site_id": "lane-geo", "movements": lane_geometry()["movements"]},
-                                            "origin": {"lat_deg": 49.0, "lon_deg": 8.0}}));
+    let r = server.post(
+        "/v1/sites",
+        &json!({"site_id": "lane-geo", "geometry": {"site_id": "lane-geo", "movements": lane_geometry()["movements"]},
+                                            "origin": {"lat_deg": 49.0, "lon_deg": 8.0}}),
+    );
     assert_eq!(r.status, 201, "{}", r.text());
     let doc = geo_get(&server, "/v1/sites/lane-geo").json();
     let features = check_rfc7946(&doc);
     assert_eq!(features[0]["geometry"]["coordinates"][1], json!([8.0, 49.0]));
     let east = features[0]["geometry"]["coordinates"][2][0].as_f64().unwrap();
     assert!(east > 8.0 && (east - 8.0 - 50.0 / (111_320.0 * 49f64.to_radians().cos())).abs() < 1e-5, "{east}");
-    let r = server.post("/v1/sites", &json!({"site_id": "lane-bad", "geometry": lane_geometry(), "origin": {"lat_deg": 95.0, "lon_deg": 8.0}}));
+    let r =
+        server.post("/v1/sites", &json!({"site_id": "lane-bad", "geometry": lane_geometry(), "origin": {"lat_deg": 95.0, "lon_deg": 8.0}}));
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("origin.lat_deg")), "{}", r.text());
 
     // A site without an origin answers GeoJSON with 409 saying so, JSON as before.
@@ -153,8 +160,13 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
 
     // Lanelet2 with the recording's origin; a map drawn around (0°, 0°) has none.
     let taf = fixture("k729_2022-03-16.osm");
-    let r = post(&[("site_id", None, b"k729"), ("format", None, b"lanelet2"), ("origin_lat_deg", None, b"49.01160993928274"),
-                   ("origin_lon_deg", None, b"8.43856470258739"), ("map", Some("k729.osm"), &taf)]);
+    let r = post(&[
+        ("site_id", None, b"k729"),
+        ("format", None, b"lanelet2"),
+        ("origin_lat_deg", None, b"49.01160993928274"),
+        ("origin_lon_deg", None, b"8.43856470258739"),
+        ("map", Some("k729.osm"), &taf),
+    ]);
     assert_eq!(r.status, 201, "{}", r.text());
     assert_eq!(r.json()["site"]["geometry"]["movements"].as_array().unwrap().len(), 21);
     assert_eq!(r.json()["site"]["origin"]["lat_deg"], 49.01160993928274);
@@ -182,14 +194,24 @@ fn map_sites_answer_geojson_in_wgs84_and_sites_without_origin_say_so() {
     assert!(r.json()["error"]["message"].as_str().unwrap().starts_with("j.osm: relation 10: unknown lanelet subtype"), "{}", r.text());
     let r = post(&[("site_id", None, b"m1"), ("format", None, b"lanelet2"), ("origin_lat_deg", None, b"49"), ("map", Some("k.osm"), &taf)]);
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("origin_lon_deg")), "{}", r.text());
-    let r = post(&[("site_id", None, b"m1"), ("format", None, b"j2735_map"), ("origin_lat_deg", None, b"49"), ("origin_lon_deg", None, b"8"),
-                   ("map", Some("valid.map.json"), &map)]);
+    let r = post(&[
+        ("site_id", None, b"m1"),
+        ("format", None, b"j2735_map"),
+        ("origin_lat_deg", None, b"49"),
+        ("origin_lon_deg", None, b"8"),
+        ("map", Some("valid.map.json"), &map),
+    ]);
     assert_eq!(r.status, 422, "{}", r.text());
     assert!(r.json()["error"]["message"].as_str().unwrap().contains("carries its own origin"), "{}", r.text());
     // Tracks uploaded with an origin keep it (their induced geometry is then georeferenced).
     let fcd = std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sumo/fcd.parquet")).unwrap();
-    let r = post(&[("site_id", None, b"sumo-geo"), ("format", None, b"sumo"), ("origin_lat_deg", None, b"49.0"),
-                   ("origin_lon_deg", None, b"8.0"), ("fcd", Some("fcd.parquet"), &fcd)]);
+    let r = post(&[
+        ("site_id", None, b"sumo-geo"),
+        ("format", None, b"sumo"),
+        ("origin_lat_deg", None, b"49.0"),
+        ("origin_lon_deg", None, b"8.0"),
+        ("fcd", Some("fcd.parquet"), &fcd),
+    ]);
     assert_eq!(r.status, 202, "{}", r.text());
     assert_eq!(r.json()["site"]["origin"], json!({"lat_deg": 49.0, "lon_deg": 8.0}));
     // A map site registered twice is a conflict.
@@ -245,21 +267,47 @@ fn opendrive_and_sumo_networks_bring_their_georeference_and_tracks_confirm_a_map
         let (dlon, dlat) = (p[0].as_f64().unwrap() - 8.4386, p[1].as_f64().unwrap() - 49.0116);
         assert!(dlon.abs() < 2.2e-4 && dlat.abs() < 1.5e-4, "{p}");
     }
-    let r = post("/v1/sites", &[("site_id", None, b"od-bad"), ("format", None, b"opendrive"), ("map", Some("x.xodr"), b"<OpenDRIVE><road")]);
+    let r =
+        post("/v1/sites", &[("site_id", None, b"od-bad"), ("format", None, b"opendrive"), ("map", Some("x.xodr"), b"<OpenDRIVE><road")]);
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("map")), "{}", r.text());
 
     // A SUMO network's <location> georeferences the tracks uploaded with it.
     let geo_net = opendrive_fixture("geo.net.xml");
-    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-geo"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("geo.net.xml"), &geo_net)]);
+    let r = post(
+        "/v1/sites",
+        &[
+            ("site_id", None, b"sumo-net-geo"),
+            ("format", None, b"sumo"),
+            ("fcd", Some("fcd.parquet"), &fcd),
+            ("net", Some("geo.net.xml"), &geo_net),
+        ],
+    );
     assert_eq!(r.status, 202, "{}", r.text());
     let own = r.json()["site"]["origin"].clone();
     assert!((own["lat_deg"].as_f64().unwrap() - 49.0098).abs() < 2e-5 && (own["lon_deg"].as_f64().unwrap() - 8.4359).abs() < 3e-5, "{own}");
     let local_net = opendrive_fixture("local.net.xml");
-    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-local"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("local.net.xml"), &local_net)]);
+    let r = post(
+        "/v1/sites",
+        &[
+            ("site_id", None, b"sumo-net-local"),
+            ("format", None, b"sumo"),
+            ("fcd", Some("fcd.parquet"), &fcd),
+            ("net", Some("local.net.xml"), &local_net),
+        ],
+    );
     assert_eq!(r.status, 202, "{}", r.text());
     assert!(r.json()["site"]["origin"].is_null(), "projParameter \"!\": no georeference");
-    let r = post("/v1/sites", &[("site_id", None, b"sumo-net-both"), ("format", None, b"sumo"), ("origin_lat_deg", None, b"49"), ("origin_lon_deg", None, b"8"),
-                                ("fcd", Some("fcd.parquet"), &fcd), ("net", Some("geo.net.xml"), &geo_net)]);
+    let r = post(
+        "/v1/sites",
+        &[
+            ("site_id", None, b"sumo-net-both"),
+            ("format", None, b"sumo"),
+            ("origin_lat_deg", None, b"49"),
+            ("origin_lon_deg", None, b"8"),
+            ("fcd", Some("fcd.parquet"), &fcd),
+            ("net", Some("geo.net.xml"), &geo_net),
+        ],
+    );
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (422, Some("net")), "{}", r.text());
 
     // Tracks added to the map site confirm the movements its flows use (N→S and W→E through,
@@ -317,7 +365,10 @@ fn a_map_site_with_sumo_tracks_is_evaluated_by_an_evaluate_job() {
     let (_dirs, server) = untrained_server();
     let post = |path: &str, parts: &[(&str, Option<&str>, &[u8])]| post_form(&server, path, parts);
     let map = opendrive_fixture("local.xodr");
-    assert_eq!(post("/v1/sites", &[("site_id", None, b"od"), ("format", None, b"opendrive"), ("map", Some("local.xodr"), &map)]).status, 201);
+    assert_eq!(
+        post("/v1/sites", &[("site_id", None, b"od"), ("format", None, b"opendrive"), ("map", Some("local.xodr"), &map)]).status,
+        201
+    );
     let r = post("/v1/sites/od/tracks", &[("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd)]);
     assert_eq!(r.status, 200, "{}", r.text());
     let refinement = r.json()["refinement"].clone();

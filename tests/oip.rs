@@ -93,8 +93,13 @@ fn health_and_metadata() {
     assert_eq!(server.get(&format!("/v2/models/site-{LANE_SITE}/ready")).json()["ready"], true);
     assert_eq!(server.get(&format!("/v2/models/site-{LANE_SITE}/versions/pooled/ready")).status, 200);
 
-    for path in ["/v2/models/nope", "/v2/models/site-nope", "/v2/models/nope/ready", "/v2/models/pooled/versions/2",
-        &format!("/v2/models/site-{LANE_SITE}/versions/nope")] {
+    for path in [
+        "/v2/models/nope",
+        "/v2/models/site-nope",
+        "/v2/models/nope/ready",
+        "/v2/models/pooled/versions/2",
+        &format!("/v2/models/site-{LANE_SITE}/versions/nope"),
+    ] {
         let r = server.get(path);
         assert_eq!(r.status, 404, "{path}: {}", r.text());
         assert!(!error_of(&r).is_empty());
@@ -130,7 +135,14 @@ fn infer_samples_what_v1_predict_samples() {
         .as_array()
         .unwrap()
         .iter()
-        .flat_map(|s| s["trajectory"].as_array().unwrap().iter().flat_map(|p| [p["x_m"].as_f64().unwrap(), p["y_m"].as_f64().unwrap()]).collect::<Vec<_>>())
+        .flat_map(|s| {
+            s["trajectory"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|p| [p["x_m"].as_f64().unwrap(), p["y_m"].as_f64().unwrap()])
+                .collect::<Vec<_>>()
+        })
         .collect();
     let oip_xy: Vec<f64> = traj["data"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert_eq!(v1_xy.len(), oip_xy.len());
@@ -184,7 +196,15 @@ fn bad_input_is_400_naming_the_field_and_unknown_models_404() {
         ("wrong datatype", with_input(0, "datatype", json!("INT64")), "inputs[0].datatype"),
         ("an unknown input", with_input(1, "name", json!("lidar")), "inputs[1].name"),
         ("a context tensor of 3 coordinates", with_input(1, "shape", json!([1, 20, 3])), "inputs[1].shape"),
-        ("states of more groups than named", { let mut b = with_input(3, "shape", json!([2, 1])); b["inputs"][3]["data"] = json!([["G"], ["r"]]); b }, "inputs[3].shape"),
+        (
+            "states of more groups than named",
+            {
+                let mut b = with_input(3, "shape", json!([2, 1]));
+                b["inputs"][3]["data"] = json!([["G"], ["r"]]);
+                b
+            },
+            "inputs[3].shape",
+        ),
         ("a signal state that is no string", with_input(3, "data", json!([[1]])), "inputs[3].data[0]"),
         ("a history too short", with_input(0, "shape", json!([1, 10, 2])), "inputs[0].data"),
         ("too many samples", json!({"parameters": {"samples": 65}, "inputs": base["inputs"]}), "parameters.samples"),
@@ -192,7 +212,11 @@ fn bad_input_is_400_naming_the_field_and_unknown_models_404() {
         ("an unknown parameter", json!({"parameters": {"temperature": 1}, "inputs": base["inputs"]}), "parameters"),
         ("no history", json!({"inputs": []}), "inputs"),
         ("an unknown output", json!({"inputs": base["inputs"], "outputs": [{"name": "mode_probs"}]}), "outputs[0].name"),
-        ("a future NLL without a future", json!({"inputs": base["inputs"], "outputs": [{"name": "observed_future_nll_nats"}]}), "outputs[0].name"),
+        (
+            "a future NLL without a future",
+            json!({"inputs": base["inputs"], "outputs": [{"name": "observed_future_nll_nats"}]}),
+            "outputs[0].name",
+        ),
         ("another site", json!({"parameters": {"site_id": "elsewhere"}, "inputs": base["inputs"]}), "parameters.site_id"),
     ];
     let mut short = base.clone();

@@ -13,9 +13,29 @@ fn committed_openapi_matches_the_generated_spec() {
         "openapi/openapi.json is stale: regenerate it with `cargo run --release -- openapi > openapi/openapi.json`"
     );
     let spec: serde_json::Value = serde_json::from_str(&generated).unwrap();
-    for path in ["/v1/predict", "/v1/sites", "/v1/sites/{id}", "/v1/sites/{id}/routing", "/v1/checkpoints", "/v1/checkpoints/{id}", "/v1/jobs", "/v1/jobs/{id}", "/v1/jobs/{id}/cancel", "/health", "/ready", "/metrics",
-        "/v2", "/v2/health/live", "/v2/health/ready", "/v2/models/{name}", "/v2/models/{name}/versions/{version}", "/v2/models/{name}/ready",
-        "/v2/models/{name}/versions/{version}/ready", "/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer"] {
+    for path in [
+        "/v1/predict",
+        "/v1/sites",
+        "/v1/sites/{id}",
+        "/v1/sites/{id}/routing",
+        "/v1/checkpoints",
+        "/v1/checkpoints/{id}",
+        "/v1/jobs",
+        "/v1/jobs/{id}",
+        "/v1/jobs/{id}/cancel",
+        "/health",
+        "/ready",
+        "/metrics",
+        "/v2",
+        "/v2/health/live",
+        "/v2/health/ready",
+        "/v2/models/{name}",
+        "/v2/models/{name}/versions/{version}",
+        "/v2/models/{name}/ready",
+        "/v2/models/{name}/versions/{version}/ready",
+        "/v2/models/{name}/infer",
+        "/v2/models/{name}/versions/{version}/infer",
+    ] {
         assert!(spec["paths"][path].is_object(), "{path} is missing from the spec");
     }
 }

@@ -4,8 +4,7 @@ use std::collections::{BTreeMap, HashSet};
 
 use phaseshift::data::partition::{PartitionSpec, Split, partition};
 use phaseshift::data::windows::{
-    BalancedPool, EVAL_HORIZON_STEPS, HISTORY_STEPS, Mixture, TRAIN_FUTURE_STEPS, Window,
-    count_eligible_windows, eligible_windows,
+    BalancedPool, EVAL_HORIZON_STEPS, HISTORY_STEPS, Mixture, TRAIN_FUTURE_STEPS, Window, count_eligible_windows, eligible_windows,
 };
 use phaseshift::data::{AgentClass, DT_S, Recording, Sample, Track};
 use proptest::prelude::*;
@@ -16,13 +15,7 @@ fn track(id: usize, start_step: i64, runs: &[(usize, usize)], class: AgentClass)
     let mut step = start_step;
     for &(len, gap) in runs {
         for _ in 0..len {
-            samples.push(Sample {
-                t_s: step as f64 * DT_S,
-                x_m: step as f64,
-                y_m: 0.0,
-                heading_rad: Some(0.0),
-                speed_mps: Some(10.0),
-            });
+            samples.push(Sample { t_s: step as f64 * DT_S, x_m: step as f64, y_m: 0.0, heading_rad: Some(0.0), speed_mps: Some(10.0) });
             step += 1;
         }
         step += gap as i64;
@@ -157,10 +150,7 @@ fn composition_sweep_mixtures_nest() {
     let draws: Vec<BTreeMap<String, Vec<Window>>> = sweep
         .iter()
         .map(|shares| {
-            let mix = Mixture {
-                budget: 2000,
-                shares: sites.iter().zip(shares).map(|(s, x)| (s.to_string(), *x)).collect(),
-            };
+            let mix = Mixture { budget: 2000, shares: sites.iter().zip(shares).map(|(s, x)| (s.to_string(), *x)).collect() };
             let drawn = mix.draw(&pools).unwrap();
             assert_eq!(drawn.iter().map(|(_, w)| w.len()).sum::<usize>(), 2000);
             drawn.into_iter().map(|(s, w)| (s.to_string(), w.to_vec())).collect()

@@ -53,7 +53,8 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
 
     // Both physics candidates are listed as checkpoints; before evidence the pooled model serves.
     let listed = server.get("/v1/checkpoints").json();
-    let physics: Vec<&str> = listed.as_array().unwrap().iter().filter(|c| c["regime"] == "physics").map(|c| c["id"].as_str().unwrap()).collect();
+    let physics: Vec<&str> =
+        listed.as_array().unwrap().iter().filter(|c| c["regime"] == "physics").map(|c| c["id"].as_str().unwrap()).collect();
     assert_eq!(physics, ["physics-cv", "physics-idm"], "{listed}");
     let routing = server.get(&format!("/v1/sites/{LANE_SITE}/routing")).json();
     for d in routing["decisions"].as_array().unwrap() {
@@ -63,7 +64,8 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
     }
 
     // Evaluate at 2 s: every routing candidate (pooled, physics-cv; no calibration, so no IDM).
-    let r = server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": LANE_SITE, "horizons_steps": [20], "max_windows": 16}}));
+    let r =
+        server.post("/v1/jobs", &json!({"kind": "evaluate", "params": {"site_id": LANE_SITE, "horizons_steps": [20], "max_windows": 16}}));
     assert_eq!(r.status, 202, "{}", r.text());
     let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
@@ -77,7 +79,10 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
     let nll = |e: &serde_json::Value| e["metrics"]["nll"].as_f64().unwrap();
     eprintln!(
         "validation at 2 s: nll pooled {:.3}, physics-cv {:.3}; minADE pooled {}, physics-cv {}",
-        nll(learned), nll(cv), learned["metrics"]["min_ade_m"], cv["metrics"]["min_ade_m"]
+        nll(learned),
+        nll(cv),
+        learned["metrics"]["min_ade_m"],
+        cv["metrics"]["min_ade_m"]
     );
     assert!(nll(cv) < nll(learned), "constant speed: CV must beat the learned model ({} vs {})", nll(cv), nll(learned));
 
@@ -87,7 +92,10 @@ fn a_physics_baseline_that_beats_the_learned_model_is_routed_and_served() {
     let d20 = decisions.iter().find(|d| d["horizon_steps"] == 20).unwrap();
     eprintln!("routing at 20 steps: {} ({})", d20["checkpoint_id"], d20["reason"]);
     assert_eq!(d20["checkpoint_id"], "physics-cv", "{d20}");
-    assert!(d20["reason"].as_str().unwrap().contains("the physics baseline physics-cv beats every learned candidate (best: pooled-lane"), "{d20}");
+    assert!(
+        d20["reason"].as_str().unwrap().contains("the physics baseline physics-cv beats every learned candidate (best: pooled-lane"),
+        "{d20}"
+    );
     let candidates = d20["candidates"].as_array().unwrap();
     assert_eq!(candidates.len(), 2, "{d20}");
     assert!(candidates.iter().all(|c| c["evidence_source"] == "evaluate_job" && c["objective_value"].as_f64().is_some()), "{d20}");

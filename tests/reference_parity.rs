@@ -11,8 +11,7 @@ use candle_core::{DType, Device, Tensor};
 use phaseshift::bench::perf::synthetic_track;
 use phaseshift::harmonize::{Pose, SceneTokens};
 use phaseshift::model::{
-    Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout,
-    save_checkpoint,
+    Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout, save_checkpoint,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,7 +28,9 @@ fn python() -> Option<String> {
             "PHASESHIFT_REQUIRE_REFERENCE is set but torch and safetensors do not import under {python}"
         );
         // Straight to the stream, past the test harness's capture, so that the skip shows.
-        let note = format!("\n*** SKIPPED: torch and safetensors do not import under {python}; install reference/requirements.txt or set PHASESHIFT_PYTHON ***\n");
+        let note = format!(
+            "\n*** SKIPPED: torch and safetensors do not import under {python}; install reference/requirements.txt or set PHASESHIFT_PYTHON ***\n"
+        );
         let _ = std::io::Write::write_all(&mut std::io::stderr(), note.as_bytes());
     }
     ok.then_some(python)
@@ -74,8 +75,7 @@ fn reference_mixtures_match_within_1e_4() {
     let dir = tempfile::tempdir().unwrap();
     let (model, base) = model(dir.path());
     let tracks: Vec<_> = (0..3).map(|i| synthetic_track(40, 10 + i)).collect();
-    let windows: Vec<Window> =
-        tracks.iter().map(|(tokens, poses)| Window { tokens: &tokens[..39], poses, valid: None }).collect();
+    let windows: Vec<Window> = tracks.iter().map(|(tokens, poses)| Window { tokens: &tokens[..39], poses, valid: None }).collect();
     let batch = Batch::new(&windows, &model.config, DType::F32, &Device::Cpu).unwrap();
     let mut inputs = HashMap::new();
     scene_fields("", &batch.scene, &mut inputs);

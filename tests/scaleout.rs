@@ -74,7 +74,18 @@ fn replica(services: &Services, id: &str, data: &Path, models: &Path) -> Server 
     let env: Vec<(&str, &str)> = env.iter().map(|(k, v)| (*k, v.as_str())).collect();
     let store = format!("s3://{}/registry", services.bucket);
     let lease = LEASE_S.to_string();
-    let args = ["--database-url", &services.database_url, "--object-store-url", &store, "--replica-id", id, "--job-lease-s", &lease, "--job-poll-ms", "200"];
+    let args = [
+        "--database-url",
+        &services.database_url,
+        "--object-store-url",
+        &store,
+        "--replica-id",
+        id,
+        "--job-lease-s",
+        &lease,
+        "--job-poll-ms",
+        "200",
+    ];
     Server::start_with_env(data, models, &args, &env)
 }
 

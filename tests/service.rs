@@ -191,8 +191,10 @@ fn register_induce_predict_beats_constant_velocity_and_batches() {
     });
     assert!(concurrent.len() >= 4, "{} of 6 concurrent answers", concurrent.len());
     let after = server.get("/metrics").text();
-    let batches = metric_sum(&after, "phaseshift_predict_batch_size_count", None) - metric_sum(&before, "phaseshift_predict_batch_size_count", None);
-    let singles = metric_sum(&after, "phaseshift_predict_batch_size_bucket", Some("1")) - metric_sum(&before, "phaseshift_predict_batch_size_bucket", Some("1"));
+    let batches =
+        metric_sum(&after, "phaseshift_predict_batch_size_count", None) - metric_sum(&before, "phaseshift_predict_batch_size_count", None);
+    let singles = metric_sum(&after, "phaseshift_predict_batch_size_bucket", Some("1"))
+        - metric_sum(&before, "phaseshift_predict_batch_size_bucket", Some("1"));
     assert!(batches > singles, "every batch had one request: {batches} batches, {singles} of size 1");
     for answer in &concurrent {
         let request = batch.iter().find(|r| r["seed"] == answer["seed"]).unwrap();

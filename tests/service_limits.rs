@@ -203,7 +203,10 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     }
 
     // The IDM calibration stores the site's posterior means with the diagnostics.
-    let r = server.post("/v1/jobs", &json!({"kind": "calibrate_idm", "params": {"site_id": "big", "windows": 20, "warmup_iterations": 300, "sample_iterations": 50}}));
+    let r = server.post(
+        "/v1/jobs",
+        &json!({"kind": "calibrate_idm", "params": {"site_id": "big", "windows": 20, "warmup_iterations": 300, "sample_iterations": 50}}),
+    );
     assert_eq!(r.status, 202, "{}", r.text());
     let job = server.wait_job(r.json()["id"].as_str().unwrap(), Duration::from_secs(300));
     assert_eq!(job["state"], "succeeded", "{job}");
@@ -222,7 +225,10 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     assert!(evaluation["metrics"]["nll"].as_f64().unwrap().is_finite(), "{evaluation}");
     let routing = server.get("/v1/sites/big/routing").json();
     let d20 = routing["decisions"].as_array().unwrap().iter().find(|d| d["horizon_steps"] == 20).unwrap();
-    assert!(d20["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == "physics-idm" && c["objective_value"].is_f64()), "{d20}");
+    assert!(
+        d20["candidates"].as_array().unwrap().iter().any(|c| c["checkpoint_id"] == "physics-idm" && c["objective_value"].is_f64()),
+        "{d20}"
+    );
     assert!(!d20["reason"].as_str().unwrap().contains("physics-idm is no candidate"), "{d20}");
 
     // A running fine-tune stops at its next update when cancelled, leaving nothing behind.
@@ -282,7 +288,12 @@ fn a_sumo_upload_registers_a_site_and_bad_uploads_name_the_part() {
         let (ct, body) = common::multipart(parts);
         server.request("POST", "/v1/sites", &[("content-type", &ct), ("authorization", &key)], Some(&body))
     };
-    let r = post(&[("site_id", None, b"sumo-small"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd), ("tls", Some("tls.xml"), &tls)]);
+    let r = post(&[
+        ("site_id", None, b"sumo-small"),
+        ("format", None, b"sumo"),
+        ("fcd", Some("fcd.parquet"), &fcd),
+        ("tls", Some("tls.xml"), &tls),
+    ]);
     assert_eq!(r.status, 202, "{}", r.text());
     let answer = r.json();
     assert_eq!(answer["site"]["status"], "inducing");

@@ -161,7 +161,9 @@ const PROCESSED: &str = "j2735/sample.processed-spat.json";
 fn ode_spat_sample_gives_its_six_groups_at_the_dsecond_instant() {
     let import = read_signals(fixture(ODE), SignalFormat::J2735Spat, None).unwrap();
     assert_eq!(ids(&import), ["1", "2", "4", "5", "6", "8"]);
-    for (id, state) in [("1", "stop-And-Remain"), ("2", "protected-Movement-Allowed"), ("4", "stop-And-Remain"), ("6", "protected-Movement-Allowed")] {
+    for (id, state) in
+        [("1", "stop-And-Remain"), ("2", "protected-Movement-Allowed"), ("4", "stop-And-Remain"), ("6", "protected-Movement-Allowed")]
+    {
         assert_eq!(changes(group(&import, id)), [(0.0, state)], "{id}");
     }
     // odeReceivedAt 2022-10-18T23:02:53.824251Z, moy null, timeStamp 35176 ms → 23:02:35.176Z:
@@ -187,8 +189,7 @@ fn two_ode_messages() -> (Value, Value) {
     let mut second = first.clone();
     let state = second.pointer_mut("/payload/data/intersectionStateList/intersectionStatelist/0").unwrap();
     state["timeStamp"] = 36_176.into();
-    state["states"]["movementList"][0]["state_time_speed"]["movementEventList"][0]["eventState"] =
-        "PROTECTED_CLEARANCE".into();
+    state["states"]["movementList"][0]["state_time_speed"]["movementEventList"][0]["eventState"] = "PROTECTED_CLEARANCE".into();
     (first, second)
 }
 
@@ -199,11 +200,7 @@ fn spat_streams_as_json_lines_or_an_array_give_the_changes() {
     let array = Value::Array(vec![second.clone(), first.clone()]).to_string();
     for (what, text) in [("lines", lines), ("array", array)] {
         let import = spat_from_slice(what, text.as_bytes(), Epoch::FirstEvent).unwrap();
-        assert_eq!(
-            changes(group(&import, "2")),
-            [(0.0, "protected-Movement-Allowed"), (1.0, "protected-clearance")],
-            "{what}"
-        );
+        assert_eq!(changes(group(&import, "2")), [(0.0, "protected-Movement-Allowed"), (1.0, "protected-clearance")], "{what}");
         assert_eq!(changes(group(&import, "4")), [(0.0, "stop-And-Remain")], "{what}");
     }
 }
@@ -211,8 +208,8 @@ fn spat_streams_as_json_lines_or_an_array_give_the_changes() {
 #[test]
 fn spat_unknown_enumeration_names_file_message_and_json_path() {
     let (first, mut second) = two_ode_messages();
-    second["payload"]["data"]["intersectionStateList"]["intersectionStatelist"][0]["states"]["movementList"][3]
-        ["state_time_speed"]["movementEventList"][0]["eventState"] = "GREEN_ISH".into();
+    second["payload"]["data"]["intersectionStateList"]["intersectionStatelist"][0]["states"]["movementList"][3]["state_time_speed"]["movementEventList"]
+        [0]["eventState"] = "GREEN_ISH".into();
     let text = format!("{first}\n{second}\n");
     let (at, message) = invalid(spat_from_slice("spat.jsonl", text.as_bytes(), Epoch::FirstEvent).unwrap_err());
     assert_eq!(at, Location::file_row("spat.jsonl", 1));
@@ -264,7 +261,12 @@ fn taf_bw_signal_csv_gives_changes_with_j2735_names() {
     assert_eq!(changes(group(&import, "3")), [(0.0, "dark")]);
     assert_eq!(
         changes(group(&import, "13")),
-        [(0.0, "stop-And-Remain"), (63.8, "permissive-Movement-Allowed"), (82.8, "stop-And-Remain"), (148.8, "permissive-Movement-Allowed")]
+        [
+            (0.0, "stop-And-Remain"),
+            (63.8, "permissive-Movement-Allowed"),
+            (82.8, "stop-And-Remain"),
+            (148.8, "permissive-Movement-Allowed")
+        ]
     );
     let m = &import.mapping;
     assert_eq!(m.canonical("1", "pre-Movement"), CanonicalSignal::Red);
@@ -309,12 +311,15 @@ fn a_site_registered_with_atspm_or_spat_signals_stores_those_groups() {
         let (ct, body) = multipart(parts);
         server.request("POST", "/v1/sites", &[("content-type", &ct), ("authorization", &key)], Some(&body))
     };
-    let stored = |site: &str| {
-        phaseshift::data::json::from_json_file(data.path().join(format!("recordings/{site}.json"))).unwrap()
-    };
+    let stored = |site: &str| phaseshift::data::json::from_json_file(data.path().join(format!("recordings/{site}.json"))).unwrap();
 
-    let r = post(&[("site_id", None, b"atspm-site"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-        ("signals", Some("events.parquet"), &atspm), ("signals_format", None, b"atspm")]);
+    let r = post(&[
+        ("site_id", None, b"atspm-site"),
+        ("format", None, b"sumo"),
+        ("fcd", Some("fcd.parquet"), &fcd),
+        ("signals", Some("events.parquet"), &atspm),
+        ("signals_format", None, b"atspm"),
+    ]);
     assert_eq!(r.status, 202, "{}", r.text());
     let recording = stored("atspm-site");
     let groups: Vec<&str> = recording.signals.iter().map(|l| l.group_id.as_str()).collect();
@@ -322,8 +327,14 @@ fn a_site_registered_with_atspm_or_spat_signals_stores_those_groups() {
     assert!(!recording.tracks.is_empty());
     assert_eq!(recording.signal_at("phase-2", 100.0), CanonicalSignal::ProtectedGreen);
 
-    let r = post(&[("site_id", None, b"spat-site"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-        ("signals", Some("spat.json"), &spat), ("signals_format", None, b"j2735_spat"), ("signals_epoch", None, b"2022-10-18T23:02:30Z")]);
+    let r = post(&[
+        ("site_id", None, b"spat-site"),
+        ("format", None, b"sumo"),
+        ("fcd", Some("fcd.parquet"), &fcd),
+        ("signals", Some("spat.json"), &spat),
+        ("signals_format", None, b"j2735_spat"),
+        ("signals_epoch", None, b"2022-10-18T23:02:30Z"),
+    ]);
     assert_eq!(r.status, 202, "{}", r.text());
     let recording = stored("spat-site");
     let groups: Vec<&str> = recording.signals.iter().map(|l| l.group_id.as_str()).collect();
@@ -333,16 +344,61 @@ fn a_site_registered_with_atspm_or_spat_signals_stores_those_groups() {
 
     let bad_spat = String::from_utf8(spat.clone()).unwrap().replacen("\"STOP_AND_REMAIN\"", "\"GREEN_ISH\"", 1);
     let bad = [
-        (post(&[("site_id", None, b"b1"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-            ("signals", Some("spat.json"), bad_spat.as_bytes()), ("signals_format", None, b"j2735_spat")]), "signals", "GREEN_ISH"),
-        (post(&[("site_id", None, b"b2"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-            ("signals", Some("spat.json"), &spat), ("signals_format", None, b"ntcip")]), "signals_format", "ntcip"),
-        (post(&[("site_id", None, b"b3"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-            ("signals", Some("spat.json"), &spat)]), "signals_format", "missing"),
-        (post(&[("site_id", None, b"b4"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-            ("signals", Some("spat.json"), &spat), ("signals_format", None, b"j2735_spat"), ("signals_epoch", None, b"noon")]), "signals_epoch", "noon"),
-        (post(&[("site_id", None, b"b5"), ("format", None, b"sumo"), ("fcd", Some("fcd.parquet"), &fcd),
-            ("signals", Some("events.csv"), b"when,what\n1,2\n"), ("signals_format", None, b"atspm")]), "signals", "missing column"),
+        (
+            post(&[
+                ("site_id", None, b"b1"),
+                ("format", None, b"sumo"),
+                ("fcd", Some("fcd.parquet"), &fcd),
+                ("signals", Some("spat.json"), bad_spat.as_bytes()),
+                ("signals_format", None, b"j2735_spat"),
+            ]),
+            "signals",
+            "GREEN_ISH",
+        ),
+        (
+            post(&[
+                ("site_id", None, b"b2"),
+                ("format", None, b"sumo"),
+                ("fcd", Some("fcd.parquet"), &fcd),
+                ("signals", Some("spat.json"), &spat),
+                ("signals_format", None, b"ntcip"),
+            ]),
+            "signals_format",
+            "ntcip",
+        ),
+        (
+            post(&[
+                ("site_id", None, b"b3"),
+                ("format", None, b"sumo"),
+                ("fcd", Some("fcd.parquet"), &fcd),
+                ("signals", Some("spat.json"), &spat),
+            ]),
+            "signals_format",
+            "missing",
+        ),
+        (
+            post(&[
+                ("site_id", None, b"b4"),
+                ("format", None, b"sumo"),
+                ("fcd", Some("fcd.parquet"), &fcd),
+                ("signals", Some("spat.json"), &spat),
+                ("signals_format", None, b"j2735_spat"),
+                ("signals_epoch", None, b"noon"),
+            ]),
+            "signals_epoch",
+            "noon",
+        ),
+        (
+            post(&[
+                ("site_id", None, b"b5"),
+                ("format", None, b"sumo"),
+                ("fcd", Some("fcd.parquet"), &fcd),
+                ("signals", Some("events.csv"), b"when,what\n1,2\n"),
+                ("signals_format", None, b"atspm"),
+            ]),
+            "signals",
+            "missing column",
+        ),
     ];
     for (r, field, needle) in bad {
         assert_eq!(r.status, 422, "{}", r.text());

@@ -68,11 +68,7 @@ fn chongqing_cross() -> (Vec<MapMovement>, Vec<MapStopLine>) {
         m("E-W", "E", "W", 1, vec![[40.0, 2.0], [-40.0, 2.0]]),
         m("W-E", "W", "E", 1, vec![[-40.0, -2.0], [40.0, -2.0]]),
     ];
-    let line = |a: [f64; 2], b: [f64; 2], ms: Vec<usize>, g: &str| MapStopLine {
-        segment: [a, b],
-        movements: ms,
-        signal_group: g.into(),
-    };
+    let line = |a: [f64; 2], b: [f64; 2], ms: Vec<usize>, g: &str| MapStopLine { segment: [a, b], movements: ms, signal_group: g.into() };
     let stops = vec![
         line([-4.0, 10.0], [0.0, 10.0], vec![0, 1], "Vehicle Traffic light 1"),
         line([0.0, -10.0], [4.0, -10.0], vec![2, 3], "Vehicle Traffic light 3"),

@@ -39,9 +39,9 @@ use crate::geometry::SiteGeometry;
 use crate::harmonize::map::SceneMap;
 use crate::harmonize::{HarmonizeConfig, Harmonizer};
 
+use super::Scene;
 use super::idm::{self, IdmParams};
 use super::mcmc::{self, SamplerConfig};
-use super::Scene;
 
 /// A log-normal prior: the parameter's median and the standard deviation of its logarithm.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -130,10 +130,7 @@ impl CalibrationConfig {
         if self.observation_stride_steps > self.horizon_steps {
             return Err(CalibrationError::Config {
                 field: "observation_stride_steps",
-                message: format!(
-                    "must not exceed horizon_steps ({} > {})",
-                    self.observation_stride_steps, self.horizon_steps
-                ),
+                message: format!("must not exceed horizon_steps ({} > {})", self.observation_stride_steps, self.horizon_steps),
             });
         }
         Ok(())
@@ -219,21 +216,13 @@ struct Observed {
 }
 
 /// Calibrates IDM on `train` (the training split of one site) over `geometry`.
-pub fn calibrate(
-    train: &Recording,
-    geometry: &SiteGeometry,
-    config: &CalibrationConfig,
-) -> Result<Calibration, CalibrationError> {
+pub fn calibrate(train: &Recording, geometry: &SiteGeometry, config: &CalibrationConfig) -> Result<Calibration, CalibrationError> {
     config.validate()?;
     let observed = training_windows(train, geometry, config)?;
     let observations: usize = observed.iter().map(|o| o.arc_m.len()).sum();
 
     let log_density = |theta: &[f64; DIM]| -> f64 {
-        let prior: f64 = theta
-            .iter()
-            .zip(&PRIORS)
-            .map(|(t, p)| -0.5 * ((t - p.median.ln()) / p.log_sd).powi(2))
-            .sum();
+        let prior: f64 = theta.iter().zip(&PRIORS).map(|(t, p)| -0.5 * ((t - p.median.ln()) / p.log_sd).powi(2)).sum();
         let params = IdmParams::from_array(std::array::from_fn(|d| theta[d].exp()));
         let sigma = theta[DIM - 1].exp();
         let sse = squared_error(&observed, &params, config);
@@ -249,18 +238,12 @@ pub fn calibrate(
     let chains = mcmc::sample(
         &log_density,
         &init,
-        SamplerConfig {
-            chains: config.chains,
-            warmup: config.warmup_iterations,
-            samples: config.sample_iterations,
-            seed: config.seed,
-        },
+        SamplerConfig { chains: config.chains, warmup: config.warmup_iterations, samples: config.sample_iterations, seed: config.seed },
     );
 
     let parameters: Vec<ParamSummary> = (0..DIM)
         .map(|d| {
-            let natural: Vec<Vec<f64>> =
-                chains.coordinate(d).into_iter().map(|c| c.into_iter().map(f64::exp).collect()).collect();
+            let natural: Vec<Vec<f64>> = chains.coordinate(d).into_iter().map(|c| c.into_iter().map(f64::exp).collect()).collect();
             summarise(PRIORS[d].name, &natural)
         })
         .collect();
@@ -283,11 +266,7 @@ pub fn calibrate(
 }
 
 /// The seeded subsample of training windows with their observed arc positions.
-fn training_windows(
-    train: &Recording,
-    geometry: &SiteGeometry,
-    config: &CalibrationConfig,
-) -> Result<Vec<Observed>, CalibrationError> {
+fn training_windows(train: &Recording, geometry: &SiteGeometry, config: &CalibrationConfig) -> Result<Vec<Observed>, CalibrationError> {
     let harmonize = HarmonizeConfig::default();
     let map = SceneMap::from_geometry(geometry, harmonize.map_radius_m);
     let harmonizer = Harmonizer::new(train, &map, harmonize);
@@ -298,8 +277,7 @@ fn training_windows(
         .iter()
         .filter_map(|w| {
             let (track, anchor) = (w.track as usize, w.anchor as usize);
-            let scene =
-                Scene::with_context_steps(train, geometry, &harmonizer, track, anchor, config.horizon_steps).ok()?;
+            let scene = Scene::with_context_steps(train, geometry, &harmonizer, track, anchor, config.horizon_steps).ok()?;
             let samples = &train.tracks[track].samples;
             let arc_m = (1..=config.horizon_steps / stride)
                 .map(|j| {
@@ -354,4 +332,3 @@ fn summarise(name: &str, chains: &[Vec<f64>]) -> ParamSummary {
         ess: mcmc::effective_sample_size(chains),
     }
 }
-

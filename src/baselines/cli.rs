@@ -79,12 +79,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     let started = Instant::now();
     let geometry = induce(&parts.get(Split::Geometry).recording, &InduceConfig::default());
     let geometry_s = started.elapsed().as_secs_f64();
-    let config = CalibrationConfig {
-        seed,
-        warmup_iterations: warmup,
-        sample_iterations: samples,
-        ..CalibrationConfig::default()
-    };
+    let config = CalibrationConfig { seed, warmup_iterations: warmup, sample_iterations: samples, ..CalibrationConfig::default() };
     let started = Instant::now();
     let calibration = calibrate(&parts.get(Split::Train).recording, &geometry, &config)?;
     let calibrate_s = started.elapsed().as_secs_f64();
@@ -100,13 +95,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
 
 /// ADE and FDE of CV and the calibrated IDM on the first `scenarios` test windows (seeded
 /// balanced order) that give a scene, at every evaluation horizon.
-fn score(
-    test: &Recording,
-    geometry: &SiteGeometry,
-    calibration: &Calibration,
-    seed: u64,
-    scenarios: usize,
-) -> Vec<Score> {
+fn score(test: &Recording, geometry: &SiteGeometry, calibration: &Calibration, seed: u64, scenarios: usize) -> Vec<Score> {
     if scenarios == 0 {
         return Vec::new();
     }
@@ -123,27 +112,18 @@ fn score(
             .filter_map(|w| Scene::new(test, geometry, &harmonizer, w.track as usize, w.anchor as usize).ok())
             .take(scenarios)
             .collect();
-        let methods: [(&'static str, &dyn Fn(&Scene) -> Vec<crate::harmonize::Pose>); 2] = [
-            ("cv", &|s| cv::predict(s, horizon)),
-            ("idm", &|s| idm::predict(s, &calibration.posterior_mean, horizon)),
-        ];
+        let methods: [(&'static str, &dyn Fn(&Scene) -> Vec<crate::harmonize::Pose>); 2] =
+            [("cv", &|s| cv::predict(s, horizon)), ("idm", &|s| idm::predict(s, &calibration.posterior_mean, horizon))];
         for (method, predict) in methods {
             let (mut ade, mut fde) = (0.0, 0.0);
             for scene in &scenes {
                 let truth = &test.tracks[scene.track].samples[scene.anchor + 1..=scene.anchor + horizon];
-                let errors: Vec<f64> =
-                    predict(scene).iter().zip(truth).map(|(p, s)| (p.x_m - s.x_m).hypot(p.y_m - s.y_m)).collect();
+                let errors: Vec<f64> = predict(scene).iter().zip(truth).map(|(p, s)| (p.x_m - s.x_m).hypot(p.y_m - s.y_m)).collect();
                 ade += errors.iter().sum::<f64>() / errors.len() as f64;
                 fde += errors.last().copied().unwrap_or(0.0);
             }
             let n = scenes.len().max(1) as f64;
-            out.push(Score {
-                method,
-                horizon_s: horizon as f64 * DT_S,
-                scenarios: scenes.len(),
-                ade_m: ade / n,
-                fde_m: fde / n,
-            });
+            out.push(Score { method, horizon_s: horizon as f64 * DT_S, scenarios: scenes.len(), ade_m: ade / n, fde_m: fde / n });
         }
     }
     out
@@ -154,8 +134,15 @@ fn to_markdown(report: &Report) -> String {
     let d = &c.diagnostics;
     let mut s = format!(
         "site {}: {} windows, {} residuals, {} chains × ({} warm-up + {} kept); load {:.1} s, geometry {:.1} s, calibration {:.1} s\n\n",
-        c.site_id, d.windows, d.observations, d.chains, d.warmup_iterations, d.sample_iterations,
-        report.load_s, report.geometry_s, report.calibrate_s
+        c.site_id,
+        d.windows,
+        d.observations,
+        d.chains,
+        d.warmup_iterations,
+        d.sample_iterations,
+        report.load_s,
+        report.geometry_s,
+        report.calibrate_s
     );
     s += "| parameter | mean | sd | 5 % | 50 % | 95 % | split R-hat | ESS |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n";
     for p in &d.parameters {
@@ -166,8 +153,7 @@ fn to_markdown(report: &Report) -> String {
     }
     let rates: Vec<String> = d.acceptance_rate.iter().map(|a| format!("{a:.3}")).collect();
     s += &format!("\nacceptance rate per chain: {}\n", rates.join(", "));
-    let unconverged: Vec<&str> =
-        d.parameters.iter().filter(|p| p.r_hat > R_HAT_WARNING).map(|p| p.name.as_str()).collect();
+    let unconverged: Vec<&str> = d.parameters.iter().filter(|p| p.r_hat > R_HAT_WARNING).map(|p| p.name.as_str()).collect();
     if !unconverged.is_empty() {
         s += &format!(
             "\nwarning: split R-hat above {R_HAT_WARNING} for {}: the chains disagree; rerun with a longer --warmup and --samples\n",

@@ -30,7 +30,5 @@ pub fn fit(scene: &Scene) -> (f64, f64) {
 /// The ego's poses at the `horizon_steps` steps after the anchor.
 pub fn predict(scene: &Scene, horizon_steps: usize) -> Vec<Pose> {
     let (speed_mps, accel_mps2) = fit(scene);
-    scene.poses_along(
-        (1..=horizon_steps).map(|k| scene.start_s_m + travel(speed_mps, accel_mps2, k as f64 * DT_S).0),
-    )
+    scene.poses_along((1..=horizon_steps).map(|k| scene.start_s_m + travel(speed_mps, accel_mps2, k as f64 * DT_S).0))
 }

@@ -111,9 +111,7 @@ pub fn acceleration(params: &IdmParams, speed_mps: f64, leader: Option<Leader>) 
     let interaction = leader.map_or(0.0, |l| {
         let approach_mps = speed_mps - l.speed_mps;
         let desired_m = params.s0_m
-            + (speed_mps * params.t_headway_s
-                + speed_mps * approach_mps / (2.0 * (params.a_mps2 * params.b_mps2).sqrt()))
-            .max(0.0);
+            + (speed_mps * params.t_headway_s + speed_mps * approach_mps / (2.0 * (params.a_mps2 * params.b_mps2).sqrt())).max(0.0);
         (desired_m / l.gap_m.max(MIN_GAP_M)).powi(2)
     });
     (params.a_mps2 * (free - interaction)).max(-MAX_DECELERATION_MPS2)

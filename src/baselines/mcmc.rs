@@ -79,7 +79,12 @@ struct Chain<const D: usize> {
 }
 
 impl<const D: usize> Chain<D> {
-    fn new(log_density: &(dyn Fn(&[f64; D]) -> f64 + Sync), init: &(dyn Fn(&mut ChaCha8Rng) -> [f64; D] + Sync), seed: u64, stream: u64) -> Self {
+    fn new(
+        log_density: &(dyn Fn(&[f64; D]) -> f64 + Sync),
+        init: &(dyn Fn(&mut ChaCha8Rng) -> [f64; D] + Sync),
+        seed: u64,
+        stream: u64,
+    ) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(stream);
         let (x, logp) = (0..INIT_CANDIDATES)
@@ -102,9 +107,7 @@ impl<const D: usize> Chain<D> {
         for _ in 0..iterations {
             let z: [f64; D] = std::array::from_fn(|_| StandardNormal.sample(&mut self.rng));
             let scale = self.log_scale.exp();
-            let proposal: [f64; D] = std::array::from_fn(|r| {
-                self.x[r] + scale * (0..=r).map(|k| self.chol[r][k] * z[k]).sum::<f64>()
-            });
+            let proposal: [f64; D] = std::array::from_fn(|r| self.x[r] + scale * (0..=r).map(|k| self.chol[r][k] * z[k]).sum::<f64>());
             let logq = log_density(&proposal);
             let u: f64 = rand::Rng::random(&mut self.rng);
             let accept_prob = if logq.is_finite() { (logq - self.logp).min(0.0).exp() } else { 0.0 };
@@ -153,10 +156,8 @@ pub(crate) fn sample<const D: usize>(
     init: &(dyn Fn(&mut ChaCha8Rng) -> [f64; D] + Sync),
     config: SamplerConfig,
 ) -> Chains<D> {
-    let mut chains: Vec<Chain<D>> = (0..config.chains)
-        .into_par_iter()
-        .map(|c| Chain::new(log_density, init, config.seed, c as u64))
-        .collect();
+    let mut chains: Vec<Chain<D>> =
+        (0..config.chains).into_par_iter().map(|c| Chain::new(log_density, init, config.seed, c as u64)).collect();
     for stage in 0..WARMUP_STAGES {
         let iterations = config.warmup * (stage + 1) / WARMUP_STAGES - config.warmup * stage / WARMUP_STAGES;
         chains.par_iter_mut().for_each(|c| c.advance(log_density, iterations, true));
@@ -271,11 +272,7 @@ pub(crate) fn effective_sample_size(chains: &[Vec<f64>]) -> f64 {
     let means: Vec<f64> = halves.iter().map(|c| mean(c)).collect();
     // Mean over chains of the biased autocovariance at `lag`.
     let autocov = |lag: usize| -> f64 {
-        halves
-            .iter()
-            .zip(&means)
-            .map(|(c, mu)| (0..n - lag).map(|i| (c[i] - mu) * (c[i + lag] - mu)).sum::<f64>() / n as f64)
-            .sum::<f64>()
+        halves.iter().zip(&means).map(|(c, mu)| (0..n - lag).map(|i| (c[i] - mu) * (c[i + lag] - mu)).sum::<f64>() / n as f64).sum::<f64>()
             / m as f64
     };
     let rho = |lag: usize| 1.0 - (w - autocov(lag)) / var_plus;
@@ -310,7 +307,10 @@ mod tests {
             -0.5 * (a * a * s1 * s1 - 2.0 * a * b * r * s0 * s1 + b * b * s0 * s0) / det
         };
         let init = |rng: &mut ChaCha8Rng| -> [f64; 2] {
-            std::array::from_fn(|_| { let z: f64 = StandardNormal.sample(rng); 4.0 * z })
+            std::array::from_fn(|_| {
+                let z: f64 = StandardNormal.sample(rng);
+                4.0 * z
+            })
         };
         let config = SamplerConfig { chains: 4, warmup: 2000, samples: 4000, seed: 3 };
         let chains = sample(&log_density, &init, config);
@@ -334,13 +334,11 @@ mod tests {
     #[test]
     fn diagnostics_flag_disagreeing_chains_and_count_independent_draws() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let iid: Vec<Vec<f64>> =
-            (0..4).map(|_| (0..1000).map(|_| StandardNormal.sample(&mut rng)).collect()).collect();
+        let iid: Vec<Vec<f64>> = (0..4).map(|_| (0..1000).map(|_| StandardNormal.sample(&mut rng)).collect()).collect();
         let ess = effective_sample_size(&iid);
         assert!((3000.0..5500.0).contains(&ess), "iid ess {ess}");
         assert!(split_r_hat(&iid) < 1.01);
-        let shifted: Vec<Vec<f64>> =
-            iid.iter().enumerate().map(|(c, xs)| xs.iter().map(|x| x + c as f64).collect()).collect();
+        let shifted: Vec<Vec<f64>> = iid.iter().enumerate().map(|(c, xs)| xs.iter().map(|x| x + c as f64).collect()).collect();
         assert!(split_r_hat(&shifted) > 1.5, "chains centred apart must not pass");
     }
 }

@@ -271,17 +271,10 @@ impl Scene {
         context_steps: usize,
         straight_fallback: bool,
     ) -> Result<Scene, SceneError> {
-        let ego = recording
-            .tracks
-            .get(track)
-            .ok_or(SceneError::TrackOutOfRange { track, tracks: recording.tracks.len() })?;
+        let ego = recording.tracks.get(track).ok_or(SceneError::TrackOutOfRange { track, tracks: recording.tracks.len() })?;
         let samples = &ego.samples;
         if anchor + 1 < HISTORY_STEPS || anchor >= samples.len() {
-            return Err(SceneError::AnchorOutOfRange {
-                track_id: ego.id.clone(),
-                anchor,
-                samples: samples.len(),
-            });
+            return Err(SceneError::AnchorOutOfRange { track_id: ego.id.clone(), anchor, samples: samples.len() });
         }
         let first = anchor + 1 - HISTORY_STEPS;
         if samples[anchor].step() - samples[first].step() != (HISTORY_STEPS - 1) as i64 {
@@ -289,9 +282,7 @@ impl Scene {
         }
         let history = (first..=anchor)
             .map(|i| {
-                let pose = harmonizer
-                    .pose(track, i)
-                    .ok_or_else(|| SceneError::NoHeading { track_id: ego.id.clone(), sample: i })?;
+                let pose = harmonizer.pose(track, i).ok_or_else(|| SceneError::NoHeading { track_id: ego.id.clone(), sample: i })?;
                 Ok(EgoState { t_s: samples[i].t_s, pose, speed_mps: speed_mps(samples, i).unwrap_or(0.0) })
             })
             .collect::<Result<Vec<_>, SceneError>>()?;
@@ -324,8 +315,7 @@ impl Scene {
 
         let (neighbor_offsets, neighbors) = replayed_vehicles(recording, track, anchor_step, context_steps);
         let origin = history.last().expect("a history").pose;
-        let neighbor_offsets_m =
-            neighbors.iter().map(|n| [(n.x_m - origin.x_m) as f32, (n.y_m - origin.y_m) as f32]).collect();
+        let neighbor_offsets_m = neighbors.iter().map(|n| [(n.x_m - origin.x_m) as f32, (n.y_m - origin.y_m) as f32]).collect();
         Ok(Scene {
             track,
             anchor,
@@ -458,12 +448,7 @@ fn stop_line_arc_m(lane: &Lane, segment: [P; 2]) -> f64 {
 
 /// The vehicles (not pedestrians, not the ego) logged at each step `anchor_step + k`,
 /// `k` in `0..=context_steps`, as per-step offsets into one flat list.
-fn replayed_vehicles(
-    recording: &Recording,
-    ego: usize,
-    anchor_step: i64,
-    context_steps: usize,
-) -> (Vec<usize>, Vec<Neighbor>) {
+fn replayed_vehicles(recording: &Recording, ego: usize, anchor_step: i64, context_steps: usize) -> (Vec<usize>, Vec<Neighbor>) {
     let last_step = anchor_step + context_steps as i64;
     let mut by_step: Vec<Vec<Neighbor>> = vec![Vec::new(); context_steps + 1];
     for (ti, track) in recording.tracks.iter().enumerate() {
@@ -512,11 +497,7 @@ pub(crate) fn travel(speed_mps: f64, accel_mps2: f64, t_s: f64) -> (f64, f64) {
     }
     // The speed crosses zero at t0 inside the interval.
     let t0 = -speed_mps / accel_mps2;
-    if speed_mps > 0.0 {
-        (0.5 * speed_mps * t0, 0.0)
-    } else {
-        (0.5 * end * (t_s - t0), end)
-    }
+    if speed_mps > 0.0 { (0.5 * speed_mps * t0, 0.0) } else { (0.5 * end * (t_s - t0), end) }
 }
 
 #[cfg(test)]

@@ -167,9 +167,7 @@ fn lateral_sd_m(steps: &[[f64; 2]], horizon_steps: usize) -> Vec<f64> {
     let m = steps.len() as f64;
     let mean = steps.iter().map(|d| d[1]).sum::<f64>() / m;
     let var = steps.iter().map(|d| (d[1] - mean).powi(2)).sum::<f64>() / (m - 1.0).max(1.0);
-    (1..=horizon_steps)
-        .map(|k| (var + acceleration_variance_m2(LATERAL_ACCELERATION_SD_MPS2, k)).sqrt().max(MIN_STEP_SD_M))
-        .collect()
+    (1..=horizon_steps).map(|k| (var + acceleration_variance_m2(LATERAL_ACCELERATION_SD_MPS2, k)).sqrt().max(MIN_STEP_SD_M)).collect()
 }
 
 /// σ_long,k for k = 1..=H under the constant-acceleration fit (see the module documentation).
@@ -177,8 +175,7 @@ pub fn constant_acceleration_sd_m(scene: &Scene, horizon_steps: usize) -> Vec<f6
     let (speed_mps, accel_mps2) = cv::fit(scene);
     let t_anchor = scene.current().t_s;
     let steps = history_steps(scene);
-    let taus: Vec<f64> =
-        scene.history.windows(2).map(|w| 0.5 * (w[0].t_s + w[1].t_s) - t_anchor).collect();
+    let taus: Vec<f64> = scene.history.windows(2).map(|w| 0.5 * (w[0].t_s + w[1].t_s) - t_anchor).collect();
     let m = steps.len() as f64;
     let sse: f64 = steps.iter().zip(&taus).map(|(d, tau)| (d[0] - DT_S * (speed_mps + accel_mps2 * tau)).powi(2)).sum();
     let var_r = sse / (m - 2.0).max(1.0);
@@ -194,13 +191,7 @@ pub fn constant_acceleration_sd_m(scene: &Scene, horizon_steps: usize) -> Vec<f6
 }
 
 /// Draws `samples` futures of `scene` over `horizon_steps` under `model`.
-pub fn sample<R: Rng>(
-    scene: &Scene,
-    model: PhysicsModel<'_>,
-    horizon_steps: usize,
-    samples: usize,
-    rng: &mut R,
-) -> SampledRollout {
+pub fn sample<R: Rng>(scene: &Scene, model: PhysicsModel<'_>, horizon_steps: usize, samples: usize, rng: &mut R) -> SampledRollout {
     let lateral = lateral_sd_m(&history_steps(scene), horizon_steps);
     let mut out = SampledRollout { trajectories: Vec::new(), steps: Vec::new(), log_likelihood: Vec::new() };
     let mut arc = Vec::with_capacity(horizon_steps);
@@ -228,13 +219,7 @@ pub fn sample<R: Rng>(
 }
 
 /// One sample along the lane arcs `arc` with the given sds: (poses, step densities, log-lik).
-fn walk<R: Rng>(
-    scene: &Scene,
-    arc: &[f64],
-    long_sd_m: &[f64],
-    lateral_sd_m: &[f64],
-    rng: &mut R,
-) -> (Vec<Pose>, Vec<StepGaussian>, f64) {
+fn walk<R: Rng>(scene: &Scene, arc: &[f64], long_sd_m: &[f64], lateral_sd_m: &[f64], rng: &mut R) -> (Vec<Pose>, Vec<StepGaussian>, f64) {
     let mut prev = scene.current().pose;
     let mut prev_lane = scene.lane.pose_at(scene.start_s_m);
     let (mut poses, mut steps, mut ll) = (Vec::with_capacity(arc.len()), Vec::with_capacity(arc.len()), 0.0);

@@ -17,34 +17,17 @@ use crate::harmonize::map::SceneMap;
 const CAR_HALF_M: f64 = 2.5;
 
 fn movement(id: &str, polyline: Vec<P>) -> Movement {
-    Movement {
-        id: id.into(),
-        entry_zone: format!("{id}.in"),
-        exit_zone: format!("{id}.out"),
-        turn: Turn::Through,
-        polyline,
-        support: 10,
-    }
+    Movement { id: id.into(), entry_zone: format!("{id}.in"), exit_zone: format!("{id}.out"), turn: Turn::Through, polyline, support: 10 }
 }
 
 /// A site with the given movements and, optionally, a stop line across x = `stop_x` held by
 /// signal group "1" for the first movement.
 fn geometry(movements: Vec<Movement>, stop_x: Option<f64>) -> SiteGeometry {
     let stop_lines = stop_x
-        .map(|x| StopLine {
-            segment: [[x, -4.0], [x, 4.0]],
-            movement_ids: vec![movements[0].id.clone()],
-            signal_group: Some("1".into()),
-        })
+        .map(|x| StopLine { segment: [[x, -4.0], [x, 4.0]], movement_ids: vec![movements[0].id.clone()], signal_group: Some("1".into()) })
         .into_iter()
         .collect();
-    SiteGeometry {
-        site_id: "synthetic".into(),
-        zones: vec![],
-        movements,
-        stop_lines,
-        signal_mapping: SignalMapping::sumo_letters(),
-    }
+    SiteGeometry { site_id: "synthetic".into(), zones: vec![], movements, stop_lines, signal_mapping: SignalMapping::sumo_letters() }
 }
 
 fn straight_site(stop_x: Option<f64>) -> SiteGeometry {
@@ -95,8 +78,7 @@ fn recording(tracks: Vec<Track>, signals: Vec<SignalLog>) -> Recording {
 fn scene(recording: &Recording, geometry: &SiteGeometry, context_steps: usize) -> Scene {
     let map = SceneMap::from_geometry(geometry, 15.0);
     let harmonizer = Harmonizer::new(recording, &map, HarmonizeConfig::default());
-    Scene::with_context_steps(recording, geometry, &harmonizer, 0, HISTORY_STEPS - 1, context_steps)
-        .expect("scene builds")
+    Scene::with_context_steps(recording, geometry, &harmonizer, 0, HISTORY_STEPS - 1, context_steps).expect("scene builds")
 }
 
 #[test]
@@ -166,10 +148,7 @@ fn idm_leader_is_the_nearer_of_cone_vehicle_and_red_line_and_ignores_oncoming_tr
     let expected_gap = (-20.0 - at.x_m) - 2.0 * CAR_HALF_M;
     assert!((l.gap_m - expected_gap).abs() < 1e-9 && l.speed_mps == 0.0, "{l:?}");
     // Without the stopped car, the red line (nearer than nothing) binds.
-    let rec = recording(
-        vec![rec.tracks[0].clone(), rec.tracks[2].clone(), rec.tracks[3].clone()],
-        signal(&[(0.0, "r")]),
-    );
+    let rec = recording(vec![rec.tracks[0].clone(), rec.tracks[2].clone(), rec.tracks[3].clone()], signal(&[(0.0, "r")]));
     let s = scene(&rec, &geometry, 20);
     let l = idm::leader(&s, 0, ego_s, &at).expect("the red line");
     assert!((l.gap_m - (0.0 - at.x_m - CAR_HALF_M)).abs() < 1e-9, "{l:?}");
@@ -224,10 +203,7 @@ fn predictions_stay_on_the_movement_polyline_with_the_lane_heading() {
     let geometry = geometry(vec![movement("S-N", arc)], Some(-10.0));
     // The ego drives 1.5 m right of the path at 10 m/s on the straight approach.
     let ego = car_along_x("ego", 20, |t| -40.0 + 10.0 * t, |_| 10.0);
-    let ego = Track {
-        samples: ego.samples.into_iter().map(|s| Sample { y_m: -1.5, ..s }).collect(),
-        ..ego
-    };
+    let ego = Track { samples: ego.samples.into_iter().map(|s| Sample { y_m: -1.5, ..s }).collect(), ..ego };
     let rec = recording(vec![ego], signal(&[(0.0, "G")]));
     let s = scene(&rec, &geometry, 100);
     let predictions = [cv::predict(&s, 100), idm::predict(&s, &IdmParams::default(), 100)];
@@ -250,8 +226,7 @@ fn tracks_take_the_movement_they_follow_and_bad_anchors_are_named() {
     let through = movement("W-E", vec![[-100.0, 0.0], [100.0, 0.0]]);
     let right = movement("W-S", vec![[-100.0, 0.0], [0.0, 0.0], [0.0, -100.0]]);
     let geometry = geometry(vec![through, right], None);
-    let right_turner: Vec<P> =
-        (0..150).map(|i| if i < 80 { [-80.0 + i as f64, 0.3] } else { [0.3, -(i as f64 - 80.0)] }).collect();
+    let right_turner: Vec<P> = (0..150).map(|i| if i < 80 { [-80.0 + i as f64, 0.3] } else { [0.3, -(i as f64 - 80.0)] }).collect();
     let rec = recording(vec![car("r", 0, &right_turner, &[10.0; 150])], vec![]);
     assert_eq!(scene(&rec, &geometry, 10).movement_id, "W-S");
     let straight: Vec<P> = (0..150).map(|i| [-80.0 + i as f64, -0.4]).collect();
@@ -286,8 +261,9 @@ fn idm_world(truth: &IdmParams, minutes: f64, noise_m: f64, seed: u64) -> (Recor
         x if x < 33.0 => "y",
         _ => "r",
     };
-    let changes: Vec<(f64, &str)> =
-        (0..(minutes as usize)).flat_map(|m| [(60.0 * m as f64, "G"), (60.0 * m as f64 + 30.0, "y"), (60.0 * m as f64 + 33.0, "r")]).collect();
+    let changes: Vec<(f64, &str)> = (0..(minutes as usize))
+        .flat_map(|m| [(60.0 * m as f64, "G"), (60.0 * m as f64 + 30.0, "y"), (60.0 * m as f64 + 33.0, "r")])
+        .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let noise = Normal::new(0.0, noise_m).expect("noise");
     // (id, x, speed, samples)
@@ -322,13 +298,7 @@ fn idm_world(truth: &IdmParams, minutes: f64, noise_m: f64, seed: u64) -> (Recor
             })
             .collect();
         for (c, accel) in active.iter_mut().zip(accels) {
-            c.3.push(Sample {
-                t_s,
-                x_m: c.1 + noise.sample(&mut rng),
-                y_m: 0.0,
-                heading_rad: Some(0.0),
-                speed_mps: Some(c.2),
-            });
+            c.3.push(Sample { t_s, x_m: c.1 + noise.sample(&mut rng), y_m: 0.0, heading_rad: Some(0.0), speed_mps: Some(c.2) });
             let (ds, v) = travel(c.2, accel, DT_S);
             c.1 += ds;
             c.2 = v;
@@ -362,12 +332,7 @@ fn calibration_recovers_the_parameters_that_simulated_the_trajectories() {
 #[test]
 fn seeded_calibration_is_reproducible() {
     let (rec, geometry) = idm_world(&IdmParams::default(), 6.0, 0.1, 5);
-    let config = CalibrationConfig {
-        windows: 40,
-        warmup_iterations: 200,
-        sample_iterations: 200,
-        ..CalibrationConfig::default()
-    };
+    let config = CalibrationConfig { windows: 40, warmup_iterations: 200, sample_iterations: 200, ..CalibrationConfig::default() };
     let a = calibrate(&rec, &geometry, &config).expect("calibrates");
     assert_eq!(calibrate(&rec, &geometry, &config).expect("calibrates"), a);
     let other = calibrate(&rec, &geometry, &CalibrationConfig { seed: 8, ..config }).expect("calibrates");
@@ -395,10 +360,7 @@ fn jittered_cruise(jitter_m: f64) -> (Recording, SiteGeometry, Scene) {
 
 /// The scene's logged future poses of track 0 (positions as logged, heading +x).
 fn future(rec: &Recording, s: &Scene, horizon: usize) -> Vec<Pose> {
-    rec.tracks[0].samples[s.anchor + 1..=s.anchor + horizon]
-        .iter()
-        .map(|x| Pose { x_m: x.x_m, y_m: x.y_m, heading_rad: 0.0 })
-        .collect()
+    rec.tracks[0].samples[s.anchor + 1..=s.anchor + horizon].iter().map(|x| Pose { x_m: x.x_m, y_m: x.y_m, heading_rad: 0.0 }).collect()
 }
 
 #[test]

@@ -34,8 +34,7 @@ use super::sites::{self, IdStyle, Labels, Region, Release, SiteSpec};
 use super::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn, write_clean_tracks};
 use crate::data::sumo::{ClassMap, read_fcd_parquet_data, read_tls_states};
 use crate::data::{
-    AgentClass, CanonicalSignal, DT_S, ImportError, Recording, Sample, SignalChange, SignalLog,
-    SignalMapping, Track, store,
+    AgentClass, CanonicalSignal, DT_S, ImportError, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track, store,
 };
 
 /// What `bench generate` was asked for.
@@ -114,8 +113,7 @@ pub fn generate(opts: &GenerateOptions) -> Result<Vec<SiteSummary>, BenchError> 
     std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
     let specs: Vec<&SiteSpec> = jobs.iter().map(Job::spec).collect();
     let multi = MultiProgress::new();
-    let style = ProgressStyle::with_template("{prefix:>4} [{elapsed_precise}] {bar:24} {pos}/{len} {msg}")
-        .expect("valid template");
+    let style = ProgressStyle::with_template("{prefix:>4} [{elapsed_precise}] {bar:24} {pos}/{len} {msg}").expect("valid template");
     let bars: Vec<ProgressBar> = specs
         .iter()
         .map(|s| {
@@ -227,9 +225,7 @@ fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
     let mut tl_links: Vec<(usize, String, String, String, String, String)> = Vec::new();
     let net_err = |m: String| BenchError::Network { site: site.to_string(), message: m };
     loop {
-        let ev = reader
-            .read_event_into(&mut buf)
-            .map_err(|e| net_err(format!("{}: malformed XML: {e}", path.display())))?;
+        let ev = reader.read_event_into(&mut buf).map_err(|e| net_err(format!("{}: malformed XML: {e}", path.display())))?;
         match ev {
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let mut attrs: HashMap<String, String> = HashMap::new();
@@ -243,10 +239,7 @@ fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
                 match e.name().as_ref() {
                     b"edge" => {
                         if get("function") == "crossing" {
-                            net.crossing_edges.insert(
-                                get("id"),
-                                get("crossingEdges").split_whitespace().map(String::from).collect(),
-                            );
+                            net.crossing_edges.insert(get("id"), get("crossingEdges").split_whitespace().map(String::from).collect());
                         }
                     }
                     b"lane" => {
@@ -272,9 +265,8 @@ fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
                             let via = attrs.get("via").cloned();
                             internal.insert(format!("{from}_{fl}"), (via, format!("{to}_{tl_lane}")));
                         } else if get("tl") == "C" {
-                            let idx: usize = get("linkIndex")
-                                .parse()
-                                .map_err(|_| net_err(format!("connection {from}→{to} without linkIndex")))?;
+                            let idx: usize =
+                                get("linkIndex").parse().map_err(|_| net_err(format!("connection {from}→{to} without linkIndex")))?;
                             tl_links.push((idx, from.clone(), to.clone(), format!("{from}_{fl}"), get("via"), get("dir")));
                         }
                         // walking-area → crossing links carry tl too
@@ -299,14 +291,8 @@ fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
     }
     for (idx, from, to, from_lane, via, dir) in tl_links {
         let kind = if dir == "crossing" {
-            let crossed = net
-                .crossing_edges
-                .get(&to)
-                .ok_or_else(|| net_err(format!("crossing link {idx} to unknown crossing {to}")))?;
-            let leg = crossed
-                .iter()
-                .find_map(|e| leg_of(e))
-                .ok_or_else(|| net_err(format!("crossing {to} crosses no leg")))?;
+            let crossed = net.crossing_edges.get(&to).ok_or_else(|| net_err(format!("crossing link {idx} to unknown crossing {to}")))?;
+            let leg = crossed.iter().find_map(|e| leg_of(e)).ok_or_else(|| net_err(format!("crossing {to} crosses no leg")))?;
             LinkKind::Crossing { leg: leg.to_string() }
         } else {
             let entry = leg_of(&from).ok_or_else(|| net_err(format!("edge {from} is not a leg")))?;
@@ -399,8 +385,7 @@ fn stage_states(spec: &SiteSpec, net: &Net) -> Result<Vec<Vec<u8>>, BenchError> 
                     && match &net.links[&j] {
                         LinkKind::Crossing { .. } => true,
                         LinkKind::Vehicle { turn: tj, .. } => {
-                            state[j] == b'G'
-                                && (turn_rank(*tj) > turn_rank(*turn) || (turn_rank(*tj) == turn_rank(*turn) && j < i))
+                            state[j] == b'G' && (turn_rank(*tj) > turn_rank(*turn) || (turn_rank(*tj) == turn_rank(*turn) && j < i))
                         }
                     }
             });
@@ -436,7 +421,12 @@ const MIN_GREEN_S: f64 = 5.0;
 fn cycle_deviations(spec: &SiteSpec, n_cycles: usize, rng: &mut ChaCha8Rng) -> Vec<f64> {
     let blocks = n_cycles.div_ceil(spec.plan_block.max(1));
     let normal = Normal::new(0.0, 1.0).expect("valid normal");
-    let mut z: Vec<f64> = (0..blocks).map(|_| { let v: f64 = normal.sample(rng); v.clamp(-2.0, 2.0) }).collect();
+    let mut z: Vec<f64> = (0..blocks)
+        .map(|_| {
+            let v: f64 = normal.sample(rng);
+            v.clamp(-2.0, 2.0)
+        })
+        .collect();
     let mean = z.iter().sum::<f64>() / blocks as f64;
     let std = (z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / blocks as f64).sqrt();
     for v in z.iter_mut() {
@@ -449,8 +439,7 @@ fn build_program(spec: &SiteSpec, states: &[Vec<u8>], net: &Net, cycles: &[f64])
     let transition = spec.yellow_s + spec.all_red_s;
     let lost = transition * spec.stages.len() as f64;
     let total_w: f64 = spec.stages.iter().map(|s| s.weight).sum();
-    let is_crossing: Vec<bool> =
-        (0..states[0].len()).map(|i| matches!(net.links[&i], LinkKind::Crossing { .. })).collect();
+    let is_crossing: Vec<bool> = (0..states[0].len()).map(|i| matches!(net.links[&i], LinkKind::Crossing { .. })).collect();
     let round = |v: f64| (v * 10.0).round() / 10.0;
     let mut phases = Vec::new();
     for &cycle in cycles {
@@ -461,8 +450,7 @@ fn build_program(spec: &SiteSpec, states: &[Vec<u8>], net: &Net, cycles: &[f64])
             let has_crossing = cur.iter().zip(&is_crossing).any(|(&c, &x)| x && c != b'r');
             if has_crossing && green > 2.0 * PED_CLEARANCE_S {
                 phases.push((round(green - PED_CLEARANCE_S), cur.clone()));
-                let clear: Vec<u8> =
-                    cur.iter().zip(&is_crossing).map(|(&c, &x)| if x { b'r' } else { c }).collect();
+                let clear: Vec<u8> = cur.iter().zip(&is_crossing).map(|(&c, &x)| if x { b'r' } else { c }).collect();
                 phases.push((PED_CLEARANCE_S, clear));
             } else {
                 phases.push((green, cur.clone()));
@@ -496,9 +484,7 @@ fn tl_logic_xml(program: &[Phase], program_id: &str, for_sumo: bool, bounds: Opt
     let kind = if bounds.is_some() { "actuated" } else { "static" };
     let mut x = format!("<{root}>\n    <tlLogic id=\"C\" type=\"{kind}\" programID=\"{program_id}\" offset=\"0\">\n");
     for (k, (dur, state)) in program.iter().enumerate() {
-        let range = bounds
-            .map(|(lo, hi)| format!(" minDur=\"{:.1}\" maxDur=\"{:.1}\"", lo[k].0, hi[k].0))
-            .unwrap_or_default();
+        let range = bounds.map(|(lo, hi)| format!(" minDur=\"{:.1}\" maxDur=\"{:.1}\"", lo[k].0, hi[k].0)).unwrap_or_default();
         let _ = writeln!(x, "        <phase duration=\"{dur:.1}\"{range} state=\"{}\"/>", String::from_utf8_lossy(state));
     }
     x.push_str("    </tlLogic>\n");
@@ -512,8 +498,7 @@ fn tl_logic_xml(program: &[Phase], program_id: &str, for_sumo: bool, bounds: Opt
 /// Per-link change logs (sim time) of a program, like SUMO's switch-state output.
 fn program_link_logs(phases: &[Phase]) -> Vec<SignalLog> {
     let n = phases.first().map(|p| p.1.len()).unwrap_or(0);
-    let mut logs: Vec<SignalLog> =
-        (0..n).map(|i| SignalLog { group_id: i.to_string(), changes: Vec::new() }).collect();
+    let mut logs: Vec<SignalLog> = (0..n).map(|i| SignalLog { group_id: i.to_string(), changes: Vec::new() }).collect();
     let mut t = 0.0f64;
     for (dur, state) in phases {
         for (log, &c) in logs.iter_mut().zip(state) {
@@ -546,11 +531,7 @@ fn heads(spec: &SiteSpec, net: &Net) -> Vec<HeadDef> {
                 .links
                 .iter()
                 .filter_map(|(&i, l)| match l {
-                    LinkKind::Vehicle { entry, exit, .. }
-                        if h.movements.iter().any(|m| m.0 == entry && m.1 == exit) =>
-                    {
-                        Some(i)
-                    }
+                    LinkKind::Vehicle { entry, exit, .. } if h.movements.iter().any(|m| m.0 == entry && m.1 == exit) => Some(i),
                     _ => None,
                 })
                 .collect();
@@ -634,14 +615,10 @@ fn head_logs(labels: Labels, heads: &[HeadDef], links: &[SignalLog], start: f64,
         .filter(|&t| (t as f64) / 10.0 > start && (t as f64) / 10.0 < end)
         .chain(std::iter::once((start * 10.0).round() as i64))
         .collect();
-    let mut out: Vec<SignalLog> =
-        heads.iter().map(|h| SignalLog { group_id: h.group.clone(), changes: Vec::new() }).collect();
+    let mut out: Vec<SignalLog> = heads.iter().map(|h| SignalLog { group_id: h.group.clone(), changes: Vec::new() }).collect();
     for &t10 in &times {
         let t = t10 as f64 / 10.0;
-        let letters: Vec<u8> = links
-            .iter()
-            .map(|l| l.raw_state_at(t + 1e-6).and_then(|s| s.bytes().next()).unwrap_or(b'r'))
-            .collect();
+        let letters: Vec<u8> = links.iter().map(|l| l.raw_state_at(t + 1e-6).and_then(|s| s.bytes().next()).unwrap_or(b'r')).collect();
         for (log, h) in out.iter_mut().zip(heads) {
             let label = head_label(labels, h, &letters);
             if log.changes.last().map(|c| c.raw_state != label).unwrap_or(true) {
@@ -672,21 +649,71 @@ fn vtype_table(region: Region) -> (&'static [VType], &'static str) {
     match region {
         Region::R1 => (
             &[
-                VType { id: "r1_car", class: Car, length_m: Some(4.6), attrs: r#"vClass="passenger" carFollowModel="Krauss" accel="2.6" decel="4.5" emergencyDecel="9" sigma="0.5" tau="1.0" minGap="2.5" speedFactor="normc(1.0,0.1,0.6,1.5)" jmTimegapMinor="1.2" impatience="0.2" lcStrategic="1.0" lcCooperative="1.0""# },
-                VType { id: "r1_truck", class: Truck, length_m: Some(10.5), attrs: r#"vClass="truck" carFollowModel="Krauss" accel="1.3" decel="4.0" emergencyDecel="7" sigma="0.5" tau="1.4" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8" impatience="0.1""# },
-                VType { id: "r1_bus", class: Bus, length_m: Some(12.0), attrs: r#"vClass="bus" carFollowModel="Krauss" accel="1.2" decel="4.0" emergencyDecel="7" sigma="0.4" tau="1.5" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8""# },
-                VType { id: "r1_moto", class: Motorcycle, length_m: Some(2.2), attrs: r#"vClass="motorcycle" carFollowModel="Krauss" accel="4.0" decel="6.0" emergencyDecel="9" sigma="0.6" tau="0.8" minGap="1.5" speedFactor="normc(1.05,0.1,0.6,1.5)" jmTimegapMinor="0.9" impatience="0.4""# },
-                VType { id: "r1_ped", class: Pedestrian, length_m: None, attrs: r#"vClass="pedestrian" speedFactor="normc(1.0,0.12,0.6,1.5)""# },
+                VType {
+                    id: "r1_car",
+                    class: Car,
+                    length_m: Some(4.6),
+                    attrs: r#"vClass="passenger" carFollowModel="Krauss" accel="2.6" decel="4.5" emergencyDecel="9" sigma="0.5" tau="1.0" minGap="2.5" speedFactor="normc(1.0,0.1,0.6,1.5)" jmTimegapMinor="1.2" impatience="0.2" lcStrategic="1.0" lcCooperative="1.0""#,
+                },
+                VType {
+                    id: "r1_truck",
+                    class: Truck,
+                    length_m: Some(10.5),
+                    attrs: r#"vClass="truck" carFollowModel="Krauss" accel="1.3" decel="4.0" emergencyDecel="7" sigma="0.5" tau="1.4" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8" impatience="0.1""#,
+                },
+                VType {
+                    id: "r1_bus",
+                    class: Bus,
+                    length_m: Some(12.0),
+                    attrs: r#"vClass="bus" carFollowModel="Krauss" accel="1.2" decel="4.0" emergencyDecel="7" sigma="0.4" tau="1.5" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.8""#,
+                },
+                VType {
+                    id: "r1_moto",
+                    class: Motorcycle,
+                    length_m: Some(2.2),
+                    attrs: r#"vClass="motorcycle" carFollowModel="Krauss" accel="4.0" decel="6.0" emergencyDecel="9" sigma="0.6" tau="0.8" minGap="1.5" speedFactor="normc(1.05,0.1,0.6,1.5)" jmTimegapMinor="0.9" impatience="0.4""#,
+                },
+                VType {
+                    id: "r1_ped",
+                    class: Pedestrian,
+                    length_m: None,
+                    attrs: r#"vClass="pedestrian" speedFactor="normc(1.0,0.12,0.6,1.5)""#,
+                },
             ],
             r#"<vTypeDistribution id="r1_mix" vTypes="r1_car r1_truck r1_bus r1_moto" probabilities="0.90 0.05 0.02 0.03"/>"#,
         ),
         Region::R2 => (
             &[
-                VType { id: "r2_car", class: Car, length_m: Some(4.8), attrs: r#"vClass="passenger" carFollowModel="W99" cc1="0.9" cc2="6.0" cc3="-8.0" cc4="-0.35" cc5="0.35" cc6="11.44" cc7="0.25" cc8="3.0" cc9="1.5" accel="3.0" decel="5.0" emergencyDecel="9" minGap="2.0" speedFactor="normc(1.12,0.12,0.6,1.6)" jmTimegapMinor="0.7" impatience="0.6" lcAssertive="1.5" lcSpeedGain="1.5""# },
-                VType { id: "r2_truck", class: Truck, length_m: Some(12.0), attrs: r#"vClass="truck" carFollowModel="W99" cc1="1.4" cc2="8.0" accel="1.4" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.95,0.06,0.6,1.2)" jmTimegapMinor="1.4" impatience="0.3""# },
-                VType { id: "r2_bus", class: Bus, length_m: Some(12.5), attrs: r#"vClass="bus" carFollowModel="W99" cc1="1.5" cc2="8.0" accel="1.2" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.5""# },
-                VType { id: "r2_moto", class: Motorcycle, length_m: Some(2.2), attrs: r#"vClass="motorcycle" carFollowModel="W99" cc1="0.7" cc2="4.0" accel="4.5" decel="6.5" emergencyDecel="9" minGap="1.5" speedFactor="normc(1.2,0.12,0.6,1.7)" jmTimegapMinor="0.6" impatience="0.7""# },
-                VType { id: "r2_ped", class: Pedestrian, length_m: None, attrs: r#"vClass="pedestrian" speedFactor="normc(1.05,0.15,0.6,1.6)""# },
+                VType {
+                    id: "r2_car",
+                    class: Car,
+                    length_m: Some(4.8),
+                    attrs: r#"vClass="passenger" carFollowModel="W99" cc1="0.9" cc2="6.0" cc3="-8.0" cc4="-0.35" cc5="0.35" cc6="11.44" cc7="0.25" cc8="3.0" cc9="1.5" accel="3.0" decel="5.0" emergencyDecel="9" minGap="2.0" speedFactor="normc(1.12,0.12,0.6,1.6)" jmTimegapMinor="0.7" impatience="0.6" lcAssertive="1.5" lcSpeedGain="1.5""#,
+                },
+                VType {
+                    id: "r2_truck",
+                    class: Truck,
+                    length_m: Some(12.0),
+                    attrs: r#"vClass="truck" carFollowModel="W99" cc1="1.4" cc2="8.0" accel="1.4" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.95,0.06,0.6,1.2)" jmTimegapMinor="1.4" impatience="0.3""#,
+                },
+                VType {
+                    id: "r2_bus",
+                    class: Bus,
+                    length_m: Some(12.5),
+                    attrs: r#"vClass="bus" carFollowModel="W99" cc1="1.5" cc2="8.0" accel="1.2" decel="4.0" emergencyDecel="7" minGap="3.0" speedFactor="normc(0.9,0.05,0.6,1.2)" jmTimegapMinor="1.5""#,
+                },
+                VType {
+                    id: "r2_moto",
+                    class: Motorcycle,
+                    length_m: Some(2.2),
+                    attrs: r#"vClass="motorcycle" carFollowModel="W99" cc1="0.7" cc2="4.0" accel="4.5" decel="6.5" emergencyDecel="9" minGap="1.5" speedFactor="normc(1.2,0.12,0.6,1.7)" jmTimegapMinor="0.6" impatience="0.7""#,
+                },
+                VType {
+                    id: "r2_ped",
+                    class: Pedestrian,
+                    length_m: None,
+                    attrs: r#"vClass="pedestrian" speedFactor="normc(1.05,0.15,0.6,1.6)""#,
+                },
             ],
             r#"<vTypeDistribution id="r2_mix" vTypes="r2_car r2_truck r2_bus r2_moto" probabilities="0.84 0.09 0.03 0.04"/>"#,
         ),
@@ -832,10 +859,7 @@ fn generate_site(
     netconvert(Some(&tll_path))?;
     let net = read_net(&net_path, id)?;
     if net.links.len() != first.links.len() {
-        return Err(BenchError::Network {
-            site: id.to_string(),
-            message: "signal links changed between netconvert passes".into(),
-        });
+        return Err(BenchError::Network { site: id.to_string(), message: "signal links changed between netconvert passes".into() });
     }
     bar.inc(1);
 
@@ -923,10 +947,8 @@ fn generate_site(
     let center = net.center.expect("checked in read_net");
     let rotation = rng.random_range(0.0..std::f64::consts::TAU);
     let sign = |b: bool| if b { 1.0 } else { -1.0 };
-    let offset = [
-        sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0),
-        sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0),
-    ];
+    let offset =
+        [sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0), sign(rng.random_bool(0.5)) * rng.random_range(1000.0..8000.0)];
     let sensor = random.map(|r| r.declaration.sensing);
     let params = match sensor {
         None => SensingParams {
@@ -973,9 +995,9 @@ fn generate_site(
             .collect();
         let sensed = match sensor {
             None => sense_track(track.class, &truth, &params, &mut rng),
-            Some(c) => sense_track_with(track.class, &truth, &params, &mut rng, |piece, rng| {
-                camera::observe(track.class, piece, &params, &c, rng)
-            }),
+            Some(c) => {
+                sense_track_with(track.class, &truth, &params, &mut rng, |piece, rng| camera::observe(track.class, piece, &params, &c, rng))
+            }
         };
         for piece in sensed {
             let clean = clean_piece(&piece, &truth, &kept, &params);
@@ -1078,11 +1100,7 @@ fn with_outages(log: &SignalLog, windows: &[(f64, f64)], dark: &str) -> SignalLo
     SignalLog { group_id: log.group_id.clone(), changes: events }
 }
 
-fn track_ids(
-    style: IdStyle,
-    pieces: &[(f64, String, AgentClass, Vec<Sample>, Vec<Sample>)],
-    rng: &mut ChaCha8Rng,
-) -> Vec<String> {
+fn track_ids(style: IdStyle, pieces: &[(f64, String, AgentClass, Vec<Sample>, Vec<Sample>)], rng: &mut ChaCha8Rng) -> Vec<String> {
     let base: u64 = rng.random_range(100..9000);
     let mut used = BTreeSet::new();
     pieces
@@ -1141,11 +1159,8 @@ fn site_truth(
                 continue;
             }
             turn = *t;
-            let shape: Vec<[f64; 2]> = ids
-                .iter()
-                .flat_map(|lane| net.lane_shapes.get(lane).cloned().unwrap_or_default())
-                .map(to_site)
-                .collect();
+            let shape: Vec<[f64; 2]> =
+                ids.iter().flat_map(|lane| net.lane_shapes.get(lane).cloned().unwrap_or_default()).map(to_site).collect();
             if let Some(stop) = net.lane_shapes.get(&ids[0]).and_then(|s| s.last()).copied().map(to_site)
                 && !stops.contains(&stop)
             {
@@ -1234,5 +1249,4 @@ mod tests {
         assert!(matches!(generate(&opts(&["s7"], 0.0)), Err(BenchError::InvalidOptions(_))));
         assert!(matches!(generate(&opts(&["s7"], f64::NAN)), Err(BenchError::InvalidOptions(_))));
     }
-
 }

@@ -18,9 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::harmonize::{Pose, SceneTokens};
-use crate::model::{
-    Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout, save_checkpoint,
-};
+use crate::model::{Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout, save_checkpoint};
 use crate::train::adam::Adam;
 
 /// Samples N per target of the timed rollouts.
@@ -174,8 +172,7 @@ fn time_rollouts(model: &PhaseShift, targets: usize, runs: usize) -> Result<Vec<
     let w = model.config.history_steps;
     let tracks: Vec<_> = (0..targets).map(|i| synthetic_track(w, i as u64)).collect();
     let replay: Vec<SceneTokens> = tracks.iter().map(|(t, _)| t[w - 1]).collect();
-    let scenarios: Vec<Scenario> =
-        tracks.iter().map(|(tokens, poses)| Scenario { tokens, poses, step: 0 }).collect();
+    let scenarios: Vec<Scenario> = tracks.iter().map(|(tokens, poses)| Scenario { tokens, poses, step: 0 }).collect();
     let source = |si: usize, _: Pose, _: i64, out: &mut SceneTokens| *out = replay[si];
     let cfg = RolloutConfig { samples: SAMPLES, horizon: HORIZON_STEPS, ..RolloutConfig::default() };
     rollout(model, &scenarios, &RolloutConfig { horizon: 2, ..cfg.clone() }, &source)?; // warm-up
@@ -193,10 +190,8 @@ fn train_windows_per_s(cfg: &ModelConfig, updates: usize, device: &Device) -> Re
     let (model, varmap) = PhaseShift::init(cfg, 0, DType::F32, device)?;
     let mut adam = Adam::new(&varmap)?;
     let tracks: Vec<_> = (0..TRAIN_WINDOWS).map(|i| synthetic_track(TRAIN_WINDOW_STEPS, 1000 + i as u64)).collect();
-    let windows: Vec<Window> = tracks
-        .iter()
-        .map(|(tokens, poses)| Window { tokens: &tokens[..TRAIN_WINDOW_STEPS - 1], poses, valid: None })
-        .collect();
+    let windows: Vec<Window> =
+        tracks.iter().map(|(tokens, poses)| Window { tokens: &tokens[..TRAIN_WINDOW_STEPS - 1], poses, valid: None }).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut step = || -> Result<()> {
         let batch = Batch::new(&windows, cfg, DType::F32, device)?;
@@ -220,7 +215,13 @@ fn quantile(xs: &[f64], q: f64) -> f64 {
 
 /// Times the PyTorch reference under `python` on `model`'s weights; `None` (with a note on
 /// stderr) when torch does not import there.
-fn torch_figures(python: &str, preset: &str, model: &PhaseShift, varmap: &candle_nn::VarMap, runs: usize) -> anyhow::Result<Option<TorchFigures>> {
+fn torch_figures(
+    python: &str,
+    preset: &str,
+    model: &PhaseShift,
+    varmap: &candle_nn::VarMap,
+    runs: usize,
+) -> anyhow::Result<Option<TorchFigures>> {
     let imports = Command::new(python).args(["-c", "import torch, safetensors"]).output();
     if !imports.is_ok_and(|o| o.status.success()) {
         eprintln!("bench perf: torch does not import under {python}; skipping the PyTorch reference");
@@ -231,10 +232,7 @@ fn torch_figures(python: &str, preset: &str, model: &PhaseShift, varmap: &candle
     let base = dir.join(preset);
     save_checkpoint(&base, varmap, &CheckpointMeta::new(preset, &model.config, serde_json::json!({})))?;
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("reference/phaseshift_ref.py");
-    let out = Command::new(python)
-        .arg(&script)
-        .args(["bench", &base.display().to_string(), "--runs", &runs.to_string()])
-        .output()?;
+    let out = Command::new(python).arg(&script).args(["bench", &base.display().to_string(), "--runs", &runs.to_string()]).output()?;
     std::fs::remove_dir_all(&dir)?;
     anyhow::ensure!(out.status.success(), "{} bench failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
     Ok(Some(serde_json::from_slice(&out.stdout)?))

@@ -226,10 +226,8 @@ fn relative_deg(entry_deg: f64, exit_deg: f64) -> f64 {
 
 /// The exits of `entry` from the kerb side inwards, with their turns.
 fn exits(legs: &[Leg], entry: usize, lefthand: bool) -> Vec<(usize, Turn)> {
-    let mut out: Vec<(usize, f64)> = (0..legs.len())
-        .filter(|&j| j != entry)
-        .map(|j| (j, relative_deg(legs[entry].angle_deg, legs[j].angle_deg)))
-        .collect();
+    let mut out: Vec<(usize, f64)> =
+        (0..legs.len()).filter(|&j| j != entry).map(|j| (j, relative_deg(legs[entry].angle_deg, legs[j].angle_deg))).collect();
     out.sort_by(|a, b| if lefthand { b.1.total_cmp(&a.1) } else { a.1.total_cmp(&b.1) });
     let through = out.iter().filter(|e| e.1.abs() < 40.0).min_by(|a, b| a.1.abs().total_cmp(&b.1.abs())).map(|e| e.0);
     out.into_iter()
@@ -323,7 +321,9 @@ pub fn draw(seed: u64, index: usize) -> RandomSite {
         let all = |legs_: &[usize], skip_cross: bool| -> Vec<(&'static str, &'static str, Release)> {
             legs_
                 .iter()
-                .flat_map(|&a| exits_of[a].iter().filter(move |e| !(skip_cross && e.1 == cross)).map(move |e| mv(a, e.0, Release::Protected)))
+                .flat_map(|&a| {
+                    exits_of[a].iter().filter(move |e| !(skip_cross && e.1 == cross)).map(move |e| mv(a, e.0, Release::Protected))
+                })
                 .collect()
         };
         let crossing_turns: Vec<_> = street_legs
@@ -353,11 +353,7 @@ pub fn draw(seed: u64, index: usize) -> RandomSite {
     }
     for (stage, &turn_only) in stages.iter_mut().zip(&turn_stage) {
         if !turn_only {
-            stage.crossings = legs
-                .iter()
-                .map(|l| l.name)
-                .filter(|name| !stage.movements.iter().any(|m| m.0 == *name))
-                .collect();
+            stage.crossings = legs.iter().map(|l| l.name).filter(|name| !stage.movements.iter().any(|m| m.0 == *name)).collect();
         }
         stage.weight = (stage.weight * 100.0).round() / 100.0;
     }
@@ -398,11 +394,7 @@ pub fn draw(seed: u64, index: usize) -> RandomSite {
         for (e, w) in exits_of[a].iter().zip(weights) {
             let flow = (q * w / sum).round().max(5.0);
             demand.push((leg.name, legs[e.0].name, flow));
-            movements.push(MovementDecl {
-                id: format!("{}-{}", leg.name, legs[e.0].name),
-                turn: e.1,
-                demand_veh_per_h: flow,
-            });
+            movements.push(MovementDecl { id: format!("{}-{}", leg.name, legs[e.0].name), turn: e.1, demand_veh_per_h: flow });
         }
     }
 
@@ -414,11 +406,16 @@ pub fn draw(seed: u64, index: usize) -> RandomSite {
             let ms = |f: &dyn Fn(Turn) -> bool| -> Vec<(&'static str, &'static str)> {
                 exits_of[a].iter().filter(|e| f(e.1)).map(|e| (legs[a].name, legs[e.0].name)).collect()
             };
-            let separate = matches!(policy, TurnPolicy::Protected | TurnPolicy::ProtectedPermissive)
-                && exits_of[a].iter().any(|e| e.1 == cross);
+            let separate =
+                matches!(policy, TurnPolicy::Protected | TurnPolicy::ProtectedPermissive) && exits_of[a].iter().any(|e| e.1 == cross);
             let group = GROUP_NAMES[heads.len()];
             if separate {
-                heads.push(Head { group, movements: ms(&|t| t == cross), protected: true, fya: *policy == TurnPolicy::ProtectedPermissive && labels == Labels::Nema });
+                heads.push(Head {
+                    group,
+                    movements: ms(&|t| t == cross),
+                    protected: true,
+                    fya: *policy == TurnPolicy::ProtectedPermissive && labels == Labels::Nema,
+                });
                 let group = GROUP_NAMES[heads.len()];
                 heads.push(Head { group, movements: ms(&|t| t != cross), protected: true, fya: false });
             } else {
@@ -535,14 +532,8 @@ fn draw_population(id: &str, rng: &mut ChaCha8Rng) -> (Population, Vec<DriverDec
     classes.insert(format!("{prefix}_ped"), AgentClass::Pedestrian);
     let ids: Vec<String> = drivers.iter().map(|d| format!("{prefix}_{}", d.id)).collect();
     let probs: Vec<String> = drivers.iter().map(|d| format!("{:.3}", d.share)).collect();
-    let _ = writeln!(
-        xml,
-        r#"    <vTypeDistribution id="{prefix}_mix" vTypes="{}" probabilities="{}"/>"#,
-        ids.join(" "),
-        probs.join(" ")
-    );
-    let population =
-        Population { xml, mix_id: format!("{prefix}_mix"), ped_id: format!("{prefix}_ped"), classes, lengths };
+    let _ = writeln!(xml, r#"    <vTypeDistribution id="{prefix}_mix" vTypes="{}" probabilities="{}"/>"#, ids.join(" "), probs.join(" "));
+    let population = Population { xml, mix_id: format!("{prefix}_mix"), ped_id: format!("{prefix}_ped"), classes, lengths };
     (population, drivers)
 }
 
@@ -595,12 +586,22 @@ impl RandomSite {
             if leg.turn_bay {
                 let bay = at(BAY_LENGTH_M);
                 let _ = writeln!(nodes, r#"    <node id="b{name}" x="{:.2}" y="{:.2}" type="priority"/>"#, bay.0, bay.1);
-                let _ = writeln!(edges, r#"    <edge id="{name}_up" from="f{name}" to="b{name}" numLanes="{}" speed="{speed:.2}" {sw}/>"#, leg.lanes_in);
-                let _ = writeln!(edges, r#"    <edge id="{name}_in" from="b{name}" to="C" numLanes="{approach}" speed="{speed:.2}" {sw}/>"#);
+                let _ = writeln!(
+                    edges,
+                    r#"    <edge id="{name}_up" from="f{name}" to="b{name}" numLanes="{}" speed="{speed:.2}" {sw}/>"#,
+                    leg.lanes_in
+                );
+                let _ =
+                    writeln!(edges, r#"    <edge id="{name}_in" from="b{name}" to="C" numLanes="{approach}" speed="{speed:.2}" {sw}/>"#);
             } else {
-                let _ = writeln!(edges, r#"    <edge id="{name}_in" from="f{name}" to="C" numLanes="{approach}" speed="{speed:.2}" {sw}/>"#);
+                let _ =
+                    writeln!(edges, r#"    <edge id="{name}_in" from="f{name}" to="C" numLanes="{approach}" speed="{speed:.2}" {sw}/>"#);
             }
-            let _ = writeln!(edges, r#"    <edge id="{name}_out" from="C" to="f{name}" numLanes="{}" speed="{speed:.2}" {sw}/>"#, leg.lanes_out);
+            let _ = writeln!(
+                edges,
+                r#"    <edge id="{name}_out" from="C" to="f{name}" numLanes="{}" speed="{speed:.2}" {sw}/>"#,
+                leg.lanes_out
+            );
             // Exits of this approach from the kerb inwards, as declared.
             let mut exits: Vec<(&str, Turn, f64)> = d
                 .movements

@@ -74,23 +74,12 @@ pub fn measure(dir: &Path, recording: &Recording, truth: &SiteTruth) -> Result<R
     let decl = SiteDeclaration::read(dir)?;
     let clean = read_clean_tracks(dir)?;
     let hours = recording.time_span_s().map(|(a, b)| (b - a) / 3600.0).unwrap_or(0.0);
-    let vehicles: BTreeSet<&str> = recording
-        .tracks
-        .iter()
-        .filter(|t| t.class.is_vehicle())
-        .filter_map(|t| truth.track_ids.get(&t.id).map(String::as_str))
-        .collect();
-    let driven: Vec<&str> = truth
-        .movements
-        .iter()
-        .filter(|m| m.lanes.iter().any(|l| l.vehicles > 0))
-        .map(|m| m.entry_leg.as_str())
-        .collect();
-    let mut speeds: Vec<f64> = clean
-        .iter()
-        .filter(|t| t.class.is_vehicle())
-        .flat_map(|t| t.samples.iter().filter_map(|s| s.speed_mps))
-        .collect();
+    let vehicles: BTreeSet<&str> =
+        recording.tracks.iter().filter(|t| t.class.is_vehicle()).filter_map(|t| truth.track_ids.get(&t.id).map(String::as_str)).collect();
+    let driven: Vec<&str> =
+        truth.movements.iter().filter(|m| m.lanes.iter().any(|l| l.vehicles > 0)).map(|m| m.entry_leg.as_str()).collect();
+    let mut speeds: Vec<f64> =
+        clean.iter().filter(|t| t.class.is_vehicle()).flat_map(|t| t.samples.iter().filter_map(|s| s.speed_mps)).collect();
     speeds.sort_by(f64::total_cmp);
     let moving: Vec<f64> = speeds.iter().copied().filter(|&v| v > 1.0).collect();
     let cycles = signal_cycles(&recording.signals, &recording.signal_mapping);
@@ -163,7 +152,8 @@ pub fn to_markdown(rows: &[RandomSiteStats]) -> String {
     );
     for s in rows {
         let (lo, hi) = s.cycle_range_declared_s;
-        let declared = if lo == hi { format!("{:.0}", s.cycle_declared_s) } else { format!("{:.0} ({lo:.0}–{hi:.0})", s.cycle_declared_s) };
+        let declared =
+            if lo == hi { format!("{:.0}", s.cycle_declared_s) } else { format!("{:.0} ({lo:.0}–{hi:.0})", s.cycle_declared_s) };
         let verdict = if s.misses.is_empty() { "yes".to_string() } else { format!("no: {}", s.misses.join(", ")) };
         out.push_str(&format!(
             "| {} | {}/{} | {}/{} | {:.0} | {:.0} | {} | {} | {:.1} | {:.2} | {} | {:.1} % | {:.0} | {:.1} / {:.1} | {} |\n",

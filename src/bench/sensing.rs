@@ -84,12 +84,7 @@ pub const MIN_TRACK_SAMPLES: usize = 10;
 /// 10-Hz samples, centred-chord heading and speed): returns zero or more tracks (samples in the
 /// site frame). The five sites' recordings, and the checkpoints trained on them, depend on this
 /// exact output; randomized sites use [`super::camera`] instead.
-pub fn sense_track(
-    class: AgentClass,
-    truth: &[TruthSample],
-    params: &SensingParams,
-    rng: &mut ChaCha8Rng,
-) -> Vec<Vec<Sample>> {
+pub fn sense_track(class: AgentClass, truth: &[TruthSample], params: &SensingParams, rng: &mut ChaCha8Rng) -> Vec<Vec<Sample>> {
     sense_track_with(class, truth, params, rng, |piece, rng| observe(class, piece, params, rng))
 }
 
@@ -166,12 +161,7 @@ pub fn sense_track_with(
 }
 
 /// Noise, misses, frame change, derived heading and speed for one contiguous piece.
-fn observe(
-    class: AgentClass,
-    piece: &[TruthSample],
-    params: &SensingParams,
-    rng: &mut ChaCha8Rng,
-) -> Vec<Sample> {
+fn observe(class: AgentClass, piece: &[TruthSample], params: &SensingParams, rng: &mut ChaCha8Rng) -> Vec<Sample> {
     let sigma = if class.is_vehicle() { params.noise_sigma_m } else { 0.6 * params.noise_sigma_m };
     let rho = (-DT_S / params.noise_tau_s).exp();
     let std_normal = Normal::new(0.0, 1.0).expect("valid normal");
@@ -248,13 +238,7 @@ fn derive_kinematics(class: AgentClass, observed: &[(f64, [f64; 2])], reports_sp
     observed
         .iter()
         .zip(headings.into_iter().zip(speeds))
-        .map(|(&(t, p), (h, v))| Sample {
-            t_s: t,
-            x_m: p[0],
-            y_m: p[1],
-            heading_rad: h,
-            speed_mps: if reports_speed { v } else { None },
-        })
+        .map(|(&(t, p), (h, v))| Sample { t_s: t, x_m: p[0], y_m: p[1], heading_rad: h, speed_mps: if reports_speed { v } else { None } })
         .collect()
 }
 
@@ -283,8 +267,7 @@ mod tests {
     #[test]
     fn straight_drive_is_clipped_noisy_and_headed() {
         // 10 m/s eastwards from x = -100 to x = 100 along y = 0.
-        let truth: Vec<TruthSample> =
-            (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-100.0 + i as f64, 0.0] }).collect();
+        let truth: Vec<TruthSample> = (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-100.0 + i as f64, 0.0] }).collect();
         let p = params();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let tracks = sense_track(AgentClass::Car, &truth, &p, &mut rng);
@@ -318,8 +301,7 @@ mod tests {
 
     #[test]
     fn fragmentation_gives_two_pieces() {
-        let truth: Vec<TruthSample> =
-            (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-40.0 + i as f64 * 0.4, 1.0] }).collect();
+        let truth: Vec<TruthSample> = (0..=200).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [-40.0 + i as f64 * 0.4, 1.0] }).collect();
         let mut p = params();
         p.fragment_prob = 1.0;
         let mut rng = ChaCha8Rng::seed_from_u64(2);

@@ -102,11 +102,7 @@ impl SiteTarget {
         if !near(stats.cycle_s, self.cycle_s) {
             missed.push("cycle_s");
         }
-        let cov_ok = if self.cycle_cov == 0.0 {
-            stats.cycle_cov <= ZERO_COV_TOLERANCE
-        } else {
-            near(stats.cycle_cov, self.cycle_cov)
-        };
+        let cov_ok = if self.cycle_cov == 0.0 { stats.cycle_cov <= ZERO_COV_TOLERANCE } else { near(stats.cycle_cov, self.cycle_cov) };
         if !cov_ok {
             missed.push("cycle_cov");
         }
@@ -290,22 +286,15 @@ fn unknown_intervals(log: &SignalLog, mapping: &SignalMapping) -> Vec<(f64, f64)
 /// divided by the cycle length, averages to the mean green split. A cycle that overlaps or
 /// starts at the end of an outage of any group (a state the log does not know) is left out.
 pub fn signal_cycles(signals: &[SignalLog], mapping: &SignalMapping) -> CycleStats {
-    let greens: Vec<Vec<(f64, f64)>> =
-        signals.iter().map(|log| green_intervals(log, mapping)).filter(|g| !g.is_empty()).collect();
-    let reference = greens
-        .iter()
-        .filter(|g| g.len() >= 3)
-        .max_by(|a, b| {
-            let gap = |g: &Vec<(f64, f64)>| median(&mut g.windows(2).map(|w| w[1].0 - w[0].0).collect::<Vec<_>>());
-            gap(a).total_cmp(&gap(b))
-        });
+    let greens: Vec<Vec<(f64, f64)>> = signals.iter().map(|log| green_intervals(log, mapping)).filter(|g| !g.is_empty()).collect();
+    let reference = greens.iter().filter(|g| g.len() >= 3).max_by(|a, b| {
+        let gap = |g: &Vec<(f64, f64)>| median(&mut g.windows(2).map(|w| w[1].0 - w[0].0).collect::<Vec<_>>());
+        gap(a).total_cmp(&gap(b))
+    });
     let Some(reference) = reference else { return CycleStats::default() };
     let outages: Vec<(f64, f64)> = signals.iter().flat_map(|log| unknown_intervals(log, mapping)).collect();
-    let cycles: Vec<(f64, f64)> = reference
-        .windows(2)
-        .map(|w| (w[0].0, w[1].0))
-        .filter(|&(a, b)| !outages.iter().any(|&(u0, u1)| u0 < b && u1 >= a))
-        .collect();
+    let cycles: Vec<(f64, f64)> =
+        reference.windows(2).map(|w| (w[0].0, w[1].0)).filter(|&(a, b)| !outages.iter().any(|&(u0, u1)| u0 < b && u1 >= a)).collect();
     if cycles.is_empty() {
         return CycleStats::default();
     }
@@ -339,10 +328,7 @@ mod tests {
     fn log(id: &str, changes: &[(f64, &str)]) -> SignalLog {
         SignalLog {
             group_id: id.into(),
-            changes: changes
-                .iter()
-                .map(|(t, s)| SignalChange { t_s: *t, raw_state: s.to_string() })
-                .collect(),
+            changes: changes.iter().map(|(t, s)| SignalChange { t_s: *t, raw_state: s.to_string() }).collect(),
         }
     }
 
@@ -367,8 +353,19 @@ mod tests {
     fn cycles_across_an_outage_are_left_out() {
         // 100-s cycles; the log is dark ("o": unknown) from 250 s to 330 s.
         let a = [
-            (0.0, "G"), (40.0, "r"), (100.0, "G"), (140.0, "r"), (200.0, "G"), (240.0, "r"), (250.0, "o"),
-            (330.0, "G"), (340.0, "r"), (400.0, "G"), (440.0, "r"), (500.0, "G"), (540.0, "r"),
+            (0.0, "G"),
+            (40.0, "r"),
+            (100.0, "G"),
+            (140.0, "r"),
+            (200.0, "G"),
+            (240.0, "r"),
+            (250.0, "o"),
+            (330.0, "G"),
+            (340.0, "r"),
+            (400.0, "G"),
+            (440.0, "r"),
+            (500.0, "G"),
+            (540.0, "r"),
         ];
         let stats = signal_cycles(&[log("A", &a)], &SignalMapping::sumo_letters());
         assert_eq!(stats.cycles, 3);

@@ -114,7 +114,6 @@ impl SiteTruth {
         let path = dir.join(TRUTH_FILE);
         let name = path.display().to_string();
         let bytes = std::fs::read(&path).map_err(|e| ImportError::unreadable(&name, e))?;
-        serde_json::from_slice(&bytes)
-            .map_err(|e| ImportError::invalid(Location::file(&name), e.to_string()))
+        serde_json::from_slice(&bytes).map_err(|e| ImportError::invalid(Location::file(&name), e.to_string()))
     }
 }

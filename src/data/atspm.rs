@@ -37,8 +37,8 @@ use std::path::Path;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::{
-    Int8Type, Int16Type, Int32Type, Int64Type, TimestampMicrosecondType, TimestampMillisecondType,
-    TimestampNanosecondType, TimestampSecondType, UInt8Type, UInt16Type, UInt32Type, UInt64Type,
+    Int8Type, Int16Type, Int32Type, Int64Type, TimestampMicrosecondType, TimestampMillisecondType, TimestampNanosecondType,
+    TimestampSecondType, UInt8Type, UInt16Type, UInt32Type, UInt64Type,
 };
 use arrow_array::{Array, ArrayRef};
 use arrow_schema::{DataType, TimeUnit};
@@ -66,13 +66,7 @@ pub struct StateCode {
     pub canonical: CanonicalSignal,
 }
 
-const fn code(
-    code: i64,
-    raw_state: &'static str,
-    overlap: bool,
-    name: &'static str,
-    canonical: CanonicalSignal,
-) -> StateCode {
+const fn code(code: i64, raw_state: &'static str, overlap: bool, name: &'static str, canonical: CanonicalSignal) -> StateCode {
     StateCode { code, raw_state, overlap, name, canonical }
 }
 
@@ -113,13 +107,14 @@ const PARAM: &[&str] = &["Parameter", "EventParam"];
 pub fn read_event_log(path: &Path, epoch: Epoch) -> Result<SignalImport, ImportError> {
     let name = path.display().to_string();
     let mut magic = [0u8; 4];
-    let is_parquet = File::open(path)
-        .and_then(|mut f| f.read(&mut magic))
-        .map_err(|e| ImportError::unreadable(&name, e))?
-        == 4
-        && &magic == b"PAR1";
+    let is_parquet =
+        File::open(path).and_then(|mut f| f.read(&mut magic)).map_err(|e| ImportError::unreadable(&name, e))? == 4 && &magic == b"PAR1";
     let mut log = EventLog { source: &name, device: None, events: Vec::new() };
-    if is_parquet { read_parquet(path, &mut log)? } else { read_csv(path, &mut log)? }
+    if is_parquet {
+        read_parquet(path, &mut log)?
+    } else {
+        read_csv(path, &mut log)?
+    }
     let events = log.events;
     build_logs(&name, events, SameTime::LastWins, epoch, signal_mapping())
 }
@@ -135,15 +130,7 @@ struct EventLog<'a> {
 impl EventLog<'_> {
     /// Checks one event and keeps it when it changes an indication; `line` (CSV) goes into
     /// messages.
-    fn push(
-        &mut self,
-        row: usize,
-        line: Option<u64>,
-        t_us: i64,
-        device: Option<String>,
-        code: i64,
-        param: i64,
-    ) -> Result<(), ImportError> {
+    fn push(&mut self, row: usize, line: Option<u64>, t_us: i64, device: Option<String>, code: i64, param: i64) -> Result<(), ImportError> {
         let source = self.source;
         let at = || Location::file_row(source, row);
         let line = line.map(|l| format!(" (line {l})")).unwrap_or_default();
@@ -166,18 +153,10 @@ impl EventLog<'_> {
         let Some(state) = STATE_CODES.iter().find(|c| c.code == code) else { return Ok(()) };
         let kind = if state.overlap { "overlap" } else { "phase" };
         if !(1..=255).contains(&param) {
-            return Err(ImportError::invalid(
-                at(),
-                format!("event {code} ({}) names {kind} {param}, outside 1–255{line}", state.name),
-            ));
+            return Err(ImportError::invalid(at(), format!("event {code} ({}) names {kind} {param}, outside 1–255{line}", state.name)));
         }
         let group_id = format!("{kind}-{param}");
-        self.events.push(StateEvent {
-            at: Location::row(source, &group_id, row),
-            group_id,
-            t_us,
-            raw_state: state.raw_state,
-        });
+        self.events.push(StateEvent { at: Location::row(source, &group_id, row), group_id, t_us, raw_state: state.raw_state });
         Ok(())
     }
 }
@@ -188,10 +167,7 @@ fn find(headers: &[String], names: &[&str]) -> Option<usize> {
 }
 
 fn missing(source: &str, names: &[&str], headers: &[String]) -> ImportError {
-    ImportError::invalid(
-        Location::file(source),
-        format!("missing column {} (header: {})", names.join(" or "), headers.join(",")),
-    )
+    ImportError::invalid(Location::file(source), format!("missing column {} (header: {})", names.join(" or "), headers.join(",")))
 }
 
 fn read_csv(path: &Path, log: &mut EventLog<'_>) -> Result<(), ImportError> {
@@ -211,8 +187,7 @@ fn read_csv(path: &Path, log: &mut EventLog<'_>) -> Result<(), ImportError> {
             )
         };
         let int = |c: usize| cell(c).parse::<i64>().map_err(|_| bad(c, "an integer"));
-        let t_us = clock::parse_datetime_us(cell(c_time))
-            .ok_or_else(|| bad(c_time, "a date-time YYYY-MM-DD HH:MM:SS[.fff]"))?;
+        let t_us = clock::parse_datetime_us(cell(c_time)).ok_or_else(|| bad(c_time, "a date-time YYYY-MM-DD HH:MM:SS[.fff]"))?;
         let device = c_device.map(|c| cell(c).to_string()).filter(|d| !d.is_empty());
         log.push(row, Some(line), t_us, device, int(c_code)?, int(c_param)?)?;
     }
@@ -289,8 +264,7 @@ impl Cells {
 fn read_parquet(path: &Path, log: &mut EventLog<'_>) -> Result<(), ImportError> {
     let name = path.display().to_string();
     let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
-    let builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ImportError::unreadable(&name, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ImportError::unreadable(&name, e))?;
     let headers: Vec<String> = builder.schema().fields().iter().map(|f| f.name().clone()).collect();
     let col = |names: &[&str]| find(&headers, names).ok_or_else(|| missing(&name, names, &headers));
     let (c_time, c_code, c_param) = (col(TIME)?, col(CODE)?, col(PARAM)?);
@@ -298,11 +272,7 @@ fn read_parquet(path: &Path, log: &mut EventLog<'_>) -> Result<(), ImportError> 
     let mut roots = vec![c_time, c_code, c_param];
     roots.extend(c_device);
     let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-    let reader = builder
-        .with_projection(mask)
-        .with_batch_size(65_536)
-        .build()
-        .map_err(|e| ImportError::unreadable(&name, e))?;
+    let reader = builder.with_projection(mask).with_batch_size(65_536).build().map_err(|e| ImportError::unreadable(&name, e))?;
     let mut row_base = 0usize;
     for batch in reader {
         let batch = batch.map_err(|e| ImportError::unreadable(&name, e))?;
@@ -329,10 +299,7 @@ fn read_parquet(path: &Path, log: &mut EventLog<'_>) -> Result<(), ImportError> 
                 match cells.get(i, parse) {
                     Ok(Some(v)) => Ok(v),
                     Ok(None) => Err(ImportError::invalid(at(), format!("column `{}` is null", headers[c]))),
-                    Err(text) => Err(ImportError::invalid(
-                        at(),
-                        format!("column `{}`: {text:?} is not {what}", headers[c]),
-                    )),
+                    Err(text) => Err(ImportError::invalid(at(), format!("column `{}`: {text:?} is not {what}", headers[c]))),
                 }
             };
             let integer = |t: &str| t.trim().parse::<i64>().ok();
@@ -375,8 +342,7 @@ mod tests {
         let import = read_event_log(&path, Epoch::FirstEvent).unwrap();
         let ids: Vec<&str> = import.signals.iter().map(|l| l.group_id.as_str()).collect();
         assert_eq!(ids, ["overlap-2", "phase-1"]);
-        let phase: Vec<(f64, &str)> =
-            import.signals[1].changes.iter().map(|c| (c.t_s, c.raw_state.as_str())).collect();
+        let phase: Vec<(f64, &str)> = import.signals[1].changes.iter().map(|c| (c.t_s, c.raw_state.as_str())).collect();
         // 33 and 1 at 40 s: the later row (a green) is the state from then on.
         assert_eq!(phase, [(0.0, "1"), (10.0, "8"), (14.0, "10"), (16.0, "32"), (40.0, "1")]);
         assert_eq!(import.mapping.canonical("phase-1", "32"), CanonicalSignal::PermissiveGreen);

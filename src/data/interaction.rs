@@ -123,7 +123,11 @@ fn wall_seconds(date: &str, time: &str) -> Option<f64> {
     let d: Vec<i64> = date.split('-').map(|p| p.trim().parse().ok()).collect::<Option<_>>()?;
     let t: Vec<f64> = time.split(':').map(|p| p.trim().parse().ok()).collect::<Option<_>>()?;
     let (&[y, m, day], &[h, min, s]) = (&d[..], &t[..]) else { return None };
-    let valid = (1..=12).contains(&m) && (1..=31).contains(&day) && (0.0..24.0).contains(&h) && (0.0..60.0).contains(&min) && (0.0..61.0).contains(&s);
+    let valid = (1..=12).contains(&m)
+        && (1..=31).contains(&day)
+        && (0.0..24.0).contains(&h)
+        && (0.0..60.0).contains(&min)
+        && (0.0..61.0).contains(&s);
     valid.then(|| days_from_civil(y, m, day) as f64 * 86_400.0 + h * 3600.0 + min * 60.0 + s)
 }
 
@@ -223,7 +227,9 @@ fn read_clip(path: &Path, clip: &str, checks: RowChecks) -> Result<(Vec<Track>, 
             if let Some(&first) = seen.get(&id) {
                 return Err(ImportError::invalid(
                     at(),
-                    format!("rows of track {raw_id} resume after other tracks' rows (its block started at data row {first}; line {line}): a track's rows must be contiguous"),
+                    format!(
+                        "rows of track {raw_id} resume after other tracks' rows (its block started at data row {first}; line {line}): a track's rows must be contiguous"
+                    ),
                 ));
             }
             seen.insert(id.clone(), row);
@@ -268,9 +274,10 @@ pub fn read_recording(
     let mut picked: Vec<(&ClipMeta, &String, &PathBuf)> = Vec::with_capacity(clips.len());
     for (id, path) in clips {
         let file = path.display().to_string();
-        let m = metas.iter().find(|m| same_clip(&m.id, id)).ok_or_else(|| {
-            ImportError::invalid(Location::file(&file), format!("clip {id} has no row in {meta_name}"))
-        })?;
+        let m = metas
+            .iter()
+            .find(|m| same_clip(&m.id, id))
+            .ok_or_else(|| ImportError::invalid(Location::file(&file), format!("clip {id} has no row in {meta_name}")))?;
         if picked.iter().any(|(p, ..)| p.id == m.id) {
             return Err(ImportError::invalid(Location::file(&file), format!("clip {id} is given twice")));
         }
@@ -328,7 +335,8 @@ pub fn read_dir(site_id: &str, dir: &Path, checks: RowChecks) -> Result<Interact
     for entry in entries {
         let path = entry.map_err(|e| ImportError::unreadable(&dir_name, e))?.path();
         let file_name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if file_name.ends_with(".csv") && file_name != META_FILE
+        if file_name.ends_with(".csv")
+            && file_name != META_FILE
             && let Some(id) = clip_id(file_name)
         {
             clips.push((id, path));

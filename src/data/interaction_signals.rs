@@ -25,11 +25,7 @@ use super::{ImportError, Location};
 /// Reads a signal CSV into one log per `signal_group_id`.
 pub fn read_signal_csv(path: &Path, epoch: Epoch) -> Result<SignalImport, ImportError> {
     let mut csv = CsvFile::open(path)?;
-    let (c_group, c_time, c_state) = (
-        csv.required("signal_group_id")?,
-        csv.required("timestamp_ms")?,
-        csv.required("movement_state")?,
-    );
+    let (c_group, c_time, c_state) = (csv.required("signal_group_id")?, csv.required("timestamp_ms")?, csv.required("movement_state")?);
     let name = csv.name.clone();
     let headers = csv.headers.clone();
     let mut events = Vec::new();
@@ -37,28 +33,16 @@ pub fn read_signal_csv(path: &Path, epoch: Epoch) -> Result<SignalImport, Import
         let (row, line, record) = item?;
         let group = record.get(c_group).unwrap_or("");
         if group.is_empty() {
-            return Err(ImportError::invalid(
-                Location::file_row(&name, row),
-                format!("empty signal_group_id (line {line})"),
-            ));
+            return Err(ImportError::invalid(Location::file_row(&name, row), format!("empty signal_group_id (line {line})")));
         }
         let at = || Location::row(&name, group, row);
-        let ms = number(&record, c_time, &headers[c_time], at, line)?.ok_or_else(|| {
-            ImportError::invalid(at(), format!("empty timestamp_ms (line {line})"))
-        })?;
+        let ms = number(&record, c_time, &headers[c_time], at, line)?
+            .ok_or_else(|| ImportError::invalid(at(), format!("empty timestamp_ms (line {line})")))?;
         let text = record.get(c_state).unwrap_or("");
         let state = MovementPhaseState::parse(text).ok_or_else(|| {
-            ImportError::invalid(
-                at(),
-                format!("column `movement_state`: {} (line {line})", MovementPhaseState::unknown_message(text)),
-            )
+            ImportError::invalid(at(), format!("column `movement_state`: {} (line {line})", MovementPhaseState::unknown_message(text)))
         })?;
-        events.push(StateEvent {
-            group_id: group.to_string(),
-            t_us: (ms * 1000.0).round() as i64,
-            raw_state: state.name(),
-            at: at(),
-        });
+        events.push(StateEvent { group_id: group.to_string(), t_us: (ms * 1000.0).round() as i64, raw_state: state.name(), at: at() });
     }
     build_logs(&name, events, SameTime::Contradiction, epoch, signal_mapping())
 }

@@ -105,9 +105,7 @@ impl MovementPhaseState {
         if let Ok(code) = text.parse::<u64>() {
             return Self::from_code(code);
         }
-        let squash = |s: &str| -> String {
-            s.chars().filter(|c| *c != '-' && *c != '_').map(|c| c.to_ascii_lowercase()).collect()
-        };
+        let squash = |s: &str| -> String { s.chars().filter(|c| *c != '-' && *c != '_').map(|c| c.to_ascii_lowercase()).collect() };
         let wanted = squash(text);
         Self::ALL.into_iter().find(|s| squash(s.name()) == wanted)
     }
@@ -122,15 +120,10 @@ impl MovementPhaseState {
         use CanonicalSignal::*;
         match self {
             MovementPhaseState::Unavailable | MovementPhaseState::Dark => Unknown,
-            MovementPhaseState::StopThenProceed
-            | MovementPhaseState::StopAndRemain
-            | MovementPhaseState::PreMovement => Red,
-            MovementPhaseState::PermissiveMovementAllowed
-            | MovementPhaseState::CautionConflictingTraffic => PermissiveGreen,
+            MovementPhaseState::StopThenProceed | MovementPhaseState::StopAndRemain | MovementPhaseState::PreMovement => Red,
+            MovementPhaseState::PermissiveMovementAllowed | MovementPhaseState::CautionConflictingTraffic => PermissiveGreen,
             MovementPhaseState::ProtectedMovementAllowed => ProtectedGreen,
-            MovementPhaseState::PermissiveClearance | MovementPhaseState::ProtectedClearance => {
-                Yellow
-            }
+            MovementPhaseState::PermissiveClearance | MovementPhaseState::ProtectedClearance => Yellow,
         }
     }
 
@@ -154,12 +147,10 @@ impl<'de> Deserialize<'de> for MovementPhaseState {
                 f.write_str("a J2735 MovementPhaseState name or code")
             }
             fn visit_str<E: de::Error>(self, v: &str) -> Result<Self::Value, E> {
-                MovementPhaseState::parse(v)
-                    .ok_or_else(|| E::custom(MovementPhaseState::unknown_message(v)))
+                MovementPhaseState::parse(v).ok_or_else(|| E::custom(MovementPhaseState::unknown_message(v)))
             }
             fn visit_u64<E: de::Error>(self, v: u64) -> Result<Self::Value, E> {
-                MovementPhaseState::from_code(v)
-                    .ok_or_else(|| E::custom(MovementPhaseState::unknown_message(&v.to_string())))
+                MovementPhaseState::from_code(v).ok_or_else(|| E::custom(MovementPhaseState::unknown_message(&v.to_string())))
             }
             fn visit_i64<E: de::Error>(self, v: i64) -> Result<Self::Value, E> {
                 Err(E::custom(MovementPhaseState::unknown_message(&v.to_string())))
@@ -291,13 +282,9 @@ pub fn read_spat(path: &Path, epoch: Epoch) -> Result<SignalImport, ImportError>
 pub fn spat_from_slice(source: &str, bytes: &[u8], epoch: Epoch) -> Result<SignalImport, ImportError> {
     let mut messages: Vec<(String, Value)> = Vec::new();
     for value in serde_json::Deserializer::from_slice(bytes).into_iter::<Value>() {
-        let value = value.map_err(|e| {
-            ImportError::invalid(Location::file_row(source, messages.len()), format!("malformed JSON: {e}"))
-        })?;
+        let value = value.map_err(|e| ImportError::invalid(Location::file_row(source, messages.len()), format!("malformed JSON: {e}")))?;
         match value {
-            Value::Array(items) => {
-                messages.extend(items.into_iter().enumerate().map(|(i, v)| (format!("$[{i}]"), v)))
-            }
+            Value::Array(items) => messages.extend(items.into_iter().enumerate().map(|(i, v)| (format!("$[{i}]"), v))),
             other => messages.push(("$".to_string(), other)),
         }
     }
@@ -305,9 +292,8 @@ pub fn spat_from_slice(source: &str, bytes: &[u8], epoch: Epoch) -> Result<Signa
     let mut intersection: Option<(u32, u32, usize)> = None;
     for (row, (root, message)) in messages.iter().enumerate() {
         let at = || Location::file_row(source, row);
-        let decoded = decode_message(message).map_err(|(path, e)| {
-            ImportError::invalid(at(), format!("message {row} at {root}{path}: {e}"))
-        })?;
+        let decoded =
+            decode_message(message).map_err(|(path, e)| ImportError::invalid(at(), format!("message {row} at {root}{path}: {e}")))?;
         for state in decoded {
             if let Some(id) = state.intersection {
                 match intersection {
@@ -333,12 +319,7 @@ pub fn spat_from_slice(source: &str, bytes: &[u8], epoch: Epoch) -> Result<Signa
                     ));
                 }
                 let group_id = group.to_string();
-                events.push(StateEvent {
-                    at: Location::row(source, &group_id, row),
-                    group_id,
-                    t_us: state.t_us,
-                    raw_state: phase.name(),
-                });
+                events.push(StateEvent { at: Location::row(source, &group_id, row), group_id, t_us: state.t_us, raw_state: phase.name() });
             }
         }
     }
@@ -382,9 +363,11 @@ fn decode_message(message: &Value) -> Result<Vec<DecodedState>, Failure> {
                     .enumerate()
                     .map(|(m, mv)| -> Result<Movement, Failure> {
                         let path = format!("{list}[{i}].states.movementList[{m}]");
-                        let first = mv.state_time_speed.events.first().ok_or_else(|| {
-                            (format!("{path}.state_time_speed.movementEventList"), "is empty".to_string())
-                        })?;
+                        let first = mv
+                            .state_time_speed
+                            .events
+                            .first()
+                            .ok_or_else(|| (format!("{path}.state_time_speed.movementEventList"), "is empty".to_string()))?;
                         Ok((format!("{path}.signalGroup"), mv.signal_group, first.event_state))
                     })
                     .collect::<Result<_, _>>()?;
@@ -408,20 +391,14 @@ fn decode_message(message: &Value) -> Result<Vec<DecodedState>, Failure> {
             .enumerate()
             .map(|(m, mv)| -> Result<Movement, Failure> {
                 let path = format!(".states[{m}]");
-                let first = mv
-                    .state_time_speed
-                    .first()
-                    .ok_or_else(|| (format!("{path}.stateTimeSpeed"), "is empty".to_string()))?;
+                let first = mv.state_time_speed.first().ok_or_else(|| (format!("{path}.stateTimeSpeed"), "is empty".to_string()))?;
                 Ok((format!("{path}.signalGroup"), mv.signal_group, first.event_state))
             })
             .collect::<Result<_, _>>()?;
         let intersection = p.intersection_id.map(|id| (p.region.unwrap_or(0), id));
         Ok(vec![DecodedState { intersection, t_us, movements }])
     } else {
-        Err((
-            String::new(),
-            "neither an ODE SPaT record ({metadata, payload}) nor a ProcessedSpat ({states, ...})".into(),
-        ))
+        Err((String::new(), "neither an ODE SPaT record ({metadata, payload}) nor a ProcessedSpat ({states, ...})".into()))
     }
 }
 
@@ -436,8 +413,7 @@ fn typed<T: serde::de::DeserializeOwned>(value: &Value) -> Result<T, Failure> {
 
 /// A date-time field, in microseconds since 1970-01-01T00:00 UTC.
 fn instant(text: &str, path: &str) -> Result<i64, Failure> {
-    clock::parse_datetime_us(text)
-        .ok_or_else(|| (path.to_string(), format!("{text:?} is not an ISO-8601 date-time")))
+    clock::parse_datetime_us(text).ok_or_else(|| (path.to_string(), format!("{text:?} is not an ISO-8601 date-time")))
 }
 
 /// The instant of an ODE intersection state (see the module documentation).
@@ -445,15 +421,13 @@ fn ode_instant(received_us: i64, moy: Option<u32>, dsecond_ms: Option<u32>) -> i
     const MINUTE_US: i64 = 60 * US_PER_S;
     let Some(ms) = dsecond_ms.filter(|&ms| ms < 61_000) else { return received_us };
     let ms_us = i64::from(ms) * 1000;
-    let nearest = |candidates: [i64; 3]| {
-        candidates.into_iter().min_by_key(|t| (t - received_us).abs()).expect("three candidates")
-    };
+    let nearest = |candidates: [i64; 3]| candidates.into_iter().min_by_key(|t| (t - received_us).abs()).expect("three candidates");
     match moy.filter(|&m| m < 527_040) {
         Some(m) => {
             let year = clock::year_of(received_us);
-            nearest([year - 1, year, year + 1].map(|y| {
-                clock::days_from_civil(y, 1, 1) * 86_400 * US_PER_S + i64::from(m) * MINUTE_US + ms_us
-            }))
+            nearest(
+                [year - 1, year, year + 1].map(|y| clock::days_from_civil(y, 1, 1) * 86_400 * US_PER_S + i64::from(m) * MINUTE_US + ms_us),
+            )
         }
         None => {
             let minute = received_us.div_euclid(MINUTE_US) * MINUTE_US;

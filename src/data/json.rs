@@ -26,10 +26,7 @@ use std::path::Path;
 use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
 
-use super::{
-    AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping,
-    Track,
-};
+use super::{AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
 
 /// Parses and validates a recording from JSON text; `source` names it in errors (a file path,
 /// or `request`).
@@ -83,32 +80,21 @@ pub fn to_json_string_pretty(recording: &Recording) -> String {
     serde_json::to_string_pretty(recording).expect("a recording always serialises")
 }
 
-fn parse<'de, R: serde_json::de::Read<'de>>(
-    source: &str,
-    de: &mut serde_json::Deserializer<R>,
-) -> Result<RecordingWire, ImportError> {
+fn parse<'de, R: serde_json::de::Read<'de>>(source: &str, de: &mut serde_json::Deserializer<R>) -> Result<RecordingWire, ImportError> {
     let cursor = RefCell::new(Cursor::default());
-    let wire = RecordingSeed(&cursor)
-        .deserialize(&mut *de)
-        .and_then(|wire| de.end().map(|()| wire))
-        .map_err(|e| {
-            let at = cursor.borrow().location(source);
-            let what = match e.classify() {
-                serde_json::error::Category::Io => "cannot read JSON",
-                serde_json::error::Category::Syntax | serde_json::error::Category::Eof => {
-                    "malformed JSON"
-                }
-                serde_json::error::Category::Data => "invalid recording",
-            };
-            ImportError::invalid(at, format!("{what}: {e}"))
-        })?;
+    let wire = RecordingSeed(&cursor).deserialize(&mut *de).and_then(|wire| de.end().map(|()| wire)).map_err(|e| {
+        let at = cursor.borrow().location(source);
+        let what = match e.classify() {
+            serde_json::error::Category::Io => "cannot read JSON",
+            serde_json::error::Category::Syntax | serde_json::error::Category::Eof => "malformed JSON",
+            serde_json::error::Category::Data => "invalid recording",
+        };
+        ImportError::invalid(at, format!("{what}: {e}"))
+    })?;
     Ok(wire)
 }
 
-fn finish(
-    source: &str,
-    wire: Result<RecordingWire, ImportError>,
-) -> Result<Recording, ImportError> {
+fn finish(source: &str, wire: Result<RecordingWire, ImportError>) -> Result<Recording, ImportError> {
     let recording = build(source, wire?)?;
     recording.validate(source)?;
     Ok(recording)
@@ -117,22 +103,16 @@ fn finish(
 fn build(source: &str, wire: RecordingWire) -> Result<Recording, ImportError> {
     let mut tracks = Vec::with_capacity(wire.tracks.len());
     for t in wire.tracks {
-        let class =
-            AgentClass::ALL.into_iter().find(|c| c.as_str() == t.class).ok_or_else(|| {
-                let names: Vec<&str> = AgentClass::ALL.iter().map(|c| c.as_str()).collect();
-                ImportError::invalid(
-                    Location::track(source, &t.id),
-                    format!("unknown class {:?} (expected one of {})", t.class, names.join(", ")),
-                )
-            })?;
+        let class = AgentClass::ALL.into_iter().find(|c| c.as_str() == t.class).ok_or_else(|| {
+            let names: Vec<&str> = AgentClass::ALL.iter().map(|c| c.as_str()).collect();
+            ImportError::invalid(
+                Location::track(source, &t.id),
+                format!("unknown class {:?} (expected one of {})", t.class, names.join(", ")),
+            )
+        })?;
         tracks.push(Track { id: t.id, class, samples: t.samples });
     }
-    Ok(Recording {
-        site_id: wire.site_id,
-        tracks,
-        signals: wire.signals,
-        signal_mapping: wire.signal_mapping,
-    })
+    Ok(Recording { site_id: wire.site_id, tracks, signals: wire.signals, signal_mapping: wire.signal_mapping })
 }
 
 /// Where the parser is, so that a serde error can name the track (or signal group) and row.
@@ -228,9 +208,7 @@ impl<'de> Visitor<'de> for RecordingSeed<'_> {
                     let v = map.next_value_seed(ListSeed { cursor: self.0, list: "signals" })?;
                     once(&mut signals, "signals", v)?
                 }
-                "signal_mapping" => {
-                    once(&mut mapping, "signal_mapping", map.next_value::<SignalMapping>()?)?
-                }
+                "signal_mapping" => once(&mut mapping, "signal_mapping", map.next_value::<SignalMapping>()?)?,
                 other => return Err(de::Error::unknown_field(other, RECORDING_FIELDS)),
             }
         }
@@ -347,9 +325,7 @@ impl<'de> Visitor<'de> for ItemSeed<'_> {
                     self.set_id(&v);
                     once(&mut id, id_key, v)?
                 }
-                "class" if self.is_track() => {
-                    once(&mut class, "class", map.next_value::<String>()?)?
-                }
+                "class" if self.is_track() => once(&mut class, "class", map.next_value::<String>()?)?,
                 "samples" if self.is_track() => {
                     let v = map.next_value_seed(RowsSeed { cursor: self.cursor, track: true })?;
                     once(&mut samples, "samples", v)?
@@ -416,13 +392,7 @@ impl<'de> Visitor<'de> for RowsSeed<'_> {
             loop {
                 set_row(out.len());
                 match seq.next_element::<SampleWire>()? {
-                    Some(s) => out.push(Sample {
-                        t_s: s.t_s,
-                        x_m: s.x_m,
-                        y_m: s.y_m,
-                        heading_rad: s.heading_rad,
-                        speed_mps: s.speed_mps,
-                    }),
+                    Some(s) => out.push(Sample { t_s: s.t_s, x_m: s.x_m, y_m: s.y_m, heading_rad: s.heading_rad, speed_mps: s.speed_mps }),
                     None => break,
                 }
             }

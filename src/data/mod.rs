@@ -45,14 +45,8 @@ pub enum AgentClass {
 
 impl AgentClass {
     /// Every class, in a fixed order (the model's one-hot order).
-    pub const ALL: [AgentClass; 6] = [
-        AgentClass::Car,
-        AgentClass::Truck,
-        AgentClass::Bus,
-        AgentClass::Motorcycle,
-        AgentClass::Bicycle,
-        AgentClass::Pedestrian,
-    ];
+    pub const ALL: [AgentClass; 6] =
+        [AgentClass::Car, AgentClass::Truck, AgentClass::Bus, AgentClass::Motorcycle, AgentClass::Bicycle, AgentClass::Pedestrian];
 
     /// The snake-case name used in files and the API.
     pub fn as_str(self) -> &'static str {
@@ -214,10 +208,7 @@ impl SignalMapping {
             ("o", Unknown),
             ("O", PermissiveGreen),
         ];
-        SignalMapping {
-            default: pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
-            groups: BTreeMap::new(),
-        }
+        SignalMapping { default: pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect(), groups: BTreeMap::new() }
     }
 
     /// SinD's integer codes: 0 red, 1 green, 3 yellow. Whether a green is protected is a
@@ -225,10 +216,7 @@ impl SignalMapping {
     pub fn sind_codes() -> Self {
         use CanonicalSignal::*;
         SignalMapping {
-            default: [("0", Red), ("1", PermissiveGreen), ("3", Yellow)]
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v))
-                .collect(),
+            default: [("0", Red), ("1", PermissiveGreen), ("3", Yellow)].into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
             groups: BTreeMap::new(),
         }
     }
@@ -257,20 +245,14 @@ impl Recording {
         let mut ids = HashSet::with_capacity(self.tracks.len());
         for track in &self.tracks {
             if !ids.insert(track.id.as_str()) {
-                return Err(ImportError::invalid(
-                    Location::track(source, &track.id),
-                    "duplicate track id",
-                ));
+                return Err(ImportError::invalid(Location::track(source, &track.id), "duplicate track id"));
             }
             validate_samples(source, &track.id, &track.samples)?;
         }
         let mut groups = HashSet::with_capacity(self.signals.len());
         for log in &self.signals {
             if !groups.insert(log.group_id.as_str()) {
-                return Err(ImportError::invalid(
-                    Location::track(source, &log.group_id),
-                    "duplicate signal group id",
-                ));
+                return Err(ImportError::invalid(Location::track(source, &log.group_id), "duplicate signal group id"));
             }
             let mut last = f64::NEG_INFINITY;
             for (row, change) in log.changes.iter().enumerate() {
@@ -310,11 +292,7 @@ impl Recording {
 }
 
 /// Rejects non-finite values and non-increasing time within one track's samples.
-pub(crate) fn validate_samples(
-    source: &str,
-    track_id: &str,
-    samples: &[Sample],
-) -> Result<(), ImportError> {
+pub(crate) fn validate_samples(source: &str, track_id: &str, samples: &[Sample]) -> Result<(), ImportError> {
     let mut last = f64::NEG_INFINITY;
     for (row, s) in samples.iter().enumerate() {
         let at = || Location::row(source, track_id, row);
@@ -329,10 +307,7 @@ pub(crate) fn validate_samples(
             }
         }
         if s.t_s <= last {
-            return Err(ImportError::invalid(
-                at(),
-                format!("time {} s does not increase (previous {} s)", s.t_s, last),
-            ));
+            return Err(ImportError::invalid(at(), format!("time {} s does not increase (previous {} s)", s.t_s, last)));
         }
         last = s.t_s;
     }
@@ -356,10 +331,7 @@ mod tests {
     fn signal_state_lookup_uses_last_change() {
         let log = SignalLog {
             group_id: "1".into(),
-            changes: vec![
-                SignalChange { t_s: 1.0, raw_state: "0".into() },
-                SignalChange { t_s: 5.0, raw_state: "1".into() },
-            ],
+            changes: vec![SignalChange { t_s: 1.0, raw_state: "0".into() }, SignalChange { t_s: 5.0, raw_state: "1".into() }],
         };
         assert_eq!(log.raw_state_at(0.5), None);
         assert_eq!(log.raw_state_at(1.0), Some("0"));

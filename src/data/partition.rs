@@ -158,13 +158,7 @@ mod tests {
             id: id.into(),
             class: AgentClass::Car,
             samples: (0..=n)
-                .map(|k| Sample {
-                    t_s: from_s + k as f64 * 0.1,
-                    x_m: 0.0,
-                    y_m: 0.0,
-                    heading_rad: None,
-                    speed_mps: None,
-                })
+                .map(|k| Sample { t_s: from_s + k as f64 * 0.1, x_m: 0.0, y_m: 0.0, heading_rad: None, speed_mps: None })
                 .collect(),
         }
     }
@@ -176,10 +170,7 @@ mod tests {
             tracks: vec![track("a", 0.0, 5.0), track("b", 9.0, 11.0), track("c", 92.0, 100.0)],
             signals: vec![SignalLog {
                 group_id: "1".into(),
-                changes: vec![
-                    SignalChange { t_s: 0.0, raw_state: "r".into() },
-                    SignalChange { t_s: 30.0, raw_state: "G".into() },
-                ],
+                changes: vec![SignalChange { t_s: 0.0, raw_state: "r".into() }, SignalChange { t_s: 30.0, raw_state: "G".into() }],
             }],
             signal_mapping: SignalMapping::sumo_letters(),
         };

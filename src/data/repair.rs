@@ -175,11 +175,7 @@ impl IngestReport {
 /// The returned recording passes [`Recording::validate`]. Strict, its first violation is the
 /// error; with repair, only what repair does not touch can still fail (duplicate track ids,
 /// signal logs).
-pub fn ingest(
-    mut recording: Recording,
-    source: &str,
-    repair: Option<RepairConfig>,
-) -> Result<(Recording, IngestReport), ImportError> {
+pub fn ingest(mut recording: Recording, source: &str, repair: Option<RepairConfig>) -> Result<(Recording, IngestReport), ImportError> {
     let mut report = IngestReport {
         repair: repair.is_some(),
         gap_limit_s: repair.map(|r| r.gap_limit_s),
@@ -242,12 +238,7 @@ fn repair_tracks(tracks: Vec<Track>, cfg: &RepairConfig, report: &mut IngestRepo
                     continue;
                 }
                 if s.t_s - last.t_s > cfg.gap_limit_s {
-                    report.note(
-                        RepairKind::GapSplit,
-                        id,
-                        Some(row),
-                        format!("gap of {:.2} s after t = {} s", s.t_s - last.t_s, last.t_s),
-                    );
+                    report.note(RepairKind::GapSplit, id, Some(row), format!("gap of {:.2} s after t = {} s", s.t_s - last.t_s, last.t_s));
                     pieces.push(Vec::new());
                 }
             }

@@ -34,8 +34,7 @@ pub enum SignalFormat {
 
 impl SignalFormat {
     /// Every format, in the order their names are listed in messages.
-    pub const ALL: [SignalFormat; 3] =
-        [SignalFormat::J2735Spat, SignalFormat::Atspm, SignalFormat::InteractionSignals];
+    pub const ALL: [SignalFormat; 3] = [SignalFormat::J2735Spat, SignalFormat::Atspm, SignalFormat::InteractionSignals];
 
     /// The name used on the API and in the docs.
     pub fn as_str(self) -> &'static str {
@@ -118,11 +117,7 @@ impl SignalImport {
 }
 
 /// Reads a signal file of `format`; `epoch` defaults to [`SignalFormat::default_epoch`].
-pub fn read_signals(
-    path: impl AsRef<Path>,
-    format: SignalFormat,
-    epoch: Option<Epoch>,
-) -> Result<SignalImport, ImportError> {
+pub fn read_signals(path: impl AsRef<Path>, format: SignalFormat, epoch: Option<Epoch>) -> Result<SignalImport, ImportError> {
     let epoch = epoch.unwrap_or(format.default_epoch());
     let path = path.as_ref();
     match format {
@@ -186,10 +181,7 @@ pub(crate) fn build_logs(
                     if same_time == SameTime::Contradiction && prev.raw_state != e.raw_state {
                         return Err(ImportError::invalid(
                             e.at.clone(),
-                            format!(
-                                "state {} contradicts state {} read at the same instant ({})",
-                                e.raw_state, prev.raw_state, prev.at
-                            ),
+                            format!("state {} contradicts state {} read at the same instant ({})", e.raw_state, prev.raw_state, prev.at),
                         ));
                     }
                     *prev = e;
@@ -218,13 +210,8 @@ fn natural_key(id: &str) -> (String, u64, String) {
 }
 
 /// A canonical table from `(raw_state, canonical)` pairs, for every group.
-pub(crate) fn mapping_of(
-    pairs: impl IntoIterator<Item = (&'static str, super::CanonicalSignal)>,
-) -> SignalMapping {
-    SignalMapping {
-        default: pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
-        groups: BTreeMap::new(),
-    }
+pub(crate) fn mapping_of(pairs: impl IntoIterator<Item = (&'static str, super::CanonicalSignal)>) -> SignalMapping {
+    SignalMapping { default: pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect(), groups: BTreeMap::new() }
 }
 
 #[cfg(test)]
@@ -249,9 +236,7 @@ mod tests {
             event("phase-2", 2_000_000, "1", 3),
             event("overlap-1", 4_000_000, "61", 4),
         ];
-        let import =
-            build_logs("f", events, SameTime::LastWins, Epoch::FirstEvent, SignalMapping::default())
-                .unwrap();
+        let import = build_logs("f", events, SameTime::LastWins, Epoch::FirstEvent, SignalMapping::default()).unwrap();
         let ids: Vec<&str> = import.signals.iter().map(|l| l.group_id.as_str()).collect();
         assert_eq!(ids, ["overlap-1", "phase-2", "phase-10"]);
         assert_eq!(import.epoch_us, 1_000_000);
@@ -260,14 +245,10 @@ mod tests {
 
     #[test]
     fn same_instant_is_last_wins_or_a_located_contradiction() {
-        let events = || {
-            vec![event("2", 0, "a", 0), event("2", 1_000_000, "a", 1), event("2", 1_000_000, "b", 2)]
-        };
-        let last = build_logs("f", events(), SameTime::LastWins, Epoch::AtUs(0), SignalMapping::default())
-            .unwrap();
+        let events = || vec![event("2", 0, "a", 0), event("2", 1_000_000, "a", 1), event("2", 1_000_000, "b", 2)];
+        let last = build_logs("f", events(), SameTime::LastWins, Epoch::AtUs(0), SignalMapping::default()).unwrap();
         assert_eq!(changes(&last, "2"), [(0.0, "a".into()), (1.0, "b".into())]);
-        let err = build_logs("f", events(), SameTime::Contradiction, Epoch::AtUs(0), SignalMapping::default())
-            .unwrap_err();
+        let err = build_logs("f", events(), SameTime::Contradiction, Epoch::AtUs(0), SignalMapping::default()).unwrap_err();
         assert_eq!(err.location(), &Location::row("f", "2", 2));
     }
 
@@ -278,8 +259,7 @@ mod tests {
         assert_eq!(Epoch::parse("2024-04-15 12:00:00"), Ok(Epoch::AtUs(1_713_182_400_000_000)));
         assert!(Epoch::parse("noon").is_err());
         assert!(Epoch::parse("NaN").is_err());
-        let err = build_logs("f", Vec::new(), SameTime::LastWins, Epoch::AtUs(0), SignalMapping::default())
-            .unwrap_err();
+        let err = build_logs("f", Vec::new(), SameTime::LastWins, Epoch::AtUs(0), SignalMapping::default()).unwrap_err();
         assert_eq!(err.location(), &Location::file("f"));
         assert_eq!(SignalFormat::parse("atspm"), Ok(SignalFormat::Atspm));
         assert!(SignalFormat::parse("ntcip").unwrap_err().contains("j2735_spat"));

@@ -45,10 +45,7 @@ use std::path::Path;
 
 use csv::{Position, StringRecord};
 
-use super::{
-    AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping,
-    Track,
-};
+use super::{AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
 
 /// SinD's raw video frame rate, Hz (`RawFrameID` counts these frames).
 pub const RAW_FRAME_RATE_HZ: f64 = 29.97;
@@ -125,17 +122,12 @@ impl CsvFile {
     /// Index of a column that must exist.
     pub(crate) fn required(&self, name: &str) -> Result<usize, ImportError> {
         self.column(name).ok_or_else(|| {
-            ImportError::invalid(
-                Location::file(&self.name),
-                format!("missing column `{name}` (header: {})", self.headers.join(",")),
-            )
+            ImportError::invalid(Location::file(&self.name), format!("missing column `{name}` (header: {})", self.headers.join(",")))
         })
     }
 
     /// Every data row with its 0-based index and 1-based line number.
-    pub(crate) fn rows(
-        &mut self,
-    ) -> impl Iterator<Item = Result<(usize, u64, StringRecord), ImportError>> + '_ {
+    pub(crate) fn rows(&mut self) -> impl Iterator<Item = Result<(usize, u64, StringRecord), ImportError>> + '_ {
         let name = self.name.clone();
         self.reader.records().enumerate().map(move |(row, record)| {
             let record = record.map_err(|e| csv_error(&name, e))?;
@@ -170,10 +162,7 @@ pub(crate) fn number(
         return Ok(None);
     };
     if !value.is_finite() {
-        return Err(ImportError::invalid(
-            at(),
-            format!("column `{header}`: value {cell:?} is not finite (line {line})"),
-        ));
+        return Err(ImportError::invalid(at(), format!("column `{header}`: value {cell:?} is not finite (line {line})")));
     }
     Ok(Some(value))
 }
@@ -190,12 +179,7 @@ pub(crate) fn any_number(
     if cell.is_empty() {
         return Ok(None);
     }
-    cell.parse().map(Some).map_err(|_| {
-        ImportError::invalid(
-            at(),
-            format!("column `{header}`: {cell:?} is not a number (line {line})"),
-        )
-    })
+    cell.parse().map(Some).map_err(|_| ImportError::invalid(at(), format!("column `{header}`: {cell:?} is not a number (line {line})")))
 }
 
 /// Reads one `*_smoothed_tracks.csv` (vehicles or pedestrians) into tracks, in file order.
@@ -230,10 +214,7 @@ pub fn read_tracks(path: impl AsRef<Path>) -> Result<Vec<Track>, ImportError> {
         let (row, line, record) = item?;
         let id = record.get(c_id).unwrap_or("");
         if id.is_empty() {
-            return Err(ImportError::invalid(
-                Location::file_row(&name, row),
-                format!("empty track_id (line {line})"),
-            ));
+            return Err(ImportError::invalid(Location::file_row(&name, row), format!("empty track_id (line {line})")));
         }
         let at = || Location::row(&name, id, row);
         let value = |col: Option<usize>| match col {
@@ -241,28 +222,19 @@ pub fn read_tracks(path: impl AsRef<Path>) -> Result<Vec<Track>, ImportError> {
             None => Ok(None),
         };
         let required = |col: usize| {
-            value(Some(col))?.ok_or_else(|| {
-                ImportError::invalid(
-                    at(),
-                    format!("column `{}` is empty (line {line})", headers[col]),
-                )
-            })
+            value(Some(col))?.ok_or_else(|| ImportError::invalid(at(), format!("column `{}` is empty (line {line})", headers[col])))
         };
 
         let agent_type = record.get(c_type).unwrap_or("");
-        let class = sind_class(agent_type).ok_or_else(|| {
-            ImportError::invalid(at(), format!("unknown class {agent_type:?} (line {line})"))
-        })?;
+        let class =
+            sind_class(agent_type).ok_or_else(|| ImportError::invalid(at(), format!("unknown class {agent_type:?} (line {line})")))?;
 
         let t_s = match value(c_ts)? {
             Some(ms) => ms / 1000.0,
             None => match value(c_frame)? {
                 Some(frame) => frame * RAW_FRAMES_PER_FRAME / RAW_FRAME_RATE_HZ,
                 None => {
-                    return Err(ImportError::invalid(
-                        at(),
-                        format!("no timestamp_ms and no frame_id (line {line})"),
-                    ));
+                    return Err(ImportError::invalid(at(), format!("no timestamp_ms and no frame_id (line {line})")));
                 }
             },
         };
@@ -298,10 +270,7 @@ pub fn read_tracks(path: impl AsRef<Path>) -> Result<Vec<Track>, ImportError> {
         if track.class != class {
             return Err(ImportError::invalid(
                 at(),
-                format!(
-                    "class changes within the track from {} to {agent_type:?} (line {line})",
-                    track.class.as_str()
-                ),
+                format!("class changes within the track from {} to {agent_type:?} (line {line})", track.class.as_str()),
             ));
         }
         if let Some(prev) = track.samples.last()
@@ -341,42 +310,26 @@ pub fn read_tracks_meta(path: impl AsRef<Path>) -> Result<Vec<TrackMeta>, Import
         let (row, line, record) = item?;
         let id = record.get(c_id).unwrap_or("").to_string();
         if id.is_empty() {
-            return Err(ImportError::invalid(
-                Location::file_row(&name, row),
-                format!("empty trackId (line {line})"),
-            ));
+            return Err(ImportError::invalid(Location::file_row(&name, row), format!("empty trackId (line {line})")));
         }
         let at = || Location::row(&name, &id, row);
         if let Some(first) = ids.insert(id.clone(), row) {
-            return Err(ImportError::invalid(
-                at(),
-                format!("duplicate track id (also at data row {first}; line {line})"),
-            ));
+            return Err(ImportError::invalid(at(), format!("duplicate track id (also at data row {first}; line {line})")));
         }
         // Pedestrian metadata has no class column: its tracks are pedestrians.
         let sind_name = c_class.map_or("pedestrian", |c| record.get(c).unwrap_or(""));
-        let class = sind_class(sind_name).ok_or_else(|| {
-            ImportError::invalid(at(), format!("unknown class {sind_name:?} (line {line})"))
-        })?;
+        let class =
+            sind_class(sind_name).ok_or_else(|| ImportError::invalid(at(), format!("unknown class {sind_name:?} (line {line})")))?;
         let frame = |col: usize| -> Result<i64, ImportError> {
             let cell = record.get(col).unwrap_or("");
-            cell.parse().map_err(|_| {
-                ImportError::invalid(
-                    at(),
-                    format!(
-                        "column `{}`: {cell:?} is not a frame number (line {line})",
-                        headers[col]
-                    ),
-                )
-            })
+            cell.parse()
+                .map_err(|_| ImportError::invalid(at(), format!("column `{}`: {cell:?} is not a frame number (line {line})", headers[col])))
         };
         let value = |col: Option<usize>| match col {
             Some(c) => number(&record, c, &headers[c], at, line),
             None => Ok(None),
         };
-        let text = |col: Option<usize>| {
-            col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string)
-        };
+        let text = |col: Option<usize>| col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string);
         out.push(TrackMeta {
             class,
             sind_class: sind_name.to_string(),
@@ -404,16 +357,11 @@ pub fn read_traffic_lights(path: impl AsRef<Path>) -> Result<Vec<SignalLog>, Imp
     let name = csv.name.clone();
     let c_frame = csv.column("RawFrameID").or_else(|| csv.column("FrameID"));
     let c_ts = csv.headers.iter().position(|h| h.to_ascii_lowercase().starts_with("timestamp"));
-    let lights: Vec<usize> = (0..csv.headers.len())
-        .filter(|&c| csv.headers[c].to_ascii_lowercase().contains("light"))
-        .collect();
+    let lights: Vec<usize> = (0..csv.headers.len()).filter(|&c| csv.headers[c].to_ascii_lowercase().contains("light")).collect();
     if lights.is_empty() {
         return Err(ImportError::invalid(
             Location::file(&name),
-            format!(
-                "no traffic-light columns (expected headers like `Traffic light 1`; header: {})",
-                csv.headers.join(",")
-            ),
+            format!("no traffic-light columns (expected headers like `Traffic light 1`; header: {})", csv.headers.join(",")),
         ));
     }
     if c_ts.is_none() && c_frame.is_none() {
@@ -442,10 +390,7 @@ pub fn read_traffic_lights(path: impl AsRef<Path>) -> Result<Vec<SignalLog>, Imp
             None => match value(c_frame)? {
                 Some(raw) => raw / RAW_FRAME_RATE_HZ,
                 None => {
-                    return Err(ImportError::invalid(
-                        at(),
-                        format!("neither a timestamp nor a RawFrameID (line {line})"),
-                    ));
+                    return Err(ImportError::invalid(at(), format!("neither a timestamp nor a RawFrameID (line {line})")));
                 }
             },
         };
@@ -469,10 +414,7 @@ pub fn read_traffic_lights(path: impl AsRef<Path>) -> Result<Vec<SignalLog>, Imp
     // Stable: rows with equal times keep their file order.
     rows.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
 
-    let mut logs: Vec<SignalLog> = lights
-        .iter()
-        .map(|&c| SignalLog { group_id: headers[c].clone(), changes: Vec::new() })
-        .collect();
+    let mut logs: Vec<SignalLog> = lights.iter().map(|&c| SignalLog { group_id: headers[c].clone(), changes: Vec::new() }).collect();
     for (i, row) in rows.iter().enumerate() {
         let prev = i.checked_sub(1).map(|p| &rows[p]);
         for (k, log) in logs.iter_mut().enumerate() {
@@ -501,11 +443,7 @@ pub fn read_traffic_lights(path: impl AsRef<Path>) -> Result<Vec<SignalLog>, Imp
 /// and its traffic-light log, with [`SignalMapping::sind_codes`], validated.
 ///
 /// A track id that appears in two track files is a duplicate, reported at the later file.
-pub fn read_recording<P: AsRef<Path>>(
-    site_id: &str,
-    track_files: &[P],
-    light_file: Option<&Path>,
-) -> Result<Recording, ImportError> {
+pub fn read_recording<P: AsRef<Path>>(site_id: &str, track_files: &[P], light_file: Option<&Path>) -> Result<Recording, ImportError> {
     let mut tracks: Vec<Track> = Vec::new();
     let mut origin: HashMap<String, String> = HashMap::new();
     for path in track_files {
@@ -525,14 +463,8 @@ pub fn read_recording<P: AsRef<Path>>(
         Some(path) => read_traffic_lights(path)?,
         None => Vec::new(),
     };
-    let recording = Recording {
-        site_id: site_id.to_string(),
-        tracks,
-        signals,
-        signal_mapping: SignalMapping::sind_codes(),
-    };
-    let mut sources: Vec<String> =
-        track_files.iter().map(|p| p.as_ref().display().to_string()).collect();
+    let recording = Recording { site_id: site_id.to_string(), tracks, signals, signal_mapping: SignalMapping::sind_codes() };
+    let mut sources: Vec<String> = track_files.iter().map(|p| p.as_ref().display().to_string()).collect();
     sources.extend(light_file.map(|p| p.display().to_string()));
     recording.validate(&sources.join(", "))?;
     Ok(recording)
@@ -548,8 +480,7 @@ mod tests {
         path
     }
 
-    const VEH_HEADER: &str =
-        "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,yaw_rad,heading_rad,length,width\n";
+    const VEH_HEADER: &str = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,yaw_rad,heading_rad,length,width\n";
 
     #[test]
     fn classes_map_tricycle_to_motorcycle() {
@@ -589,11 +520,7 @@ mod tests {
     #[test]
     fn empty_track_timestamp_derives_from_frame() {
         let dir = tempfile::tempdir().unwrap();
-        let path = write(
-            &dir,
-            "p.csv",
-            "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy\nP1,100,,pedestrian,0,0,0,0\n",
-        );
+        let path = write(&dir, "p.csv", "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy\nP1,100,,pedestrian,0,0,0,0\n");
         let tracks = read_tracks(&path).unwrap();
         assert!((tracks[0].samples[0].t_s - 300.0 / 29.97).abs() < 1e-12);
     }
@@ -608,23 +535,15 @@ mod tests {
              30,1000,0,1\n60,2000,1,1\n60,2000,1,0\n",
         );
         let err = read_traffic_lights(&path).unwrap_err();
-        assert_eq!(
-            err.location(),
-            &Location::row(&path.display().to_string(), "Traffic light 2", 2)
-        );
+        assert_eq!(err.location(), &Location::row(&path.display().to_string(), "Traffic light 2", 2));
     }
 
     #[test]
     fn out_of_order_light_rows_are_ordered_by_time() {
         let dir = tempfile::tempdir().unwrap();
-        let path = write(
-            &dir,
-            "l.csv",
-            "RawFrameID,timestamp(ms),Traffic light 1\n90,3000,1\n30,1000,0\n90,3000,1\n60,2000,0\n",
-        );
+        let path = write(&dir, "l.csv", "RawFrameID,timestamp(ms),Traffic light 1\n90,3000,1\n30,1000,0\n90,3000,1\n60,2000,0\n");
         let logs = read_traffic_lights(&path).unwrap();
-        let got: Vec<(f64, &str)> =
-            logs[0].changes.iter().map(|c| (c.t_s, c.raw_state.as_str())).collect();
+        let got: Vec<(f64, &str)> = logs[0].changes.iter().map(|c| (c.t_s, c.raw_state.as_str())).collect();
         assert_eq!(got, vec![(1.0, "0"), (3.0, "1")]);
     }
 }

@@ -16,9 +16,7 @@ use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
 
-use super::{
-    AgentClass, ImportError, Location, Recording, Sample, SignalLog, SignalMapping, Track,
-};
+use super::{AgentClass, ImportError, Location, Recording, Sample, SignalLog, SignalMapping, Track};
 
 /// File holding the samples.
 pub const TRACKS_FILE: &str = "tracks.parquet";
@@ -50,11 +48,8 @@ pub fn write_dir(recording: &Recording, dir: &Path) -> Result<(), ImportError> {
     let dir_name = dir.display().to_string();
     std::fs::create_dir_all(dir).map_err(|e| ImportError::unreadable(&dir_name, e))?;
 
-    let meta = Meta {
-        site_id: recording.site_id.clone(),
-        signals: recording.signals.clone(),
-        signal_mapping: recording.signal_mapping.clone(),
-    };
+    let meta =
+        Meta { site_id: recording.site_id.clone(), signals: recording.signals.clone(), signal_mapping: recording.signal_mapping.clone() };
     let meta_json = serde_json::to_vec_pretty(&meta).expect("recording metadata serialises");
     write_atomically(&dir.join(META_FILE), |file| {
         use std::io::Write;
@@ -67,11 +62,9 @@ pub fn write_dir(recording: &Recording, dir: &Path) -> Result<(), ImportError> {
 /// Writes `tracks` as a samples file in [`TRACKS_FILE`]'s layout at `path`, atomically.
 pub fn write_tracks(path: &Path, tracks: &[Track]) -> Result<(), ImportError> {
     write_atomically(path, |file| {
-        let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
-            .build();
-        let mut writer = ArrowWriter::try_new(file, tracks_schema(), Some(props))
-            .map_err(|e| e.to_string())?;
+        let props =
+            WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level"))).build();
+        let mut writer = ArrowWriter::try_new(file, tracks_schema(), Some(props)).map_err(|e| e.to_string())?;
         for chunk in tracks.chunks(2048) {
             let batch = tracks_batch(chunk).map_err(|e| e.to_string())?;
             writer.write(&batch).map_err(|e| e.to_string())?;
@@ -112,15 +105,9 @@ fn tracks_batch(tracks: &[Track]) -> Result<RecordBatch, arrow_schema::ArrowErro
 }
 
 /// Writes `path` through a temporary sibling and a rename.
-pub fn write_atomically(
-    path: &Path,
-    write: impl FnOnce(&mut File) -> Result<(), String>,
-) -> Result<(), ImportError> {
+pub fn write_atomically(path: &Path, write: impl FnOnce(&mut File) -> Result<(), String>) -> Result<(), ImportError> {
     let name = path.display().to_string();
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
+    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
     let mut file = File::create(&tmp).map_err(|e| ImportError::unreadable(&name, e))?;
     write(&mut file).map_err(|e| ImportError::unreadable(&name, e))?;
     file.sync_all().map_err(|e| ImportError::unreadable(&name, e))?;
@@ -132,17 +119,11 @@ pub fn read_dir(dir: &Path) -> Result<Recording, ImportError> {
     let meta_path = dir.join(META_FILE);
     let meta_name = meta_path.display().to_string();
     let meta_bytes = std::fs::read(&meta_path).map_err(|e| ImportError::unreadable(&meta_name, e))?;
-    let meta: Meta = serde_json::from_slice(&meta_bytes)
-        .map_err(|e| ImportError::invalid(Location::file(&meta_name), e.to_string()))?;
+    let meta: Meta = serde_json::from_slice(&meta_bytes).map_err(|e| ImportError::invalid(Location::file(&meta_name), e.to_string()))?;
 
     let tracks_path = dir.join(TRACKS_FILE);
     let tracks = read_tracks(&tracks_path)?;
-    let recording = Recording {
-        site_id: meta.site_id,
-        tracks,
-        signals: meta.signals,
-        signal_mapping: meta.signal_mapping,
-    };
+    let recording = Recording { site_id: meta.site_id, tracks, signals: meta.signals, signal_mapping: meta.signal_mapping };
     recording.validate(&tracks_path.display().to_string())?;
     Ok(recording)
 }
@@ -159,20 +140,21 @@ pub fn read_tracks(path: &Path) -> Result<Vec<Track>, ImportError> {
     let mut row_base = 0usize;
     for batch in reader {
         let batch = batch.map_err(|e| ImportError::unreadable(&name, e))?;
-        let col = |n: &str| {
-            batch.column_by_name(n).ok_or_else(|| {
-                ImportError::invalid(Location::file(&name), format!("missing column {n}"))
-            })
-        };
+        let col =
+            |n: &str| batch.column_by_name(n).ok_or_else(|| ImportError::invalid(Location::file(&name), format!("missing column {n}")));
         let strings = |n: &str| -> Result<StringArray, ImportError> {
-            col(n)?.as_any().downcast_ref::<StringArray>().cloned().ok_or_else(|| {
-                ImportError::invalid(Location::file(&name), format!("column {n} is not text"))
-            })
+            col(n)?
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .cloned()
+                .ok_or_else(|| ImportError::invalid(Location::file(&name), format!("column {n} is not text")))
         };
         let floats = |n: &str| -> Result<Float64Array, ImportError> {
-            col(n)?.as_any().downcast_ref::<Float64Array>().cloned().ok_or_else(|| {
-                ImportError::invalid(Location::file(&name), format!("column {n} is not float64"))
-            })
+            col(n)?
+                .as_any()
+                .downcast_ref::<Float64Array>()
+                .cloned()
+                .ok_or_else(|| ImportError::invalid(Location::file(&name), format!("column {n} is not float64")))
         };
         let (ids, classes) = (strings("track_id")?, strings("class")?);
         let (t, x, y) = (floats("t_s")?, floats("x_m")?, floats("y_m")?);
@@ -181,10 +163,7 @@ pub fn read_tracks(path: &Path) -> Result<Vec<Track>, ImportError> {
         for i in 0..batch.num_rows() {
             let id = ids.value(i);
             let class = AgentClass::parse(classes.value(i)).ok_or_else(|| {
-                ImportError::invalid(
-                    Location::row(&name, id, row_base + i),
-                    format!("unknown class {:?}", classes.value(i)),
-                )
+                ImportError::invalid(Location::row(&name, id, row_base + i), format!("unknown class {:?}", classes.value(i)))
             })?;
             let slot = *index.entry(id.to_string()).or_insert_with(|| {
                 tracks.push(Track { id: id.to_string(), class, samples: Vec::new() });
@@ -227,10 +206,7 @@ mod tests {
                     samples: vec![Sample { t_s: 0.2, x_m: -1.0, y_m: 0.0, heading_rad: None, speed_mps: Some(1.2) }],
                 },
             ],
-            signals: vec![SignalLog {
-                group_id: "2".into(),
-                changes: vec![SignalChange { t_s: 0.0, raw_state: "G".into() }],
-            }],
+            signals: vec![SignalLog { group_id: "2".into(), changes: vec![SignalChange { t_s: 0.0, raw_state: "G".into() }] }],
             signal_mapping: SignalMapping::sumo_letters(),
         };
         let dir = tempfile::tempdir().unwrap();

@@ -30,10 +30,7 @@ use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use quick_xml::events::{BytesStart, Event};
 
-use super::{
-    AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping,
-    Track,
-};
+use super::{AgentClass, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
 
 /// SUMO vehicle/person type id → road-user class.
 pub type ClassMap = BTreeMap<String, AgentClass>;
@@ -117,10 +114,7 @@ impl<'c> TrackBuilder<'c> {
             Some(&slot) => slot,
             None => {
                 let class = *self.classes.get(row.vtype).ok_or_else(|| {
-                    ImportError::invalid(
-                        Location::row(src, row.id, 0),
-                        format!("unknown vehicle type {:?} (no class mapped)", row.vtype),
-                    )
+                    ImportError::invalid(Location::row(src, row.id, 0), format!("unknown vehicle type {:?} (no class mapped)", row.vtype))
                 })?;
                 self.tracks.push(Track { id: row.id.to_string(), class, samples: Vec::new() });
                 self.kinds.push(row.kind);
@@ -132,23 +126,16 @@ impl<'c> TrackBuilder<'c> {
         let sample_row = self.tracks[slot].samples.len();
         let at = || Location::row(src, row.id, sample_row);
         if self.kinds[slot] != row.kind {
-            return Err(ImportError::invalid(
-                at(),
-                "duplicate id: used by both a vehicle and a person",
-            ));
+            return Err(ImportError::invalid(at(), "duplicate id: used by both a vehicle and a person"));
         }
         if self.types[slot] != row.vtype {
             return Err(ImportError::invalid(
                 at(),
-                format!(
-                    "duplicate id: type changes from {:?} to {:?} within one track",
-                    self.types[slot], row.vtype
-                ),
+                format!("duplicate id: type changes from {:?} to {:?} within one track", self.types[slot], row.vtype),
             ));
         }
-        for (name, v) in [("time", Some(row.t)), ("x", Some(row.x)), ("y", Some(row.y))]
-            .into_iter()
-            .chain([("angle", row.angle), ("speed", row.speed)])
+        for (name, v) in
+            [("time", Some(row.t)), ("x", Some(row.x)), ("y", Some(row.y))].into_iter().chain([("angle", row.angle), ("speed", row.speed)])
         {
             if let Some(v) = v
                 && !v.is_finite()
@@ -161,10 +148,7 @@ impl<'c> TrackBuilder<'c> {
         {
             return Err(ImportError::invalid(
                 at(),
-                format!(
-                    "time {} s does not increase (previous {} s): non-increasing time or a duplicate id",
-                    row.t, last.t_s
-                ),
+                format!("time {} s does not increase (previous {} s): non-increasing time or a duplicate id", row.t, last.t_s),
             ));
         }
         self.tracks[slot].samples.push(Sample {
@@ -250,12 +234,8 @@ impl StrCol {
             StrCol::Utf8(a) => (!a.is_null(i)).then(|| a.value(i)),
             StrCol::Large(a) => (!a.is_null(i)).then(|| a.value(i)),
             StrCol::View(a) => (!a.is_null(i)).then(|| a.value(i)),
-            StrCol::DictI32(d, v) => {
-                (!d.is_null(i)).then(|| v.value(d.keys().value(i) as usize))
-            }
-            StrCol::DictU32(d, v) => {
-                (!d.is_null(i)).then(|| v.value(d.keys().value(i) as usize))
-            }
+            StrCol::DictI32(d, v) => (!d.is_null(i)).then(|| v.value(d.keys().value(i) as usize)),
+            StrCol::DictU32(d, v) => (!d.is_null(i)).then(|| v.value(d.keys().value(i) as usize)),
         }
     }
 }
@@ -269,21 +249,14 @@ pub fn read_fcd_parquet(path: &Path, classes: &ClassMap) -> Result<Vec<Track>, I
 pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData, ImportError> {
     let name = path.display().to_string();
     let file = File::open(path).map_err(|e| ImportError::unreadable(&name, e))?;
-    let builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ImportError::unreadable(&name, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| ImportError::unreadable(&name, e))?;
     // SUMO names the flat columns after the first element it wrote: `vehicle_*` normally,
     // `person_*` when a person came first; either way every road user is in them.
     let schema = builder.parquet_schema();
     let names: Vec<String> = schema.columns().iter().map(|c| c.path().string()).collect();
-    let prefix = ["vehicle", "person"]
-        .into_iter()
-        .find(|p| names.iter().any(|n| *n == format!("{p}_id")))
-        .ok_or_else(|| {
-            ImportError::invalid(
-                Location::file(&name),
-                "missing column vehicle_id (or person_id): is this SUMO FCD parquet output?",
-            )
-        })?;
+    let prefix = ["vehicle", "person"].into_iter().find(|p| names.iter().any(|n| *n == format!("{p}_id"))).ok_or_else(|| {
+        ImportError::invalid(Location::file(&name), "missing column vehicle_id (or person_id): is this SUMO FCD parquet output?")
+    })?;
     let col_name = |field: &str| {
         if field == "timestep_time" { field.to_string() } else { format!("{prefix}_{field}") }
     };
@@ -296,18 +269,11 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
     }
     for r in &wanted[..6] {
         if !names.contains(r) {
-            return Err(ImportError::invalid(
-                Location::file(&name),
-                format!("missing column {r} (is this SUMO FCD parquet output?)"),
-            ));
+            return Err(ImportError::invalid(Location::file(&name), format!("missing column {r} (is this SUMO FCD parquet output?)")));
         }
     }
     let mask = ProjectionMask::leaves(schema, leaves);
-    let reader = builder
-        .with_projection(mask)
-        .with_batch_size(65_536)
-        .build()
-        .map_err(|e| ImportError::unreadable(&name, e))?;
+    let reader = builder.with_projection(mask).with_batch_size(65_536).build().map_err(|e| ImportError::unreadable(&name, e))?;
     let mut tracks = TrackBuilder::new(&name, classes);
     let mut row_base = 0usize;
     for batch in reader {
@@ -316,17 +282,17 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
         let float = |n: &str| -> Result<Option<FloatCol>, ImportError> {
             match col(n) {
                 None => Ok(None),
-                Some(a) => FloatCol::new(a).map(Some).ok_or_else(|| {
-                    ImportError::invalid(Location::file(&name), format!("column {n} is not a float"))
-                }),
+                Some(a) => FloatCol::new(a)
+                    .map(Some)
+                    .ok_or_else(|| ImportError::invalid(Location::file(&name), format!("column {n} is not a float"))),
             }
         };
         let text = |n: &str| -> Result<Option<StrCol>, ImportError> {
             match col(n) {
                 None => Ok(None),
-                Some(a) => StrCol::new(a).map(Some).ok_or_else(|| {
-                    ImportError::invalid(Location::file(&name), format!("column {n} is not text"))
-                }),
+                Some(a) => {
+                    StrCol::new(a).map(Some).ok_or_else(|| ImportError::invalid(Location::file(&name), format!("column {n} is not text")))
+                }
             }
         };
         let missing = |n: &str| ImportError::invalid(Location::file(&name), format!("missing column {n}"));
@@ -344,9 +310,7 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
             // A time step without road users is one row with a null id.
             let Some(id) = ids.get(i) else { continue };
             let at = || Location::row(&name, id, file_row);
-            let need = |v: Option<f64>, what: &str| {
-                v.ok_or_else(|| ImportError::invalid(at(), format!("{what} is missing")))
-            };
+            let need = |v: Option<f64>, what: &str| v.ok_or_else(|| ImportError::invalid(at(), format!("{what} is missing")));
             let row = Row {
                 t: need(t.get(i), "time")?,
                 id,
@@ -354,9 +318,7 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
                 y: need(y.get(i), "y")?,
                 angle: angle.get(i),
                 speed: speed.as_ref().and_then(|s| s.get(i)),
-                vtype: types
-                    .get(i)
-                    .ok_or_else(|| ImportError::invalid(at(), "type is missing"))?,
+                vtype: types.get(i).ok_or_else(|| ImportError::invalid(at(), "type is missing"))?,
                 lane: lane.as_ref().and_then(|l| l.get(i)),
                 kind: Kind::Unknown,
             };
@@ -370,15 +332,11 @@ pub fn read_fcd_parquet_data(path: &Path, classes: &ClassMap) -> Result<FcdData,
 fn attr_map(e: &BytesStart<'_>, source: &str, file_row: usize) -> Result<HashMap<String, String>, ImportError> {
     let mut out = HashMap::new();
     for a in e.attributes() {
-        let a = a.map_err(|err| {
-            ImportError::invalid(Location::file_row(source, file_row), format!("bad XML attribute: {err}"))
-        })?;
+        let a = a.map_err(|err| ImportError::invalid(Location::file_row(source, file_row), format!("bad XML attribute: {err}")))?;
         let key = String::from_utf8_lossy(a.key.as_ref()).into_owned();
         let value = a
             .unescape_value()
-            .map_err(|err| {
-                ImportError::invalid(Location::file_row(source, file_row), format!("bad XML attribute value: {err}"))
-            })?
+            .map_err(|err| ImportError::invalid(Location::file_row(source, file_row), format!("bad XML attribute value: {err}")))?
             .into_owned();
         out.insert(key, value);
     }
@@ -386,10 +344,7 @@ fn attr_map(e: &BytesStart<'_>, source: &str, file_row: usize) -> Result<HashMap
 }
 
 fn parse_num(value: &str, what: &str, at: Location) -> Result<f64, ImportError> {
-    value
-        .trim()
-        .parse::<f64>()
-        .map_err(|_| ImportError::invalid(at, format!("{what} {value:?} is not a number")))
+    value.trim().parse::<f64>().map_err(|_| ImportError::invalid(at, format!("{what} {value:?} is not a number")))
 }
 
 /// Reads SUMO FCD XML into tracks.
@@ -409,10 +364,7 @@ pub fn read_fcd_xml_data(path: &Path, classes: &ClassMap) -> Result<FcdData, Imp
     let mut saw_root = false;
     loop {
         let event = reader.read_event_into(&mut buf).map_err(|e| {
-            ImportError::invalid(
-                Location::file_row(&name, file_row),
-                format!("malformed XML at byte {}: {e}", reader.buffer_position()),
-            )
+            ImportError::invalid(Location::file_row(&name, file_row), format!("malformed XML at byte {}: {e}", reader.buffer_position()))
         })?;
         match event {
             Event::Start(ref e) | Event::Empty(ref e) => {
@@ -421,9 +373,9 @@ pub fn read_fcd_xml_data(path: &Path, classes: &ClassMap) -> Result<FcdData, Imp
                     b"fcd-export" => saw_root = true,
                     b"timestep" => {
                         let attrs = attr_map(e, &name, file_row)?;
-                        let t = attrs.get("time").ok_or_else(|| {
-                            ImportError::invalid(Location::file_row(&name, file_row), "timestep without time")
-                        })?;
+                        let t = attrs
+                            .get("time")
+                            .ok_or_else(|| ImportError::invalid(Location::file_row(&name, file_row), "timestep without time"))?;
                         let t = parse_num(t, "time", Location::file_row(&name, file_row))?;
                         if !t.is_finite() {
                             return Err(ImportError::invalid(
@@ -438,19 +390,13 @@ pub fn read_fcd_xml_data(path: &Path, classes: &ClassMap) -> Result<FcdData, Imp
                         let attrs = attr_map(e, &name, file_row)?;
                         let id = attrs.get("id").map(String::as_str).unwrap_or("");
                         let at = || {
-                            if id.is_empty() {
-                                Location::file_row(&name, file_row)
-                            } else {
-                                Location::row(&name, id, file_row)
-                            }
+                            if id.is_empty() { Location::file_row(&name, file_row) } else { Location::row(&name, id, file_row) }
                         };
                         let t = time.ok_or_else(|| ImportError::invalid(at(), "road user outside a timestep"))?;
                         let num = |k: &str, required: bool| -> Result<Option<f64>, ImportError> {
                             match attrs.get(k) {
                                 Some(v) => parse_num(v, k, at()).map(Some),
-                                None if required => {
-                                    Err(ImportError::invalid(at(), format!("missing attribute {k}")))
-                                }
+                                None if required => Err(ImportError::invalid(at(), format!("missing attribute {k}"))),
                                 None => Ok(None),
                             }
                         };
@@ -512,9 +458,11 @@ pub fn read_location(path: &Path) -> Result<NetLocation, ImportError> {
                 let attrs = attr_map(e, &name, 0)?;
                 let at = || Location::file(&name);
                 let offset = attrs.get("netOffset").ok_or_else(|| ImportError::invalid(at(), "<location> has no netOffset"))?;
-                let parts: Vec<f64> = offset.split(',').map(|v| v.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| {
-                    ImportError::invalid(at(), format!("<location> netOffset {offset:?}: {e}"))
-                })?;
+                let parts: Vec<f64> = offset
+                    .split(',')
+                    .map(|v| v.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| ImportError::invalid(at(), format!("<location> netOffset {offset:?}: {e}")))?;
                 let [x, y] = parts[..] else {
                     return Err(ImportError::invalid(at(), format!("<location> netOffset {offset:?} is not x,y")));
                 };
@@ -546,10 +494,7 @@ pub fn read_tls_states(path: &Path, tls_id: Option<&str>) -> Result<Vec<SignalLo
     let mut saw_root = false;
     loop {
         let event = reader.read_event_into(&mut buf).map_err(|e| {
-            ImportError::invalid(
-                Location::file_row(&name, row),
-                format!("malformed XML at byte {}: {e}", reader.buffer_position()),
-            )
+            ImportError::invalid(Location::file_row(&name, row), format!("malformed XML at byte {}: {e}", reader.buffer_position()))
         })?;
         match event {
             Event::Start(ref e) | Event::Empty(ref e) => match e.name().as_ref() {
@@ -574,27 +519,17 @@ pub fn read_tls_states(path: &Path, tls_id: Option<&str>) -> Result<Vec<SignalLo
                         }
                         _ => {}
                     }
-                    let t = parse_num(
-                        attrs.get("time").ok_or_else(|| ImportError::invalid(at(), "missing attribute time"))?,
-                        "time",
-                        at(),
-                    )?;
+                    let t =
+                        parse_num(attrs.get("time").ok_or_else(|| ImportError::invalid(at(), "missing attribute time"))?, "time", at())?;
                     if !t.is_finite() {
                         return Err(ImportError::invalid(at(), format!("time is not finite ({t})")));
                     }
                     if t < last_t {
-                        return Err(ImportError::invalid(
-                            at(),
-                            format!("time {t} s decreases (previous {last_t} s)"),
-                        ));
+                        return Err(ImportError::invalid(at(), format!("time {t} s decreases (previous {last_t} s)")));
                     }
-                    let state = attrs
-                        .get("state")
-                        .ok_or_else(|| ImportError::invalid(at(), "missing attribute state"))?;
+                    let state = attrs.get("state").ok_or_else(|| ImportError::invalid(at(), "missing attribute state"))?;
                     if logs.is_empty() {
-                        logs = (0..state.len())
-                            .map(|i| SignalLog { group_id: i.to_string(), changes: Vec::new() })
-                            .collect();
+                        logs = (0..state.len()).map(|i| SignalLog { group_id: i.to_string(), changes: Vec::new() }).collect();
                     }
                     if state.len() != logs.len() || !state.is_ascii() {
                         return Err(ImportError::invalid(
@@ -629,25 +564,14 @@ pub fn read_tls_states(path: &Path, tls_id: Option<&str>) -> Result<Vec<SignalLo
 
 /// Reads a SUMO run (FCD parquet or XML by extension, plus an optional TLS state file) into a
 /// validated [`Recording`] with SUMO letter mapping.
-pub fn read_recording(
-    site_id: &str,
-    fcd: &Path,
-    tls: Option<&Path>,
-    classes: &ClassMap,
-) -> Result<Recording, ImportError> {
+pub fn read_recording(site_id: &str, fcd: &Path, tls: Option<&Path>, classes: &ClassMap) -> Result<Recording, ImportError> {
     let is_parquet = fcd.extension().and_then(|e| e.to_str()) == Some("parquet");
-    let tracks =
-        if is_parquet { read_fcd_parquet(fcd, classes)? } else { read_fcd_xml(fcd, classes)? };
+    let tracks = if is_parquet { read_fcd_parquet(fcd, classes)? } else { read_fcd_xml(fcd, classes)? };
     let signals = match tls {
         Some(p) => read_tls_states(p, None)?,
         None => Vec::new(),
     };
-    let recording = Recording {
-        site_id: site_id.to_string(),
-        tracks,
-        signals,
-        signal_mapping: SignalMapping::sumo_letters(),
-    };
+    let recording = Recording { site_id: site_id.to_string(), tracks, signals, signal_mapping: SignalMapping::sumo_letters() };
     recording.validate(&fcd.display().to_string())?;
     Ok(recording)
 }
@@ -777,12 +701,7 @@ mod tests {
         assert_eq!(logs.len(), 3);
         assert_eq!(logs[0].changes.len(), 3);
         assert_eq!(logs[2].changes.len(), 1);
-        let rec = Recording {
-            site_id: "t".into(),
-            tracks: vec![],
-            signals: logs,
-            signal_mapping: SignalMapping::sumo_letters(),
-        };
+        let rec = Recording { site_id: "t".into(), tracks: vec![], signals: logs, signal_mapping: SignalMapping::sumo_letters() };
         assert_eq!(rec.signal_at("0", 31.0), CanonicalSignal::Yellow);
         assert_eq!(rec.signal_at("1", 40.0), CanonicalSignal::ProtectedGreen);
         assert_eq!(rec.signal_at("2", 40.0), CanonicalSignal::PermissiveGreen);

@@ -61,8 +61,7 @@ pub fn eligible_windows(recording: &Recording, future_steps: usize) -> Vec<Windo
         // Walk runs of consecutive 10-Hz steps; a run of length L holds L - need + 1 windows.
         let mut run_start = 0;
         for i in 1..=track.samples.len() {
-            let run_breaks = i == track.samples.len()
-                || track.samples[i].step() != track.samples[i - 1].step() + 1;
+            let run_breaks = i == track.samples.len() || track.samples[i].step() != track.samples[i - 1].step() + 1;
             if run_breaks {
                 let len = i - run_start;
                 for first in run_start..(run_start + len + 1).saturating_sub(need) {
@@ -179,10 +178,8 @@ impl Mixture {
         if (total - 1.0).abs() > 1e-9 || self.shares.values().any(|s| !(*s >= 0.0)) {
             return Err(SamplingError::BadShares(total));
         }
-        let exact: Vec<(&String, f64)> =
-            self.shares.iter().map(|(s, share)| (s, share * self.budget as f64)).collect();
-        let mut counts: BTreeMap<String, usize> =
-            exact.iter().map(|(s, x)| ((*s).clone(), x.floor() as usize)).collect();
+        let exact: Vec<(&String, f64)> = self.shares.iter().map(|(s, share)| (s, share * self.budget as f64)).collect();
+        let mut counts: BTreeMap<String, usize> = exact.iter().map(|(s, x)| ((*s).clone(), x.floor() as usize)).collect();
         let mut remainder = self.budget - counts.values().sum::<usize>();
         let mut by_fraction = exact.clone();
         by_fraction.sort_by(|a, b| (b.1.fract()).total_cmp(&a.1.fract()).then(a.0.cmp(b.0)));
@@ -197,18 +194,12 @@ impl Mixture {
     }
 
     /// The windows of the mixture: each site's count taken as a prefix of its pool.
-    pub fn draw<'a>(
-        &self,
-        pools: &'a [BalancedPool],
-    ) -> Result<Vec<(&'a str, &'a [Window])>, SamplingError> {
+    pub fn draw<'a>(&self, pools: &'a [BalancedPool]) -> Result<Vec<(&'a str, &'a [Window])>, SamplingError> {
         self.counts()?
             .into_iter()
             .filter(|(_, n)| *n > 0)
             .map(|(site, n)| {
-                let pool = pools
-                    .iter()
-                    .find(|p| p.site_id == site)
-                    .ok_or_else(|| SamplingError::UnknownSite(site.clone()))?;
+                let pool = pools.iter().find(|p| p.site_id == site).ok_or_else(|| SamplingError::UnknownSite(site.clone()))?;
                 Ok((pool.site_id(), pool.draw(n)?))
             })
             .collect()
@@ -257,10 +248,7 @@ mod tests {
     #[test]
     fn mixture_counts_sum_to_budget() {
         let shares = [("s7", 0.8), ("s8", 0.05), ("s9", 0.05), ("s10", 0.05), ("s22", 0.05)];
-        let mix = Mixture {
-            budget: 1001,
-            shares: shares.iter().map(|(s, x)| (s.to_string(), *x)).collect(),
-        };
+        let mix = Mixture { budget: 1001, shares: shares.iter().map(|(s, x)| (s.to_string(), *x)).collect() };
         let counts = mix.counts().unwrap();
         assert_eq!(counts.values().sum::<usize>(), 1001);
         assert_eq!(counts["s7"], 801);

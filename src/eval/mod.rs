@@ -119,9 +119,7 @@ pub fn bootstrap_mean(values: &[f64], seed: u64) -> Interval {
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = values.len();
-    let mut means: Vec<f64> = (0..1000)
-        .map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64)
-        .collect();
+    let mut means: Vec<f64> = (0..1000).map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64).collect();
     means.sort_by(f64::total_cmp);
     Interval { lo: means[24], hi: means[974] }
 }
@@ -267,9 +265,7 @@ impl<'a> ScenarioSet<'a> {
         let mut futures = Vec::with_capacity(self.windows.len());
         for w in &self.windows {
             let track = &recording.tracks[w.window.track as usize];
-            let clean = by_id
-                .get(track.id.as_str())
-                .ok_or_else(|| anyhow::anyhow!("no clean track for recorded track {}", track.id))?;
+            let clean = by_id.get(track.id.as_str()).ok_or_else(|| anyhow::anyhow!("no clean track for recorded track {}", track.id))?;
             let anchor = w.window.anchor as usize;
             let future = track.samples[anchor + 1..=anchor + self.horizon_steps]
                 .iter()
@@ -370,11 +366,7 @@ pub fn by_displacement(displacements_m: &[f64], results: &[ScenarioResult]) -> V
 
 /// A deterministic baseline on every scenario: one trajectory each.
 pub fn evaluate_baseline(set: &ScenarioSet<'_>, predict: impl Fn(&Scene, usize) -> Vec<Pose>) -> Vec<ScenarioResult> {
-    set.scenes
-        .iter()
-        .enumerate()
-        .map(|(i, scene)| set.score(i, &[predict(scene, set.horizon_steps)]))
-        .collect()
+    set.scenes.iter().enumerate().map(|(i, scene)| set.score(i, &[predict(scene, set.horizon_steps)])).collect()
 }
 
 /// Rolls `model` out `samples` times on every scenario, `chunk` scenarios per batched rollout,

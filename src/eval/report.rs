@@ -127,8 +127,7 @@ impl Report {
 
     /// The macro average over sites of one method and horizon: (NLL, minADE, minFDE).
     pub fn macro_average(&self, method: &str, horizon_s: f64) -> Option<(Option<f64>, f64, f64)> {
-        let rows: Vec<&MainRow> =
-            self.main.iter().filter(|r| r.method == method && r.horizon_s == horizon_s).collect();
+        let rows: Vec<&MainRow> = self.main.iter().filter(|r| r.method == method && r.horizon_s == horizon_s).collect();
         if rows.is_empty() {
             return None;
         }
@@ -184,7 +183,10 @@ impl Report {
         let horizons = self.horizons();
         let _ = writeln!(md, "# PhaseShift experiment report\n");
         let _ = writeln!(md, "Setup:\n\n```json\n{}\n```\n", serde_json::to_string_pretty(&self.setup).unwrap_or_default());
-        let _ = writeln!(md, "## Main table\n\nNLL in nats; minADE/minFDE in metres over N = 6 rollouts; lower is better. `scratch` is the control beyond the paper: the fine-tune windows trained from random weights.\n");
+        let _ = writeln!(
+            md,
+            "## Main table\n\nNLL in nats; minADE/minFDE in metres over N = 6 rollouts; lower is better. `scratch` is the control beyond the paper: the fine-tune windows trained from random weights.\n"
+        );
         let mut header = "| site | method |".to_string();
         let mut rule = "| --- | --- |".to_string();
         for h in &horizons {
@@ -229,8 +231,14 @@ impl Report {
         for t in &self.targets {
             let _ = writeln!(md, "| {} | {:.3} | {:.2} | {} |", t.name, t.value, t.threshold, if t.met { "yes" } else { "no" });
         }
-        let _ = writeln!(md, "\n## Relative to Local\n\n![relative to Local]({heatmap})\n\nThree panels, top to bottom: Zero-Shot, Fine-Tuned, Pooled. Columns: sites in table order; rows: minADE then minFDE at each horizon, shortest first. Blue: lower error than Local (better), red: higher; full colour at ±50 %.\n");
-        let _ = writeln!(md, "## Composition sweep\n\nFixed budget at the sweep site, the rest split evenly over the other sites; nested prefix draws.\n");
+        let _ = writeln!(
+            md,
+            "\n## Relative to Local\n\n![relative to Local]({heatmap})\n\nThree panels, top to bottom: Zero-Shot, Fine-Tuned, Pooled. Columns: sites in table order; rows: minADE then minFDE at each horizon, shortest first. Blue: lower error than Local (better), red: higher; full colour at ±50 %.\n"
+        );
+        let _ = writeln!(
+            md,
+            "## Composition sweep\n\nFixed budget at the sweep site, the rest split evenly over the other sites; nested prefix draws.\n"
+        );
         let mut sweep_header = "| windows per site |".to_string();
         let mut sweep_rule = "| --- |".to_string();
         for h in &horizons {
@@ -257,8 +265,14 @@ impl Report {
             }
             let _ = writeln!(md, "{line}");
         }
-        let _ = writeln!(md, "\n## Beyond the paper: intervals, top-1, expected ADE, calibration\n\nBootstrap 95 % intervals over scenarios (1,000 resamples). Coverage: share of ground-truth next displacements inside the model's 50 % / 90 % highest-density region (teacher forced on the 2-s scenarios; calibrated = 0.50 / 0.90).\n");
-        let _ = writeln!(md, "| site | method | horizon (s) | minADE [95 % CI] | minFDE [95 % CI] | top-1 ADE | expected ADE | coverage 50 / 90 |\n| --- | --- | ---: | --- | --- | ---: | ---: | --- |");
+        let _ = writeln!(
+            md,
+            "\n## Beyond the paper: intervals, top-1, expected ADE, calibration\n\nBootstrap 95 % intervals over scenarios (1,000 resamples). Coverage: share of ground-truth next displacements inside the model's 50 % / 90 % highest-density region (teacher forced on the 2-s scenarios; calibrated = 0.50 / 0.90).\n"
+        );
+        let _ = writeln!(
+            md,
+            "| site | method | horizon (s) | minADE [95 % CI] | minFDE [95 % CI] | top-1 ADE | expected ADE | coverage 50 / 90 |\n| --- | --- | ---: | --- | --- | ---: | ---: | --- |"
+        );
         for r in &self.main {
             let m = &r.metrics;
             let cov = match (m.coverage_50, m.coverage_90) {
@@ -268,8 +282,18 @@ impl Report {
             let _ = writeln!(
                 md,
                 "| {} | {} | {} | {:.3} [{:.3}, {:.3}] | {:.3} [{:.3}, {:.3}] | {:.3} | {:.3} | {} |",
-                r.site, r.method, r.horizon_s, m.min_ade, m.min_ade_ci.lo, m.min_ade_ci.hi, m.min_fde,
-                m.min_fde_ci.lo, m.min_fde_ci.hi, m.top1_ade, m.expected_ade, cov
+                r.site,
+                r.method,
+                r.horizon_s,
+                m.min_ade,
+                m.min_ade_ci.lo,
+                m.min_ade_ci.hi,
+                m.min_fde,
+                m.min_fde_ci.lo,
+                m.min_fde_ci.hi,
+                m.top1_ade,
+                m.expected_ade,
+                cov
             );
         }
         let _ = writeln!(
@@ -285,7 +309,8 @@ impl Report {
                 (Some(a), Some(b)) => format!("{:.3} → {:.3}", f(a), f(b)),
                 _ => "–".into(),
             };
-            let initial = r.val_rollout_initial.as_ref().map(|x| x.nll).filter(|_| r.selection.as_deref().is_some_and(|s| s.starts_with("rollout")));
+            let initial =
+                r.val_rollout_initial.as_ref().map(|x| x.nll).filter(|_| r.selection.as_deref().is_some_and(|s| s.starts_with("rollout")));
             let per_epoch: Vec<String> = initial
                 .or(Some(r.val_nll_initial))
                 .into_iter()
@@ -341,8 +366,7 @@ impl Report {
                     };
                     let x0 = gap + ci as i32 * cell;
                     let y0 = top + ri as i32 * cell;
-                    root.draw(&Rectangle::new([(x0, y0), (x0 + cell - 2, y0 + cell - 2)], color.filled()))
-                        .map_err(|e| err(&e))?;
+                    root.draw(&Rectangle::new([(x0, y0), (x0 + cell - 2, y0 + cell - 2)], color.filled())).map_err(|e| err(&e))?;
                 }
             }
         }

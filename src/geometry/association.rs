@@ -65,8 +65,7 @@ fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
 /// Share of `group`'s green changes that are protected greens.
 fn protected_share(recording: &Recording, group: &str) -> f64 {
     let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return 0.0 };
-    let states: Vec<CanonicalSignal> =
-        log.changes.iter().map(|c| recording.signal_mapping.canonical(group, &c.raw_state)).collect();
+    let states: Vec<CanonicalSignal> = log.changes.iter().map(|c| recording.signal_mapping.canonical(group, &c.raw_state)).collect();
     let greens = states.iter().filter(|s| s.is_green()).count();
     if greens == 0 {
         return 0.0;
@@ -103,10 +102,7 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
             let Some(theirs) = informative(theirs) else { return false };
             o.turn.priority() > m.turn.priority()
                 && tied(theirs).any(|g| my_groups.contains(&g))
-                && movements_conflict(
-                    (&m.entry_zone, &m.exit_zone, &m.polyline),
-                    (&o.entry_zone, &o.exit_zone, &o.polyline),
-                )
+                && movements_conflict((&m.entry_zone, &m.exit_zone, &m.polyline), (&o.entry_zone, &o.exit_zone, &o.polyline))
         });
         if yields {
             out.insert(m.entry_zone.as_str());
@@ -161,12 +157,7 @@ pub fn associate(
                     None
                 })
                 .collect();
-            let held: Vec<(f64, f64)> = stop
-                .heads
-                .iter()
-                .filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M)
-                .map(|h| (h.t0, h.t1))
-                .collect();
+            let held: Vec<(f64, f64)> = stop.heads.iter().filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M).map(|h| (h.t0, h.t1)).collect();
             Some(groups.iter().map(|g| score(recording, g, &passes, &held)).collect())
         })
         .collect();

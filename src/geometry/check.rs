@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::SiteGeometry;
 use super::induce::{InduceConfig, induce};
 use super::path::{self, P};
-use super::SiteGeometry;
 use crate::bench::stats::TARGETS;
 use crate::bench::truth::{FieldOfView, SiteTruth, TruthMovement};
 use crate::data::partition::{PartitionSpec, Split, partition};
@@ -189,20 +189,13 @@ pub fn match_cost(poly: &[P], truth: &[P], fov: &FieldOfView) -> f64 {
     }
     // Symmetric: the truth path inside the view must be covered too.
     let inner: Vec<P> = truth.iter().copied().filter(|p| path::dist(*p, fov.center) <= fov.radius_m - 5.0).collect();
-    let back = if inner.is_empty() {
-        0.0
-    } else {
-        inner.iter().map(|p| path::distance_to(poly, *p)).sum::<f64>() / inner.len() as f64
-    };
+    let back = if inner.is_empty() { 0.0 } else { inner.iter().map(|p| path::distance_to(poly, *p)).sum::<f64>() / inner.len() as f64 };
     0.5 * (errs.iter().sum::<f64>() / errs.len() as f64 + back)
 }
 
 /// Distances of `poly`'s vertices inside the field of view from `truth`.
 pub fn lateral_errors(poly: &[P], truth: &[P], fov: &FieldOfView) -> Vec<f64> {
-    poly.iter()
-        .filter(|p| path::dist(**p, fov.center) <= fov.radius_m)
-        .map(|p| path::distance_to(truth, *p))
-        .collect()
+    poly.iter().filter(|p| path::dist(**p, fov.center) <= fov.radius_m).map(|p| path::distance_to(truth, *p)).collect()
 }
 
 /// Greedy one-to-one matching of induced to truth movements by [`match_cost`]: (induced
@@ -324,13 +317,8 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
             .map(|t| format!("{} ({} complete tracks)", truth.movements[t].id, support[t]))
             .collect(),
         movements_truth_supported: support.iter().filter(|&&n| n >= min_support).count(),
-        movements_supported_recovered: (0..truth.movements.len())
-            .filter(|&t| support[t] >= min_support && matched_t.contains(&t))
-            .count(),
-        spurious: (0..geometry.movements.len())
-            .filter(|i| !matched_i.contains(i))
-            .map(|i| geometry.movements[i].id.clone())
-            .collect(),
+        movements_supported_recovered: (0..truth.movements.len()).filter(|&t| support[t] >= min_support && matched_t.contains(&t)).count(),
+        spurious: (0..geometry.movements.len()).filter(|i| !matched_i.contains(i)).map(|i| geometry.movements[i].id.clone()).collect(),
         stop_points_without_line: without_line,
         misses: Vec::new(),
     };
@@ -388,10 +376,7 @@ pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>])
             continue;
         }
         let (Some(a), Some(b)) = (track.samples.first(), track.samples.last()) else { continue };
-        if !at_edge(a.x_m, a.y_m)
-            || !at_edge(b.x_m, b.y_m)
-            || !path::travels_beyond(track.samples.iter().map(|s| [s.x_m, s.y_m]), 10.0)
-        {
+        if !at_edge(a.x_m, a.y_m) || !at_edge(b.x_m, b.y_m) || !path::travels_beyond(track.samples.iter().map(|s| [s.x_m, s.y_m]), 10.0) {
             continue;
         }
         let pts: Vec<P> = track.samples.iter().step_by(5).map(|s| [s.x_m, s.y_m]).collect();

@@ -68,8 +68,7 @@ pub fn curve_site(recording: &Recording, truth: &SiteTruth, cfg: &InduceConfig) 
     let paths: Vec<Vec<P>> = truth.movements.iter().map(|m| truth_path(m, fov)).collect();
     // Match each group (by its full-support path) to a truth movement, one to one.
     let mut candidates = Vec::new();
-    let groups: Vec<Vec<&Prepared>> =
-        grouping.groups.values().map(|idx| idx.iter().map(|&i| &grouping.prepared[i]).collect()).collect();
+    let groups: Vec<Vec<&Prepared>> = grouping.groups.values().map(|idx| idx.iter().map(|&i| &grouping.prepared[i]).collect()).collect();
     for (gi, tracks) in groups.iter().enumerate() {
         if let Some(poly) = induce::representative(tracks, cfg) {
             for (t, p) in paths.iter().enumerate() {
@@ -90,10 +89,7 @@ pub fn curve_site(recording: &Recording, truth: &SiteTruth, cfg: &InduceConfig) 
         }
     }
     let minutes_until = |k: usize| -> Vec<Option<f64>> {
-        of_truth
-            .iter()
-            .map(|g| g.and_then(|gi| groups[gi].get(k - 1).map(|p| (p.t.last().unwrap() - t_start) / 60.0)))
-            .collect()
+        of_truth.iter().map(|g| g.and_then(|gi| groups[gi].get(k - 1).map(|p| (p.t.last().unwrap() - t_start) / 60.0))).collect()
     };
     TRACKS_PER_MOVEMENT
         .iter()
@@ -112,9 +108,7 @@ pub fn curve_site(recording: &Recording, truth: &SiteTruth, cfg: &InduceConfig) 
             }
             let in_interval = of_truth
                 .iter()
-                .filter(|g| {
-                    g.is_some_and(|gi| groups[gi].iter().filter(|p| p.t[0] >= g0 && *p.t.last().unwrap() <= g1).count() >= k)
-                })
+                .filter(|g| g.is_some_and(|gi| groups[gi].iter().filter(|p| p.t[0] >= g0 && *p.t.last().unwrap() <= g1).count() >= k))
                 .count();
             let mins = minutes_until(k);
             let mut known: Vec<f64> = mins.iter().flatten().copied().collect();

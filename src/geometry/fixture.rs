@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::path::{self, P};
-use crate::bench::truth::{FieldOfView, SiteTruth, Turn, TruthLanePath, TruthMovement};
+use crate::bench::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn};
 use crate::data::{AgentClass, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
 
 /// Field-of-view radius, metres.
@@ -137,7 +137,13 @@ pub fn four_leg(seed: u64, minutes: f64, rotation: f64, offset: P, rare: (usize,
             let through = (k + 2) % 4;
             let right = (k + 1) % 4;
             let left = (k + 3) % 4;
-            let mut j = if u < 0.5 { through } else if u < 0.75 { left } else { right };
+            let mut j = if u < 0.5 {
+                through
+            } else if u < 0.75 {
+                left
+            } else {
+                right
+            };
             if (k, j) == rare {
                 j = through;
             }
@@ -250,12 +256,7 @@ pub fn four_leg(seed: u64, minutes: f64, rotation: f64, offset: P, rare: (usize,
         let k: usize = m.entry_leg[1..].parse().unwrap();
         signal_groups.entry(group_of(k).to_string()).or_default().push(m.id.clone());
     }
-    let recording = Recording {
-        site_id: "fx".into(),
-        tracks,
-        signals,
-        signal_mapping: SignalMapping::sumo_letters(),
-    };
+    let recording = Recording { site_id: "fx".into(), tracks, signals, signal_mapping: SignalMapping::sumo_letters() };
     let truth = SiteTruth {
         site_id: "fx".into(),
         region: "R1".into(),

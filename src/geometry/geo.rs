@@ -182,7 +182,8 @@ mod tests {
         // Junction C of the fixture network, heading due grid north.
         let sample = Sample { t_s: 0.0, x_m: 197.44, y_m: 200.10, heading_rad: Some(std::f64::consts::FRAC_PI_2), speed_mps: Some(5.0) };
         let track = Track { id: "v".into(), class: AgentClass::Car, samples: vec![sample] };
-        let mut recording = Recording { site_id: "s".into(), tracks: vec![track], signals: vec![], signal_mapping: SignalMapping::default() };
+        let mut recording =
+            Recording { site_id: "s".into(), tracks: vec![track], signals: vec![], signal_mapping: SignalMapping::default() };
         let origin = georeference_recording(&mut recording, frame).unwrap();
         let moved = recording.tracks[0].samples[0];
         let c = origin.to_local(49.0116, 8.4386);

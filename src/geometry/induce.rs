@@ -150,13 +150,8 @@ pub struct Grouping {
 
 /// Finds the zones (unless `cfg.zones` gives them) and groups the complete tracks.
 pub fn group(recording: &Recording, cfg: &InduceConfig) -> Grouping {
-    let prepared: Vec<Prepared> = recording
-        .tracks
-        .iter()
-        .enumerate()
-        .filter(|(_, t)| is_lane_vehicle(t.class))
-        .filter_map(|(i, t)| prepare(i, t))
-        .collect();
+    let prepared: Vec<Prepared> =
+        recording.tracks.iter().enumerate().filter(|(_, t)| is_lane_vehicle(t.class)).filter_map(|(i, t)| prepare(i, t)).collect();
     let mut samples = Vec::new();
     let mut endpoints = Vec::new();
     for p in &prepared {
@@ -169,11 +164,8 @@ pub fn group(recording: &Recording, cfg: &InduceConfig) -> Grouping {
     let zones = match &cfg.zones {
         Some(z) => z.clone(),
         None => {
-            let starts: Vec<P> = prepared
-                .iter()
-                .filter(|p| moved(p) && region.at_edge(p.pts[0], cfg.edge_margin_m))
-                .map(|p| p.pts[0])
-                .collect();
+            let starts: Vec<P> =
+                prepared.iter().filter(|p| moved(p) && region.at_edge(p.pts[0], cfg.edge_margin_m)).map(|p| p.pts[0]).collect();
             let ends: Vec<P> = prepared
                 .iter()
                 .filter(|p| moved(p) && region.at_edge(*p.pts.last().unwrap(), cfg.edge_margin_m))
@@ -190,10 +182,9 @@ pub fn group(recording: &Recording, cfg: &InduceConfig) -> Grouping {
         if !moved(p) {
             continue;
         }
-        let (Some(entry), Some(exit)) = (
-            zones::zone_of(&zones, ZoneKind::Entry, p.pts[0]),
-            zones::zone_of(&zones, ZoneKind::Exit, *p.pts.last().unwrap()),
-        ) else {
+        let (Some(entry), Some(exit)) =
+            (zones::zone_of(&zones, ZoneKind::Entry, p.pts[0]), zones::zone_of(&zones, ZoneKind::Exit, *p.pts.last().unwrap()))
+        else {
             continue;
         };
         groups.entry((entry.id.clone(), exit.id.clone())).or_default().push(i);
@@ -239,8 +230,7 @@ pub fn representative(tracks: &[&Prepared], cfg: &InduceConfig) -> Option<Vec<P>
 /// `partition(&rec, &PartitionSpec::default()).get(Split::Geometry).recording`).
 pub fn induce(recording: &Recording, cfg: &InduceConfig) -> SiteGeometry {
     let grouping = group(recording, cfg);
-    let leg_of: BTreeMap<&str, &str> =
-        grouping.zones.iter().map(|z| (z.id.as_str(), leg_name(z))).collect();
+    let leg_of: BTreeMap<&str, &str> = grouping.zones.iter().map(|z| (z.id.as_str(), leg_name(z))).collect();
     let mut movements = Vec::new();
     let mut members = Vec::new();
     for ((entry, exit), idx) in &grouping.groups {

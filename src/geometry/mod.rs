@@ -194,19 +194,12 @@ fn check_points(field: &str, points: &[[f64; 2]], min_len: usize) -> Result<(), 
     if points.len() < min_len {
         return Err(GeometryError::new(
             field,
-            if points.is_empty() {
-                "is empty".to_string()
-            } else {
-                format!("needs at least {min_len} points, has {}", points.len())
-            },
+            if points.is_empty() { "is empty".to_string() } else { format!("needs at least {min_len} points, has {}", points.len()) },
         ));
     }
     for (i, p) in points.iter().enumerate() {
         if !p[0].is_finite() || !p[1].is_finite() {
-            return Err(GeometryError::new(
-                format!("{field}[{i}]"),
-                format!("coordinate is not finite ({}, {})", p[0], p[1]),
-            ));
+            return Err(GeometryError::new(format!("{field}[{i}]"), format!("coordinate is not finite ({}, {})", p[0], p[1])));
         }
     }
     Ok(())
@@ -216,9 +209,8 @@ impl SiteGeometry {
     /// Parses and validates an uploaded geometry; a parse error names the JSON position, a
     /// validation error the field.
     pub fn from_json(bytes: &[u8]) -> Result<SiteGeometry, GeometryError> {
-        let geometry: SiteGeometry = serde_json::from_slice(bytes).map_err(|e| {
-            GeometryError::new(format!("line {} column {}", e.line(), e.column()), e.to_string())
-        })?;
+        let geometry: SiteGeometry = serde_json::from_slice(bytes)
+            .map_err(|e| GeometryError::new(format!("line {} column {}", e.line(), e.column()), e.to_string()))?;
         geometry.validate()?;
         Ok(geometry)
     }
@@ -238,10 +230,7 @@ impl SiteGeometry {
                 return Err(GeometryError::new(format!("{field}.id"), "is empty"));
             }
             if !zone_ids.insert(zone.id.as_str()) {
-                return Err(GeometryError::new(
-                    format!("{field}.id"),
-                    format!("duplicate zone id {:?}", zone.id),
-                ));
+                return Err(GeometryError::new(format!("{field}.id"), format!("duplicate zone id {:?}", zone.id)));
             }
             check_points(&format!("{field}.polygon"), &zone.polygon, 3)?;
         }
@@ -255,20 +244,14 @@ impl SiteGeometry {
                 return Err(GeometryError::new(format!("{field}.id"), "is empty"));
             }
             if !movement_ids.insert(m.id.as_str()) {
-                return Err(GeometryError::new(
-                    format!("{field}.id"),
-                    format!("duplicate movement id {:?}", m.id),
-                ));
+                return Err(GeometryError::new(format!("{field}.id"), format!("duplicate movement id {:?}", m.id)));
             }
             for (name, zone) in [("entry_zone", &m.entry_zone), ("exit_zone", &m.exit_zone)] {
                 if zone.trim().is_empty() {
                     return Err(GeometryError::new(format!("{field}.{name}"), "is empty"));
                 }
                 if !self.zones.is_empty() && !zone_ids.contains(zone.as_str()) {
-                    return Err(GeometryError::new(
-                        format!("{field}.{name}"),
-                        format!("references no zone ({zone:?})"),
-                    ));
+                    return Err(GeometryError::new(format!("{field}.{name}"), format!("references no zone ({zone:?})")));
                 }
             }
             check_points(&format!("{field}.polyline"), &m.polyline, 2)?;
@@ -288,17 +271,11 @@ impl SiteGeometry {
                 return Err(GeometryError::new(format!("{field}.segment"), "has zero length"));
             }
             if line.movement_ids.is_empty() {
-                return Err(GeometryError::new(
-                    format!("{field}.movement_ids"),
-                    "references no movement (empty)",
-                ));
+                return Err(GeometryError::new(format!("{field}.movement_ids"), "references no movement (empty)"));
             }
             for (k, id) in line.movement_ids.iter().enumerate() {
                 if !movement_ids.contains(id.as_str()) {
-                    return Err(GeometryError::new(
-                        format!("{field}.movement_ids[{k}]"),
-                        format!("references no movement ({id:?})"),
-                    ));
+                    return Err(GeometryError::new(format!("{field}.movement_ids[{k}]"), format!("references no movement ({id:?})")));
                 }
             }
             if let Some(group) = &line.signal_group
@@ -317,10 +294,7 @@ impl SiteGeometry {
 
     /// The signal group inferred or registered for movement `id` (from its stop line).
     pub fn signal_group_of(&self, id: &str) -> Option<&str> {
-        self.stop_lines
-            .iter()
-            .find(|l| l.movement_ids.iter().any(|m| m == id))
-            .and_then(|l| l.signal_group.as_deref())
+        self.stop_lines.iter().find(|l| l.movement_ids.iter().any(|m| m == id)).and_then(|l| l.signal_group.as_deref())
     }
 }
 
@@ -332,18 +306,8 @@ mod tests {
         SiteGeometry {
             site_id: "s".into(),
             zones: vec![
-                Zone {
-                    id: "L0.in".into(),
-                    kind: ZoneKind::Entry,
-                    leg: "L0".into(),
-                    polygon: vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]],
-                },
-                Zone {
-                    id: "L1.out".into(),
-                    kind: ZoneKind::Exit,
-                    leg: "L1".into(),
-                    polygon: vec![[5.0, 0.0], [6.0, 0.0], [6.0, 1.0]],
-                },
+                Zone { id: "L0.in".into(), kind: ZoneKind::Entry, leg: "L0".into(), polygon: vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]] },
+                Zone { id: "L1.out".into(), kind: ZoneKind::Exit, leg: "L1".into(), polygon: vec![[5.0, 0.0], [6.0, 0.0], [6.0, 1.0]] },
             ],
             movements: vec![Movement {
                 id: "L0-L1".into(),

@@ -112,11 +112,7 @@ pub fn project(poly: &[P], cum: &[f64], p: P) -> (f64, f64, f64) {
         let (a, b) = (poly[i - 1], poly[i]);
         let d = [b[0] - a[0], b[1] - a[1]];
         let len2 = d[0] * d[0] + d[1] * d[1];
-        let f = if len2 > 0.0 {
-            (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
+        let f = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
         let q = [a[0] + f * d[0], a[1] + f * d[1]];
         let dd = dist(p, q);
         if dd < best.2 {
@@ -143,11 +139,7 @@ pub fn distance_to(poly: &[P], p: P) -> f64 {
 pub fn segment_distance(p: P, a: P, b: P) -> f64 {
     let d = [b[0] - a[0], b[1] - a[1]];
     let len2 = d[0] * d[0] + d[1] * d[1];
-    let f = if len2 > 0.0 {
-        (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let f = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
     dist(p, [a[0] + f * d[0], a[1] + f * d[1]])
 }
 
@@ -295,12 +287,8 @@ pub fn dba(seqs: &[Vec<P>], init: &[P], iterations: usize) -> Vec<P> {
                 }
             }
         }
-        let next: Vec<P> = sum
-            .iter()
-            .zip(&count)
-            .zip(&avg)
-            .map(|((s, &c), a)| if c > 0 { [s[0] / c as f64, s[1] / c as f64] } else { *a })
-            .collect();
+        let next: Vec<P> =
+            sum.iter().zip(&count).zip(&avg).map(|((s, &c), a)| if c > 0 { [s[0] / c as f64, s[1] / c as f64] } else { *a }).collect();
         let moved = next.iter().zip(&avg).map(|(a, b)| dist(*a, *b)).fold(0.0, f64::max);
         avg = next;
         if moved < 1e-3 {

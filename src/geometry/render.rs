@@ -72,9 +72,7 @@ pub fn render(
     }
     let root = BitMapBackend::new(out, size).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .build_cartesian_2d(cx - half_w..cx + half_w, cy - half_h..cy + half_h)
-        .map_err(err)?;
+    let mut chart = ChartBuilder::on(&root).build_cartesian_2d(cx - half_w..cx + half_w, cy - half_h..cy + half_h).map_err(err)?;
     let xy = |p: &P| (p[0], p[1]);
 
     let grey = RGBColor(205, 205, 205);
@@ -106,10 +104,7 @@ pub fn render(
         }
     }
     for m in &geometry.movements {
-        let color = geometry
-            .signal_group_of(&m.id)
-            .and_then(|g| group_color.get(g).copied())
-            .unwrap_or(RGBColor(60, 60, 60));
+        let color = geometry.signal_group_of(&m.id).and_then(|g| group_color.get(g).copied()).unwrap_or(RGBColor(60, 60, 60));
         chart
             .draw_series(std::iter::once(PathElement::new(m.polyline.iter().map(xy).collect::<Vec<_>>(), color.stroke_width(3))))
             .map_err(err)?;
@@ -127,7 +122,9 @@ pub fn render(
     if let Some(t) = truth {
         for m in &t.movements {
             let p = truth_path(m, &t.field_of_view);
-            chart.draw_series(std::iter::once(PathElement::new(p.iter().map(xy).collect::<Vec<_>>(), BLACK.stroke_width(1)))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(PathElement::new(p.iter().map(xy).collect::<Vec<_>>(), BLACK.stroke_width(1))))
+                .map_err(err)?;
             for sp in &m.stop_points {
                 chart.draw_series(std::iter::once(Cross::new(xy(sp), 4, BLACK.stroke_width(2)))).map_err(err)?;
             }

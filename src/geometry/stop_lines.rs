@@ -87,8 +87,7 @@ pub fn stop_estimates(
     cfg: &InduceConfig,
 ) -> Vec<Option<StopEstimate>> {
     // Every stop of every lane vehicle, indexed on a coarse grid, for the "vehicle ahead" test.
-    let all: Vec<Episode> =
-        grouping.prepared.iter().enumerate().flat_map(|(i, p)| episodes(i, p, cfg)).collect();
+    let all: Vec<Episode> = grouping.prepared.iter().enumerate().flat_map(|(i, p)| episodes(i, p, cfg)).collect();
     const CELL: f64 = 20.0;
     let key = |p: P| ((p[0] / CELL).floor() as i64, (p[1] / CELL).floor() as i64);
     let mut grid: BTreeMap<(i64, i64), Vec<usize>> = BTreeMap::new();
@@ -244,11 +243,7 @@ pub fn densest(values: &[f64]) -> Option<f64> {
 /// direction, wide enough to span them plus half a lane. A movement with no queue of its own
 /// joins the line of its entry zone that its path crosses, or else the nearest one within
 /// [`NEAREST_LINE_M`].
-pub fn build(
-    movements: &[Movement],
-    stops: &[Option<StopEstimate>],
-    groups: &[Option<String>],
-) -> Vec<StopLine> {
+pub fn build(movements: &[Movement], stops: &[Option<StopEstimate>], groups: &[Option<String>]) -> Vec<StopLine> {
     let mut keyed: BTreeMap<(String, Option<String>), Vec<usize>> = BTreeMap::new();
     for (i, m) in movements.iter().enumerate() {
         if stops[i].is_some() {
@@ -274,10 +269,7 @@ pub fn build(
         let c = [c[0] / w, c[1] / w];
         let tl = t[0].hypot(t[1]).max(1e-12);
         let n = [-t[1] / tl, t[0] / tl];
-        let spread = points
-            .iter()
-            .map(|p| ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1]).abs())
-            .fold(0.0, f64::max);
+        let spread = points.iter().map(|p| ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1]).abs()).fold(0.0, f64::max);
         let half = spread + 1.75;
         lines.push((
             entry,

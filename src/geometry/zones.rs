@@ -34,8 +34,7 @@ impl Region {
             }
             radii.sort_by(f64::total_cmp);
             let cut = radii[radii.len() / 2] * 0.95;
-            let outer: Vec<P> =
-                endpoints.iter().copied().filter(|p| dist(*p, center) >= cut).collect();
+            let outer: Vec<P> = endpoints.iter().copied().filter(|p| dist(*p, center) >= cut).collect();
             match fit_circle(&outer) {
                 Some((c, r)) if r.is_finite() && dist(c, mean) < r => center = c,
                 _ => break,
@@ -104,8 +103,7 @@ pub fn fit_circle(points: &[P]) -> Option<(P, f64)> {
     }
     // Centre the data for conditioning.
     let m = mean_point(points)?;
-    let (mut suu, mut suv, mut svv, mut suuu, mut svvv, mut suvv, mut svuu) =
-        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut suu, mut suv, mut svv, mut suuu, mut svvv, mut suvv, mut svuu) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for p in points {
         let (u, v) = (p[0] - m[0], p[1] - m[1]);
         suu += u * u;
@@ -136,11 +134,7 @@ pub fn cluster_angles(center: P, points: &[P], gap_m: f64, min_points: usize) ->
     if points.is_empty() {
         return Vec::new();
     }
-    let mut order: Vec<(f64, f64, usize)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (angle(center, *p), dist(center, *p), i))
-        .collect();
+    let mut order: Vec<(f64, f64, usize)> = points.iter().enumerate().map(|(i, p)| (angle(center, *p), dist(center, *p), i)).collect();
     order.sort_by(|a, b| a.0.total_cmp(&b.0));
     let n = order.len();
     let gap_after = |k: usize| {
@@ -192,9 +186,7 @@ pub fn zone_box(center: P, points: &[P], margin_m: f64) -> Vec<P> {
     };
     let ((u0, u1), (v0, v1)) = (range(&mut us), range(&mut vs));
     let (u0, u1, v0, v1) = (u0 - margin_m, u1 + margin_m, v0 - margin_m, v1 + margin_m);
-    let at = |pu: f64, pv: f64| {
-        [center[0] + pu * u[0] + pv * v[0], center[1] + pu * u[1] + pv * v[1]]
-    };
+    let at = |pu: f64, pv: f64| [center[0] + pu * u[0] + pv * v[0], center[1] + pu * u[1] + pv * v[1]];
     vec![at(u0, v0), at(u1, v0), at(u1, v1), at(u0, v1)]
 }
 
@@ -224,9 +216,8 @@ pub fn find_zones(center: P, starts: &[P], ends: &[P], gap_m: f64, min_points: u
     let arc = |a: &Raw, b: &Raw| wrap(a.angle - b.angle).abs() * 0.5 * (a.radius + b.radius);
     let entries: Vec<usize> = (0..raw.len()).filter(|&i| raw[i].kind == ZoneKind::Entry).collect();
     let exits: Vec<usize> = (0..raw.len()).filter(|&i| raw[i].kind == ZoneKind::Exit).collect();
-    let nearest = |i: usize, among: &[usize]| {
-        among.iter().copied().min_by(|&a, &b| arc(&raw[i], &raw[a]).total_cmp(&arc(&raw[i], &raw[b])))
-    };
+    let nearest =
+        |i: usize, among: &[usize]| among.iter().copied().min_by(|&a, &b| arc(&raw[i], &raw[a]).total_cmp(&arc(&raw[i], &raw[b])));
     let mut legs: Vec<(f64, Vec<usize>)> = Vec::new();
     let mut used = vec![false; raw.len()];
     for &e in &entries {
@@ -251,12 +242,7 @@ pub fn find_zones(center: P, starts: &[P], ends: &[P], gap_m: f64, min_points: u
         let leg = format!("L{k}");
         for &i in members {
             let suffix = if raw[i].kind == ZoneKind::Entry { "in" } else { "out" };
-            zones.push(Zone {
-                id: format!("{leg}.{suffix}"),
-                kind: raw[i].kind,
-                leg: leg.clone(),
-                polygon: raw[i].polygon.clone(),
-            });
+            zones.push(Zone { id: format!("{leg}.{suffix}"), kind: raw[i].kind, leg: leg.clone(), polygon: raw[i].polygon.clone() });
         }
     }
     zones

@@ -213,23 +213,17 @@ impl SceneMap {
                 groups.len() - 1
             }
         };
-        let line_groups: Vec<usize> =
-            stop_lines.iter().map(|s| group_of(&mut groups, &s.signal_group)).collect();
-        let movement_group = |m: usize| -> Option<usize> {
-            stop_lines.iter().position(|s| s.movements.contains(&m)).map(|i| line_groups[i])
-        };
+        let line_groups: Vec<usize> = stop_lines.iter().map(|s| group_of(&mut groups, &s.signal_group)).collect();
+        let movement_group =
+            |m: usize| -> Option<usize> { stop_lines.iter().position(|s| s.movements.contains(&m)).map(|i| line_groups[i]) };
         let prepared = stop_lines
             .iter()
             .zip(&line_groups)
             .map(|(line, &group)| {
                 let [a, b] = line.segment;
                 let center = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
-                let heading_rad = line
-                    .movements
-                    .first()
-                    .and_then(|&m| movements.get(m))
-                    .map(|m| heading_near(&m.polyline, center))
-                    .unwrap_or(0.0);
+                let heading_rad =
+                    line.movements.first().and_then(|&m| movements.get(m)).map(|m| heading_near(&m.polyline, center)).unwrap_or(0.0);
                 let mut yields_to: Vec<usize> = Vec::new();
                 for &mine in &line.movements {
                     let Some(me) = movements.get(mine) else { continue };
@@ -303,10 +297,7 @@ fn chunk_movement(movement: &MapMovement) -> Vec<LaneChunk> {
             chunk_points[..=used].copy_from_slice(&points[first..=first + used]);
             let (a, b) = (chunk_points[0], chunk_points[used]);
             let center = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
-            let reach_m = chunk_points[..=used]
-                .iter()
-                .map(|p| (p[0] - center[0]).hypot(p[1] - center[1]))
-                .fold(0.0, f64::max);
+            let reach_m = chunk_points[..=used].iter().map(|p| (p[0] - center[0]).hypot(p[1] - center[1])).fold(0.0, f64::max);
             let mut directions = [[0.0; 2]; VECTORS_PER_POLYLINE];
             let mut lengths_m = [0.0; VECTORS_PER_POLYLINE];
             for k in 0..used {
@@ -315,15 +306,7 @@ fn chunk_movement(movement: &MapMovement) -> Vec<LaneChunk> {
                 lengths_m[k] = len;
                 directions[k] = if len > 0.0 { [(b[0] - a[0]) / len, (b[1] - a[1]) / len] } else { [1.0, 0.0] };
             }
-            LaneChunk {
-                points: chunk_points,
-                segments: used,
-                directions,
-                lengths_m,
-                turn_index: movement.turn_index,
-                center,
-                reach_m,
-            }
+            LaneChunk { points: chunk_points, segments: used, directions, lengths_m, turn_index: movement.turn_index, center, reach_m }
         })
         .collect()
 }
@@ -413,11 +396,7 @@ impl SceneMap {
             .iter()
             .map(|s| MapStopLine {
                 segment: s.segment,
-                movements: s
-                    .movement_ids
-                    .iter()
-                    .filter_map(|id| movements.iter().position(|m| &m.id == id))
-                    .collect(),
+                movements: s.movement_ids.iter().filter_map(|id| movements.iter().position(|m| &m.id == id)).collect(),
                 signal_group: s.signal_group.clone().unwrap_or_default(),
             })
             .collect();

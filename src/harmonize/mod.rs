@@ -56,12 +56,7 @@ pub struct HarmonizeConfig {
 
 impl Default for HarmonizeConfig {
     fn default() -> Self {
-        HarmonizeConfig {
-            neighbor_radius_m: 15.0,
-            map_radius_m: 15.0,
-            position_scale_m: 15.0,
-            speed_scale_mps: 20.0,
-        }
+        HarmonizeConfig { neighbor_radius_m: 15.0, map_radius_m: 15.0, position_scale_m: 15.0, speed_scale_mps: 20.0 }
     }
 }
 
@@ -236,30 +231,11 @@ impl<'a> Harmonizer<'a> {
             .iter()
             .map(|g| match recording.signals.iter().find(|log| &log.group_id == g) {
                 None => Vec::new(),
-                Some(log) => log
-                    .changes
-                    .iter()
-                    .map(|c| (c.t_s, recording.signal_mapping.canonical(g, &c.raw_state)))
-                    .collect(),
+                Some(log) => log.changes.iter().map(|c| (c.t_s, recording.signal_mapping.canonical(g, &c.raw_state))).collect(),
             })
             .collect();
-        let green = if distinguishes_greens(recording) {
-            GreenResolution::FromLabels
-        } else {
-            GreenResolution::FromProgram
-        };
-        Harmonizer {
-            recording,
-            map,
-            config,
-            green,
-            kinematics,
-            first_step,
-            frame_offsets: counts,
-            frame_members,
-            frame_xy,
-            timelines,
-        }
+        let green = if distinguishes_greens(recording) { GreenResolution::FromLabels } else { GreenResolution::FromProgram };
+        Harmonizer { recording, map, config, green, kinematics, first_step, frame_offsets: counts, frame_members, frame_xy, timelines }
     }
 
     /// How this site's greens are resolved.
@@ -296,13 +272,7 @@ impl<'a> Harmonizer<'a> {
     /// The tokens around an arbitrary ego `pose` at `step` (as in a rollout, where the ego's
     /// state is generated): replayed agents, map and signals. `exclude_track` removes the ego's
     /// own logged track from the neighbours.
-    pub fn tokens_at_pose(
-        &self,
-        pose: Pose,
-        step: i64,
-        exclude_track: Option<usize>,
-        out: &mut SceneTokens,
-    ) {
+    pub fn tokens_at_pose(&self, pose: Pose, step: i64, exclude_track: Option<usize>, out: &mut SceneTokens) {
         *out = SceneTokens { ego: out.ego, ..SceneTokens::default() };
         self.write_scene(out, pose, step, step as f64 * DT_S, exclude_track);
     }
@@ -366,21 +336,13 @@ impl<'a> Harmonizer<'a> {
     }
 
     /// The token of `track` at `sample`, whose position is `p`.
-    fn write_agent(
-        &self,
-        token: &mut [f32; NEIGHBOR_TOKEN],
-        pose: EgoFrame,
-        track: usize,
-        sample: usize,
-        p: [f64; 2],
-    ) {
+    fn write_agent(&self, token: &mut [f32; NEIGHBOR_TOKEN], pose: EgoFrame, track: usize, sample: usize, p: [f64; 2]) {
         let k = self.kinematics[track][sample];
         let (lx, ly) = pose.to_local(p[0], p[1]);
         let scale = self.config.position_scale_m;
         let (sin, cos) = if k.heading_valid { pose.relative_direction(k.heading_unit) } else { (0.0, 0.0) };
         token[..POSE_FEATURES].copy_from_slice(&[(lx / scale) as f32, (ly / scale) as f32, sin as f32, cos as f32]);
-        let descriptor: &mut [f32; AGENT_FEATURES] =
-            (&mut token[POSE_FEATURES..]).try_into().expect("descriptor width");
+        let descriptor: &mut [f32; AGENT_FEATURES] = (&mut token[POSE_FEATURES..]).try_into().expect("descriptor width");
         write_agent_descriptor(descriptor, self.recording.tracks[track].class, &k, &self.config);
     }
 
@@ -401,8 +363,7 @@ impl<'a> Harmonizer<'a> {
             // Wholly inside the radius needs no segment distances; straddling it does.
             let chunk = &self.map.chunks[ci as usize];
             let inside = (inner > 0.0 && c2 <= inner * inner)
-                || (0..chunk.segments)
-                    .any(|k| map::dist2_to_segment(here, chunk.points[k], chunk.points[k + 1]) <= r2);
+                || (0..chunk.segments).any(|k| map::dist2_to_segment(here, chunk.points[k], chunk.points[k + 1]) <= r2);
             // Rank by distance to the chunk's centre: the nearest-point distance ties exactly
             // between consecutive chunks that share an end point, and a tie would let rounding
             // decide the token order.
@@ -447,13 +408,7 @@ impl<'a> Harmonizer<'a> {
             let (sin, cos) = pose.relative_direction(line.direction);
             let state = self.signal_state(line, t_s);
             let token = &mut out.stop_lines[slot];
-            token[..5].copy_from_slice(&[
-                (lx / scale) as f32,
-                (ly / scale) as f32,
-                sin as f32,
-                cos as f32,
-                (line.length_m / scale) as f32,
-            ]);
+            token[..5].copy_from_slice(&[(lx / scale) as f32, (ly / scale) as f32, sin as f32, cos as f32, (line.length_m / scale) as f32]);
             let idx = SIGNAL_STATES.iter().position(|s| *s == state).expect("state listed");
             token[5 + idx] = 1.0;
             out.stop_line_mask[slot] = true;
@@ -506,12 +461,7 @@ fn distinguishes_greens(recording: &Recording) -> bool {
     seen[0] && seen[1]
 }
 
-fn write_agent_descriptor(
-    out: &mut [f32; AGENT_FEATURES],
-    class: AgentClass,
-    k: &Kinematics,
-    config: &HarmonizeConfig,
-) {
+fn write_agent_descriptor(out: &mut [f32; AGENT_FEATURES], class: AgentClass, k: &Kinematics, config: &HarmonizeConfig) {
     let classes = AgentClass::ALL.len();
     let class_index = AgentClass::ALL.iter().position(|c| *c == class).expect("class listed");
     out.fill(0.0);

@@ -365,7 +365,8 @@ mod avx2 {
             if !available(LANES) {
                 return;
             }
-            let xs: Vec<f32> = (0..8000).map(|i| -90.0 + i as f32 * 0.01125).chain([-1e9, -0.0, 0.0, -1e-3, -5e-8, -2.0, -3.0, -4.0]).collect();
+            let xs: Vec<f32> =
+                (0..8000).map(|i| -90.0 + i as f32 * 0.01125).chain([-1e9, -0.0, 0.0, -1e-3, -5e-8, -2.0, -3.0, -4.0]).collect();
             for chunk in xs.chunks_exact(LANES) {
                 let mut got = [0f32; LANES];
                 // SAFETY: the CPU has AVX2 and FMA (checked above); both buffers hold 8 floats.

@@ -8,11 +8,11 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 
-use crate::harmonize::{
-    AGENT_FEATURES, LANE_TOKEN, MAX_NEIGHBORS, MAX_PEDESTRIANS, MAX_POLYLINES, MAX_STOP_LINES,
-    NEIGHBOR_TOKEN, Pose, STOP_TOKEN, SceneTokens,
-};
 use crate::harmonize::map::VECTORS_PER_POLYLINE;
+use crate::harmonize::{
+    AGENT_FEATURES, LANE_TOKEN, MAX_NEIGHBORS, MAX_PEDESTRIANS, MAX_POLYLINES, MAX_STOP_LINES, NEIGHBOR_TOKEN, Pose, STOP_TOKEN,
+    SceneTokens,
+};
 
 use super::ModelConfig;
 
@@ -64,11 +64,7 @@ pub struct SceneTensors {
 impl SceneTensors {
     /// Stacks `steps` (M of them) into tensors of `dtype` on `device`: one host buffer and
     /// one tensor per field.
-    pub fn new<'t>(
-        steps: impl ExactSizeIterator<Item = &'t SceneTokens>,
-        dtype: DType,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn new<'t>(steps: impl ExactSizeIterator<Item = &'t SceneTokens>, dtype: DType, device: &Device) -> Result<Self> {
         let m = steps.len();
         let mut ego = Vec::with_capacity(m * AGENT_FEATURES);
         let mut neighbors = Vec::with_capacity(m * MAX_NEIGHBORS * NEIGHBOR_TOKEN);
@@ -166,7 +162,8 @@ impl Batch {
         let steps = n - 1;
         let q = n - h;
         let b = windows.len();
-        let scene = SceneTensors::new(windows.iter().flat_map(|w| w.tokens[..steps].iter()).collect::<Vec<_>>().into_iter(), dtype, device)?;
+        let scene =
+            SceneTensors::new(windows.iter().flat_map(|w| w.tokens[..steps].iter()).collect::<Vec<_>>().into_iter(), dtype, device)?;
         let mut query_index = Vec::with_capacity(b * q);
         let mut key_index = Vec::with_capacity(b * q * h);
         let mut relative = Vec::with_capacity(b * q * h * RPE_FEATURES);

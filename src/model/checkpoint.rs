@@ -30,10 +30,7 @@ pub struct CheckpointMeta {
 impl CheckpointMeta {
     /// Metadata stamped now with this crate's version.
     pub fn new(preset: &str, config: &ModelConfig, extra: serde_json::Value) -> Self {
-        let created_unix_s = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
+        let created_unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         CheckpointMeta {
             preset: preset.to_string(),
             config: config.clone(),
@@ -70,11 +67,7 @@ pub fn save_checkpoint(base: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> a
 }
 
 /// Reads checkpoint `base`: the model built from its config, its weights and metadata.
-pub fn load_checkpoint(
-    base: &Path,
-    dtype: DType,
-    device: &Device,
-) -> anyhow::Result<(PhaseShift, VarMap, CheckpointMeta)> {
+pub fn load_checkpoint(base: &Path, dtype: DType, device: &Device) -> anyhow::Result<(PhaseShift, VarMap, CheckpointMeta)> {
     let (weights, json) = checkpoint_paths(base);
     let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&json)?)?;
     let (model, mut varmap) = PhaseShift::init(&meta.config, 0, dtype, device)?;

@@ -19,8 +19,8 @@ pub mod batch;
 pub mod checkpoint;
 pub mod gmm;
 mod ops;
-mod project;
 pub mod phaseshift;
+mod project;
 pub mod rollout;
 mod tokenize;
 

@@ -139,12 +139,9 @@ impl candle_core::CustomOp3 for LayerNorm {
             candle_core::bail!("layer_norm: weight of {:?} for input {:?}", l2.shape(), l1.shape());
         }
         let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(layer_norm_rows(
-                contiguous(x, l1)?,
-                contiguous(w, l2)?,
-                contiguous(b, l3)?,
-                self.0 as f32,
-            )),
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(layer_norm_rows(contiguous(x, l1)?, contiguous(w, l2)?, contiguous(b, l3)?, self.0 as f32))
+            }
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
                 CpuStorage::F64(layer_norm_rows(contiguous(x, l1)?, contiguous(w, l2)?, contiguous(b, l3)?, self.0))
             }
@@ -202,12 +199,8 @@ impl CustomOp2 for BiasLeakyRelu {
             candle_core::bail!("bias_leaky_relu: bias of {d} for input {:?}", l1.shape());
         }
         let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(b)) => {
-                CpuStorage::F32(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0 as f32))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(b)) => {
-                CpuStorage::F64(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0))
-            }
+            (CpuStorage::F32(x), CpuStorage::F32(b)) => CpuStorage::F32(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0 as f32)),
+            (CpuStorage::F64(x), CpuStorage::F64(b)) => CpuStorage::F64(bias_leaky(contiguous(x, l1)?, contiguous(b, l2)?, self.0)),
             _ => candle_core::bail!("bias_leaky_relu: unsupported or mismatched dtypes"),
         };
         Ok((out, l1.shape().clone()))

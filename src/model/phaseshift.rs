@@ -309,10 +309,7 @@ impl SpatialEncoder {
     fn token_types<'a>(&'a self, scene: &'a SceneTensors) -> [TokenType<'a>; 5] {
         let p = POSE_FEATURES;
         let part = |columns: Range<usize>, linear: &'a Linear| Part { columns, linear };
-        let actor = |tokens, pose| TokenType {
-            tokens,
-            parts: vec![part(p..p + AGENT_FEATURES, &self.agent), part(0..p, pose)],
-        };
+        let actor = |tokens, pose| TokenType { tokens, parts: vec![part(p..p + AGENT_FEATURES, &self.agent), part(0..p, pose)] };
         let stop_desc = p..STOP_TOKEN - SIGNAL_STATES.len();
         [
             TokenType { tokens: &scene.ego, parts: vec![part(0..AGENT_FEATURES, &self.agent)] },
@@ -364,11 +361,7 @@ impl TemporalDecoder {
         let layers = (0..cfg.temporal_layers)
             .map(|i| CrossAttentionLayer::load(vb.pp(format!("layer{i}")), cfg, cfg.temporal_heads))
             .collect::<Result<_>>()?;
-        Ok(TemporalDecoder {
-            rpe_in: linear(RPE_FEATURES, d, vb.pp("rpe_in"))?,
-            rpe_out: linear(d, d, vb.pp("rpe_out"))?,
-            layers,
-        })
+        Ok(TemporalDecoder { rpe_in: linear(RPE_FEATURES, d, vb.pp("rpe_in"))?, rpe_out: linear(d, d, vb.pp("rpe_out"))?, layers })
     }
 
     /// RPE^{t,τ} for (Q, W, RPE_FEATURES) relative poses → (Q, W, d).
@@ -378,14 +371,7 @@ impl TemporalDecoder {
 
     /// `query` (Q, d) = e_t; `history` (Q, W, d) = e_τ newest first; `relative` (Q, W, 5);
     /// `bias` (Q, W) → h_t (Q, d).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        history: &Tensor,
-        relative: &Tensor,
-        bias: &Tensor,
-        mode: &mut Mode,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, history: &Tensor, relative: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let kv = if mode.infers() && super::ops::fusable(relative) {
             // The first layer fused with the bias and activation (masked steps stay 0: their
             // keys never count), the second with the bias and the history.

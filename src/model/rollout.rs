@@ -213,11 +213,8 @@ fn roll_group<S: SceneSource + ?Sized>(
     let mcfg = &model.config;
     let (w, d, n) = (mcfg.history_steps, mcfg.d_model, cfg.samples);
     let rows = scenarios.len() * n;
-    let mut out = Rollouts {
-        samples: n,
-        trajectories: vec![vec![Vec::with_capacity(cfg.horizon); n]; scenarios.len()],
-        mixtures: Vec::new(),
-    };
+    let mut out =
+        Rollouts { samples: n, trajectories: vec![vec![Vec::with_capacity(cfg.horizon); n]; scenarios.len()], mixtures: Vec::new() };
     if rows == 0 || cfg.horizon == 0 {
         return Ok(out);
     }

@@ -73,13 +73,9 @@ impl Site {
             [s.x_m, s.y_m] = tf([s.x_m, s.y_m]);
             s.heading_rad = s.heading_rad.map(|h| h + angle);
         }
-        let movements: Vec<MapMovement> = self
-            .movements
-            .iter()
-            .map(|m| MapMovement { polyline: m.polyline.iter().map(|&p| tf(p)).collect(), ..m.clone() })
-            .collect();
-        let stops: Vec<MapStopLine> =
-            self.stops.iter().map(|l| MapStopLine { segment: l.segment.map(tf), ..l.clone() }).collect();
+        let movements: Vec<MapMovement> =
+            self.movements.iter().map(|m| MapMovement { polyline: m.polyline.iter().map(|&p| tf(p)).collect(), ..m.clone() }).collect();
+        let stops: Vec<MapStopLine> = self.stops.iter().map(|l| MapStopLine { segment: l.segment.map(tf), ..l.clone() }).collect();
         let map = SceneMap::new(&movements, &stops, 15.0);
         Site { recording, map, movements, stops }
     }
@@ -211,9 +207,7 @@ fn gmm_nll_matches_a_hand_computed_two_mode_value() {
     // Row 2: garbage, masked out.
     let logits = Tensor::new(&[[0.0f64, 3f64.ln()], [20.0, 0.0], [5.0, -3.0]], &dev).unwrap();
     let mu = Tensor::new(&[[[0.0f64, 0.0], [1.0, 0.0]], [[0.5, -0.5], [9.0, 9.0]], [[7.0, 7.0], [7.0, 7.0]]], &dev).unwrap();
-    let log_sigma =
-        Tensor::new(&[[[0.0f64, 0.0], [2f64.ln(), 0.0]], [[-0.5, 0.0], [0.0, 0.0]], [[3.0, 3.0], [-5.0, -5.0]]], &dev)
-            .unwrap();
+    let log_sigma = Tensor::new(&[[[0.0f64, 0.0], [2f64.ln(), 0.0]], [[-0.5, 0.0], [0.0, 0.0]], [[3.0, 3.0], [-5.0, -5.0]]], &dev).unwrap();
     let gmm = Gmm { logits, mu, log_sigma };
     let x = Tensor::new(&[[1.0f64, 1.0], [0.5, 0.5], [0.0, 0.0]], &dev).unwrap();
     let mask = Tensor::new(&[1.0f64, 1.0, 0.0], &dev).unwrap();
@@ -292,18 +286,9 @@ fn loss_gradient_matches_finite_differences() {
 // ---------------------------------------------------------------- rollout
 
 fn rollouts(model: &PhaseShift, h: &Harmonizer, ws: &[OwnedWindow], seed: u64, horizon: usize) -> Rollouts {
-    let scenarios: Vec<Scenario> = ws
-        .iter()
-        .map(|w| Scenario {
-            tokens: &w.tokens,
-            poses: &w.poses,
-            step: w.step,
-        })
-        .collect();
+    let scenarios: Vec<Scenario> = ws.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
     let tracks: Vec<usize> = ws.iter().map(|w| w.track).collect();
-    let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
-        h.tokens_at_pose(pose, step, Some(tracks[scenario]), out)
-    };
+    let source = |scenario: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(tracks[scenario]), out);
     let cfg = RolloutConfig { samples: 3, horizon, seed, record_mixtures: true, ..RolloutConfig::default() };
     rollout(model, &scenarios, &cfg, &source).unwrap()
 }
@@ -392,8 +377,7 @@ fn generated_heading_and_speed_follow_the_chord_not_the_last_step() {
     let cfg = RolloutConfig::default();
     let (dt_s, k) = (0.1, cfg.kinematics_chord_steps);
     // Newest first: an ego heading east at 10 m/s, its last recorded heading 0.
-    let east: std::collections::VecDeque<Pose> =
-        (0..20).map(|k| Pose { x_m: -(k as f64), y_m: 0.0, heading_rad: 0.0 }).collect();
+    let east: std::collections::VecDeque<Pose> = (0..20).map(|k| Pose { x_m: -(k as f64), y_m: 0.0, heading_rad: 0.0 }).collect();
     // A sampled step of 1 m forward and 0.3 m to the left: the step alone points 16.7° left.
     let (heading, speed_mps) = super::rollout::chord_kinematics(&east, [1.0, 0.3], &cfg, dt_s);
     let chord = [1.0 + (k - 1) as f64, 0.3];
@@ -443,18 +427,14 @@ fn single_gaussian_nll(fit: &[[f32; 2]], targets: &[[f32; 2]]) -> f64 {
     let nll: f64 = targets
         .iter()
         .map(|d| {
-            (0..2)
-                .map(|a| 0.5 * (2.0 * std::f64::consts::PI * var[a]).ln() + 0.5 * (d[a] as f64 - mean[a]).powi(2) / var[a])
-                .sum::<f64>()
+            (0..2).map(|a| 0.5 * (2.0 * std::f64::consts::PI * var[a]).ln() + 0.5 * (d[a] as f64 - mean[a]).powi(2) / var[a]).sum::<f64>()
         })
         .sum();
     nll / targets.len() as f64
 }
 
 fn targets(ws: &[OwnedWindow], history: usize) -> Vec<[f32; 2]> {
-    ws.iter()
-        .flat_map(|w| (history - 1..w.poses.len() - 1).map(move |t| batch::displacement(&w.poses[t], &w.poses[t + 1])))
-        .collect()
+    ws.iter().flat_map(|w| (history - 1..w.poses.len() - 1).map(move |t| batch::displacement(&w.poses[t], &w.poses[t + 1]))).collect()
 }
 
 #[test]
@@ -469,8 +449,7 @@ fn tiny_model_learns_the_synthetic_site() {
     let val_batch = batch(&val, &cfg, DType::F32);
     let (model, varmap) = PhaseShift::init(&cfg, 1, DType::F32, &Device::Cpu).unwrap();
     let untrained = scalar(&model.loss(&val_batch, &mut Mode::Eval).unwrap());
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() })
-        .unwrap();
+    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut order: Vec<usize> = (0..train.len()).collect();
     let steps = 600;
@@ -516,10 +495,8 @@ fn checkpoints_round_trip() {
     let base = dir.path().join("ckpt").join("tiny-seed5");
     let meta = CheckpointMeta::new("tiny", &cfg, serde_json::json!({"regime": "local", "seed": 5}));
     save_checkpoint(&base, &varmap, &meta).unwrap();
-    let files: Vec<String> = std::fs::read_dir(base.parent().unwrap())
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let files: Vec<String> =
+        std::fs::read_dir(base.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     let mut sorted = files.clone();
     sorted.sort();
     assert_eq!(sorted, vec!["tiny-seed5.json", "tiny-seed5.safetensors"], "no temporary files left: {files:?}");
@@ -554,11 +531,8 @@ fn cpu_rollout_timing() {
     let (model, _) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
     for targets in [1, 32] {
         let picked: Vec<&OwnedWindow> = ws.iter().cycle().take(targets).collect();
-        let scenarios: Vec<Scenario> =
-            picked.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
-        let source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| {
-            h.tokens_at_pose(pose, step, Some(picked[si].track), out)
-        };
+        let scenarios: Vec<Scenario> = picked.iter().map(|w| Scenario { tokens: &w.tokens, poses: &w.poses, step: w.step }).collect();
+        let source = |si: usize, pose: Pose, step: i64, out: &mut SceneTokens| h.tokens_at_pose(pose, step, Some(picked[si].track), out);
         let rc = RolloutConfig { samples: 6, horizon: 100, seed: 0, ..RolloutConfig::default() };
         rollout(&model, &scenarios, &rc, &source).unwrap(); // warm-up
         let runs = 3;
@@ -640,7 +614,12 @@ fn cpu_train_step_timing() {
         let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
         eprintln!(
             "round {round}: batch {:.0} ms, spatial fwd {:.0} ms (M={}), loss fwd {:.0} ms, backward {:.0} ms, eval fwd {:.0} ms",
-            ms(t0, t1), ms(t1, t2), e.dims()[0], ms(t2, t3), ms(t3, t4), ms(t4, t5)
+            ms(t0, t1),
+            ms(t1, t2),
+            e.dims()[0],
+            ms(t2, t3),
+            ms(t3, t4),
+            ms(t4, t5)
         );
     }
 }
@@ -680,7 +659,10 @@ fn folded_attention_case(dtype: DType) {
 
     let vars = varmap.data().lock().unwrap();
     let lin = |name: &str| {
-        candle_nn::Linear::new(vars[&format!("a.{name}.weight")].as_tensor().clone(), Some(vars[&format!("a.{name}.bias")].as_tensor().clone()))
+        candle_nn::Linear::new(
+            vars[&format!("a.{name}.weight")].as_tensor().clone(),
+            Some(vars[&format!("a.{name}.bias")].as_tensor().clone()),
+        )
     };
     let (q, k, v, o) = (lin("q"), lin("k"), lin("v"), lin("o"));
     let dh = d / heads;

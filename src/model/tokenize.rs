@@ -171,9 +171,9 @@ mod avx2 {
     pub unsafe fn compose(types: &[HostType], bias: &[f32], at: Rows, slope: f32) -> Vec<f32> {
         let d = at.d;
         assert!(bias.len() == at.m * at.slots);
-        assert!(types.iter().all(|t| t.parts.iter().all(|p| {
-            p.columns.end <= t.features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d
-        })));
+        assert!(types.iter().all(|t| {
+            t.parts.iter().all(|p| p.columns.end <= t.features && p.bias.len() == d && p.weight_t.len() == p.columns.len() * d)
+        }));
         super::for_each_present(types, bias, at, |token, parts, embedding| {
             let mut start = 0;
             while start < d {

@@ -89,7 +89,12 @@ impl Db {
                 Box::pin(async move {
                     if backend == Backend::Sqlite {
                         // Durable, concurrent-reader settings; foreign keys as the schema declares.
-                        for pragma in ["PRAGMA journal_mode = WAL", "PRAGMA synchronous = FULL", "PRAGMA foreign_keys = ON", "PRAGMA busy_timeout = 5000"] {
+                        for pragma in [
+                            "PRAGMA journal_mode = WAL",
+                            "PRAGMA synchronous = FULL",
+                            "PRAGMA foreign_keys = ON",
+                            "PRAGMA busy_timeout = 5000",
+                        ] {
                             conn.execute(pragma).await?;
                         }
                     }

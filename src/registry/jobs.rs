@@ -56,8 +56,7 @@ impl JobKind {
     }
 
     fn parse(s: &str) -> Result<Self, RegistryError> {
-        serde_json::from_value(serde_json::Value::String(s.into()))
-            .map_err(|_| RegistryError::Corrupt(format!("unknown job kind {s:?}")))
+        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| RegistryError::Corrupt(format!("unknown job kind {s:?}")))
     }
 
     /// How a run interrupted by a crash continues when it is queued again.
@@ -101,8 +100,7 @@ impl JobState {
     }
 
     /// Every state.
-    pub const ALL: [JobState; 5] =
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+    pub const ALL: [JobState; 5] = [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
 
     fn parse(s: &str) -> Result<Self, RegistryError> {
         Self::ALL.into_iter().find(|k| k.as_str() == s).ok_or_else(|| RegistryError::Corrupt(format!("unknown job state {s:?}")))
@@ -338,7 +336,10 @@ impl JobStore {
 
     /// Asks whichever replica runs job `id` to stop it (read at its next heartbeat).
     async fn request_cancel(&self, id: &str) -> Result<(), RegistryError> {
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND state = 'running'").bind(id).execute(self.registry.pool()).await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND state = 'running'")
+            .bind(id)
+            .execute(self.registry.pool())
+            .await?;
         Ok(())
     }
 
@@ -350,7 +351,10 @@ impl JobStore {
         let rows = match self.registry.backend() {
             Backend::Sqlite => sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running'").fetch_all(pool).await?,
             Backend::Postgres => {
-                sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running' AND worker_id = $1").bind(replica).fetch_all(pool).await?
+                sqlx::query("SELECT id, kind, attempts FROM jobs WHERE state = 'running' AND worker_id = $1")
+                    .bind(replica)
+                    .fetch_all(pool)
+                    .await?
             }
         };
         for r in &rows {

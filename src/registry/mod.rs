@@ -31,8 +31,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use sqlx::AnyPool;
+use sqlx::Row;
 use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
@@ -45,8 +45,8 @@ use crate::model::CheckpointMeta;
 
 pub use db::{Backend, Db};
 pub use jobs::{JobKind, JobRecord, JobState};
-pub use store::BlobStore;
 pub use routing::{Candidate, Decision, Objective, RoutingPolicy};
+pub use store::BlobStore;
 
 /// Errors of the registry.
 #[derive(Debug, thiserror::Error)]
@@ -105,10 +105,7 @@ pub fn write_atomically_with(
     let tmp = path.with_file_name(format!(".{name}.tmp-{}-{:08x}", std::process::id(), rand::random::<u32>()));
     let file = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
     let mut w = std::io::BufWriter::with_capacity(1 << 16, file);
-    let written = write(&mut w)
-        .and_then(|()| w.flush())
-        .and_then(|()| w.get_ref().sync_all())
-        .map_err(|e| io_err(&tmp, e));
+    let written = write(&mut w).and_then(|()| w.flush()).and_then(|()| w.get_ref().sync_all()).map_err(|e| io_err(&tmp, e));
     if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
@@ -154,7 +151,13 @@ pub use crate::eval::SCENARIOS_METRIC;
 /// An evaluation from a checkpoint's own metadata: `metrics` at `site` and `horizon` (a string
 /// key of steps; `None` when it is not a number), with `fallback_windows` when the metrics do not
 /// count their scenarios.
-fn meta_evaluation(checkpoint_id: &str, site: &str, horizon: &str, metrics: &BTreeMap<String, f64>, fallback_windows: u64) -> Option<Evaluation> {
+fn meta_evaluation(
+    checkpoint_id: &str,
+    site: &str,
+    horizon: &str,
+    metrics: &BTreeMap<String, f64>,
+    fallback_windows: u64,
+) -> Option<Evaluation> {
     let horizon_steps = horizon.parse::<u32>().ok()?;
     let mut metrics = metrics.clone();
     let windows = metrics.remove(SCENARIOS_METRIC).map(|n| n.max(0.0) as u64).unwrap_or(fallback_windows);
@@ -341,9 +344,7 @@ macro_rules! site_select {
 /// Checks an identifier used in file names and URLs: 1–64 characters of `A-Za-z0-9_.-`, not
 /// starting with a dot.
 pub fn valid_id(id: &str) -> bool {
-    (1..=64).contains(&id.len())
-        && !id.starts_with('.')
-        && id.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
+    (1..=64).contains(&id.len()) && !id.starts_with('.') && id.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
 }
 
 impl Registry {
@@ -414,8 +415,7 @@ impl Registry {
         let sites_dir = models.join("sites");
         for path in sorted_files(&sites_dir, "json")? {
             let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
-            let geometry = SiteGeometry::from_json(&bytes)
-                .map_err(|e| RegistryError::Corrupt(format!("{}: {e}", path.display())))?;
+            let geometry = SiteGeometry::from_json(&bytes).map_err(|e| RegistryError::Corrupt(format!("{}: {e}", path.display())))?;
             if self.site(&geometry.site_id).await?.is_none() {
                 self.put_site_geometry(&geometry, "shipped").await?;
                 report.sites.push(geometry.site_id.clone());
@@ -446,17 +446,12 @@ impl Registry {
     /// `checkpoints/<id>/<sha256 of the weights>`, then its row with that hash, and records its own
     /// validation metrics as evaluations of the sites they were measured at. Refuses an id that
     /// exists: checkpoints are immutable.
-    pub async fn add_checkpoint(
-        &self,
-        id: &str,
-        weights: &[u8],
-        meta: &CheckpointMeta,
-    ) -> Result<CheckpointRecord, RegistryError> {
+    pub async fn add_checkpoint(&self, id: &str, weights: &[u8], meta: &CheckpointMeta) -> Result<CheckpointRecord, RegistryError> {
         if !valid_id(id) {
             return Err(RegistryError::Corrupt(format!("checkpoint id {id:?} is not a valid identifier")));
         }
-        let extra: CheckpointExtra = serde_json::from_value(meta.extra.clone())
-            .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: extra: {e}")))?;
+        let extra: CheckpointExtra =
+            serde_json::from_value(meta.extra.clone()).map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: extra: {e}")))?;
         let regime = extra.regime.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: extra.regime is missing")))?;
         if self.checkpoint(id).await?.is_some() {
             return Err(RegistryError::Exists(id.to_string()));
@@ -489,8 +484,10 @@ impl Registry {
             extra.val_metrics.iter().map(move |(h, m)| (site.as_str(), h, m, windows))
         });
         let per_site = extra.site_val_metrics.iter().flat_map(|(site, hs)| hs.iter().map(move |(h, m)| (site.as_str(), h, m, 0)));
-        let evaluations: Vec<Evaluation> =
-            own.chain(per_site).filter_map(|(site, horizon, metrics, windows)| meta_evaluation(id, site, horizon, metrics, windows)).collect();
+        let evaluations: Vec<Evaluation> = own
+            .chain(per_site)
+            .filter_map(|(site, horizon, metrics, windows)| meta_evaluation(id, site, horizon, metrics, windows))
+            .collect();
         for evaluation in &evaluations {
             insert_evaluation(&mut *tx, evaluation).await?;
         }
@@ -654,10 +651,10 @@ impl Registry {
             let file = std::fs::File::open(&path).map_err(|e| crate::data::ImportError::unreadable(&source, e))?;
             crate::data::json::from_json_reader(&source, std::io::BufReader::with_capacity(1 << 16, file))
         })
-            .await
-            .map_err(|e| RegistryError::Corrupt(e.to_string()))?
-            .map(Some)
-            .map_err(|e| RegistryError::Corrupt(e.to_string()))
+        .await
+        .map_err(|e| RegistryError::Corrupt(e.to_string()))?
+        .map(Some)
+        .map_err(|e| RegistryError::Corrupt(e.to_string()))
     }
 
     /// Every site, by id.
@@ -787,10 +784,7 @@ impl Registry {
     }
 }
 
-async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
-    executor: E,
-    e: &Evaluation,
-) -> Result<(), RegistryError> {
+async fn insert_evaluation<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(executor: E, e: &Evaluation) -> Result<(), RegistryError> {
     sqlx::query(
         "INSERT INTO evaluations (checkpoint_id, site_id, horizon_steps, metrics_json, windows, source, evaluated_unix_s)
          VALUES ($1, $2, $3, $4, $5, $6, $7)
@@ -815,10 +809,10 @@ fn checkpoint_from_row(row: &AnyRow) -> Result<CheckpointRecord, RegistryError> 
         let meta = serde_json::from_str(row.get("meta_json")).map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
         return Ok(physics::record(&id, meta));
     }
-    let meta: CheckpointMeta = serde_json::from_str(row.get("meta_json"))
-        .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
-    let extra: CheckpointExtra = serde_json::from_value(meta.extra.clone())
-        .map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
+    let meta: CheckpointMeta =
+        serde_json::from_str(row.get("meta_json")).map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
+    let extra: CheckpointExtra =
+        serde_json::from_value(meta.extra.clone()).map_err(|e| RegistryError::Corrupt(format!("checkpoint {id}: {e}")))?;
     Ok(CheckpointRecord {
         preset: meta.preset.clone(),
         regime: extra.regime.ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: no regime")))?,
@@ -831,11 +825,12 @@ fn checkpoint_from_row(row: &AnyRow) -> Result<CheckpointRecord, RegistryError> 
         created_unix_s: meta.created_unix_s as i64,
         meta: serde_json::to_value(&meta).unwrap_or_default(),
         base_path: row.get("base_path"),
-        weights_sha256: row.get::<Option<String>, _>("weights_sha256").ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: no weights hash")))?,
+        weights_sha256: row
+            .get::<Option<String>, _>("weights_sha256")
+            .ok_or_else(|| RegistryError::Corrupt(format!("checkpoint {id}: no weights hash")))?,
         id,
     })
 }
-
 
 fn site_from_row(row: &AnyRow) -> Result<SiteRecord, RegistryError> {
     let id: String = row.get("id");

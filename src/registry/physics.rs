@@ -64,9 +64,9 @@ pub(super) fn record(id: &str, meta: serde_json::Value) -> CheckpointRecord {
 pub fn sampler<'a>(id: &str, calibration: Option<&'a Calibration>) -> Result<PhysicsModel<'a>, String> {
     match id {
         CV_ID => Ok(PhysicsModel::ConstantAcceleration),
-        IDM_ID => calibration.and_then(PhysicsModel::idm).ok_or_else(|| {
-            format!("{IDM_ID} needs the site's IDM calibration with posterior draws: run a calibrate_idm job first")
-        }),
+        IDM_ID => calibration
+            .and_then(PhysicsModel::idm)
+            .ok_or_else(|| format!("{IDM_ID} needs the site's IDM calibration with posterior draws: run a calibrate_idm job first")),
         other => Err(format!("{other} is not a physics candidate ({CV_ID}, {IDM_ID})")),
     }
 }
@@ -93,10 +93,8 @@ impl Registry {
     /// Site `site`'s stored IDM calibration, with its posterior draws, if it has one.
     pub async fn idm_calibration(&self, site: &str) -> Result<Option<Calibration>, RegistryError> {
         use sqlx::Row;
-        let row = sqlx::query("SELECT calibration_json FROM idm_calibrations WHERE site_id = $1")
-            .bind(site)
-            .fetch_optional(self.pool())
-            .await?;
+        let row =
+            sqlx::query("SELECT calibration_json FROM idm_calibrations WHERE site_id = $1").bind(site).fetch_optional(self.pool()).await?;
         row.map(|r| {
             serde_json::from_str(r.get("calibration_json"))
                 .map_err(|e| RegistryError::Corrupt(format!("site {site}: IDM calibration: {e}")))

@@ -37,7 +37,8 @@ pub fn confirm_movements(mut geometry: SiteGeometry, mut recording: Recording) -
         ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
     });
     let margin = crate::baselines::MAX_MATCH_DISTANCE_M;
-    let inside = |s: &crate::data::Sample| (lo[0] - margin..=hi[0] + margin).contains(&s.x_m) && (lo[1] - margin..=hi[1] + margin).contains(&s.y_m);
+    let inside =
+        |s: &crate::data::Sample| (lo[0] - margin..=hi[0] + margin).contains(&s.x_m) && (lo[1] - margin..=hi[1] + margin).contains(&s.y_m);
     let before: usize = recording.tracks.iter().map(|t| t.samples.len()).sum();
     for track in &mut recording.tracks {
         track.samples.retain(inside);

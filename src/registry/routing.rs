@@ -148,13 +148,10 @@ pub fn decide(
     policy: &RoutingPolicy,
     now_unix_s: i64,
 ) -> Option<Decision> {
-    let pooled = checkpoints
-        .iter()
-        .filter(|c| c.regime == Regime::Pooled)
-        .max_by(|a, b| (a.created_unix_s, &a.id).cmp(&(b.created_unix_s, &b.id)));
-    let specialists = checkpoints.iter().filter(|c| {
-        matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site)
-    });
+    let pooled =
+        checkpoints.iter().filter(|c| c.regime == Regime::Pooled).max_by(|a, b| (a.created_unix_s, &a.id).cmp(&(b.created_unix_s, &b.id)));
+    let specialists =
+        checkpoints.iter().filter(|c| matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site));
     let physics_ok = |c: &&CheckpointRecord| c.regime == Regime::Physics && (c.id != physics::IDM_ID || idm_calibrated);
     let physics = checkpoints.iter().filter(physics_ok);
     let candidates: Vec<Candidate> = pooled
@@ -162,9 +159,7 @@ pub fn decide(
         .chain(specialists)
         .chain(physics)
         .map(|c| {
-            let eval = evaluations
-                .iter()
-                .find(|e| e.checkpoint_id == c.id && e.site_id == site && e.horizon_steps == horizon_steps);
+            let eval = evaluations.iter().find(|e| e.checkpoint_id == c.id && e.site_id == site && e.horizon_steps == horizon_steps);
             Candidate {
                 checkpoint_id: c.id.clone(),
                 regime: c.regime,
@@ -195,7 +190,9 @@ pub fn decide(
                     .filter_map(|c| c.objective_value.map(|v| (v, &c.checkpoint_id)))
                     .min_by(|a, b| a.0.total_cmp(&b.0));
                 reason += &match learned {
-                    Some((v, id)) => format!("; the physics baseline {} beats every learned candidate (best: {id}, {v:.4})", c.checkpoint_id),
+                    Some((v, id)) => {
+                        format!("; the physics baseline {} beats every learned candidate (best: {id}, {v:.4})", c.checkpoint_id)
+                    }
                     None => format!("; the physics baseline {} is the only evaluated candidate", c.checkpoint_id),
                 };
             }

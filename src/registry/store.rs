@@ -53,13 +53,17 @@ impl BlobStore {
             None => local(data_dir.to_path_buf(), data_dir.display().to_string()),
             Some(u) if u.starts_with("file://") => {
                 let parsed = url::Url::parse(u).map_err(|e| RegistryError::Config(format!("--object-store-url {u:?}: {e}")))?;
-                let root = parsed.to_file_path().map_err(|()| RegistryError::Config(format!("--object-store-url {u:?}: not an absolute path")))?;
+                let root =
+                    parsed.to_file_path().map_err(|()| RegistryError::Config(format!("--object-store-url {u:?}: not an absolute path")))?;
                 local(root, u.to_string())
             }
             Some(u) if u.starts_with("s3://") => {
                 let parsed = url::Url::parse(u).map_err(|e| RegistryError::Config(format!("--object-store-url {u:?}: {e}")))?;
                 let bucket = parsed.host_str().ok_or_else(|| RegistryError::Config(format!("--object-store-url {u:?}: no bucket")))?;
-                let s3 = AmazonS3Builder::from_env().with_bucket_name(bucket).build().map_err(|e| RegistryError::Config(format!("--object-store-url {u:?}: {e}")))?;
+                let s3 = AmazonS3Builder::from_env()
+                    .with_bucket_name(bucket)
+                    .build()
+                    .map_err(|e| RegistryError::Config(format!("--object-store-url {u:?}: {e}")))?;
                 let prefix = parsed.path().trim_matches('/');
                 let store: Arc<dyn ObjectStore> =
                     if prefix.is_empty() { Arc::new(s3) } else { Arc::new(object_store::prefix::PrefixStore::new(s3, prefix)) };
@@ -122,7 +126,8 @@ impl BlobStore {
         }
         let mut stream = self.store.get(&ObjectPath::from(key)).await.map_err(|e| store_err(key, e))?.into_stream();
         let path = self.cache_dir.join(key);
-        let part = path.with_file_name(format!(".{}.part-{:08x}", path.file_name().unwrap_or_default().to_string_lossy(), rand::random::<u32>()));
+        let part =
+            path.with_file_name(format!(".{}.part-{:08x}", path.file_name().unwrap_or_default().to_string_lossy(), rand::random::<u32>()));
         if let Some(dir) = part.parent() {
             std::fs::create_dir_all(dir).map_err(|e| store_err(key, e))?;
         }

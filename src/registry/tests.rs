@@ -105,7 +105,8 @@ fn per_site_validation_metrics_become_evaluations_of_each_site() {
     runtime().block_on(async {
         let reg = Registry::open(data.path()).await.unwrap();
         reg.import_shipped(models.path()).await.unwrap();
-        let at_a: Vec<(String, u32)> = reg.evaluations("a").await.unwrap().into_iter().map(|e| (e.checkpoint_id, e.horizon_steps)).collect();
+        let at_a: Vec<(String, u32)> =
+            reg.evaluations("a").await.unwrap().into_iter().map(|e| (e.checkpoint_id, e.horizon_steps)).collect();
         assert_eq!(at_a, [("ft-a".to_string(), 20), ("ft-a".to_string(), 100), ("pooled-v1".to_string(), 100)]);
         let pooled_a = reg.evaluations("a").await.unwrap().into_iter().find(|e| e.checkpoint_id == "pooled-v1").unwrap();
         assert_eq!(pooled_a.windows, 12, "the scenarios metric counts the windows");
@@ -200,7 +201,12 @@ fn a_claim_is_exclusive_and_a_lapsed_lease_moves_the_job_to_another_replica() {
         assert!(store.finish(&second.id, "r1", JobState::Succeeded, 1.0, Some(&serde_json::json!({})), None).await.unwrap());
         assert_eq!(store.get(&second.id).await.unwrap().unwrap().state, JobState::Succeeded);
         // A job whose lease lapses on its last allowed attempt fails with the reason.
-        sqlx::query("UPDATE jobs SET attempts = $1 WHERE id = $2").bind(jobs::MAX_ATTEMPTS).bind(&first.id).execute(reg.pool()).await.unwrap();
+        sqlx::query("UPDATE jobs SET attempts = $1 WHERE id = $2")
+            .bind(jobs::MAX_ATTEMPTS)
+            .bind(&first.id)
+            .execute(reg.pool())
+            .await
+            .unwrap();
         store.heartbeat(&first.id, "r1", 0.5, Duration::ZERO).await.unwrap();
         tokio::time::sleep(Duration::from_millis(5)).await;
         assert_eq!(store.claim("r2", long).await.unwrap(), None);

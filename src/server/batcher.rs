@@ -68,9 +68,7 @@ impl Batcher {
         let (tx, rx) = sync_channel(config.queue_capacity);
         let depth = Arc::new(AtomicUsize::new(0));
         let (d, name) = (depth.clone(), checkpoint.to_string());
-        std::thread::Builder::new()
-            .name(format!("infer-{checkpoint}"))
-            .spawn(move || worker(model, rx, config, d, name))?;
+        std::thread::Builder::new().name(format!("infer-{checkpoint}")).spawn(move || worker(model, rx, config, d, name))?;
         Ok(Batcher { tx, depth, checkpoint: checkpoint.to_string() })
     }
 

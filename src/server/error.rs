@@ -108,20 +108,15 @@ pub struct JsonBody<T>(pub T);
 /// fractional part counts as an integer (`16.0` for a window count), as JSON Schema's
 /// `integer` says.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    let mut value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| ApiError {
-        field: Some("body".into()),
-        ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", e.to_string())
-    })?;
+    let mut value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", e.to_string()) })?;
     integral_floats_as_integers(&mut value);
     serde_path_to_error::deserialize(value).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
         match inner.classify() {
             serde_json::error::Category::Data => ApiError::invalid(field_of(&path, &inner.to_string()), inner.to_string()),
-            _ => ApiError {
-                field: Some("body".into()),
-                ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", inner.to_string())
-            },
+            _ => ApiError { field: Some("body".into()), ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", inner.to_string()) },
         }
     })
 }
@@ -145,13 +140,16 @@ fn integral_floats_as_integers(value: &mut serde_json::Value) {
 /// The JSON path to blame: serde's path, extended by the key a "missing field" or "unknown
 /// field" message names.
 fn field_of(path: &str, message: &str) -> String {
-    let named = ["missing field `", "unknown field `"]
-        .iter()
-        .find_map(|p| message.strip_prefix(p))
-        .and_then(|rest| rest.split('`').next());
+    let named = ["missing field `", "unknown field `"].iter().find_map(|p| message.strip_prefix(p)).and_then(|rest| rest.split('`').next());
     let base = if path == "." { "" } else { path };
     match named {
-        Some(key) if !base.ends_with(key) => if base.is_empty() { key.to_string() } else { format!("{base}.{key}") },
+        Some(key) if !base.ends_with(key) => {
+            if base.is_empty() {
+                key.to_string()
+            } else {
+                format!("{base}.{key}")
+            }
+        }
         _ if base.is_empty() => "body".to_string(),
         _ => base.to_string(),
     }
@@ -167,14 +165,10 @@ pub async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<axum:
 }
 
 fn is_json(req: &Request) -> bool {
-    req.headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.split(';').next())
-        .is_some_and(|m| {
-            let m = m.trim().to_ascii_lowercase();
-            m == "application/json" || (m.starts_with("application/") && m.ends_with("+json"))
-        })
+    req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).and_then(|v| v.split(';').next()).is_some_and(|m| {
+        let m = m.trim().to_ascii_lowercase();
+        m == "application/json" || (m.starts_with("application/") && m.ends_with("+json"))
+    })
 }
 
 impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for JsonBody<T> {

@@ -25,10 +25,7 @@ pub fn wants_geojson(headers: &HeaderMap) -> bool {
         for range in value.split(',') {
             let mut parts = range.split(';');
             let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
-            let q = parts
-                .filter_map(|p| p.trim().strip_prefix("q=").and_then(|q| q.trim().parse::<f64>().ok()))
-                .next()
-                .unwrap_or(1.0);
+            let q = parts.filter_map(|p| p.trim().strip_prefix("q=").and_then(|q| q.trim().parse::<f64>().ok())).next().unwrap_or(1.0);
             match media.as_str() {
                 GEOJSON => geo_q = Some(geo_q.unwrap_or(0.0).max(q)),
                 "application/json" | "application/*" | "*/*" => json_q = json_q.max(q),
@@ -46,7 +43,10 @@ pub fn origin_of(site: &SiteRecord, field: &str) -> Result<GeoOrigin, ApiError> 
         ..ApiError::new(
             StatusCode::CONFLICT,
             "no_origin",
-            format!("site {} has no WGS84 origin, so it cannot answer in GeoJSON; register it from a georeferenced map or with an origin", site.id),
+            format!(
+                "site {} has no WGS84 origin, so it cannot answer in GeoJSON; register it from a georeferenced map or with an origin",
+                site.id
+            ),
         )
     })
 }

@@ -138,9 +138,9 @@ pub fn metrics_handle() -> PrometheusHandle {
     HANDLE
         .get_or_init(|| {
             let seconds = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
-            let builder = PrometheusBuilder::new()
-                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &seconds)
-                .and_then(|b| b.set_buckets_for_metric(Matcher::Prefix("phaseshift_predict_batch".into()), &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]));
+            let builder = PrometheusBuilder::new().set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &seconds).and_then(|b| {
+                b.set_buckets_for_metric(Matcher::Prefix("phaseshift_predict_batch".into()), &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0])
+            });
             match builder.and_then(|b| b.install_recorder()) {
                 Ok(handle) => handle,
                 Err(e) => {

@@ -303,19 +303,15 @@ async fn resolve(state: &AppState, name: &str, version: Option<&str>) -> OipResu
         let site = site.ok_or_else(|| OipError::not_found("model", format!("no model {name:?} (no site {site_id:?})")))?;
         let pinned = match version {
             None => None,
-            Some(v) => Some(
-                state
-                    .registry
-                    .checkpoint(v)
-                    .await
-                    .map_err(ApiError::from)?
-                    .ok_or_else(|| OipError::not_found("version", format!("model {name:?} has no version {v:?} (no checkpoint of that id)")))?,
-            ),
+            Some(v) => Some(state.registry.checkpoint(v).await.map_err(ApiError::from)?.ok_or_else(|| {
+                OipError::not_found("version", format!("model {name:?} has no version {v:?} (no checkpoint of that id)"))
+            })?),
         };
         return Ok(Model::Site(site, pinned));
     }
     let checkpoint = state.registry.checkpoint(name).await.map_err(ApiError::from)?;
-    let checkpoint = checkpoint.ok_or_else(|| OipError::not_found("model", format!("no model {name:?} (neither a checkpoint nor site-{{id}})")))?;
+    let checkpoint =
+        checkpoint.ok_or_else(|| OipError::not_found("model", format!("no model {name:?} (neither a checkpoint nor site-{{id}})")))?;
     if let Some(v) = version.filter(|v| *v != CHECKPOINT_VERSION) {
         return Err(OipError::not_found("version", format!("model {name:?} has only version {CHECKPOINT_VERSION:?}, not {v:?}")));
     }
@@ -523,7 +519,11 @@ pub async fn infer(State(state): St, Path(name): Path<String>, req: Request) -> 
     responses((status = 200, body = InferenceResponse), (status = 400, body = OipErrorBody), (status = 404, body = OipErrorBody),
         (status = 409, body = OipErrorBody), (status = 413, body = OipErrorBody), (status = 415, body = OipErrorBody),
         (status = 503, body = OipErrorBody, description = "queue full, deadline passed, model or registry unavailable; see Retry-After")))]
-pub async fn infer_version(State(state): St, Path((name, version)): Path<(String, String)>, req: Request) -> OipResult<Json<InferenceResponse>> {
+pub async fn infer_version(
+    State(state): St,
+    Path((name, version)): Path<(String, String)>,
+    req: Request,
+) -> OipResult<Json<InferenceResponse>> {
     run_infer(&state, name, Some(version), req).await
 }
 
@@ -540,7 +540,11 @@ async fn run_infer(state: &Arc<AppState>, name: String, version: Option<String>,
             (site.id, pinned.map_or(Serving::Routed, Serving::Named))
         }
         Model::Checkpoint(c) => {
-            let site_id = body.parameters.site_id.clone().ok_or_else(|| OipError::bad("parameters.site_id", "a checkpoint model needs the site to predict at"))?;
+            let site_id = body
+                .parameters
+                .site_id
+                .clone()
+                .ok_or_else(|| OipError::bad("parameters.site_id", "a checkpoint model needs the site to predict at"))?;
             (site_id, Serving::Named(c))
         }
     };
@@ -578,10 +582,9 @@ fn requested_outputs(outputs: Option<&[RequestOutput]>) -> OipResult<Vec<&'stati
     let Some(outputs) = outputs else { return Ok(OUTPUTS.to_vec()) };
     let mut wanted = Vec::new();
     for (i, o) in outputs.iter().enumerate() {
-        let name = OUTPUTS
-            .iter()
-            .find(|n| **n == o.name)
-            .ok_or_else(|| OipError::bad(format!("outputs[{i}].name"), format!("unknown output {:?}; the outputs are {}", o.name, OUTPUTS.join(", "))))?;
+        let name = OUTPUTS.iter().find(|n| **n == o.name).ok_or_else(|| {
+            OipError::bad(format!("outputs[{i}].name"), format!("unknown output {:?}; the outputs are {}", o.name, OUTPUTS.join(", ")))
+        })?;
         if wanted.contains(name) {
             return Err(OipError::bad(format!("outputs[{i}].name"), format!("{name} is asked for twice")));
         }
@@ -644,12 +647,22 @@ fn flatten<'a>(data: &'a [Value], out: &mut Vec<&'a Value>, limit: usize) -> boo
 
 /// Checks input `i`'s datatype, rank and element count, and converts its elements with `elem`
 /// (which says what an element must be when it refuses one).
-fn tensor_of<T>(i: usize, input: &RequestInput, datatype: &str, rank: usize, elem: impl Fn(&Value) -> Option<T>, what: &str) -> OipResult<Tensor<T>> {
+fn tensor_of<T>(
+    i: usize,
+    input: &RequestInput,
+    datatype: &str,
+    rank: usize,
+    elem: impl Fn(&Value) -> Option<T>,
+    what: &str,
+) -> OipResult<Tensor<T>> {
     if input.datatype != datatype {
         return Err(OipError::bad(format!("inputs[{i}].datatype"), format!("{} must be {datatype}, not {:?}", input.name, input.datatype)));
     }
     if input.shape.len() != rank {
-        return Err(OipError::bad(format!("inputs[{i}].shape"), format!("{} must have {rank} dimensions (got {:?})", input.name, input.shape)));
+        return Err(OipError::bad(
+            format!("inputs[{i}].shape"),
+            format!("{} must have {rank} dimensions (got {:?})", input.name, input.shape),
+        ));
     }
     let count = input.shape.iter().try_fold(1usize, |acc, &d| usize::try_from(d).ok().and_then(|d| acc.checked_mul(d)));
     let count = count.filter(|&c| c <= PREDICT_BODY_LIMIT).ok_or_else(|| OipError::bad(format!("inputs[{i}].shape"), "is too large"))?;
@@ -683,7 +696,10 @@ fn decode(body: &InferenceRequest) -> OipResult<Decoded> {
     for (i, input) in body.inputs.iter().enumerate() {
         if !INPUTS.iter().any(|(n, _, _)| *n == input.name) {
             let names: Vec<&str> = INPUTS.iter().map(|(n, _, _)| *n).collect();
-            return Err(OipError::bad(format!("inputs[{i}].name"), format!("unknown input {:?}; the inputs are {}", input.name, names.join(", "))));
+            return Err(OipError::bad(
+                format!("inputs[{i}].name"),
+                format!("unknown input {:?}; the inputs are {}", input.name, names.join(", ")),
+            ));
         }
         if seen.insert(input.name.as_str(), i).is_some() {
             return Err(OipError::bad(format!("inputs[{i}].name"), format!("{} is given twice", input.name)));
@@ -693,7 +709,12 @@ fn decode(body: &InferenceRequest) -> OipResult<Decoded> {
     let get = |name: &str| seen.get(name).map(|&i| (i, &body.inputs[i]));
     let floats = |name: &str| -> OipResult<Option<(usize, Tensor<f64>)>> {
         let (datatype, rank) = spec(name);
-        get(name).map(|(i, input)| tensor_of(i, input, datatype, rank, number, &format!("a finite number within ±{}", predict::MAX_COORDINATE_M)).map(|t| (i, t))).transpose()
+        get(name)
+            .map(|(i, input)| {
+                tensor_of(i, input, datatype, rank, number, &format!("a finite number within ±{}", predict::MAX_COORDINATE_M))
+                    .map(|t| (i, t))
+            })
+            .transpose()
     };
     let strings = |name: &str| -> OipResult<Option<(usize, Tensor<String>)>> {
         let (datatype, rank) = spec(name);
@@ -701,26 +722,38 @@ fn decode(body: &InferenceRequest) -> OipResult<Decoded> {
     };
     let classes = |name: &str| -> OipResult<Option<(usize, Tensor<AgentClass>)>> {
         let (datatype, rank) = spec(name);
-        get(name).map(|(i, input)| tensor_of(i, input, datatype, rank, vehicle_or_context_class, "a class (car, truck, bus, motorcycle, bicycle, pedestrian)").map(|t| (i, t))).transpose()
+        get(name)
+            .map(|(i, input)| {
+                tensor_of(i, input, datatype, rank, vehicle_or_context_class, "a class (car, truck, bus, motorcycle, bicycle, pedestrian)")
+                    .map(|t| (i, t))
+            })
+            .transpose()
     };
     let dims = |i: usize, t_shape: &[usize], want: &[(usize, usize, &str)]| -> OipResult<()> {
         for &(axis, size, what) in want {
             if t_shape[axis] != size {
-                return Err(OipError::bad(format!("inputs[{i}].shape"), format!("dimension {axis} must be {size} ({what}), got {:?}", t_shape)));
+                return Err(OipError::bad(
+                    format!("inputs[{i}].shape"),
+                    format!("dimension {axis} must be {size} ({what}), got {:?}", t_shape),
+                ));
             }
         }
         Ok(())
     };
 
-    let (hi, history) = floats("history_m")?.ok_or_else(|| OipError::bad("inputs", "the input history_m (FP32 [targets, history_steps, 2]) is required"))?;
+    let (hi, history) = floats("history_m")?
+        .ok_or_else(|| OipError::bad("inputs", "the input history_m (FP32 [targets, history_steps, 2]) is required"))?;
     dims(hi, &history.shape, &[(2, 2, "x, y")])?;
     let (targets, steps) = (history.shape[0], history.shape[1]);
     if targets == 0 || targets > predict::MAX_TARGETS {
         return Err(OipError::bad(format!("inputs[{hi}].shape"), format!("needs 1–{} targets (got {targets})", predict::MAX_TARGETS)));
     }
-    let heading = floats("heading_rad")?.map(|(i, t)| dims(i, &t.shape, &[(0, targets, "targets"), (1, steps, "history steps")]).map(|_| t)).transpose()?;
+    let heading = floats("heading_rad")?
+        .map(|(i, t)| dims(i, &t.shape, &[(0, targets, "targets"), (1, steps, "history steps")]).map(|_| t))
+        .transpose()?;
     let target_class = classes("target_class")?.map(|(i, t)| dims(i, &t.shape, &[(0, targets, "targets")]).map(|_| t.data)).transpose()?;
-    let future = floats("observed_future_m")?.map(|(i, t)| dims(i, &t.shape, &[(0, targets, "targets"), (2, 2, "x, y")]).map(|_| t)).transpose()?;
+    let future =
+        floats("observed_future_m")?.map(|(i, t)| dims(i, &t.shape, &[(0, targets, "targets"), (2, 2, "x, y")]).map(|_| t)).transpose()?;
     let context = floats("context_m")?;
     let context_n = context.as_ref().map(|(i, t)| dims(*i, &t.shape, &[(2, 2, "x, y")]).map(|_| (t.shape[0], t.shape[1]))).transpose()?;
     let need_context = |name: &str, i: usize| OipError::bad(format!("inputs[{i}].name"), format!("{name} needs the input context_m"));
@@ -854,7 +887,9 @@ fn encode(answer: &routes::PredictResponse, wanted: &[&'static str]) -> Vec<Resp
         .iter()
         .filter_map(|&name| {
             let (shape, data): (Vec<usize>, Vec<f32>) = match name {
-                "trajectories_m" => (vec![t, n, h, 2], samples().flat_map(|s| s.trajectory.iter().flat_map(|p| [p.x_m as f32, p.y_m as f32])).collect()),
+                "trajectories_m" => {
+                    (vec![t, n, h, 2], samples().flat_map(|s| s.trajectory.iter().flat_map(|p| [p.x_m as f32, p.y_m as f32])).collect())
+                }
                 "headings_rad" => (vec![t, n, h], samples().flat_map(|s| s.trajectory.iter().map(|p| p.heading_rad as f32)).collect()),
                 "log_likelihood_nats" => (vec![t, n], samples().map(|s| s.log_likelihood as f32).collect()),
                 _ => {

@@ -218,7 +218,8 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
     }
     match (body.geometry, body.recording) {
         (Some(g), None) => {
-            let mut geometry = SiteGeometry::from_json(g.to_string().as_bytes()).map_err(|e| ApiError::invalid(format!("geometry.{}", e.field), e.message))?;
+            let mut geometry = SiteGeometry::from_json(g.to_string().as_bytes())
+                .map_err(|e| ApiError::invalid(format!("geometry.{}", e.field), e.message))?;
             if geometry.site_id != body.site_id {
                 return Err(ApiError::invalid("geometry.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
@@ -227,7 +228,8 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
         }
         (None, Some(r)) => {
             let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
-            let read: fn(&str, &str) -> Result<Recording, ImportError> = if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
+            let read: fn(&str, &str) -> Result<Recording, ImportError> =
+                if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
             let mut recording = read("recording", &r.to_string()).map_err(invalid)?;
             if recording.site_id != body.site_id {
                 return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
@@ -298,17 +300,23 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
         match super::upload::site_from_multipart(req, &state, Some(&id)).await? {
             super::upload::Upload::Recording(recording, report, origin) => {
                 if origin.is_some() && origin != site.origin {
-                    return Err(ApiError::invalid("origin_lat_deg", "the tracks' origin differs from the site's: send them in the site's frame"));
+                    return Err(ApiError::invalid(
+                        "origin_lat_deg",
+                        "the tracks' origin differs from the site's: send them in the site's frame",
+                    ));
                 }
                 (recording, report)
             }
-            super::upload::Upload::Map(_) => return Err(ApiError::invalid("format", "a map: this route takes tracks (sumo, sind, interaction)")),
+            super::upload::Upload::Map(_) => {
+                return Err(ApiError::invalid("format", "a map: this route takes tracks (sumo, sind, interaction)"));
+            }
         }
     } else {
         let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
         let JsonBody(body) = JsonBody::<SiteTracks>::from_request_checked(req, &state).await?;
         let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
-        let read: fn(&str, &str) -> Result<Recording, ImportError> = if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
+        let read: fn(&str, &str) -> Result<Recording, ImportError> =
+            if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
         let recording = read("recording", &body.recording.to_string()).map_err(invalid)?;
         if recording.site_id != id {
             return Err(ApiError::invalid("recording.site_id", format!("must equal the site in the path ({id:?})")));
@@ -319,7 +327,9 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to confirm movements with"));
     }
     let (refined, recording, refinement) =
-        tokio::task::spawn_blocking(move || crate::registry::refine::confirm_movements(geometry, recording)).await.map_err(ApiError::internal)?;
+        tokio::task::spawn_blocking(move || crate::registry::refine::confirm_movements(geometry, recording))
+            .await
+            .map_err(ApiError::internal)?;
     if refinement.vehicle_tracks == 0 {
         return Err(ApiError::invalid("recording.tracks", "no vehicle track runs inside the map's extent"));
     }
@@ -349,7 +359,12 @@ async fn register_geometry(state: &AppState, geometry: &SiteGeometry, origin: Op
 
 /// Stores a recording (and the origin of its frame) for a new site and queues its induction job;
 /// the answer carries `report`.
-pub(super) async fn register_recording(state: &AppState, recording: Recording, report: IngestReport, origin: Option<GeoOrigin>) -> AppResult<Response> {
+pub(super) async fn register_recording(
+    state: &AppState,
+    recording: Recording,
+    report: IngestReport,
+    origin: Option<GeoOrigin>,
+) -> AppResult<Response> {
     if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to induce movements from"));
     }
@@ -395,7 +410,8 @@ pub async fn get_site(State(state): St, Path(id): Path<String>, headers: HeaderM
         return Ok(Json(site).into_response());
     }
     let origin = geojson::origin_of(&site, "id")?;
-    let geometry = site.geometry.as_ref().ok_or_else(|| conflict("id", format!("site {id} has no geometry yet ({})", site.status.as_str())))?;
+    let geometry =
+        site.geometry.as_ref().ok_or_else(|| conflict("id", format!("site {id} has no geometry yet ({})", site.status.as_str())))?;
     Ok(geojson::response(geojson::site(geometry, &origin)))
 }
 
@@ -550,7 +566,9 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
     if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
         return Err(conflict("params.site_id", "the site was registered without tracks: nothing to induce from".into()));
     }
-    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm) && (site.recording_path.is_none() || site.status != SiteStatus::Ready) {
+    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm)
+        && (site.recording_path.is_none() || site.status != SiteStatus::Ready)
+    {
         return Err(conflict("params.site_id", "this job needs a ready site registered with tracks".into()));
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
@@ -651,12 +669,15 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
     if let Some(b) = models.get(&checkpoint.id) {
         return Ok(b.clone());
     }
-    let base = state.registry.checkpoint_files(checkpoint).await.map_err(|e| {
-        ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
-    })?;
-    let model = tokio::task::spawn_blocking(move || predict::load_model(&base)).await.map_err(ApiError::internal)?.map_err(|e| {
-        ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30)
-    })?;
+    let base = state
+        .registry
+        .checkpoint_files(checkpoint)
+        .await
+        .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;
+    let model = tokio::task::spawn_blocking(move || predict::load_model(&base))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;
     let batcher = Arc::new(Batcher::start(&checkpoint.id, model, state.batch).map_err(ApiError::internal)?);
     models.put(checkpoint.id.clone(), batcher.clone());
     Ok(batcher)
@@ -711,7 +732,13 @@ pub(super) enum Serving {
 /// The prediction core behind `/v1/predict` and the OIP infer routes: picks the checkpoint,
 /// validates and prepares `request` at the ready `site`, and samples it on the batching queue
 /// (or the physics sampler) before `deadline`.
-pub(super) async fn predict_at(state: &AppState, site: SiteRecord, request: PredictRequest, serving: Serving, deadline: Instant) -> AppResult<PredictResponse> {
+pub(super) async fn predict_at(
+    state: &AppState,
+    site: SiteRecord,
+    request: PredictRequest,
+    serving: Serving,
+    deadline: Instant,
+) -> AppResult<PredictResponse> {
     let routed = routed_horizon(&state.policy, request.horizon_steps);
     let (checkpoint, reason) = match serving {
         Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),

@@ -148,9 +148,11 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
     let (mut map, mut origin_lat, mut origin_lon) = (None, None, None);
     let (mut signals, mut signals_format, mut signals_epoch) = (None, None, None);
     let bad = |field: &str, e: &dyn std::fmt::Display| ApiError::invalid(field, e.to_string());
-    while let Some(field) = form.next_field().await.map_err(|e| {
-        ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) }
-    })? {
+    while let Some(field) = form
+        .next_field()
+        .await
+        .map_err(|e| ApiError { field: Some("body".into()), ..ApiError::new(e.status(), "malformed_multipart", e.body_text()) })?
+    {
         let name = field.name().unwrap_or("").to_string();
         let field_file_name = field.file_name().unwrap_or("").to_string();
         let file_name = field_file_name.to_ascii_lowercase();
@@ -198,7 +200,12 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
                     "interaction" => Format::Interaction,
                     other => match MapFormat::parse(other) {
                         Some(f) => Format::Map(f),
-                        None => return Err(ApiError::invalid("format", format!("unknown format {other:?} (sumo, sind, interaction, {})", MapFormat::names()))),
+                        None => {
+                            return Err(ApiError::invalid(
+                                "format",
+                                format!("unknown format {other:?} (sumo, sind, interaction, {})", MapFormat::names()),
+                            ));
+                        }
                     },
                 })
             }
@@ -215,7 +222,8 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
                 let extra: std::collections::BTreeMap<String, String> = serde_json::from_slice(&bytes)
                     .map_err(|e| ApiError::invalid("classes", format!("must be a JSON object of SUMO type id → class name: {e}")))?;
                 for (k, v) in extra {
-                    let class = AgentClass::parse(&v).ok_or_else(|| ApiError::invalid(format!("classes.{k}"), format!("unknown class {v:?}")))?;
+                    let class =
+                        AgentClass::parse(&v).ok_or_else(|| ApiError::invalid(format!("classes.{k}"), format!("unknown class {v:?}")))?;
                     classes.insert(k, class);
                 }
             }
@@ -224,15 +232,20 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
                 let value = text()?.parse::<f64>().map_err(|e| bad(&name, &e))?;
                 *(if name == "origin_lat_deg" { &mut origin_lat } else { &mut origin_lon }) = Some(value);
             }
-            "signals_format" => {
-                signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?)
-            }
+            "signals_format" => signals_format = Some(SignalFormat::parse(&text()?).map_err(|e| ApiError::invalid("signals_format", e))?),
             "signals_epoch" => signals_epoch = Some(Epoch::parse(&text()?).map_err(|e| ApiError::invalid("signals_epoch", e))?),
-            other => return Err(ApiError::invalid(other, "unknown form field (site_id, format, repair, classes, fcd, tls, net, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)")),
+            other => {
+                return Err(ApiError::invalid(
+                    other,
+                    "unknown form field (site_id, format, repair, classes, fcd, tls, net, tracks, lights, meta, signals, signals_format, signals_epoch, map, origin_lat_deg, origin_lon_deg)",
+                ));
+            }
         }
     }
     let site_id = match (site_id, known_site) {
-        (Some(id), Some(known)) if id != known => return Err(ApiError::invalid("site_id", format!("must equal the site in the path ({known:?})"))),
+        (Some(id), Some(known)) if id != known => {
+            return Err(ApiError::invalid("site_id", format!("must equal the site in the path ({known:?})")));
+        }
         (Some(id), _) => id,
         (None, Some(known)) => known.to_string(),
         (None, None) => return Err(ApiError::invalid("site_id", "missing")),
@@ -242,7 +255,9 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
     }
     let format = format.ok_or_else(|| ApiError::invalid("format", format!("missing (sumo, sind, interaction, {})", MapFormat::names())))?;
     let origin = match (origin_lat, origin_lon) {
-        (Some(lat), Some(lon)) => Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?),
+        (Some(lat), Some(lon)) => {
+            Some(GeoOrigin::new(lat, lon, "origin").map_err(|e| ApiError::invalid(e.field.replace("origin.", "origin_"), e.message))?)
+        }
         (None, None) => None,
         (Some(_), None) => return Err(ApiError::invalid("origin_lon_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
         (None, Some(_)) => return Err(ApiError::invalid("origin_lat_deg", "missing: give both origin_lat_deg and origin_lon_deg")),
@@ -250,7 +265,12 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
     let signals = match (signals, signals_format) {
         (Some(path), Some(format)) => Some((path, format, signals_epoch)),
         (None, None) if signals_epoch.is_none() => None,
-        (Some(_), None) => return Err(ApiError::invalid("signals_format", "missing: the form of the signals file (j2735_spat, atspm, interaction_signals)")),
+        (Some(_), None) => {
+            return Err(ApiError::invalid(
+                "signals_format",
+                "missing: the form of the signals file (j2735_spat, atspm, interaction_signals)",
+            ));
+        }
         (None, _) => return Err(ApiError::invalid("signals", "missing: signals_format and signals_epoch need a signals file")),
     };
     // The importer of the format, run on a blocking thread; its errors name the form field.
@@ -284,7 +304,9 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
             if tracks.is_empty() {
                 return Err(ApiError::invalid("tracks", "missing: at least one SinD track CSV"));
             }
-            let read = move || crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map(|r| (r, None)).map_err(|e| ("tracks", e));
+            let read = move || {
+                crate::data::sind::read_recording(&site_id, &tracks, lights.as_deref()).map(|r| (r, None)).map_err(|e| ("tracks", e))
+            };
             (Box::new(read) as Read, "tracks")
         }
         Format::Interaction => {
@@ -303,7 +325,12 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
             let read = move || {
                 let meta_name = meta.display().to_string();
                 interaction::read_recording(&site_id, &clips, &meta, checks)
-                    .map(|import| (import.recording, Some(OwnOrigin { lat_deg: import.origin_lat_deg, lon_deg: import.origin_lon_deg, field: "meta" })))
+                    .map(|import| {
+                        (
+                            import.recording,
+                            Some(OwnOrigin { lat_deg: import.origin_lat_deg, lon_deg: import.origin_lon_deg, field: "meta" }),
+                        )
+                    })
                     .map_err(|e| (if e.location().source == meta_name { "meta" } else { "tracks" }, e))
             };
             (Box::new(read) as Read, "tracks")
@@ -317,9 +344,8 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
     })
     .await;
     let dir_text = dir.display().to_string();
-    let (recording, report, own_origin) = imported
-        .map_err(ApiError::internal)?
-        .map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))?;
+    let (recording, report, own_origin) =
+        imported.map_err(ApiError::internal)?.map_err(|(field, e)| ApiError::invalid(field, e.to_string().replace(&dir_text, "upload")))?;
     let origin = match (origin, own_origin) {
         (Some(o), _) => Some(o),
         (None, Some(own)) => Some(GeoOrigin::new(own.lat_deg, own.lon_deg, "origin").map_err(|e| ApiError::invalid(own.field, e.message))?),
@@ -353,7 +379,10 @@ fn georeference_sumo(recording: &mut Recording, net: &std::path::Path, form_orig
 
 /// The recording with its signal logs and mapping replaced by those of the `signals` file, when
 /// the form has one.
-fn with_signals(mut recording: Recording, signals: Option<(PathBuf, SignalFormat, Option<Epoch>)>) -> Result<Recording, (&'static str, crate::data::ImportError)> {
+fn with_signals(
+    mut recording: Recording,
+    signals: Option<(PathBuf, SignalFormat, Option<Epoch>)>,
+) -> Result<Recording, (&'static str, crate::data::ImportError)> {
     if let Some((path, format, epoch)) = signals {
         let import = crate::data::signals::read_signals(&path, format, epoch).map_err(|e| ("signals", e))?;
         import.apply_to(&mut recording, &path.display().to_string()).map_err(|e| ("signals", e))?;

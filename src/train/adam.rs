@@ -70,12 +70,7 @@ impl Adam {
         let device = self.vars.first().map(|(_, v)| v.device().clone()).unwrap_or(candle_core::Device::Cpu);
         let tensors = candle_core::safetensors::load(path, &device)?;
         for (i, (name, var)) in self.vars.iter().enumerate() {
-            let get = |k: String| {
-                tensors
-                    .get(&k)
-                    .cloned()
-                    .ok_or_else(|| anyhow::anyhow!("optimizer state {} lacks {k}", path.display()))
-            };
+            let get = |k: String| tensors.get(&k).cloned().ok_or_else(|| anyhow::anyhow!("optimizer state {} lacks {k}", path.display()));
             self.first[i] = get(format!("m.{name}"))?.to_dtype(var.dtype())?;
             self.second[i] = get(format!("v.{name}"))?.to_dtype(var.dtype())?;
         }

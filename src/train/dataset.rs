@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::Context;
 use rayon::prelude::*;
 
-use crate::data::partition::{Partitions, PartitionSpec, Split, partition};
+use crate::data::partition::{PartitionSpec, Partitions, Split, partition};
 use crate::data::windows::{BalancedPool, HISTORY_STEPS, Window, eligible_windows};
 use crate::data::{Recording, store};
 use crate::geometry::{InduceConfig, SiteGeometry, induce};
@@ -34,8 +34,7 @@ impl SiteData {
     /// from `geometry`, or from geometry induced on the geometry-building interval when `None`.
     pub fn new(recording: &Recording, geometry: Option<SiteGeometry>) -> SiteData {
         let parts = partition(recording, &PartitionSpec::default());
-        let geometry = geometry
-            .unwrap_or_else(|| induce(&parts.get(Split::Geometry).recording, &InduceConfig::default()));
+        let geometry = geometry.unwrap_or_else(|| induce(&parts.get(Split::Geometry).recording, &InduceConfig::default()));
         let harmonize = HarmonizeConfig::default();
         let map = SceneMap::from_geometry(&geometry, harmonize.map_radius_m);
         SiteData { site_id: recording.site_id.clone(), parts, geometry, map, harmonize }
@@ -117,8 +116,7 @@ pub fn tokenize(harmonizer: &Harmonizer<'_>, windows: &[Window], future_steps: u
             let first = w.history().start;
             let track = w.track as usize;
             let poses: Option<Vec<Pose>> = (first..first + len).map(|s| harmonizer.pose(track, s)).collect();
-            let tokens: Option<Vec<SceneTokens>> =
-                (first..first + len - 1).map(|s| harmonizer.tokens(track, s)).collect();
+            let tokens: Option<Vec<SceneTokens>> = (first..first + len - 1).map(|s| harmonizer.tokens(track, s)).collect();
             Some(TokenWindow { window: *w, tokens: tokens?, poses: poses? })
         })
         .collect()
@@ -126,12 +124,7 @@ pub fn tokenize(harmonizer: &Harmonizer<'_>, windows: &[Window], future_steps: u
 
 /// The first `n` windows of `pool` that tokenize, in pool order (so draws stay nested: a
 /// smaller draw is a prefix of a larger one).
-pub fn draw_tokenized(
-    harmonizer: &Harmonizer<'_>,
-    pool: &BalancedPool,
-    n: usize,
-    future_steps: usize,
-) -> Vec<TokenWindow> {
+pub fn draw_tokenized(harmonizer: &Harmonizer<'_>, pool: &BalancedPool, n: usize, future_steps: usize) -> Vec<TokenWindow> {
     let mut out = Vec::with_capacity(n);
     let all = pool.draw(pool.len()).expect("a pool can always give its whole length");
     let mut cursor = 0;

@@ -250,9 +250,7 @@ impl<'a> RolloutValidation<'a> {
     pub fn for_selection(selection: Selection, sites: &[&'a dataset::SiteData], seed: u64) -> Option<Self> {
         match selection {
             Selection::TeacherForcedNll => None,
-            Selection::RolloutNll { rollout_nll_at_horizon_steps: h, scenarios_per_site: n } => {
-                Some(Self::draw(sites, h, n, seed))
-            }
+            Selection::RolloutNll { rollout_nll_at_horizon_steps: h, scenarios_per_site: n } => Some(Self::draw(sites, h, n, seed)),
         }
     }
 
@@ -407,8 +405,8 @@ pub fn fit_selecting(
     let mut outcome = None;
     if let (Some(f), true) = (&files, resume) {
         if f.state.exists() {
-            let state: FitOutcome = serde_json::from_slice(&std::fs::read(&f.state)?)
-                .with_context(|| format!("reading {}", f.state.display()))?;
+            let state: FitOutcome =
+                serde_json::from_slice(&std::fs::read(&f.state)?).with_context(|| format!("reading {}", f.state.display()))?;
             if state.selection != cfg.selection {
                 anyhow::bail!(
                     "{} was selected by {}, not {}: resume it with the same criterion",
@@ -467,9 +465,7 @@ pub fn fit_selecting(
     let per_epoch = train.len().div_ceil(cfg.batch_size);
     let max_steps = per_epoch * cfg.max_epochs;
     let bar = ProgressBar::with_draw_target(Some(max_steps as u64), ProgressDrawTarget::stderr());
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
     bar.set_position(outcome.steps as u64);
     let mut order: Vec<usize> = (0..train.len()).collect();
     let mut since_best = outcome.history.len() - outcome.best_epoch.min(outcome.history.len());

@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
-use super::dataset::TokenWindow;
 use super::dataset::SiteData;
+use super::dataset::TokenWindow;
 use super::{FitOutcome, Progress, RolloutValidation, Selection, TrainConfig, fit_selecting};
 use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
 
@@ -231,10 +231,7 @@ pub fn protocol(sites: &[String], budget: &Budget) -> anyhow::Result<Vec<RunSpec
             if share >= 1.0 {
                 continue;
             }
-            let mixture = crate::data::windows::Mixture {
-                budget: w,
-                shares: sweep_shares(sites, &budget.sweep_site, share),
-            };
+            let mixture = crate::data::windows::Mixture { budget: w, shares: sweep_shares(sites, &budget.sweep_site, share) };
             runs.push(RunSpec {
                 name: format!("mixture-{}-{:.0}", budget.sweep_site, share * 100.0),
                 regime: Regime::Mixture,
@@ -276,9 +273,9 @@ impl Corpus {
         validation_windows: usize,
         seed: u64,
     ) -> Corpus {
+        use super::dataset::draw_tokenized;
         use crate::data::partition::Split;
         use crate::data::windows::TRAIN_FUTURE_STEPS;
-        use super::dataset::draw_tokenized;
         let draw = |s: &super::dataset::SiteData, split: Split, n: usize| {
             draw_tokenized(&s.harmonizer(split), &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS)
         };
@@ -395,8 +392,7 @@ pub fn execute(
         Selection::TeacherForcedNll => None,
         selection => RolloutValidation::for_selection(selection, &validation_sites?, spec.train.seed),
     };
-    let outcome =
-        fit_selecting(&model, &varmap, &train, &validation, rollout.as_ref(), &spec.train, Some(&run_dir), resume, observer)?;
+    let outcome = fit_selecting(&model, &varmap, &train, &validation, rollout.as_ref(), &spec.train, Some(&run_dir), resume, observer)?;
     let checkpoint = out_dir.join(&spec.name);
     let meta = CheckpointMeta::new(&preset, &cfg, run_metadata(spec, &outcome));
     save_checkpoint(&checkpoint, &varmap, &meta)?;

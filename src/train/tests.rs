@@ -67,10 +67,7 @@ fn smaller_draws_are_prefixes_of_larger_ones() {
 
 fn weights(varmap: &candle_nn::VarMap) -> Vec<(String, Vec<f32>)> {
     let data = varmap.data().lock().unwrap();
-    let mut out: Vec<_> = data
-        .iter()
-        .map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
-        .collect();
+    let mut out: Vec<_> = data.iter().map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
 }
@@ -81,7 +78,15 @@ fn a_resumed_run_repeats_the_uninterrupted_one_and_selects_by_validation() {
     let train = draws(&site, Split::Train, 24);
     let val = draws(&site, Split::Validation, 8);
     let (train, val): (Vec<&TokenWindow>, Vec<&TokenWindow>) = (train.iter().collect(), val.iter().collect());
-    let cfg = TrainConfig { learning_rate: 3e-3, batch_size: 8, warmup_steps: 3, max_epochs: 3, patience_epochs: 3, seed: 5, selection: Selection::TeacherForcedNll };
+    let cfg = TrainConfig {
+        learning_rate: 3e-3,
+        batch_size: 8,
+        warmup_steps: 3,
+        max_epochs: 3,
+        patience_epochs: 3,
+        seed: 5,
+        selection: Selection::TeacherForcedNll,
+    };
     let model_cfg = ModelConfig::tiny();
     let run = |dir: &std::path::Path, epochs_first: Option<usize>| {
         let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
@@ -115,7 +120,15 @@ fn cancelling_keeps_the_best_weights_so_far() {
     let train = draws(&site, Split::Train, 16);
     let val = draws(&site, Split::Validation, 4);
     let (train, val): (Vec<&TokenWindow>, Vec<&TokenWindow>) = (train.iter().collect(), val.iter().collect());
-    let cfg = TrainConfig { learning_rate: 1e-3, batch_size: 8, warmup_steps: 2, max_epochs: 5, patience_epochs: 5, seed: 1, selection: Selection::TeacherForcedNll };
+    let cfg = TrainConfig {
+        learning_rate: 1e-3,
+        batch_size: 8,
+        warmup_steps: 2,
+        max_epochs: 5,
+        patience_epochs: 5,
+        seed: 1,
+        selection: Selection::TeacherForcedNll,
+    };
     let (model, varmap) = PhaseShift::init(&ModelConfig::tiny(), 1, DType::F32, &Device::Cpu).unwrap();
     let before = weights(&varmap);
     let outcome = fit(&model, &varmap, &train, &val, &cfg, None, false, &mut |p| p.step < 1).unwrap();
@@ -151,8 +164,7 @@ fn rollout_selection_keeps_the_epoch_with_the_lowest_rollout_nll_and_resumes_exa
         }
         let (model, varmap) = PhaseShift::init(&model_cfg, 1, DType::F32, &Device::Cpu).unwrap();
         let outcome =
-            fit_selecting(&model, &varmap, &train, &val, Some(&rollout), &cfg, Some(dir), epochs_first.is_some(), &mut |_| true)
-                .unwrap();
+            fit_selecting(&model, &varmap, &train, &val, Some(&rollout), &cfg, Some(dir), epochs_first.is_some(), &mut |_| true).unwrap();
         // The kept weights score what the record says they score.
         let rescored = rollout.score(&model).unwrap();
         (outcome, weights(&varmap), rescored)
@@ -162,7 +174,8 @@ fn rollout_selection_keeps_the_epoch_with_the_lowest_rollout_nll_and_resumes_exa
     let (resumed, resumed_weights, _) = run(b_dir.path(), Some(1));
     assert_eq!(whole.history.len(), 3);
     let record = |o: &super::FitOutcome| {
-        let epochs: Vec<_> = o.history.iter().map(|e| (e.train_nll, e.val_nll, e.val_rollout.clone(), e.selection_value, e.learning_rate)).collect();
+        let epochs: Vec<_> =
+            o.history.iter().map(|e| (e.train_nll, e.val_nll, e.val_rollout.clone(), e.selection_value, e.learning_rate)).collect();
         (epochs, o.best_epoch, o.best_selection_value, o.initial_rollout.clone(), o.steps)
     };
     assert_eq!(record(&whole), record(&resumed), "a resumed run must repeat the uninterrupted one");

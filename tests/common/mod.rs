@@ -68,7 +68,10 @@ pub fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
         body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
         match file {
             Some(f) => body.extend_from_slice(
-                format!("Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes(),
+                format!(
+                    "Content-Disposition: form-data; name=\"{name}\"; filename=\"{f}\"\r\nContent-Type: application/octet-stream\r\n\r\n"
+                )
+                .as_bytes(),
             ),
             None => body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes()),
         }
@@ -223,7 +226,11 @@ pub fn http(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, &str)]
     let split = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or_else(|| std::io::Error::other("no HTTP head"))?;
     let head = String::from_utf8_lossy(&raw[..split]).into_owned();
     let mut lines = head.split("\r\n");
-    let status: u16 = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|s| s.parse().ok()).ok_or_else(|| std::io::Error::other("bad status line"))?;
+    let status: u16 = lines
+        .next()
+        .and_then(|l| l.split(' ').nth(1))
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| std::io::Error::other("bad status line"))?;
     let headers: Vec<(String, String)> =
         lines.filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim().to_string(), v.trim().to_string())).collect();
     let mut body = raw[split + 4..].to_vec();
@@ -296,8 +303,10 @@ pub fn train_tiny(
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let picked: Vec<Window> =
-            order[cursor..cursor + batch_size].iter().map(|&i| Window { tokens: &windows[i].0, poses: &windows[i].1, valid: None }).collect();
+        let picked: Vec<Window> = order[cursor..cursor + batch_size]
+            .iter()
+            .map(|&i| Window { tokens: &windows[i].0, poses: &windows[i].1, valid: None })
+            .collect();
         cursor += batch_size;
         let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();
         opt.set_learning_rate(3e-3 * ((step + 1) as f64 / 30.0).min(1.0));

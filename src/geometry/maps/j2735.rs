@@ -40,11 +40,8 @@ pub fn phase_state_mapping() -> SignalMapping {
         ("PROTECTED_CLEARANCE", Yellow),
         ("CAUTION_CONFLICTING_TRAFFIC", Yellow),
     ];
-    let default = states
-        .iter()
-        .enumerate()
-        .flat_map(|(code, &(name, state))| [(name.to_string(), state), (code.to_string(), state)])
-        .collect();
+    let default =
+        states.iter().enumerate().flat_map(|(code, &(name, state))| [(name.to_string(), state), (code.to_string(), state)]).collect();
     SignalMapping { default, groups: BTreeMap::new() }
 }
 
@@ -120,11 +117,15 @@ impl Reader<'_> {
             .map(|(j, c)| {
                 let at = format!("{at}[{j}]");
                 let lane = self.field(c, &at, "connectingLane")?;
-                let to_lane = self.opt_u64(lane, &format!("{at}.connectingLane"), "lane")?
+                let to_lane = self
+                    .opt_u64(lane, &format!("{at}.connectingLane"), "lane")?
                     .ok_or_else(|| self.err(format!("{at}.connectingLane.lane"), "is missing"))?;
                 let remote = c.get("remoteIntersection").is_some_and(|r| !r.is_null());
                 if remote {
-                    return Err(self.err(format!("{at}.remoteIntersection"), "connections to another intersection are not supported; register each intersection alone"));
+                    return Err(self.err(
+                        format!("{at}.remoteIntersection"),
+                        "connections to another intersection are not supported; register each intersection alone",
+                    ));
                 }
                 let signal_group = self.opt_u64(c, &at, "signalGroup")?.filter(|&g| g != 0).map(|g| g.to_string());
                 Ok(Connection { to_lane, signal_group, element: at })
@@ -139,7 +140,10 @@ impl Reader<'_> {
         let attrs = self.field(lane, at, "laneAttributes")?;
         let dir = self.field(attrs, &attrs_at, "directionalUse")?;
         let dir_at = format!("{attrs_at}.directionalUse");
-        let types = self.field(attrs, &attrs_at, "laneType")?.as_object().ok_or_else(|| self.err(format!("{attrs_at}.laneType"), "is not an object"))?;
+        let types = self
+            .field(attrs, &attrs_at, "laneType")?
+            .as_object()
+            .ok_or_else(|| self.err(format!("{attrs_at}.laneType"), "is not an object"))?;
         const TYPES: [&str; 8] = ["vehicle", "crosswalk", "bikeLane", "sidewalk", "median", "striping", "trackedVehicle", "parking"];
         let mut kind = None;
         for (k, _) in types.iter().filter(|(_, v)| !v.is_null()) {
@@ -158,7 +162,10 @@ impl Reader<'_> {
         let mut at_cm = [0.0f64; 2];
         for (k, node) in self.array(list, &list_at, "nodes")?.iter().enumerate() {
             let node_at = format!("{list_at}.nodes[{k}].delta");
-            let delta = self.field(node, &format!("{list_at}.nodes[{k}]"), "delta")?.as_object().ok_or_else(|| self.err(&node_at, "is not an object"))?;
+            let delta = self
+                .field(node, &format!("{list_at}.nodes[{k}]"), "delta")?
+                .as_object()
+                .ok_or_else(|| self.err(&node_at, "is not an object"))?;
             let mut set = delta.iter().filter(|(_, v)| !v.is_null());
             let (Some((key, value)), None) = (set.next(), set.next()) else {
                 return Err(self.err(&node_at, "must give exactly one of nodeXY1…nodeXY6, nodeLatLon"));
@@ -265,8 +272,8 @@ fn leg(approach: Option<u64>, lane: u64) -> String {
 /// Reads a J2735 MAP message (JSON) as site `site_id`'s geometry and origin.
 pub fn import(site_id: &str, file: &str, bytes: &[u8]) -> Result<MapImport, MapError> {
     let r = Reader { file };
-    let doc: Value = serde_json::from_slice(bytes)
-        .map_err(|e| r.err(format!("line {} column {}", e.line(), e.column()), format!("not JSON: {e}")))?;
+    let doc: Value =
+        serde_json::from_slice(bytes).map_err(|e| r.err(format!("line {} column {}", e.line(), e.column()), format!("not JSON: {e}")))?;
     let (lanes, origin, width_m) = r.lanes(&doc)?;
     let mut by_id: BTreeMap<u64, &Lane> = BTreeMap::new();
     for lane in &lanes {
@@ -284,10 +291,16 @@ pub fn import(site_id: &str, file: &str, bytes: &[u8]) -> Result<MapImport, MapE
         let mut groups: BTreeMap<Option<String>, Vec<usize>> = BTreeMap::new();
         for c in &lane.connections {
             let exit = by_id.get(&c.to_lane).ok_or_else(|| {
-                r.err(format!("{}.connectingLane.lane", c.element), format!("lane {} connects to lane {}, which the map does not describe", lane.id, c.to_lane))
+                r.err(
+                    format!("{}.connectingLane.lane", c.element),
+                    format!("lane {} connects to lane {}, which the map does not describe", lane.id, c.to_lane),
+                )
             })?;
             if !exit.vehicle || !exit.egress {
-                return Err(r.err(format!("{}.connectingLane.lane", c.element), format!("lane {} connects to lane {}, which is not a vehicle egress lane", lane.id, c.to_lane)));
+                return Err(r.err(
+                    format!("{}.connectingLane.lane", c.element),
+                    format!("lane {} connects to lane {}, which is not a vehicle egress lane", lane.id, c.to_lane),
+                ));
             }
             groups.entry(c.signal_group.clone()).or_default().push(paths.len());
             paths.push(MapPath {
@@ -365,13 +378,19 @@ mod tests {
         let lane = "/payload/data/intersections/intersectionGeometry/0/laneSet/GenericLane/0";
         doc.pointer_mut(&format!("{lane}/laneAttributes/laneType")).unwrap()["hovercraft"] = serde_json::json!({});
         let e = import("k", "m.json", doc.to_string().as_bytes()).unwrap_err();
-        assert_eq!(e.element, "payload.data.intersections.intersectionGeometry[0].laneSet.GenericLane[0].laneAttributes.laneType.hovercraft");
+        assert_eq!(
+            e.element,
+            "payload.data.intersections.intersectionGeometry[0].laneSet.GenericLane[0].laneAttributes.laneType.hovercraft"
+        );
         assert!(e.message.contains("unknown lane type"), "{e}");
 
         let mut doc: Value = serde_json::from_slice(&fixture("valid.map.json")).unwrap();
         doc.pointer_mut(&format!("{lane}/nodeList/nodes/1/delta/nodeXY6")).unwrap()["x"] = serde_json::json!("east");
         let e = import("k", "m.json", doc.to_string().as_bytes()).unwrap_err();
-        assert_eq!(e.element, "payload.data.intersections.intersectionGeometry[0].laneSet.GenericLane[0].nodeList.nodes[1].delta.nodeXY6.x");
+        assert_eq!(
+            e.element,
+            "payload.data.intersections.intersectionGeometry[0].laneSet.GenericLane[0].nodeList.nodes[1].delta.nodeXY6.x"
+        );
 
         let e = import("k", "m.json", b"{\"payload\": 1").unwrap_err();
         assert!(e.element.starts_with("line 1"), "{e}");

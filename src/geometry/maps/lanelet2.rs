@@ -58,8 +58,14 @@ fn attrs(e: &BytesStart<'_>, file: &str, at: &str) -> Result<HashMap<String, Str
 }
 
 fn number(v: Option<&String>, file: &str, at: &str, what: &str) -> Result<Option<f64>, MapError> {
-    v.map(|s| s.trim().parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| MapError::new(file, at, format!("{what} {s:?} is not a finite number"))))
-        .transpose()
+    v.map(|s| {
+        s.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| MapError::new(file, at, format!("{what} {s:?} is not a finite number")))
+    })
+    .transpose()
 }
 
 fn read_osm(file: &str, bytes: &[u8]) -> Result<Osm, MapError> {
@@ -73,9 +79,8 @@ fn read_osm(file: &str, bytes: &[u8]) -> Result<Osm, MapError> {
     let mut saw_root = false;
     loop {
         let at_byte = reader.buffer_position();
-        let event = reader
-            .read_event_into(&mut buf)
-            .map_err(|e| MapError::new(file, format!("byte {at_byte}"), format!("malformed XML: {e}")))?;
+        let event =
+            reader.read_event_into(&mut buf).map_err(|e| MapError::new(file, format!("byte {at_byte}"), format!("malformed XML: {e}")))?;
         let (e, empty) = match &event {
             Event::Start(e) => (e, false),
             Event::Empty(e) => (e, true),
@@ -98,7 +103,8 @@ fn read_osm(file: &str, bytes: &[u8]) -> Result<Osm, MapError> {
         match name.as_str() {
             "osm" => saw_root = true,
             "node" | "way" | "relation" => {
-                let id = a.get("id").cloned().ok_or_else(|| MapError::new(file, format!("byte {at_byte}"), format!("<{name}> has no id")))?;
+                let id =
+                    a.get("id").cloned().ok_or_else(|| MapError::new(file, format!("byte {at_byte}"), format!("<{name}> has no id")))?;
                 let at = format!("{name} {id}");
                 if name == "node" {
                     let lat = number(a.get("lat"), file, &at, "lat")?;
@@ -175,7 +181,9 @@ fn positions(osm: &Osm, file: &str, options: MapOptions) -> Result<(HashMap<Stri
     let (centre, stored) = match options.origin {
         Some(o) => (o, Some(o)),
         None if near_null => {
-            notes.push("nodes lie around (0°, 0°): local metres stored as lat/lon, projected at (0°, 0°); the site has no georeference".into());
+            notes.push(
+                "nodes lie around (0°, 0°): local metres stored as lat/lon, projected at (0°, 0°); the site has no georeference".into(),
+            );
             (GeoOrigin { lat_deg: 0.0, lon_deg: 0.0 }, None)
         }
         None => {
@@ -206,10 +214,15 @@ struct Lanelet {
 }
 
 fn way_points(osm: &Osm, xy: &HashMap<String, [f64; 2]>, file: &str, relation: &str, way: &str) -> Result<Vec<[f64; 2]>, MapError> {
-    let (refs, _) = osm.ways.get(way).ok_or_else(|| MapError::new(file, format!("relation {relation}"), format!("refers to way {way}, which the map lacks")))?;
+    let (refs, _) = osm
+        .ways
+        .get(way)
+        .ok_or_else(|| MapError::new(file, format!("relation {relation}"), format!("refers to way {way}, which the map lacks")))?;
     let points = refs
         .iter()
-        .map(|n| xy.get(n).copied().ok_or_else(|| MapError::new(file, format!("way {way}"), format!("refers to node {n}, which the map lacks"))))
+        .map(|n| {
+            xy.get(n).copied().ok_or_else(|| MapError::new(file, format!("way {way}"), format!("refers to node {n}, which the map lacks")))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let points = dedup_points(points);
     if points.len() < 2 {
@@ -227,7 +240,11 @@ fn lanelets(osm: &Osm, xy: &HashMap<String, [f64; 2]>, file: &str) -> Result<Vec
             continue;
         }
         if !VEHICLE_SUBTYPES.contains(&subtype) {
-            return Err(MapError::new(file, &at, format!("unknown lanelet subtype {subtype:?} (known: {}, {})", VEHICLE_SUBTYPES.join(", "), OTHER_SUBTYPES.join(", "))));
+            return Err(MapError::new(
+                file,
+                &at,
+                format!("unknown lanelet subtype {subtype:?} (known: {}, {})", VEHICLE_SUBTYPES.join(", "), OTHER_SUBTYPES.join(", ")),
+            ));
         }
         let two_way = match tags.get("one_way").map(String::as_str) {
             None | Some("yes") => false,
@@ -270,7 +287,8 @@ fn lanelets(osm: &Osm, xy: &HashMap<String, [f64; 2]>, file: &str) -> Result<Vec
 /// successors[i]: the lanelets whose bounds begin where lanelet i's end.
 fn successors(lanelets: &[Lanelet]) -> Vec<Vec<usize>> {
     let joins = |a: &Lanelet, b: &Lanelet| {
-        path::dist(*a.left.last().unwrap(), b.left[0]) < JOIN_TOLERANCE_M && path::dist(*a.right.last().unwrap(), b.right[0]) < JOIN_TOLERANCE_M
+        path::dist(*a.left.last().unwrap(), b.left[0]) < JOIN_TOLERANCE_M
+            && path::dist(*a.right.last().unwrap(), b.right[0]) < JOIN_TOLERANCE_M
     };
     lanelets.iter().map(|a| (0..lanelets.len()).filter(|&j| !std::ptr::eq(a, &lanelets[j]) && joins(a, &lanelets[j])).collect()).collect()
 }
@@ -287,7 +305,11 @@ fn chains(succ: &[Vec<usize>], file: &str) -> Result<Vec<Vec<usize>>, MapError> 
         while let Some(chain) = queue.pop_front() {
             explored += 1;
             if explored > MAX_CHAINS {
-                return Err(MapError::new(file, "lanelets", format!("more than {MAX_CHAINS} lanelet chains: the map is too branched for one site")));
+                return Err(MapError::new(
+                    file,
+                    "lanelets",
+                    format!("more than {MAX_CHAINS} lanelet chains: the map is too branched for one site"),
+                ));
             }
             let last = *chain.last().unwrap();
             if succ[last].is_empty() {
@@ -352,18 +374,27 @@ pub fn import(site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> R
             None => {
                 for &u in &users {
                     let l = &lanelets[u];
-                    stops.push(MapStop { segment: [*l.left.last().unwrap(), *l.right.last().unwrap()], paths: through(u), signal_group: Some(id.clone()) });
+                    stops.push(MapStop {
+                        segment: [*l.left.last().unwrap(), *l.right.last().unwrap()],
+                        paths: through(u),
+                        signal_group: Some(id.clone()),
+                    });
                 }
             }
         }
     }
-    let mut lines: Vec<(&String, &Vec<String>)> =
-        osm.ways.iter().filter(|(id, (_, t))| t.get("type").map(String::as_str) == Some("stop_line") && !claimed_lines.contains(*id)).map(|(id, (r, _))| (id, r)).collect();
+    let mut lines: Vec<(&String, &Vec<String>)> = osm
+        .ways
+        .iter()
+        .filter(|(id, (_, t))| t.get("type").map(String::as_str) == Some("stop_line") && !claimed_lines.contains(*id))
+        .map(|(id, (r, _))| (id, r))
+        .collect();
     lines.sort();
     for (way, _) in lines {
         let p = way_points(&osm, &xy, file, "stop_line", way)?;
         let (a, b) = (p[0], p[p.len() - 1]);
-        let crossing: Vec<usize> = (0..paths.len()).filter(|&k| paths[k].polyline.windows(2).any(|s| path::segments_cross(s[0], s[1], a, b))).collect();
+        let crossing: Vec<usize> =
+            (0..paths.len()).filter(|&k| paths[k].polyline.windows(2).any(|s| path::segments_cross(s[0], s[1], a, b))).collect();
         if crossing.is_empty() {
             notes.push(format!("way {way}: stop line no movement crosses; skipped"));
         } else {

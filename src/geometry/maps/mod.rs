@@ -200,7 +200,8 @@ pub fn assemble(
             StopLine { segment: s.segment, movement_ids: ids.into_iter().collect(), signal_group: s.signal_group.clone() }
         })
         .collect();
-    let geometry = SiteGeometry { site_id: site_id.to_string(), zones: zones.into_values().collect(), movements, stop_lines, signal_mapping };
+    let geometry =
+        SiteGeometry { site_id: site_id.to_string(), zones: zones.into_values().collect(), movements, stop_lines, signal_mapping };
     geometry.validate().map_err(|e| MapError::new(file, e.field, e.message))?;
     Ok(geometry)
 }

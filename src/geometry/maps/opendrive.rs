@@ -67,7 +67,9 @@ pub fn import(site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> R
     let lane_names: HashMap<LaneId, String> = provenance
         .lanes
         .iter()
-        .map(|p| (p.lane, if p.section == 0 { format!("{}:{}", p.road_id, p.od_id) } else { format!("{}:{}@{}", p.road_id, p.od_id, p.section) }))
+        .map(|p| {
+            (p.lane, if p.section == 0 { format!("{}:{}", p.road_id, p.od_id) } else { format!("{}:{}@{}", p.road_id, p.od_id, p.section) })
+        })
         .collect();
     let mut lanes: HashMap<LaneId, LaneInfo> = HashMap::new();
     let mut junction_lanes: BTreeMap<String, Vec<LaneId>> = BTreeMap::new();
@@ -81,7 +83,13 @@ pub fn import(site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> R
         if let Some(j) = road.junction() {
             junction_lanes.entry(j.to_string()).or_default().push(lane.id);
         }
-        let info = LaneInfo { name: name.clone(), leg: road.od_id().to_string(), in_junction: road.junction().is_some(), centre, width_m: f64::from(lane.width) };
+        let info = LaneInfo {
+            name: name.clone(),
+            leg: road.od_id().to_string(),
+            in_junction: road.junction().is_some(),
+            centre,
+            width_m: f64::from(lane.width),
+        };
         lanes.insert(lane.id, info);
     }
     let Some((junction, _)) = junction_lanes.iter().max_by_key(|(id, l)| (l.len(), std::cmp::Reverse(id.as_str()))) else {
@@ -90,7 +98,11 @@ pub fn import(site_id: &str, file: &str, bytes: &[u8], options: MapOptions) -> R
     let junction = junction.clone();
     let paths = movements(&net, &lanes, &junction);
     if paths.is_empty() {
-        return Err(MapError::new(file, format!("junction {junction}"), "no connecting lane joins a lane before the junction to one after it"));
+        return Err(MapError::new(
+            file,
+            format!("junction {junction}"),
+            "no connecting lane joins a lane before the junction to one after it",
+        ));
     }
     let controllers: Vec<String> = provenance.controllers.iter().map(|c| c.od_id.clone()).collect();
     if !controllers.is_empty() {
@@ -127,7 +139,10 @@ struct FoundPath {
 
 /// Every entry → connecting lanes → exit chain through `junction`.
 fn movements(net: &RoadNetwork, lanes: &HashMap<LaneId, LaneInfo>, junction: &str) -> Vec<FoundPath> {
-    let in_this = |id: &LaneId| lanes.get(id).is_some_and(|l| l.in_junction) && net.road_lane(*id).and_then(|r| net.road(r.road)).and_then(|r| r.junction()) == Some(junction);
+    let in_this = |id: &LaneId| {
+        lanes.get(id).is_some_and(|l| l.in_junction)
+            && net.road_lane(*id).and_then(|r| net.road(r.road)).and_then(|r| r.junction()) == Some(junction)
+    };
     let outside = |id: &LaneId| lanes.get(id).is_some_and(|l| !l.in_junction);
     let mut found = Vec::new();
     let mut entries: Vec<(LaneId, LaneId)> = Vec::new();
@@ -148,7 +163,8 @@ fn movements(net: &RoadNetwork, lanes: &HashMap<LaneId, LaneInfo>, junction: &st
                 if outside(&next) {
                     let approach = reach(net, lanes, entry, false);
                     let onward = reach(net, lanes, next, true);
-                    let polyline: Vec<[f64; 2]> = approach.iter().chain(&chain).chain(&onward).flat_map(|id| lanes[id].centre.iter().copied()).collect();
+                    let polyline: Vec<[f64; 2]> =
+                        approach.iter().chain(&chain).chain(&onward).flat_map(|id| lanes[id].centre.iter().copied()).collect();
                     let polyline = trim(polyline, &lanes[&entry].centre, &lanes[&next].centre);
                     let path = MapPath {
                         entry_lane: lanes[&entry].name.clone(),
@@ -252,7 +268,10 @@ fn stop_lines(
             let lane = &lanes[&p.entry];
             let cum = path::cumulative(&lane.centre);
             // Where the signal takes effect, on the entry lane; its end when the map gives no point.
-            let s_m = signal.applies_at.first().map_or(*cum.last().unwrap_or(&0.0), |a| path::project(&lane.centre, &cum, to_site([f64::from(a.x), f64::from(a.y)])).0);
+            let s_m = signal
+                .applies_at
+                .first()
+                .map_or(*cum.last().unwrap_or(&0.0), |a| path::project(&lane.centre, &cum, to_site([f64::from(a.x), f64::from(a.y)])).0);
             let at = path::point_at(&lane.centre, &cum, s_m);
             let direction = path::tangent_at(&lane.centre, &cum, s_m, 1.0);
             let segment = super::stop_across(at, direction, lane.width_m);
@@ -261,7 +280,10 @@ fn stop_lines(
         entry.paths.push(k);
     }
     if !unsignalled.is_empty() {
-        notes.push(format!("no signal of their entry lane matches the turn of {}; left without a stop line", unsignalled.into_iter().collect::<Vec<_>>().join(", ")));
+        notes.push(format!(
+            "no signal of their entry lane matches the turn of {}; left without a stop line",
+            unsignalled.into_iter().collect::<Vec<_>>().join(", ")
+        ));
     }
     stops.into_values().collect()
 }
@@ -345,7 +367,8 @@ mod tests {
     fn a_hand_modelled_real_junction_gives_its_turns_and_its_one_signalised_approach() {
         // Fabriksgatan (esmini): 4 legs of one lane each way, 12 connecting roads; a vehicle light
         // (id 1) and two pedestrian lights (2, 3) on road 3 only.
-        let m = import("fab", "fabriksgatan_traffic_lights.xodr", &fixture("fabriksgatan_traffic_lights.xodr"), MapOptions::default()).unwrap();
+        let m =
+            import("fab", "fabriksgatan_traffic_lights.xodr", &fixture("fabriksgatan_traffic_lights.xodr"), MapOptions::default()).unwrap();
         let g = &m.geometry;
         assert_eq!(g.movements.len(), 12, "{:?}", g.movements.iter().map(|m| &m.id).collect::<Vec<_>>());
         let turns = |t: Turn| g.movements.iter().filter(|m| m.turn == t).count();

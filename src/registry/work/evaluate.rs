@@ -7,9 +7,9 @@ use serde::Deserialize;
 use utoipa::ToSchema;
 
 use super::{Stop, Work, params, site_with_tracks, split};
-use crate::registry::jobs::{JobContext, JobRecord};
 use crate::data::partition::Split;
 use crate::eval::{ScenarioSet, physics_validation_metrics, validation_metrics};
+use crate::registry::jobs::{JobContext, JobRecord};
 use crate::registry::{Evaluation, Regime, now_unix_s, physics, routing};
 
 /// Parameters of `evaluate`.
@@ -56,7 +56,10 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let ids: Vec<String> = decision.map(|d| d.candidates.into_iter().map(|c| c.checkpoint_id).collect()).unwrap_or_default();
         all.into_iter().filter(|c| ids.contains(&c.id)).collect()
     } else {
-        p.checkpoint_ids.iter().map(|id| all.iter().find(|c| &c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}"))).collect::<Result<_, _>>()?
+        p.checkpoint_ids
+            .iter()
+            .map(|id| all.iter().find(|c| &c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}")))
+            .collect::<Result<_, _>>()?
     };
     let horizons: Vec<u32> = if p.horizons_steps.is_empty() { work.policy.horizons_steps.clone() } else { p.horizons_steps.clone() };
     // A learned checkpoint's weights, or None for a physics candidate (checked to have a sampler here).

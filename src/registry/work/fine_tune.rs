@@ -89,7 +89,10 @@ async fn backbone(registry: &Registry, p: &FineTuneParams, job_dir: &Path) -> Re
     };
     let all = registry.checkpoints().await.map_err(|e| e.to_string())?;
     let newest = |regime: Regime, target: Option<&str>| {
-        all.iter().filter(|c| c.regime == regime && c.target_site.as_deref() == target).max_by_key(|c| (c.created_unix_s, c.id.clone())).cloned()
+        all.iter()
+            .filter(|c| c.regime == regime && c.target_site.as_deref() == target)
+            .max_by_key(|c| (c.created_unix_s, c.id.clone()))
+            .cloned()
     };
     let base = match wanted {
         Some(id) => all.iter().find(|c| c.id == id).cloned().ok_or_else(|| format!("no checkpoint {id}"))?,
@@ -127,7 +130,13 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
     result
 }
 
-async fn tune(work: &Work, job: &JobRecord, job_ctx: JobContext, job_dir: &Path, mut mirror: Option<RunMirror>) -> Result<serde_json::Value, Stop> {
+async fn tune(
+    work: &Work,
+    job: &JobRecord,
+    job_ctx: JobContext,
+    job_dir: &Path,
+    mut mirror: Option<RunMirror>,
+) -> Result<serde_json::Value, Stop> {
     let p: FineTuneParams = params(job)?;
     let registry = &work.registry;
     let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;

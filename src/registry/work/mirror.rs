@@ -51,7 +51,8 @@ impl RunMirror {
             return Ok(None);
         }
         let Some(bytes) = self.blobs.get_optional(&format!("{}/latest", self.prefix)).await? else { return Ok(None) };
-        let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| RegistryError::Corrupt(format!("{}/latest: {e}", self.prefix)))?;
+        let manifest: Manifest =
+            serde_json::from_slice(&bytes).map_err(|e| RegistryError::Corrupt(format!("{}/latest: {e}", self.prefix)))?;
         for rel in &manifest.files {
             let bytes = self.blobs.get(&self.key(manifest.epoch, rel)).await?;
             write_file_atomically(&self.job_dir.join(rel), &bytes)?;

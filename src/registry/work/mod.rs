@@ -92,11 +92,13 @@ pub(crate) fn params<T: serde::de::DeserializeOwned>(job: &JobRecord) -> Result<
 async fn induce_geometry(work: &Work, job: &JobRecord, ctx: JobContext) -> Result<serde_json::Value, Stop> {
     let p: SiteParams = params(job)?;
     let registry = &work.registry;
-    let site = registry.site(&p.site_id).await.map_err(|e| e.to_string())?.ok_or_else(|| format!("site {} is not registered", p.site_id))?;
+    let site =
+        registry.site(&p.site_id).await.map_err(|e| e.to_string())?.ok_or_else(|| format!("site {} is not registered", p.site_id))?;
     if site.status == SiteStatus::Ready && site.geometry.is_some() {
         return Ok(serde_json::json!({ "site_id": p.site_id, "already_ready": true }));
     }
-    let recording = registry.site_recording(&site).await.map_err(|e| e.to_string())?.ok_or_else(|| "the site has no stored tracks".to_string())?;
+    let recording =
+        registry.site_recording(&site).await.map_err(|e| e.to_string())?.ok_or_else(|| "the site has no stored tracks".to_string())?;
     ctx.set_progress(0.1);
     ctx.check()?;
     let geometry = tokio::task::spawn_blocking(move || -> Result<SiteGeometry, String> {
@@ -140,6 +142,7 @@ async fn reroute(work: &Work, job: &JobRecord) -> Result<serde_json::Value, Stop
 async fn site_with_tracks(registry: &Registry, id: &str) -> Result<(SiteGeometry, crate::data::Recording), Stop> {
     let site = registry.site(id).await.map_err(|e| e.to_string())?.ok_or_else(|| format!("site {id} is not registered"))?;
     let geometry = site.geometry.clone().ok_or_else(|| format!("site {id} has no geometry yet"))?;
-    let recording = registry.site_recording(&site).await.map_err(|e| e.to_string())?.ok_or_else(|| format!("site {id} has no stored tracks"))?;
+    let recording =
+        registry.site_recording(&site).await.map_err(|e| e.to_string())?.ok_or_else(|| format!("site {id} has no stored tracks"))?;
     Ok((geometry, recording))
 }
