@@ -4,38 +4,21 @@
 //! Needs `sumo` and `netconvert` on PATH (`pip install eclipse-sumo`). Set
 //! `PHASESHIFT_SKIP_SUMO=1` to skip these tests on a machine without SUMO.
 
-use std::path::Path;
+mod common;
+
 use std::process::Command;
 
 use phaseshift::bench::sites::SITE_IDS;
 use phaseshift::bench::truth::SiteTruth;
 use phaseshift::data::{AgentClass, store};
 
-fn skip() -> bool {
-    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
-        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping the SUMO end-to-end test");
-        return true;
-    }
-    false
-}
-
-fn generate(out: &Path, sites: &str, minutes: &str, seed: &str) {
-    let status = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
-        .args(["bench", "generate", "--out"])
-        .arg(out)
-        .args(["--sites", sites, "--minutes", minutes, "--seed", seed])
-        .status()
-        .expect("run phaseshift");
-    assert!(status.success(), "bench generate failed: {status}");
-}
-
 #[test]
 fn all_five_sites_generate_and_measure() {
-    if skip() {
+    if common::skip_sumo() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    generate(dir.path(), &SITE_IDS.join(","), "3", "7");
+    common::bench_generate(dir.path(), ["--sites", &SITE_IDS.join(",")], "3", "7");
     for site in SITE_IDS {
         let site_dir = dir.path().join(site);
         let rec = store::read_dir(&site_dir).unwrap_or_else(|e| panic!("{site}: {e}"));
@@ -89,20 +72,20 @@ fn all_five_sites_generate_and_measure() {
 
 #[test]
 fn same_seed_gives_identical_recordings() {
-    if skip() {
+    if common::skip_sumo() {
         return;
     }
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
-    generate(a.path(), "s9", "2", "11");
-    generate(b.path(), "s9", "2", "11");
+    common::bench_generate(a.path(), ["--sites", "s9"], "2", "11");
+    common::bench_generate(b.path(), ["--sites", "s9"], "2", "11");
     for file in ["tracks.parquet", "recording.json", "truth.json"] {
         let fa = std::fs::read(a.path().join("s9").join(file)).unwrap();
         let fb = std::fs::read(b.path().join("s9").join(file)).unwrap();
         assert!(fa == fb, "{file} differs between two runs with the same seed");
     }
     let c = tempfile::tempdir().unwrap();
-    generate(c.path(), "s9", "2", "12");
+    common::bench_generate(c.path(), ["--sites", "s9"], "2", "12");
     let fa = std::fs::read(a.path().join("s9/tracks.parquet")).unwrap();
     let fc = std::fs::read(c.path().join("s9/tracks.parquet")).unwrap();
     assert!(fa != fc, "a different seed gives the same recording");

@@ -5,39 +5,22 @@
 //! Needs `sumo` and `netconvert` on PATH (`pip install eclipse-sumo`). Set
 //! `PHASESHIFT_SKIP_SUMO=1` to skip these tests on a machine without SUMO.
 
-use std::path::Path;
+mod common;
+
 use std::process::Command;
 
 use phaseshift::bench::random::SiteDeclaration;
 use phaseshift::bench::truth::{SiteTruth, read_clean_tracks};
 use phaseshift::data::store;
 
-fn skip() -> bool {
-    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
-        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping the SUMO end-to-end test");
-        return true;
-    }
-    false
-}
-
-fn generate(out: &Path, random: &str, minutes: &str, seed: &str) {
-    let status = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
-        .args(["bench", "generate", "--out"])
-        .arg(out)
-        .args(["--random", random, "--minutes", minutes, "--seed", seed])
-        .status()
-        .expect("run phaseshift");
-    assert!(status.success(), "bench generate failed: {status}");
-}
-
 #[test]
 fn random_sites_meet_their_declared_parameters() {
-    if skip() {
+    if common::skip_sumo() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
     // 8 simulated minutes: at least three cycles of the longest drawn plan.
-    generate(dir.path(), "2", "8", "5");
+    common::bench_generate(dir.path(), ["--random", "2"], "8", "5");
     let out = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
         .args(["bench", "stats", "--json"])
         .arg(dir.path())
@@ -92,15 +75,15 @@ fn random_sites_meet_their_declared_parameters() {
 
 #[test]
 fn random_generation_is_deterministic_for_a_seed() {
-    if skip() {
+    if common::skip_sumo() {
         return;
     }
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     let c = tempfile::tempdir().unwrap();
-    generate(a.path(), "1", "2", "21");
-    generate(b.path(), "1", "2", "21");
-    generate(c.path(), "1", "2", "22");
+    common::bench_generate(a.path(), ["--random", "1"], "2", "21");
+    common::bench_generate(b.path(), ["--random", "1"], "2", "21");
+    common::bench_generate(c.path(), ["--random", "1"], "2", "22");
     for file in ["site.json", "tracks.parquet", "recording.json", "truth.json", "truth_tracks.parquet"] {
         let fa = std::fs::read(a.path().join("r21-001").join(file)).unwrap();
         let fb = std::fs::read(b.path().join("r21-001").join(file)).unwrap();
@@ -124,12 +107,12 @@ fn seed_with_clean_then_noisy_site() -> u64 {
 fn eval_scores_against_the_clean_future_with_the_noise_floor_beside_it() {
     use phaseshift::data::partition::Split;
     use phaseshift::eval::{CleanMetrics, ScenarioSet, evaluate_baseline};
-    if skip() {
+    if common::skip_sumo() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
     let seed = seed_with_clean_then_noisy_site();
-    generate(dir.path(), "2", "12", &seed.to_string());
+    common::bench_generate(dir.path(), ["--random", "2"], "12", &seed.to_string());
     for (index, noisy) in [(1, false), (2, true)] {
         let site = phaseshift::bench::random::site_id(seed, index);
         let site_dir = dir.path().join(&site);

@@ -342,8 +342,7 @@ fn opendrive_and_sumo_networks_bring_their_georeference_and_tracks_confirm_a_map
 
 #[test]
 fn a_map_site_with_sumo_tracks_is_evaluated_by_an_evaluate_job() {
-    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
-        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping");
+    if common::skip_sumo() {
         return;
     }
     // Ten minutes of the SUMO fixture's three flows on the fixture network (the recording reaches

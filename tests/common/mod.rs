@@ -1,6 +1,7 @@
 //! Shared by the service tests: the real binary on a random loopback port, a minimal HTTP/1.1
-//! client over `std::net`, and a tiny checkpoint trained on a recording; and, for the
-//! harmonizer's tests, a scene's tokens as one feature list.
+//! client over `std::net`, and a tiny checkpoint trained on a recording; for the harmonizer's
+//! tests, a scene's tokens as one feature list; for the SUMO tests, the skip switch and
+//! `bench generate`.
 
 #![allow(dead_code)]
 
@@ -330,4 +331,26 @@ pub fn flat(tokens: &phaseshift::harmonize::SceneTokens) -> Vec<f32> {
     v.extend(tokens.lanes.iter().flatten().flatten());
     v.extend(tokens.stop_lines.iter().flatten());
     v
+}
+
+/// Whether `PHASESHIFT_SKIP_SUMO` asks to skip the tests that need SUMO (it says so on stderr).
+pub fn skip_sumo() -> bool {
+    if std::env::var_os("PHASESHIFT_SKIP_SUMO").is_some() {
+        eprintln!("PHASESHIFT_SKIP_SUMO set: skipping the SUMO end-to-end test");
+        return true;
+    }
+    false
+}
+
+/// Runs `phaseshift bench generate --out OUT SELECTION --minutes M --seed S`, where `selection`
+/// is `["--sites", "s7,s9"]` or `["--random", "2"]`; panics if it fails.
+pub fn bench_generate(out: &Path, selection: [&str; 2], minutes: &str, seed: &str) {
+    let status = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
+        .args(["bench", "generate", "--out"])
+        .arg(out)
+        .args(selection)
+        .args(["--minutes", minutes, "--seed", seed])
+        .status()
+        .expect("run phaseshift");
+    assert!(status.success(), "bench generate failed: {status}");
 }
