@@ -121,9 +121,9 @@ pub fn site(geometry: &SiteGeometry, origin: &GeoOrigin) -> Value {
 mod tests {
     use super::*;
 
-    fn accept(v: &str) -> HeaderMap {
+    fn accept(v: &'static str) -> HeaderMap {
         let mut h = HeaderMap::new();
-        h.insert(header::ACCEPT, HeaderValue::from_str(v).unwrap());
+        h.insert(header::ACCEPT, HeaderValue::from_static(v));
         h
     }
 
