@@ -227,15 +227,7 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
             register_geometry(&state, &geometry, body.origin, "uploaded").await
         }
         (None, Some(r)) => {
-            let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
-            let read: fn(&str, &str) -> Result<Recording, ImportError> =
-                if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
-            let mut recording = read("recording", &r.to_string()).map_err(invalid)?;
-            if recording.site_id != body.site_id {
-                return Err(ApiError::invalid("recording.site_id", format!("must equal site_id {:?}", body.site_id)));
-            }
-            recording.site_id = body.site_id.clone();
-            let (recording, report) = repair::ingest(recording, "recording", body.repair.then(RepairConfig::default)).map_err(invalid)?;
+            let (recording, report) = json_recording(&r, body.repair, &body.site_id, "site_id")?;
             let registered = register_recording(&state, recording, report, body.origin).await;
             crate::util::release_freed_memory();
             registered
@@ -314,14 +306,7 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
     } else {
         let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
         let JsonBody(body) = JsonBody::<SiteTracks>::from_request_checked(req, &state).await?;
-        let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
-        let read: fn(&str, &str) -> Result<Recording, ImportError> =
-            if body.repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
-        let recording = read("recording", &body.recording.to_string()).map_err(invalid)?;
-        if recording.site_id != id {
-            return Err(ApiError::invalid("recording.site_id", format!("must equal the site in the path ({id:?})")));
-        }
-        repair::ingest(recording, "recording", body.repair.then(RepairConfig::default)).map_err(invalid)?
+        json_recording(&body.recording, body.repair, &id, "the site in the path")?
     };
     if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
         return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to confirm movements with"));
@@ -341,6 +326,19 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
     state.registry.reroute(&id, &state.policy).await?;
     let site = site_or_404(&state, &id, "id").await?;
     Ok(Json(TracksAdded { site, refinement, ingest_report: report }).into_response())
+}
+
+/// A recording sent in the JSON form (strict, or with `repair` mended), which must belong to site
+/// `site_id` (`named` says where that id came from in the error), and its ingest report.
+fn json_recording(value: &serde_json::Value, repair: bool, site_id: &str, named: &str) -> AppResult<(Recording, IngestReport)> {
+    let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
+    let read: fn(&str, &str) -> Result<Recording, ImportError> =
+        if repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
+    let recording = read("recording", &value.to_string()).map_err(invalid)?;
+    if recording.site_id != site_id {
+        return Err(ApiError::invalid("recording.site_id", format!("must equal {named} ({site_id:?})")));
+    }
+    repair::ingest(recording, "recording", repair.then(RepairConfig::default)).map_err(invalid)
 }
 
 fn conflict(field: &str, message: String) -> ApiError {
