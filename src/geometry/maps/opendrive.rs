@@ -155,13 +155,13 @@ fn movements(net: &RoadNetwork, lanes: &HashMap<LaneId, LaneInfo>, junction: &st
     }
     entries.sort_by(|a, b| (&lanes[&a.0].name, &lanes[&a.1].name).cmp(&(&lanes[&b.0].name, &lanes[&b.1].name)));
     for (entry, first) in entries {
+        let approach = reach(net, lanes, entry, false);
         // Depth-first along the junction's lanes; a chain ends at the first lane outside it.
         let mut stack = vec![vec![first]];
         while let Some(chain) = stack.pop() {
             let last = *chain.last().unwrap();
             for next in net.lane(last).map(|l| l.successors.clone()).unwrap_or_default() {
                 if outside(&next) {
-                    let approach = reach(net, lanes, entry, false);
                     let onward = reach(net, lanes, next, true);
                     let polyline: Vec<[f64; 2]> =
                         approach.iter().chain(&chain).chain(&onward).flat_map(|id| lanes[id].centre.iter().copied()).collect();
@@ -235,10 +235,12 @@ fn arrow_matches(subtype: &str, turn: Turn) -> bool {
 
 /// The dynamic signal that governs a movement entering by a lane valid for `candidates`.
 fn governing<'a>(candidates: &[&'a Signal], turn: Turn) -> Option<&'a Signal> {
-    let kind = |s: &&&Signal| s.kind.trim().to_string();
+    fn kind<'s>(s: &&&'s Signal) -> &'s str {
+        s.kind.trim()
+    }
     let arrow = candidates.iter().find(|s| kind(s) == ARROW_LIGHT && arrow_matches(&s.subtype, turn));
     let vehicle = candidates.iter().find(|s| kind(s) == VEHICLE_LIGHT);
-    let other = candidates.iter().find(|s| kind(s) != ARROW_LIGHT && !NON_VEHICLE_LIGHTS.contains(&kind(s).as_str()));
+    let other = candidates.iter().find(|s| kind(s) != ARROW_LIGHT && !NON_VEHICLE_LIGHTS.contains(&kind(s)));
     arrow.or(vehicle).or(other).copied()
 }
 
