@@ -6,8 +6,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use phaseshift::bench::sites::SITE_IDS;
 use phaseshift::bench::truth::SiteTruth;
 use phaseshift::data::{AgentClass, store};
@@ -55,13 +53,7 @@ fn all_five_sites_generate_and_measure() {
             }
         }
     }
-    let out = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
-        .args(["bench", "stats", "--json"])
-        .arg(dir.path())
-        .output()
-        .expect("run bench stats");
-    assert!(out.status.success(), "bench stats failed: {}", String::from_utf8_lossy(&out.stderr));
-    let table: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stats JSON");
+    let table = common::bench_stats_json(dir.path());
     let rows = table["sites"].as_array().expect("sites array");
     assert_eq!(rows.len(), SITE_IDS.len());
     for row in rows {

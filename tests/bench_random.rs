@@ -21,13 +21,7 @@ fn random_sites_meet_their_declared_parameters() {
     let dir = tempfile::tempdir().unwrap();
     // 8 simulated minutes: at least three cycles of the longest drawn plan.
     common::bench_generate(dir.path(), ["--random", "2"], "8", "5");
-    let out = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
-        .args(["bench", "stats", "--json"])
-        .arg(dir.path())
-        .output()
-        .expect("run bench stats");
-    assert!(out.status.success(), "bench stats failed: {}", String::from_utf8_lossy(&out.stderr));
-    let table: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stats JSON");
+    let table = common::bench_stats_json(dir.path());
     let rows = table["randomized"].as_array().expect("randomized rows");
     assert_eq!(rows.len(), 2);
     for row in rows {

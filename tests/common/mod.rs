@@ -354,3 +354,10 @@ pub fn bench_generate(out: &Path, selection: [&str; 2], minutes: &str, seed: &st
         .expect("run phaseshift");
     assert!(status.success(), "bench generate failed: {status}");
 }
+
+/// The table `phaseshift bench stats --json DIR` prints; panics if the command fails.
+pub fn bench_stats_json(dir: &Path) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_phaseshift")).args(["bench", "stats", "--json"]).arg(dir).output().expect("run bench stats");
+    assert!(out.status.success(), "bench stats failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("stats JSON")
+}
