@@ -160,9 +160,8 @@ def rollout(model, history_scene, poses, replay, samples, horizon, noise=None, s
     `replay` per-field (S, …) the scene replayed at every generated step (ego overwritten),
     `noise` (H, S·N, 3) uniforms and standard normals (drawn here when None). A generated
     pose's heading comes from the chord from the pose k = `chord_steps` back (kept below
-    `min_heading_chord` metres), its speed from the centred chord over ±k steps with the
-    position k ahead extrapolated by the parabola through now, k and 2k back (the backward
-    chord's while fewer than 2k poses are known). Returns (S·N, H, 3) poses."""
+    `min_heading_chord` metres), its speed from the same chord (the causal rule of
+    src/data/kinematics.rs). Returns (S·N, H, 3) poses."""
     cfg = model.cfg
     s_count, w = poses.shape[:2]
     rows = s_count * samples
@@ -190,11 +189,7 @@ def rollout(model, history_scene, poses, replay, samples, horizon, noise=None, s
         heading = torch.where(length >= min_heading_chord, torch.atan2(chord[:, 1], chord[:, 0]), prev[:, 2])
         nxt = torch.cat([xy, heading[:, None]], -1)
         out[:, k] = nxt
-        if pose.shape[1] >= 2 * chord_steps:
-            centred = 3 * xy - 4 * pose[:, chord_steps - 1, :2] + pose[:, 2 * chord_steps - 1, :2]
-            speed = torch.hypot(centred[:, 0], centred[:, 1]) / (2 * chord_steps * cfg["dt_s"])
-        else:
-            speed = length / (back * cfg["dt_s"])
+        speed = length / (back * cfg["dt_s"])
         ego[:, SPEED] = (speed / speed_scale).float()
         ego[:, SPEED + 1] = (wrap(heading - prev[:, 2]) / cfg["dt_s"]).float()
         ego[:, SPEED + 2 :] = 1.0

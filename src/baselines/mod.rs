@@ -57,7 +57,7 @@ mod mcmc;
 pub mod sampled;
 
 use crate::data::windows::HISTORY_STEPS;
-use crate::data::{CanonicalSignal, DT_S, Recording, Sample};
+use crate::data::{CanonicalSignal, DT_S, Recording, Sample, kinematics};
 use crate::geometry::path::{self, P};
 use crate::geometry::stop_lines::half_length_m;
 use crate::geometry::{SiteGeometry, stop_lines};
@@ -167,7 +167,7 @@ pub struct EgoState {
     pub t_s: f64,
     /// Logged pose (site frame).
     pub pose: Pose,
-    /// Logged speed, or the 0.5-s backward displacement over its time (see [`SPEED_BASELINE_STEPS`]).
+    /// Logged speed, or the backward chord's ([`crate::data::kinematics`]).
     pub speed_mps: f64,
 }
 
@@ -373,42 +373,16 @@ impl Scene {
     }
 }
 
-/// Steps over which a missing speed is derived from positions: a backward difference over
-/// 0.5 s (never using later samples, so an ego's anchor speed sees no future), which averages
-/// out most of the position noise a one-step difference would turn into speed noise.
-pub const SPEED_BASELINE_STEPS: usize = 5;
-
-/// The logged speed of sample `i`, or the displacement from the earliest sample up to
-/// [`SPEED_BASELINE_STEPS`] back in the same gap-free run, over the time between them; from
-/// the next sample when `i` starts a run.
+/// The logged speed of sample `i`, or its backward chord's ([`crate::data::kinematics`]); none
+/// at the start of a gap-free run.
 fn speed_mps(samples: &[Sample], i: usize) -> Option<f64> {
-    samples[i].speed_mps.or_else(|| {
-        let (a, b) = difference_pair(samples, i, SPEED_BASELINE_STEPS)?;
-        Some((b.x_m - a.x_m).hypot(b.y_m - a.y_m) / (b.t_s - a.t_s))
-    })
+    samples[i].speed_mps.or_else(|| kinematics::sample_chord(samples, i).map(|c| c.speed_mps()))
 }
 
-/// The logged heading of sample `i`, or the direction of the one-step displacement to it (or
-/// from it, at the start of a run).
+/// The logged heading of sample `i`, or the direction of its backward chord (however short:
+/// a baseline needs every replayed vehicle's direction); none at the start of a gap-free run.
 fn heading_rad(samples: &[Sample], i: usize) -> Option<f64> {
-    samples[i].heading_rad.or_else(|| {
-        let (a, b) = difference_pair(samples, i, 1)?;
-        let (pa, pb) = ([a.x_m, a.y_m], [b.x_m, b.y_m]);
-        (path::dist(pa, pb) > 1e-6).then(|| path::heading(pa, pb))
-    })
-}
-
-/// The earliest sample at most `steps` steps before `i` in its gap-free run, paired with `i`;
-/// `(i, i + 1)` when `i` is the first of its run; `None` for an isolated sample.
-fn difference_pair(samples: &[Sample], i: usize, steps: usize) -> Option<(&Sample, &Sample)> {
-    let contiguous = |a: usize| samples[i].step() - samples[a].step() == (i - a) as i64;
-    match (i.saturating_sub(steps)..i).find(|&a| contiguous(a)) {
-        Some(a) => Some((&samples[a], &samples[i])),
-        None => {
-            let next = samples.get(i + 1).filter(|n| n.step() == samples[i].step() + 1)?;
-            Some((&samples[i], next))
-        }
-    }
+    samples[i].heading_rad.or_else(|| kinematics::sample_chord(samples, i)?.heading_rad(0.0))
 }
 
 /// The movement whose polyline best matches the whole track (see the module documentation).

@@ -16,7 +16,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use super::sensing::{SensingParams, TruthSample};
-use crate::data::{AgentClass, DT_S, Sample};
+use crate::data::{AgentClass, DT_S, Sample, kinematics};
 
 /// The online tracker between the detector and the recording.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -144,8 +144,6 @@ impl CameraConfig {
 
 /// Minimum tracker speed for a heading, m/s (below it the last heading is held).
 const HEADING_MIN_SPEED_MPS: f64 = 0.5;
-/// Span of the backward chord without a tracker, s.
-const CHORD_S: f64 = 0.5;
 
 /// One piece of truth (10-Hz samples, reference point, SUMO frame) as the camera and its
 /// tracker deliver it: 10-Hz samples in the site frame, possibly with gaps.
@@ -188,7 +186,7 @@ pub fn observe(
         }
         let Some(f) = filters else { continue };
         let (p, v) = match camera.tracker {
-            Tracker::None => (frames[next - 1].1, chord_velocity(&frames[..next], t)),
+            Tracker::None => (frames[next - 1].1, kinematics::chord_of_last(&frames[..next]).map(|c| c.velocity_mps())),
             _ => {
                 let dt = t - last_update;
                 let [(px, vx), (py, vy)] = f.map(|fk| fk.predicted(dt));
@@ -270,16 +268,6 @@ fn detect(
         frames.push((tf, p));
     }
     frames
-}
-
-/// Velocity from the newest frame back to the first frame at least [`CHORD_S`] older (or the
-/// oldest), using frames at or before `t` only; `None` from a single frame.
-fn chord_velocity(frames: &[(f64, [f64; 2])], t: f64) -> Option<[f64; 2]> {
-    let (tb, b) = *frames.last()?;
-    debug_assert!(tb <= t + 1e-9);
-    let (ta, a) = *frames.iter().rev().find(|f| f.0 <= tb - CHORD_S + 1e-9).unwrap_or(&frames[0]);
-    let dt = tb - ta;
-    (dt > 0.0).then(|| [(b[0] - a[0]) / dt, (b[1] - a[1]) / dt])
 }
 
 /// A one-axis Kalman filter: position and velocity, and acceleration for the

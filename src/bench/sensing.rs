@@ -5,7 +5,7 @@
 //! vehicles' front bumpers): only samples inside a circular field of view are kept;
 //! positions get temporally correlated (AR(1)) noise; some detections are missed (gaps); some
 //! tracks are picked up late or lost early (they start or end inside the view); some vehicles
-//! are fragmented into two ids; heading is derived from the noisy positions (never SUMO's
+//! are fragmented into two ids; heading is derived from the noisy positions up to each sample (never SUMO's
 //! angle) and speed is derived or dropped. Everything is drawn from the caller's seeded RNG, so
 //! a seed reproduces the same recording.
 
@@ -13,7 +13,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::data::{AgentClass, DT_S, Sample};
+use crate::data::{AgentClass, DT_S, Sample, kinematics};
 
 /// Sensing parameters of one site.
 #[derive(Debug, Clone, Copy)]
@@ -81,9 +81,9 @@ pub fn box_centre(front_m: [f64; 2], heading_rad: Option<f64>, length_m: f64) ->
 pub const MIN_TRACK_SAMPLES: usize = 10;
 
 /// Senses one simulated road user with the paper sites' camera ([`observe`]: AR(1) noise on
-/// 10-Hz samples, centred-chord heading and speed): returns zero or more tracks (samples in the
-/// site frame). The five sites' recordings, and the checkpoints trained on them, depend on this
-/// exact output; randomized sites use [`super::camera`] instead.
+/// 10-Hz samples, heading and speed from the causal backward chord): returns zero or more
+/// tracks (samples in the site frame). The five sites' recordings, and the checkpoints trained
+/// on them, depend on this exact output; randomized sites use [`super::camera`] instead.
 pub fn sense_track(class: AgentClass, truth: &[TruthSample], params: &SensingParams, rng: &mut ChaCha8Rng) -> Vec<Vec<Sample>> {
     sense_track_with(class, truth, params, rng, |piece, rng| observe(class, piece, params, rng))
 }
@@ -189,56 +189,22 @@ fn observe(class: AgentClass, piece: &[TruthSample], params: &SensingParams, rng
     derive_kinematics(class, &observed, params.reports_speed)
 }
 
-/// Heading (and speed) from positions: central differences over about ±0.5 s; while the road
-/// user barely moves, the last heading is kept.
+/// Heading and speed from positions at or before each sample ([`crate::data::kinematics`]: the
+/// backward chord over 0.5 s, spanning missed detections shorter than that); the heading is
+/// kept through stops, and a track that starts standing has none until it moves.
 fn derive_kinematics(class: AgentClass, observed: &[(f64, [f64; 2])], reports_speed: bool) -> Vec<Sample> {
-    let half_window = 0.5;
-    let min_disp = if class.is_vehicle() { 1.0 } else { 0.5 };
-    let n = observed.len();
-    let mut headings: Vec<Option<f64>> = vec![None; n];
-    let mut speeds: Vec<Option<f64>> = vec![None; n];
-    let (mut lo, mut hi) = (0usize, 0usize);
-    for i in 0..n {
-        let t = observed[i].0;
-        while observed[lo].0 < t - half_window - 1e-9 {
-            lo += 1;
-        }
-        hi = hi.max(i);
-        while hi + 1 < n && observed[hi + 1].0 <= t + half_window + 1e-9 {
-            hi += 1;
-        }
-        let (a, b) = (observed[lo], observed[hi]);
-        let dt = b.0 - a.0;
-        if dt <= 0.0 {
-            continue;
-        }
-        let (dx, dy) = (b.1[0] - a.1[0], b.1[1] - a.1[1]);
-        let d = dx.hypot(dy);
-        speeds[i] = Some(d / dt);
-        if d >= min_disp {
-            headings[i] = Some(dy.atan2(dx));
-        }
-    }
-    // Carry headings forward through stops, then back-fill the start.
-    let mut last: Option<f64> = None;
-    for h in headings.iter_mut() {
-        match h {
-            Some(v) => last = Some(*v),
-            None => *h = last,
-        }
-    }
-    if let Some(first) = headings.iter().flatten().next().copied() {
-        for h in headings.iter_mut() {
-            if h.is_some() {
-                break;
+    let min_chord_m = kinematics::min_heading_chord_m(class);
+    let mut heading: Option<f64> = None;
+    (0..observed.len())
+        .map(|i| {
+            let (t, p) = observed[i];
+            let chord = kinematics::chord_of_last(&observed[..=i]);
+            if let Some(h) = chord.and_then(|c| c.heading_rad(min_chord_m)) {
+                heading = Some(h);
             }
-            *h = Some(first);
-        }
-    }
-    observed
-        .iter()
-        .zip(headings.into_iter().zip(speeds))
-        .map(|(&(t, p), (h, v))| Sample { t_s: t, x_m: p[0], y_m: p[1], heading_rad: h, speed_mps: if reports_speed { v } else { None } })
+            let speed = chord.map(|c| c.speed_mps()).filter(|_| reports_speed);
+            Sample { t_s: t, x_m: p[0], y_m: p[1], heading_rad: heading, speed_mps: speed }
+        })
         .collect()
 }
 
@@ -274,7 +240,14 @@ mod tests {
         assert_eq!(tracks.len(), 1);
         let t = &tracks[0];
         assert!(t.len() < 101 && t.len() > 70, "{}", t.len());
-        for s in t {
+        // Nothing is known of the motion before the first sample.
+        assert_eq!((t[0].heading_rad, t[0].speed_mps), (None, None));
+        // A speed wherever an earlier detection lies within the chord's 0.5 s, none after a
+        // longer missed-detection gap (the estimate starts over, as at a track's start).
+        assert!(t.windows(2).all(|w| w[1].speed_mps.is_some() == (w[1].t_s - w[0].t_s <= 0.5 + 1e-9)));
+        // Where the chord spans a full 0.5 s without a gap, heading and speed are the motion's.
+        let full_chord = |i: usize| i >= 5 && (t[i].t_s - t[i - 5].t_s - 0.5).abs() < 1e-9;
+        for s in (0..t.len()).filter(|&i| full_chord(i)).map(|i| &t[i]) {
             let back = [s.x_m - 3000.0, s.y_m + 2000.0];
             assert!(back[0].hypot(back[1]) < 52.0);
             let h = s.heading_rad.unwrap();
@@ -285,6 +258,27 @@ mod tests {
         assert!((t[0].t_s - 5.0).abs() < 1e-9);
         // strictly increasing time with gaps allowed
         assert!(t.windows(2).all(|w| w[1].t_s > w[0].t_s));
+    }
+
+    #[test]
+    fn no_sensed_sample_depends_on_positions_after_it() {
+        // A car braking to a stop; a second truth whose positions after 6 s differ (it turns
+        // north instead). Sensed with the same seed, every sample up to 6 s is the same.
+        let x = |t: f64| if t < 5.0 { 10.0 * t - t * t } else { 25.0 };
+        let truth: Vec<TruthSample> = (0..=120).map(|i| TruthSample { t_s: i as f64 * 0.1, p: [x(i as f64 * 0.1) - 20.0, 0.0] }).collect();
+        let mut other = truth.clone();
+        for s in other.iter_mut().filter(|s| s.t_s > 6.0 + 1e-9) {
+            s.p[1] += 2.0 * (s.t_s - 6.0);
+        }
+        let mut p = params();
+        p.late_start_prob = 0.0;
+        let sense = |truth: &[TruthSample]| sense_track(AgentClass::Car, truth, &p, &mut ChaCha8Rng::seed_from_u64(5));
+        let (a, b) = (sense(&truth), sense(&other));
+        assert_eq!(a.len(), 1);
+        let upto = |tracks: &[Vec<Sample>]| tracks[0].iter().filter(|s| s.t_s <= 6.0 + 1e-9).copied().collect::<Vec<_>>();
+        assert!(upto(&a).len() > 50);
+        assert_eq!(upto(&a), upto(&b));
+        assert_ne!(a, b, "the changed future is sensed");
     }
 
     #[test]

@@ -51,7 +51,7 @@ impl Default for HintTolerance {
             heading_rad: 30f64.to_radians(),
             moving_mps: 2.0,
             min_pairs: 5,
-            chord_steps: 5,
+            chord_steps: super::kinematics::CHORD_STEPS,
         }
     }
 }

@@ -12,6 +12,7 @@ pub mod interaction;
 pub mod interaction_signals;
 pub mod j2735;
 pub mod json;
+pub mod kinematics;
 pub mod partition;
 pub mod repair;
 pub mod signals;

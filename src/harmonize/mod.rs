@@ -10,7 +10,7 @@
 pub mod map;
 pub mod throughput;
 
-use crate::data::{AgentClass, CanonicalSignal, DT_S, Recording};
+use crate::data::{AgentClass, CanonicalSignal, DT_S, Recording, kinematics};
 use map::{SceneMap, TURN_CLASSES, VECTORS_PER_POLYLINE};
 
 /// Pose features of every token: Δx, Δy (scaled), sin Δψ, cos Δψ.
@@ -196,7 +196,7 @@ pub struct Harmonizer<'a> {
 impl<'a> Harmonizer<'a> {
     /// Indexes `recording` for scene queries over `map`.
     pub fn new(recording: &'a Recording, map: &'a SceneMap, config: HarmonizeConfig) -> Self {
-        let kinematics = recording.tracks.iter().map(|t| track_kinematics(&t.samples)).collect();
+        let kinematics = recording.tracks.iter().map(track_kinematics).collect();
         let steps = || recording.tracks.iter().flat_map(|t| t.samples.iter().map(|s| s.step()));
         let first_step = steps().min().unwrap_or(0);
         let last_step = steps().max().unwrap_or(0);
@@ -477,34 +477,38 @@ fn write_agent_descriptor(out: &mut [f32; AGENT_FEATURES], class: AgentClass, k:
 }
 
 /// Heading, speed and yaw rate per sample: the source's values where given, otherwise derived
-/// from the backward difference to the previous 10-Hz step (never across a gap, never from a
-/// later sample). A track's first sample, or the first after a gap, has no past position: what
-/// the source did not give there is invalid (its `*_valid` flag is false), not guessed from the
-/// next sample, so nothing the model sees at a step depends on positions after it.
-fn track_kinematics(samples: &[crate::data::Sample]) -> Vec<Kinematics> {
+/// by the one causal rule ([`crate::data::kinematics`]: the backward chord over 0.5 s within the
+/// same gap-free run; a derived heading is kept through stops). A track's first sample, or the
+/// first after a gap, has no past position: what the source did not give there is invalid (its
+/// `*_valid` flag is false), not guessed from the next sample, so nothing the model sees at a
+/// step depends on positions after it.
+fn track_kinematics(track: &crate::data::Track) -> Vec<Kinematics> {
+    let samples = &track.samples;
     let adjacent = |i: usize, j: usize| samples[j].step() - samples[i].step() == 1;
-    let mut out: Vec<Kinematics> = samples
-        .iter()
-        .enumerate()
-        .map(|(i, s)| {
-            let derived = i.checked_sub(1).filter(|&a| adjacent(a, i)).map(|a| {
-                let (dx, dy) = (s.x_m - samples[a].x_m, s.y_m - samples[a].y_m);
-                (dy.atan2(dx), dx.hypot(dy) / DT_S)
-            });
-            let heading = s.heading_rad.or(derived.map(|d| d.0));
-            let speed = s.speed_mps.or(derived.map(|d| d.1));
-            let h = heading.unwrap_or(0.0);
-            Kinematics {
-                heading_rad: h,
-                heading_unit: [h.cos(), h.sin()],
-                heading_valid: heading.is_some(),
-                speed_mps: speed.unwrap_or(0.0),
-                speed_valid: speed.is_some(),
-                yaw_rate_rps: 0.0,
-                yaw_rate_valid: false,
-            }
-        })
-        .collect();
+    let min_chord_m = kinematics::min_heading_chord_m(track.class);
+    let mut derived_heading: Option<f64> = None;
+    let mut out: Vec<Kinematics> = Vec::with_capacity(samples.len());
+    for (i, s) in samples.iter().enumerate() {
+        let chord = kinematics::sample_chord(samples, i);
+        if chord.is_none() {
+            derived_heading = None;
+        }
+        if let Some(h) = chord.and_then(|c| c.heading_rad(min_chord_m)) {
+            derived_heading = Some(h);
+        }
+        let heading = s.heading_rad.or(derived_heading);
+        let speed = s.speed_mps.or(chord.map(|c| c.speed_mps()));
+        let h = heading.unwrap_or(0.0);
+        out.push(Kinematics {
+            heading_rad: h,
+            heading_unit: [h.cos(), h.sin()],
+            heading_valid: heading.is_some(),
+            speed_mps: speed.unwrap_or(0.0),
+            speed_valid: speed.is_some(),
+            yaw_rate_rps: 0.0,
+            yaw_rate_valid: false,
+        });
+    }
     for i in 1..out.len() {
         if adjacent(i - 1, i) && out[i].heading_valid && out[i - 1].heading_valid {
             let d = wrap_angle(out[i].heading_rad - out[i - 1].heading_rad);

@@ -68,8 +68,8 @@ pub struct RolloutConfig {
     /// Divides the generated speed in the ego descriptor (the harmonizer's speed scale).
     pub speed_scale_mps: f64,
     /// Steps k back to the pose whose chord to the generated position gives the generated
-    /// heading, and half the centred chord the speed estimates (see [`chord_kinematics`]; 5
-    /// steps, half the sensing layer's ±0.5 s window).
+    /// heading and speed (see [`chord_kinematics`]; the data's 0.5 s,
+    /// [`crate::data::kinematics::CHORD_STEPS`]).
     pub kinematics_chord_steps: usize,
     /// Below this chord length the heading is kept, as the sensing layer keeps it through
     /// stops (1 m for vehicles).
@@ -86,7 +86,7 @@ impl Default for RolloutConfig {
             seed: 0,
             scenario_seeds: Vec::new(),
             speed_scale_mps: 20.0,
-            kinematics_chord_steps: 5,
+            kinematics_chord_steps: crate::data::kinematics::CHORD_STEPS,
             min_heading_chord_m: 1.0,
             record_mixtures: false,
         }
@@ -109,32 +109,18 @@ pub struct Rollouts {
 const SPEED: usize = AgentClass::ALL.len();
 
 /// The heading and speed of a generated position, derived from positions as the data's are
-/// (`recent` newest first). The heading is the direction of the chord from the pose
-/// k = `cfg.kinematics_chord_steps` back (the oldest when fewer), or the previous heading when
-/// that chord is shorter than `cfg.min_heading_chord_m`; the direction of the single sampled
-/// step would carry its noise into the ego frame, and so into every later step. The speed
-/// estimates what the data's speed is, a chord centred on the step over ±k steps (the sensing
-/// layer's ±0.5 s): the position k steps ahead is extrapolated by the parabola through the
-/// positions now, k and 2k back, which makes the centred chord (3 p − 4 p₋ₖ + p₋₂ₖ) / (2k·dt),
-/// exact under constant acceleration. The backward chord's speed lags the data's by k/2 steps,
-/// so a braking rollout read itself as faster than it was and a starting one as slower; it is
-/// the speed only while fewer than 2k poses are known.
+/// (`recent` newest first), by the one causal rule of [`crate::data::kinematics`]: the chord
+/// from the pose k = `cfg.kinematics_chord_steps` back (the oldest when fewer) gives the speed,
+/// and its direction the heading unless it is shorter than `cfg.min_heading_chord_m`, when the
+/// previous heading is kept; the direction of the single sampled step would carry its noise
+/// into the ego frame, and so into every later step.
 pub(crate) fn chord_kinematics(recent: &VecDeque<Pose>, position_m: [f64; 2], cfg: &RolloutConfig, dt_s: f64) -> (f64, f64) {
-    let k = cfg.kinematics_chord_steps.max(1);
-    let back = k.min(recent.len());
+    let back = cfg.kinematics_chord_steps.max(1).min(recent.len());
     let from = recent[back - 1];
     let (dx, dy) = (position_m[0] - from.x_m, position_m[1] - from.y_m);
     let chord_m = dx.hypot(dy);
     let heading = if chord_m >= cfg.min_heading_chord_m { dy.atan2(dx) } else { recent[0].heading_rad };
-    let speed_mps = match recent.get(2 * k - 1) {
-        Some(far) => {
-            let centred = |now: f64, near: f64, far: f64| 3.0 * now - 4.0 * near + far;
-            let (cx, cy) = (centred(position_m[0], from.x_m, far.x_m), centred(position_m[1], from.y_m, far.y_m));
-            cx.hypot(cy) / (2 * k) as f64 / dt_s
-        }
-        None => chord_m / (back as f64 * dt_s),
-    };
-    (heading, speed_mps)
+    (heading, chord_m / (back as f64 * dt_s))
 }
 
 /// Rows per thread below which a rollout is not split across threads: under it the hand-off

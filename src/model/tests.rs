@@ -382,15 +382,14 @@ fn generated_heading_and_speed_follow_the_chord_not_the_last_step() {
     let (heading, speed_mps) = super::rollout::chord_kinematics(&east, [1.0, 0.3], &cfg, dt_s);
     let chord = [1.0 + (k - 1) as f64, 0.3];
     assert!((heading - chord[1].atan2(chord[0])).abs() < 1e-12 && heading.to_degrees() < 4.0, "heading {heading}");
-    // The centred chord: 3·(1, 0.3) − 4·(−4, 0) + (−9, 0) = (10, 0.9) over 2k steps.
-    assert!((speed_mps - 10f64.hypot(0.9) / (2 * k) as f64 / dt_s).abs() < 1e-9, "speed {speed_mps}");
+    // The same chord sets the speed: (k, 0.3) over k steps.
+    assert!((speed_mps - (k as f64).hypot(0.3) / (k as f64 * dt_s)).abs() < 1e-9, "speed {speed_mps}");
     // Standing still with 0.2 m of jitter: the heading is kept; the jitter sets the speed.
     let stopped: std::collections::VecDeque<Pose> = (0..20).map(|_| Pose { x_m: 0.0, y_m: 0.0, heading_rad: 1.0 }).collect();
     let (heading, speed_mps) = super::rollout::chord_kinematics(&stopped, [0.0, -0.2], &cfg, dt_s);
     assert_eq!(heading, 1.0);
-    assert!((speed_mps - 0.6 / (2 * k) as f64 / dt_s).abs() < 1e-9);
-    // With a shorter history than the chord, the oldest pose is the chord's start, and with
-    // fewer than 2k poses the speed is the backward chord's.
+    assert!((speed_mps - 0.2 / (k as f64 * dt_s)).abs() < 1e-9);
+    // With a shorter history than the chord, the oldest pose is the chord's start.
     let short: std::collections::VecDeque<Pose> = east.iter().take(2).copied().collect();
     let (heading, speed_mps) = super::rollout::chord_kinematics(&short, [1.0, 2.0], &cfg, dt_s);
     assert!((heading - 2f64.atan2(2.0)).abs() < 1e-12);
@@ -398,23 +397,22 @@ fn generated_heading_and_speed_follow_the_chord_not_the_last_step() {
 }
 
 #[test]
-fn a_braking_ego_reads_the_speed_the_data_would_give_not_a_lagging_one() {
-    // Braking at 3 m/s² from 12 m/s: the data's speed at t is the chord over t ± 0.5 s.
+fn a_braking_ego_reads_the_speed_its_data_would_give() {
+    // Braking at 3 m/s² from 12 m/s: the data's speed at t is the causal backward chord
+    // (`data::kinematics`), which the rollout's fed-back speed must equal, lagging the true
+    // speed by k/2 steps (0.75 m/s here).
     let cfg = RolloutConfig::default();
-    let (dt_s, k) = (0.1, cfg.kinematics_chord_steps);
+    let dt_s = 0.1;
     let x_m = |t_s: f64| 12.0 * t_s - 1.5 * t_s * t_s;
     let now_s = 2.0;
     let recent: std::collections::VecDeque<Pose> =
         (1..20).map(|back| Pose { x_m: x_m(now_s - back as f64 * dt_s), y_m: 0.0, heading_rad: 0.0 }).collect();
     let (_, speed_mps) = super::rollout::chord_kinematics(&recent, [x_m(now_s), 0.0], &cfg, dt_s);
-    let half_s = k as f64 * dt_s;
-    let centred_mps = (x_m(now_s + half_s) - x_m(now_s - half_s)) / (2.0 * half_s);
-    assert!((speed_mps - centred_mps).abs() < 1e-9, "{speed_mps} vs {centred_mps}");
-    // With fewer than 2k poses the rollout falls back on the backward chord, which reads
-    // 0.75 m/s faster (k/2 steps of 3 m/s² lag).
-    let young: std::collections::VecDeque<Pose> = recent.iter().take(2 * k - 2).copied().collect();
-    let (_, backward_mps) = super::rollout::chord_kinematics(&young, [x_m(now_s), 0.0], &cfg, dt_s);
-    assert!((backward_mps - centred_mps - 0.75).abs() < 1e-9, "{backward_mps} vs {centred_mps}");
+    let points: Vec<(f64, [f64; 2])> =
+        (0..20).rev().map(|back| (now_s - back as f64 * dt_s, [x_m(now_s - back as f64 * dt_s), 0.0])).collect();
+    let data_mps = crate::data::kinematics::chord_of_last(&points).unwrap().speed_mps();
+    assert!((speed_mps - data_mps).abs() < 1e-9, "{speed_mps} vs {data_mps}");
+    assert!((speed_mps - (12.0 - 3.0 * now_s) - 0.75).abs() < 1e-9, "{speed_mps}");
 }
 
 // ---------------------------------------------------------------- training
