@@ -162,6 +162,19 @@ struct ExperimentArgs {
     /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out`.
     #[arg(long)]
     render_only: bool,
+    /// Randomized sites (`bench generate --random`) beside the benchmark: Pooled also trains
+    /// on those not held out; writes `generalization.json` and `.md`.
+    #[arg(long)]
+    random: Option<PathBuf>,
+    /// Randomized sites that no pre-training run sees (evaluated zero-shot, fine-tuned from Pooled).
+    #[arg(long, value_delimiter = ',', requires = "random")]
+    held_out: Vec<String>,
+    /// A real recording in the INTERACTION form (clips and `meta_data.csv`), evaluated zero-shot.
+    #[arg(long)]
+    real_interaction: Option<PathBuf>,
+    /// Test scenarios per horizon at each randomized and real site.
+    #[arg(long, default_value_t = 200)]
+    generalization_scenarios: usize,
 }
 
 #[derive(clap::Args)]
@@ -573,6 +586,9 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         horizons_steps: phaseshift::data::windows::EVAL_HORIZON_STEPS.to_vec(),
         seed: args.seed,
         resume: args.resume,
+        random: args.random.map(|dir| phaseshift::experiment::RandomSites { dir, held_out: args.held_out }),
+        real_interaction: args.real_interaction,
+        generalization_scenarios: args.generalization_scenarios,
     };
     let report = phaseshift::experiment::run(&cfg)?;
     for t in &report.targets {

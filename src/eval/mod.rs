@@ -85,6 +85,18 @@ impl ScenarioResult {
         ScenarioResult { ade_m, fde_m, sample_log_lik: None, nll: None, clean: None }
     }
 
+    /// The same samples scored against the clean future, where the scenario has one.
+    pub fn against_clean(&self) -> Option<ScenarioResult> {
+        let c = self.clean.as_ref()?;
+        Some(ScenarioResult {
+            ade_m: c.ade_m.clone(),
+            fde_m: c.fde_m.clone(),
+            sample_log_lik: self.sample_log_lik.clone(),
+            nll: None,
+            clean: None,
+        })
+    }
+
     fn min_ade(&self) -> f64 {
         self.ade_m.iter().copied().fold(f64::INFINITY, f64::min)
     }
@@ -336,11 +348,15 @@ pub struct DisplacementClass {
 /// The results split by [`DISPLACEMENT_CLASS_EDGES_M`] of each scenario's true displacement
 /// (`displacements_m[i]` for `results[i]`), every class listed, empty ones with NaN means.
 pub fn by_displacement(displacements_m: &[f64], results: &[ScenarioResult]) -> Vec<DisplacementClass> {
+    by_displacement_at(&DISPLACEMENT_CLASS_EDGES_M, displacements_m, results)
+}
+
+/// [`by_displacement`] with the classes' upper edges `edges_m` (increasing; the last class is
+/// open).
+pub fn by_displacement_at(edges_m: &[f64], displacements_m: &[f64], results: &[ScenarioResult]) -> Vec<DisplacementClass> {
     let total: f64 = results.iter().map(ScenarioResult::min_ade).sum();
-    let edges: Vec<(f64, Option<f64>)> = std::iter::once(0.0)
-        .chain(DISPLACEMENT_CLASS_EDGES_M)
-        .zip(DISPLACEMENT_CLASS_EDGES_M.iter().copied().map(Some).chain([None]))
-        .collect();
+    let edges: Vec<(f64, Option<f64>)> =
+        std::iter::once(0.0).chain(edges_m.iter().copied()).zip(edges_m.iter().copied().map(Some).chain([None])).collect();
     edges
         .into_iter()
         .map(|(from_m, to_m)| {

@@ -1,7 +1,10 @@
 //! `phaseshift experiment`: the whole protocol — every regime's training runs, the composition
 //! sweep, the baselines and the evaluation of every (site, method, horizon) cell — then
-//! `report.md`, `report.json` and the heatmap. Resumable: a finished run's checkpoint is reused
-//! and an interrupted one continues from its last epoch.
+//! `report.md`, `report.json` and the heatmap, and, with randomized or real sites beside the
+//! benchmark, [`generalization`]'s report. Resumable: a finished run's checkpoint is reused and
+//! an interrupted one continues from its last epoch.
+
+pub mod generalization;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,12 +18,15 @@ use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
 use crate::data::partition::Split;
 use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
-use crate::eval::{SAMPLES, SCENARIOS_METRIC, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics};
+use crate::eval::{
+    SAMPLES, SCENARIOS_METRIC, ScenarioResult, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics,
+};
 use crate::model::checkpoint::checkpoint_paths;
 use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
 use crate::train::FitOutcome;
 use crate::train::dataset::{SiteData, load_sites};
-use crate::train::regimes::{Budget, Corpus, Regime, RunResult, execute, protocol};
+use crate::train::regimes::{Budget, Corpus, ExtraSites, Regime, RunResult, execute, protocol};
+use generalization::{GeneralizationReport, Group};
 
 /// Everything an experiment needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,6 +52,64 @@ pub struct ExperimentConfig {
     pub seed: u64,
     /// Reuse finished runs and continue interrupted ones.
     pub resume: bool,
+    /// Randomized sites beside the benchmark (`bench generate --random`).
+    pub random: Option<RandomSites>,
+    /// A real recording in the INTERACTION form (a directory of `*_NNN.csv` clips with its
+    /// `meta_data.csv`), evaluated zero-shot.
+    pub real_interaction: Option<PathBuf>,
+    /// Test scenarios per horizon at each randomized and real site.
+    pub generalization_scenarios: usize,
+}
+
+/// Randomized sites that join an experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RandomSites {
+    /// Their directory (one sub-directory per site).
+    pub dir: PathBuf,
+    /// Sites no pre-training run sees; the others join Pooled's training data.
+    pub held_out: Vec<String>,
+}
+
+/// Sites of one group, with the directory of each one's recording (for its clean tracks;
+/// `None` for an imported one).
+struct GroupSites {
+    group: Group,
+    sites: Vec<(SiteData, Option<PathBuf>)>,
+}
+
+/// The site id of a real INTERACTION recording.
+const REAL_SITE_ID: &str = "k729";
+
+/// Loads the randomized sites (split into Pooled's and the held-out ones) and the real one.
+fn extra_sites(cfg: &ExperimentConfig) -> anyhow::Result<Vec<GroupSites>> {
+    let mut groups = Vec::new();
+    if let Some(random) = &cfg.random {
+        let sites = load_sites(&random.dir, None)?;
+        let missing: Vec<&String> = random.held_out.iter().filter(|h| !sites.iter().any(|s| &s.site_id == *h)).collect();
+        if !missing.is_empty() {
+            anyhow::bail!("held-out sites {missing:?} are not under {}", random.dir.display());
+        }
+        let (held_out, train): (Vec<SiteData>, Vec<SiteData>) = sites.into_iter().partition(|s| random.held_out.contains(&s.site_id));
+        for (group, sites) in [(Group::RandomTrain, train), (Group::RandomHeldout, held_out)] {
+            let sites = sites
+                .into_iter()
+                .map(|s| {
+                    let dir = random.dir.join(&s.site_id);
+                    (s, Some(dir))
+                })
+                .collect();
+            groups.push(GroupSites { group, sites });
+        }
+    }
+    if let Some(dir) = &cfg.real_interaction {
+        use crate::data::{interaction, repair};
+        let import = interaction::read_dir(REAL_SITE_ID, dir, repair::RowChecks::KeepForRepair)
+            .with_context(|| format!("importing {}", dir.display()))?;
+        let (recording, report) = repair::ingest(import.recording, "interaction", Some(repair::RepairConfig::default()))?;
+        tracing::info!(site = REAL_SITE_ID, report = ?report, "real recording imported");
+        groups.push(GroupSites { group: Group::Real, sites: vec![(SiteData::new(&recording, None), None)] });
+    }
+    Ok(groups)
 }
 
 /// Scenarios per batched rollout.
@@ -73,14 +137,40 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
     let site_ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
     tracing::info!(sites = ?site_ids, seconds = started.elapsed().as_secs_f64(), "sites loaded");
 
+    // Randomized sites train (or are fine-tuned and select) runs beside the benchmark's: they
+    // move into one list, `sites[..paper]` the benchmark's; real ones stay in `real`.
+    let mut sites = sites;
+    let paper = sites.len();
+    let mut extra = ExtraSites::default();
+    // (group, index into `sites` or into `real`, recording directory) of each extra site.
+    let mut extra_dirs: Vec<(Group, usize, Option<PathBuf>)> = Vec::new();
+    let mut real: Vec<SiteData> = Vec::new();
+    for group in extra_sites(cfg)? {
+        for (site, dir) in group.sites {
+            match group.group {
+                Group::RandomTrain => extra.pooled_only.push(site.site_id.clone()),
+                Group::RandomHeldout => extra.held_out.push(site.site_id.clone()),
+                _ => {}
+            }
+            if group.group == Group::Real {
+                extra_dirs.push((group.group, real.len(), dir));
+                real.push(site);
+            } else {
+                extra_dirs.push((group.group, sites.len(), dir));
+                sites.push(site);
+            }
+        }
+    }
+    let train_ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
+
     let b = &cfg.budget;
     let need = b.windows_per_site.max(b.fine_tune_windows);
-    let corpus = Corpus::draw(&sites, &site_ids, need, b.validation_per_site, cfg.seed);
+    let corpus = Corpus::draw(&sites, &train_ids, need, b.validation_per_site, cfg.seed);
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "windows tokenized");
 
     let checkpoints = cfg.out_dir.join("checkpoints");
     let mut results: BTreeMap<String, RunResult> = BTreeMap::new();
-    for spec in protocol(&site_ids, b)? {
+    for spec in protocol(&site_ids, &extra, b)? {
         let base = checkpoints.join(&spec.name);
         let state = checkpoints.join("runs").join(&spec.name).join("state.json");
         if cfg.resume && base.with_extension("json").exists() && state.exists() {
@@ -102,7 +192,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
         results.insert(spec.name.clone(), result);
     }
     drop(corpus);
-    record_routing_evidence(cfg, &sites, &results)?;
+    record_routing_evidence(cfg, &sites[..paper], &results)?;
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "routing evidence recorded");
 
     let mut report = Report {
@@ -140,12 +230,16 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
         targets: Vec::new(),
     };
     let mut calibrations = Vec::new();
-    for site in &sites {
-        let calibration =
-            calibrate(site.recording(Split::Train), &site.geometry, &CalibrationConfig { seed: cfg.seed, ..CalibrationConfig::default() })
-                .with_context(|| format!("calibrating IDM at {}", site.site_id))?;
-        tracing::info!(site = %site.site_id, params = ?calibration.posterior_mean, "IDM calibrated");
-        evaluate_site(cfg, site, &calibration, &checkpoints, &results, &mut report)?;
+    let mut rows = Vec::new();
+    for site in &sites[..paper] {
+        let calibration = calibrate_idm(cfg, site)?;
+        let dir = cfg.data_dir.join(&site.site_id);
+        let mut cell = |method: &str, horizon_s: f64, set: &ScenarioSet<'_>, results: &[ScenarioResult]| {
+            if matches!(method, "pooled" | "zero_shot" | "fine_tuned" | "cv" | "idm") {
+                rows.extend(generalization::rows(&site.site_id, Group::Paper, method, horizon_s, &displacements(set), results));
+            }
+        };
+        evaluate_site(cfg, site, &dir, &calibration, &checkpoints, &results, &mut report, &mut cell)?;
         calibrations.push(calibration);
         tracing::info!(site = %site.site_id, seconds = started.elapsed().as_secs_f64(), "site evaluated");
     }
@@ -153,7 +247,127 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
     report.check_targets();
     report.setup["wall_s"] = serde_json::json!(started.elapsed().as_secs_f64());
     write_report(&report, &cfg.out_dir)?;
+    if !extra_dirs.is_empty() {
+        for (group, index, dir) in &extra_dirs {
+            let site = if *group == Group::Real { &real[*index] } else { &sites[*index] };
+            rows.extend(evaluate_extra_site(cfg, *group, site, dir.as_deref(), &checkpoints)?);
+            tracing::info!(site = %site.site_id, seconds = started.elapsed().as_secs_f64(), "site evaluated");
+        }
+        let sites_of = |group: Group| -> Vec<String> {
+            let mut ids: Vec<String> = rows.iter().filter(|r| r.group == group).map(|r| r.site.clone()).collect();
+            ids.dedup();
+            ids
+        };
+        let mut generalization = GeneralizationReport {
+            setup: serde_json::json!({
+                "preset": cfg.preset,
+                "budget": cfg.budget,
+                "seed": cfg.seed,
+                "sites": {
+                    "paper": sites_of(Group::Paper),
+                    "random_train": sites_of(Group::RandomTrain),
+                    "random_heldout": sites_of(Group::RandomHeldout),
+                    "real": sites_of(Group::Real),
+                },
+                "paper_scenarios_per_site": cfg.scenarios_per_site,
+                "generalization_scenarios_per_site": cfg.generalization_scenarios,
+                "samples": SAMPLES,
+                "wall_s": started.elapsed().as_secs_f64(),
+            }),
+            rows,
+            targets: Vec::new(),
+        };
+        generalization.check_targets();
+        write_atomically(&cfg.out_dir.join("generalization.json"), &serde_json::to_vec_pretty(&generalization)?)?;
+        write_atomically(&cfg.out_dir.join("generalization.md"), generalization.to_markdown().as_bytes())?;
+    }
     Ok(report)
+}
+
+/// The site's IDM, calibrated on its training split.
+fn calibrate_idm(cfg: &ExperimentConfig, site: &SiteData) -> anyhow::Result<Calibration> {
+    let calibration =
+        calibrate(site.recording(Split::Train), &site.geometry, &CalibrationConfig { seed: cfg.seed, ..CalibrationConfig::default() })
+            .with_context(|| format!("calibrating IDM at {}", site.site_id))?;
+    tracing::info!(site = %site.site_id, params = ?calibration.posterior_mean, "IDM calibrated");
+    Ok(calibration)
+}
+
+/// How far each scenario's ego truly went, m.
+fn displacements(set: &ScenarioSet<'_>) -> Vec<f64> {
+    (0..set.windows.len()).map(|i| set.true_displacement_m(i)).collect()
+}
+
+/// A site's scenarios of `split` at `horizon_steps`, scored against clean truth too where its
+/// directory has clean tracks.
+fn scenario_set<'a>(
+    site: &'a SiteData,
+    dir: Option<&Path>,
+    split: Split,
+    horizon_steps: usize,
+    count: usize,
+    seed: u64,
+) -> anyhow::Result<ScenarioSet<'a>> {
+    let mut set = ScenarioSet::draw(site, split, horizon_steps, count, seed);
+    if let Some(dir) = dir.filter(|d| d.join(crate::bench::truth::CLEAN_TRACKS_FILE).exists()) {
+        set.attach_clean_truth(&crate::bench::truth::read_clean_tracks(dir)?)?;
+    }
+    Ok(set)
+}
+
+/// The generalization rows of a randomized or real site: Pooled (the zero-shot model where
+/// the site is held out or real), the held-out site's Fine-Tuned run, CV and the site's own
+/// IDM, on its test split; a real site, which no run trains on, on its validation and test
+/// splits together (its IDM calibrates on the training split).
+fn evaluate_extra_site(
+    cfg: &ExperimentConfig,
+    group: Group,
+    site: &SiteData,
+    dir: Option<&Path>,
+    checkpoints: &Path,
+) -> anyhow::Result<Vec<generalization::Row>> {
+    let id = &site.site_id;
+    let calibration = calibrate_idm(cfg, site)?;
+    let mut learned = vec![("pooled", checkpoints.join("pooled"))];
+    let tuned = checkpoints.join(format!("fine_tuned-{id}"));
+    if group == Group::RandomHeldout && tuned.with_extension("json").exists() {
+        learned.push(("fine_tuned", tuned));
+    }
+    let models =
+        learned.iter().map(|(m, path)| Ok((*m, load_checkpoint(path, DType::F32, &Device::Cpu)?.0))).collect::<anyhow::Result<Vec<_>>>()?;
+    let splits: &[Split] = if group == Group::Real { &[Split::Validation, Split::Test] } else { &[Split::Test] };
+    let mut rows = Vec::new();
+    for &h in &cfg.horizons_steps {
+        let horizon_s = h as f64 * crate::data::DT_S;
+        let seed = crate::eval::rollout_seed(cfg.seed, id, h);
+        let mut by_method: BTreeMap<&str, Vec<ScenarioResult>> = BTreeMap::new();
+        let mut moved_m = Vec::new();
+        for &split in splits {
+            let set = scenario_set(site, dir, split, h, cfg.generalization_scenarios, cfg.seed)?;
+            moved_m.extend(displacements(&set));
+            by_method.entry("cv").or_default().extend(evaluate_baseline(&set, cv::predict));
+            by_method
+                .entry("idm")
+                .or_default()
+                .extend(evaluate_baseline(&set, |scene, steps| idm::predict(scene, &calibration.posterior_mean, steps)));
+            for (method, model) in &models {
+                by_method.entry(method).or_default().extend(evaluate_model(model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?);
+            }
+        }
+        if moved_m.is_empty() {
+            tracing::warn!(site = %id, horizon_s, "no scenarios");
+            continue;
+        }
+        for (method, results) in &by_method {
+            rows.extend(generalization::rows(id, group, method, horizon_s, &moved_m, results));
+        }
+    }
+    Ok(rows)
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    Ok(crate::data::store::write_atomically(path, |f| std::io::Write::write_all(f, bytes).map_err(|e| e.to_string()))?)
 }
 
 /// Scores the checkpoints the service routes among — pooled at every site, each leave-one-out
@@ -201,14 +415,18 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
     if n == 0 { f64::NAN } else { s / n as f64 }
 }
 
-/// Evaluates every method (and the sweep, at the sweep site) at every horizon of one site.
+/// Evaluates every method (and the sweep, at the sweep site) at every horizon of one site
+/// (recorded in `dir`), handing each method's scenario results to `cell` too.
+#[allow(clippy::too_many_arguments)]
 fn evaluate_site(
     cfg: &ExperimentConfig,
     site: &SiteData,
+    dir: &Path,
     calibration: &Calibration,
     checkpoints: &Path,
     results: &BTreeMap<String, RunResult>,
     report: &mut Report,
+    cell: &mut dyn FnMut(&str, f64, &ScenarioSet<'_>, &[ScenarioResult]),
 ) -> anyhow::Result<()> {
     let id = &site.site_id;
     let mut sweep_runs: Vec<&RunResult> =
@@ -219,13 +437,15 @@ fn evaluate_site(
         }
     }
     for &h in &cfg.horizons_steps {
-        let set = ScenarioSet::draw(site, Split::Test, h, cfg.scenarios_per_site, cfg.seed);
+        let set = scenario_set(site, Some(dir), Split::Test, h, cfg.scenarios_per_site, cfg.seed)?;
         let horizon_s = h as f64 * crate::data::DT_S;
         let seed = crate::eval::rollout_seed(cfg.seed, id, h);
         let baselines: [(&str, Box<dyn Fn(&crate::baselines::Scene, usize) -> Vec<crate::harmonize::Pose>>); 2] =
             [("cv", Box::new(cv::predict)), ("idm", Box::new(|scene, steps| idm::predict(scene, &calibration.posterior_mean, steps)))];
         for (method, predict) in &baselines {
-            let metrics = summarize(&evaluate_baseline(&set, predict), None, seed);
+            let scenario_results = evaluate_baseline(&set, predict);
+            cell(method, horizon_s, &set, &scenario_results);
+            let metrics = summarize(&scenario_results, None, seed);
             report.main.push(MainRow {
                 site: id.clone(),
                 method: method.to_string(),
@@ -242,6 +462,7 @@ fn evaluate_site(
             }
             let (model, _, _) = load_checkpoint(&checkpoints.join(&run), DType::F32, &Device::Cpu)?;
             let scenario_results = evaluate_model(&model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?;
+            cell(method, horizon_s, &set, &scenario_results);
             let cov = if h == cfg.horizons_steps[0] { Some(coverage(&model, &set.windows, COVERAGE_DRAWS, seed)?) } else { None };
             let metrics = summarize(&scenario_results, cov, seed);
             report.main.push(MainRow {

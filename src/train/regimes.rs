@@ -172,10 +172,22 @@ pub fn sweep_shares(sites: &[String], target: &str, target_share: f64) -> BTreeM
         .collect()
 }
 
+/// Sites beyond the protocol's own that join it: randomized intersections whose training
+/// windows Pooled also learns from, and held-out ones that no pre-training run sees, each
+/// fine-tuned from Pooled on its fine-tune windows (for them Pooled is the zero-shot model).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ExtraSites {
+    /// Sites whose training windows join Pooled's (and its validation).
+    pub pooled_only: Vec<String>,
+    /// Sites no pre-training run sees.
+    pub held_out: Vec<String>,
+}
+
 /// The whole protocol over `sites`, in an order where every run's initialisation precedes it:
-/// Local per site, Pooled, Zero-Shot per site, Fine-Tuned and Scratch per site, then the sweep
-/// mixtures (the 100 % mixture is Local at the sweep site and is not repeated).
-pub fn protocol(sites: &[String], budget: &Budget) -> anyhow::Result<Vec<RunSpec>> {
+/// Local per site, Pooled (over `sites` and `extra.pooled_only`), Zero-Shot per site,
+/// Fine-Tuned and Scratch per site, then the sweep mixtures (the 100 % mixture is Local at the
+/// sweep site and is not repeated), then a Fine-Tuned run from Pooled per held-out site.
+pub fn protocol(sites: &[String], extra: &ExtraSites, budget: &Budget) -> anyhow::Result<Vec<RunSpec>> {
     let w = budget.windows_per_site;
     let only = |site: &str, n: usize| BTreeMap::from([(site.to_string(), n)]);
     let mut runs = Vec::new();
@@ -190,12 +202,13 @@ pub fn protocol(sites: &[String], budget: &Budget) -> anyhow::Result<Vec<RunSpec
             train: budget.pretrain.clone(),
         });
     }
+    let pooled_sites: Vec<String> = sites.iter().chain(&extra.pooled_only).cloned().collect();
     runs.push(RunSpec {
         name: "pooled".into(),
         regime: Regime::Pooled,
         target_site: None,
-        train_counts: sites.iter().map(|s| (s.clone(), w)).collect(),
-        validation_sites: sites.to_vec(),
+        train_counts: pooled_sites.iter().map(|s| (s.clone(), w)).collect(),
+        validation_sites: pooled_sites,
         init_from: None,
         train: budget.pretrain.clone(),
     });
@@ -242,6 +255,17 @@ pub fn protocol(sites: &[String], budget: &Budget) -> anyhow::Result<Vec<RunSpec
                 train: budget.pretrain.clone(),
             });
         }
+    }
+    for s in &extra.held_out {
+        runs.push(RunSpec {
+            name: format!("fine_tuned-{s}"),
+            regime: Regime::FineTuned,
+            target_site: Some(s.clone()),
+            train_counts: only(s, budget.fine_tune_windows),
+            validation_sites: vec![s.clone()],
+            init_from: Some("pooled".into()),
+            train: budget.fine_tune.clone(),
+        });
     }
     Ok(runs)
 }

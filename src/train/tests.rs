@@ -3,7 +3,7 @@
 use candle_core::{DType, Device};
 
 use super::dataset::{SiteData, TokenWindow, draw_tokenized};
-use super::regimes::{Budget, Regime, protocol, sweep_shares};
+use super::regimes::{Budget, ExtraSites, Regime, protocol, sweep_shares};
 use super::{RolloutValidation, Selection, TrainConfig, fit, fit_selecting};
 use crate::data::partition::Split;
 use crate::data::windows::TRAIN_FUTURE_STEPS;
@@ -24,7 +24,7 @@ fn schedule_warms_up_linearly_then_decays_as_inverse_square_root() {
 fn protocol_has_every_regime_with_nested_disjoint_roles() {
     let sites: Vec<String> = ["s10", "s22", "s7", "s8", "s9"].iter().map(|s| s.to_string()).collect();
     let budget = Budget::cpu();
-    let runs = protocol(&sites, &budget).unwrap();
+    let runs = protocol(&sites, &Default::default(), &budget).unwrap();
     let count = |r: Regime| runs.iter().filter(|x| x.regime == r).count();
     assert_eq!((count(Regime::Local), count(Regime::Pooled), count(Regime::ZeroShot)), (5, 1, 5));
     assert_eq!((count(Regime::FineTuned), count(Regime::Scratch), count(Regime::Mixture)), (5, 5, 4));
@@ -43,6 +43,21 @@ fn protocol_has_every_regime_with_nested_disjoint_roles() {
     }
     let shares = sweep_shares(&sites, "s7", 0.8);
     assert!((shares["s7"] - 0.8).abs() < 1e-12 && (shares["s9"] - 0.05).abs() < 1e-12);
+}
+
+#[test]
+fn held_out_sites_are_seen_by_no_pretraining_run_and_fine_tune_from_pooled() {
+    let sites: Vec<String> = ["s7", "s8"].iter().map(|s| s.to_string()).collect();
+    let extra = ExtraSites { pooled_only: vec!["r1-001".into()], held_out: vec!["r1-002".into()] };
+    let budget = Budget::cpu();
+    let runs = protocol(&sites, &extra, &budget).unwrap();
+    let pooled = runs.iter().find(|r| r.regime == Regime::Pooled).unwrap();
+    assert_eq!(pooled.train_counts.keys().collect::<Vec<_>>(), ["r1-001", "s7", "s8"]);
+    assert!(runs.iter().filter(|r| r.regime != Regime::FineTuned).all(|r| !r.train_counts.contains_key("r1-002")));
+    assert!(runs.iter().filter(|r| r.regime != Regime::Pooled).all(|r| !r.train_counts.contains_key("r1-001")));
+    let tuned = runs.iter().find(|r| r.name == "fine_tuned-r1-002").unwrap();
+    assert_eq!((tuned.init_from.as_deref(), tuned.train_counts["r1-002"]), (Some("pooled"), budget.fine_tune_windows));
+    assert_eq!(tuned.validation_sites, ["r1-002"]);
 }
 
 fn fixture_site() -> SiteData {
