@@ -190,8 +190,9 @@ fn observe(class: AgentClass, piece: &[TruthSample], params: &SensingParams, rng
 }
 
 /// Heading and speed from positions at or before each sample ([`crate::data::kinematics`]: the
-/// backward chord over 0.5 s, spanning missed detections shorter than that); the heading is
-/// kept through stops, and a track that starts standing has none until it moves.
+/// backward chord over 0.5 s, spanning missed detections shorter than that; the heading by
+/// [`kinematics::heading_rad`], kept through stops). The first sample, and the first after a
+/// missed-detection gap longer than the chord, have neither.
 fn derive_kinematics(class: AgentClass, observed: &[(f64, [f64; 2])], reports_speed: bool) -> Vec<Sample> {
     let min_chord_m = kinematics::min_heading_chord_m(class);
     let mut heading: Option<f64> = None;
@@ -199,9 +200,7 @@ fn derive_kinematics(class: AgentClass, observed: &[(f64, [f64; 2])], reports_sp
         .map(|i| {
             let (t, p) = observed[i];
             let chord = kinematics::chord_of_last(&observed[..=i]);
-            if let Some(h) = chord.and_then(|c| c.heading_rad(min_chord_m)) {
-                heading = Some(h);
-            }
+            heading = kinematics::heading_rad(chord, heading, min_chord_m);
             let speed = chord.map(|c| c.speed_mps()).filter(|_| reports_speed);
             Sample { t_s: t, x_m: p[0], y_m: p[1], heading_rad: heading, speed_mps: speed }
         })
@@ -250,9 +249,11 @@ mod tests {
         for s in (0..t.len()).filter(|&i| full_chord(i)).map(|i| &t[i]) {
             let back = [s.x_m - 3000.0, s.y_m + 2000.0];
             assert!(back[0].hypot(back[1]) < 52.0);
+            // 5 m of chord against 0.29 m of noise per axis over 0.5 s: σ ≈ 0.06 rad and
+            // 0.6 m/s; the bounds are about 3.4 σ.
             let h = s.heading_rad.unwrap();
-            assert!((h - 1.0).abs() < 0.1, "{h}");
-            assert!((s.speed_mps.unwrap() - 10.0).abs() < 1.5);
+            assert!((h - 1.0).abs() < 0.2, "{h}");
+            assert!((s.speed_mps.unwrap() - 10.0).abs() < 2.0);
         }
         // the first and last in-view samples are kept
         assert!((t[0].t_s - 5.0).abs() < 1e-9);

@@ -4,7 +4,8 @@
 //! The estimate at a position is its **backward chord**: the straight line from the earliest
 //! position at most [`CHORD_S`] (0.5 s) older to it. Speed is the chord's length over the time
 //! it spans; heading is its direction once it is at least [`min_heading_chord_m`] long (1 m for
-//! vehicles, 0.5 m for pedestrians), and the previous heading is kept through stops. The
+//! vehicles, 0.5 m for pedestrians), and the previous heading is kept through stops (at a run's
+//! start, before it has moved that far, the short chord's direction is all there is). The
 //! estimate lags the true speed by half the chord (0.25 s: under 3 m/s² braking it reads
 //! 0.75 m/s fast). A single 0.1-s step would turn 0.25 m of position noise into ±3.5 m/s of
 //! speed noise; over 0.5 s it is ±0.7 m/s.
@@ -68,6 +69,17 @@ impl Chord {
     }
 }
 
+/// The heading at a position whose backward chord is `chord`, where the previous position's
+/// heading was `previous` (`None` at a run's start): the chord's direction when it is at least
+/// `min_length_m` long, else `previous`, kept through stops. Where nothing precedes it (a road
+/// user that has not yet moved that far since its run began), the direction of whatever chord
+/// there is: mostly noise for a standing one, but the best its positions give, so that a
+/// standing road user still has a frame. `None` without a chord (a run's first position).
+pub fn heading_rad(chord: Option<Chord>, previous: Option<f64>, min_length_m: f64) -> Option<f64> {
+    let chord = chord?;
+    chord.heading_rad(min_length_m).or(previous).or_else(|| chord.heading_rad(0.0))
+}
+
 /// The backward chord of the last of `points` (time s, position m, increasing in time): from
 /// the earliest point at most [`CHORD_S`] older. `None` when no earlier point lies that close
 /// (a single point, or the first after a gap longer than the chord: the estimate starts over);
@@ -120,6 +132,18 @@ mod tests {
         assert!((c.speed_mps() - lagged).abs() < 1e-9, "{} vs {lagged}", c.speed_mps());
         assert!((c.speed_mps() - (10.0 - 3.0 * 2.0) - 0.75).abs() < 1e-9);
         assert_eq!(chord_of_last(&points[..1]), None);
+    }
+
+    #[test]
+    fn a_heading_is_kept_through_stops_and_taken_from_a_short_chord_only_at_a_run_s_start() {
+        let east = Chord::between((0.0, [0.0, 0.0]), (0.5, [5.0, 0.0]));
+        let creep_north = Chord::between((0.0, [0.0, 0.0]), (0.5, [0.0, 0.2]));
+        assert_eq!(heading_rad(east, Some(1.0), 1.0), Some(0.0));
+        assert_eq!(heading_rad(creep_north, Some(0.3), 1.0), Some(0.3), "kept through a stop");
+        let start = heading_rad(creep_north, None, 1.0).unwrap();
+        assert!((start - std::f64::consts::FRAC_PI_2).abs() < 1e-12, "the short chord at a run's start");
+        assert_eq!(heading_rad(None, Some(0.3), 1.0), None, "a run's first position has no past");
+        assert_eq!(heading_rad(Chord::between((0.0, [1.0, 1.0]), (0.1, [1.0, 1.0])), None, 1.0), None);
     }
 
     #[test]

@@ -478,10 +478,10 @@ fn write_agent_descriptor(out: &mut [f32; AGENT_FEATURES], class: AgentClass, k:
 
 /// Heading, speed and yaw rate per sample: the source's values where given, otherwise derived
 /// by the one causal rule ([`crate::data::kinematics`]: the backward chord over 0.5 s within the
-/// same gap-free run; a derived heading is kept through stops). A track's first sample, or the
-/// first after a gap, has no past position: what the source did not give there is invalid (its
-/// `*_valid` flag is false), not guessed from the next sample, so nothing the model sees at a
-/// step depends on positions after it.
+/// same gap-free run, its heading by [`kinematics::heading_rad`]). A track's first sample, or
+/// the first after a gap, has no past position: what the source did not give there is invalid
+/// (its `*_valid` flag is false), not guessed from the next sample, so nothing the model sees at
+/// a step depends on positions after it.
 fn track_kinematics(track: &crate::data::Track) -> Vec<Kinematics> {
     let samples = &track.samples;
     let adjacent = |i: usize, j: usize| samples[j].step() - samples[i].step() == 1;
@@ -490,12 +490,7 @@ fn track_kinematics(track: &crate::data::Track) -> Vec<Kinematics> {
     let mut out: Vec<Kinematics> = Vec::with_capacity(samples.len());
     for (i, s) in samples.iter().enumerate() {
         let chord = kinematics::sample_chord(samples, i);
-        if chord.is_none() {
-            derived_heading = None;
-        }
-        if let Some(h) = chord.and_then(|c| c.heading_rad(min_chord_m)) {
-            derived_heading = Some(h);
-        }
+        derived_heading = kinematics::heading_rad(chord, derived_heading, min_chord_m);
         let heading = s.heading_rad.or(derived_heading);
         let speed = s.speed_mps.or(chord.map(|c| c.speed_mps()));
         let h = heading.unwrap_or(0.0);
