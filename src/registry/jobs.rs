@@ -226,6 +226,29 @@ impl JobStore {
         row.as_ref().map(job_from_row).transpose()
     }
 
+    /// The newest `limit` jobs, newest first: of site `site` only (its id as the parameters'
+    /// `site_id`), and in state `state` only, when given.
+    pub async fn list(&self, site: Option<&str>, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, RegistryError> {
+        // The parameters are stored as compact JSON; an exact substring search finds the site's
+        // (site ids need no escaping), and the parsed parameters confirm it.
+        let contains = match self.registry.backend() {
+            Backend::Sqlite => "instr(params_json, $1) > 0",
+            Backend::Postgres => "strpos(params_json, $1) > 0",
+        };
+        let sql = format!(
+            "SELECT * FROM jobs WHERE ($1 = '' OR {contains}) AND ($2 = '' OR state = $2) ORDER BY created_unix_s DESC, id DESC LIMIT $3"
+        );
+        let needle = site.map(|s| format!("\"site_id\":{}", serde_json::Value::from(s))).unwrap_or_default();
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&needle)
+            .bind(state.map(JobState::as_str).unwrap_or(""))
+            .bind(limit as i64)
+            .fetch_all(self.registry.pool())
+            .await?;
+        let jobs = rows.iter().map(job_from_row).collect::<Result<Vec<_>, _>>()?;
+        Ok(jobs.into_iter().filter(|j| site.is_none_or(|s| j.params.get("site_id").and_then(|v| v.as_str()) == Some(s))).collect())
+    }
+
     /// Jobs per state (for the metrics).
     pub async fn counts(&self) -> Result<HashMap<JobState, i64>, RegistryError> {
         let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(self.registry.pool()).await?;

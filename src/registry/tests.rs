@@ -236,3 +236,26 @@ fn a_site_keeps_its_origin_across_reopening_and_re_induction() {
         assert_eq!(reg.site("geo").await.unwrap().unwrap().origin, Some(origin));
     });
 }
+
+#[test]
+fn jobs_list_newest_first_filtered_by_site_and_state() {
+    let data = tempfile::tempdir().unwrap();
+    runtime().block_on(async {
+        let store = jobs::JobStore::new(Registry::open(data.path()).await.unwrap());
+        // `a_b` would match `a.b` and `aXb` under a LIKE pattern: the filter is exact.
+        let mut ids = Vec::new();
+        for site in ["a_b", "aXb", "a_b", "c"] {
+            ids.push(store.create(JobKind::Reroute, &serde_json::json!({"site_id": site})).await.unwrap().id);
+            // Ids order by their millisecond.
+            tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+        }
+        let all = store.list(None, None, 10).await.unwrap();
+        assert_eq!(all.iter().map(|j| j.id.clone()).collect::<Vec<_>>(), ids.iter().rev().cloned().collect::<Vec<_>>());
+        let of_site = store.list(Some("a_b"), None, 10).await.unwrap();
+        assert_eq!(of_site.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(), [ids[2].as_str(), ids[0].as_str()]);
+        assert_eq!(store.list(Some("a_b"), None, 1).await.unwrap().len(), 1);
+        assert!(store.list(Some("a"), None, 10).await.unwrap().is_empty());
+        assert_eq!(store.list(None, Some(JobState::Queued), 10).await.unwrap().len(), 4);
+        assert!(store.list(None, Some(JobState::Running), 10).await.unwrap().is_empty());
+    });
+}
