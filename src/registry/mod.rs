@@ -258,6 +258,9 @@ pub struct SiteRecord {
     pub idm: Option<SiteIdm>,
     /// The WGS84 origin of the site frame (east-north metres at it), when georeferenced.
     pub origin: Option<GeoOrigin>,
+    /// Whether the site holds a recording (registered from tracks, or a map site given its
+    /// tracks): what replay (`GET /v1/sites/{id}/recording`), evaluation and fine-tuning need.
+    pub has_recording: bool,
     /// Object-store key of the stored recording.
     #[serde(skip)]
     pub recording_path: Option<String>,
@@ -850,7 +853,9 @@ fn site_from_row(row: &AnyRow) -> Result<SiteRecord, RegistryError> {
         (Some(lat_deg), Some(lon_deg)) => Some(GeoOrigin { lat_deg, lon_deg }),
         _ => None,
     };
+    let recording_path: Option<String> = row.get("recording_path");
     Ok(SiteRecord {
+        has_recording: recording_path.is_some(),
         idm,
         origin,
         status: SiteStatus::parse(row.get("status"))?,
@@ -859,7 +864,7 @@ fn site_from_row(row: &AnyRow) -> Result<SiteRecord, RegistryError> {
         error: row.get("error"),
         created_unix_s: row.get("created_unix_s"),
         updated_unix_s: row.get("updated_unix_s"),
-        recording_path: row.get("recording_path"),
+        recording_path,
         id,
     })
 }
