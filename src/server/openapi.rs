@@ -97,9 +97,9 @@ impl Modify for DescribedResponses {
     info(title = "PhaseShift", description = "Trajectory prediction at signalized intersections: sites, predictions, checkpoints, per-site routing, jobs; the Open Inference Protocol v2 under /v2."),
     paths(
         routes::health, routes::ready, routes::metrics_text,
-        routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing,
+        routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing, routes::get_recording,
         routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
-        routes::submit_job, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
+        routes::submit_job, routes::list_jobs, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),

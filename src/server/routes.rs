@@ -3,7 +3,8 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::{Path, Request, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -18,13 +19,13 @@ use super::geojson;
 use super::{AppState, Health};
 use crate::data::hints::HintWarning;
 use crate::data::repair::{self, IngestReport, RepairConfig};
-use crate::data::{ImportError, Recording};
+use crate::data::{CanonicalSignal, ImportError, Recording, Track};
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
 use crate::harmonize::HarmonizeConfig;
 use crate::harmonize::map::SceneMap;
 use crate::predict::{self, PredictRequest, TargetOutput};
-use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, Objective, Regime, SiteRecord, SiteStatus};
+use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord, SiteStatus};
 
 /// Body limits per route.
 pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
@@ -50,10 +51,11 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/v1/sites/{id}", get(get_site))
         .route("/v1/sites/{id}/tracks", post(add_site_tracks).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
         .route("/v1/sites/{id}/routing", get(get_routing))
+        .route("/v1/sites/{id}/recording", get(get_recording))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
         .route("/v1/checkpoints", get(list_checkpoints))
         .route("/v1/checkpoints/{id}", get(get_checkpoint))
-        .route("/v1/jobs", post(submit_job).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
+        .route("/v1/jobs", post(submit_job).get(list_jobs).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job_deprecated))
         .route("/v1/jobs/{id}/cancel", post(cancel_job))
 }
@@ -446,6 +448,165 @@ pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<
     }))
 }
 
+/// Longest window `GET /v1/sites/{id}/recording` answers, seconds (a minute of 50 agents at
+/// 10 Hz is about 2 MB of JSON).
+pub const MAX_RECORDING_WINDOW_S: f64 = 60.0;
+
+/// Largest time a recording window is asked for, seconds (as a recording's sample times).
+const MAX_RECORDING_TIME_S: f64 = 1.0e6;
+
+/// A query string's parameters by name, strictly: a malformed query is 400, an unknown
+/// parameter 422 naming it.
+fn query_params(
+    query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
+    known: &[&str],
+) -> AppResult<std::collections::BTreeMap<String, String>> {
+    let Query(params) = query.map_err(|e| ApiError {
+        field: Some("query".into()),
+        ..ApiError::new(StatusCode::BAD_REQUEST, "malformed_query", e.body_text())
+    })?;
+    match params.keys().find(|k| !known.contains(&k.as_str())) {
+        Some(k) => Err(ApiError::invalid(k.clone(), format!("unknown query parameter (known: {})", known.join(", ")))),
+        None => Ok(params),
+    }
+}
+
+/// Query parameter `name` as a finite number, if present (422 naming it otherwise).
+fn query_f64(params: &std::collections::BTreeMap<String, String>, name: &str) -> AppResult<Option<f64>> {
+    params
+        .get(name)
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.abs() <= MAX_RECORDING_TIME_S)
+                .ok_or_else(|| ApiError::invalid(name, format!("must be a number of seconds within ±{MAX_RECORDING_TIME_S} (got {v:?})")))
+        })
+        .transpose()
+}
+
+/// A window of a site's recording.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RecordingWindow {
+    /// The site.
+    pub site_id: String,
+    /// The window's start, seconds on the recording's clock.
+    pub from_s: f64,
+    /// The window's end (inclusive).
+    pub to_s: f64,
+    /// The whole recording's first sample time.
+    pub start_s: f64,
+    /// The whole recording's last sample time.
+    pub end_s: f64,
+    /// The longest window answered, seconds.
+    pub max_window_s: f64,
+    /// Every track with a sample in the window, its samples cut to the window.
+    pub tracks: Vec<Track>,
+    /// Every signal group's changes in the window, led by the change in force at `from_s`.
+    pub signals: Vec<SignalWindow>,
+}
+
+/// One signal group's changes in a recording window.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SignalWindow {
+    /// The controller's label for the group.
+    pub group_id: String,
+    /// The changes, in increasing time; the first may precede the window (the state in force at
+    /// its start).
+    pub changes: Vec<SignalStateChange>,
+}
+
+/// A signal change with its canonical state.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SignalStateChange {
+    /// Time of the change, seconds on the recording's clock.
+    pub t_s: f64,
+    /// The controller's own label.
+    pub raw_state: String,
+    /// The site's canonical reading of it: `red`, `yellow`, `protected_green`,
+    /// `permissive_green` or `unknown`.
+    #[schema(value_type = String)]
+    pub state: CanonicalSignal,
+}
+
+/// Cuts `recording` to `[from_s, to_s]`: tracks with a sample inside, and each signal group's
+/// changes inside, led by the one in force at `from_s`.
+fn recording_window(recording: Recording, from_s: f64, to_s: f64) -> RecordingWindow {
+    let (start_s, end_s) = recording.time_span_s().unwrap_or((0.0, 0.0));
+    let inside = |t: f64| t >= from_s && t <= to_s;
+    let tracks = recording
+        .tracks
+        .into_iter()
+        .filter_map(|t| {
+            let samples: Vec<_> = t.samples.into_iter().filter(|s| inside(s.t_s)).collect();
+            (!samples.is_empty()).then_some(Track { samples, ..t })
+        })
+        .collect();
+    let mapping = &recording.signal_mapping;
+    let signals = recording
+        .signals
+        .iter()
+        .map(|log| {
+            let first = log.changes.partition_point(|c| c.t_s <= from_s).saturating_sub(1);
+            let changes = log.changes[first..]
+                .iter()
+                .take_while(|c| c.t_s <= to_s)
+                .map(|c| SignalStateChange {
+                    t_s: c.t_s,
+                    raw_state: c.raw_state.clone(),
+                    state: mapping.canonical(&log.group_id, &c.raw_state),
+                })
+                .collect();
+            SignalWindow { group_id: log.group_id.clone(), changes }
+        })
+        .collect();
+    RecordingWindow { site_id: recording.site_id, from_s, to_s, start_s, end_s, max_window_s: MAX_RECORDING_WINDOW_S, tracks, signals }
+}
+
+/// A window of the recording a site was registered with (or given as a map site's tracks), for
+/// replay: tracks cut to `[from_s, to_s]` and the signal states over it. `from_s` defaults to
+/// the recording's start, `to_s` to `from_s` + 60 s; a window longer than 60 s is refused, so
+/// page through a long recording. A site without a recording (a geometry or map alone) is 409.
+#[utoipa::path(get, path = "/v1/sites/{id}/recording", tag = "sites",
+    params(("id" = String, Path, description = "Site id"),
+        ("from_s" = Option<f64>, Query, description = "Window start, seconds on the recording's clock (default: its first sample)", minimum = -1000000.0, maximum = 1000000.0),
+        ("to_s" = Option<f64>, Query, description = "Window end, inclusive: at least `from_s`, at most `from_s` + 60 (default)", minimum = -1000000.0, maximum = 1000000.0)),
+    responses((status = 200, body = RecordingWindow), (status = 400, body = ErrorBody, description = "a malformed query string"),
+        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "the site has no recording (registered from a geometry or a map without tracks)"),
+        (status = 422, body = ErrorBody, description = "`from_s` or `to_s` not a finite number, `to_s` before `from_s`, a window over 60 s, or an unknown parameter"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+pub async fn get_recording(
+    State(state): St,
+    Path(id): Path<String>,
+    query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
+) -> AppResult<Json<RecordingWindow>> {
+    let params = query_params(query, &["from_s", "to_s"])?;
+    let (from, to) = (query_f64(&params, "from_s")?, query_f64(&params, "to_s")?);
+    if let (Some(from), Some(to)) = (from, to) {
+        if to < from {
+            return Err(ApiError::invalid("to_s", format!("must not precede from_s ({from})")));
+        }
+        if to - from > MAX_RECORDING_WINDOW_S {
+            return Err(ApiError::invalid("to_s", format!("the window is over {MAX_RECORDING_WINDOW_S} s: page through the recording")));
+        }
+    }
+    let site = site_or_404(&state, &id, "id").await?;
+    let recording = state.registry.site_recording(&site).await?.ok_or_else(|| ApiError {
+        field: Some("id".into()),
+        ..ApiError::new(StatusCode::CONFLICT, "no_recording", format!("site {id} was registered without tracks ({})", site.source))
+    })?;
+    let start = recording.time_span_s().map_or(0.0, |(a, _)| a);
+    let (from_s, to_s) = match (from, to) {
+        (Some(f), Some(t)) => (f, t),
+        (Some(f), None) => (f, f + MAX_RECORDING_WINDOW_S),
+        (None, Some(t)) => (start.max(t - MAX_RECORDING_WINDOW_S).min(t), t),
+        (None, None) => (start, start + MAX_RECORDING_WINDOW_S),
+    };
+    let window = tokio::task::spawn_blocking(move || recording_window(recording, from_s, to_s)).await.map_err(ApiError::internal)?;
+    crate::util::release_freed_memory();
+    Ok(Json(window))
+}
+
 // ---------------------------------------------------------------------- checkpoints
 
 /// Every checkpoint with its metadata and validation metrics.
@@ -571,6 +732,48 @@ pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody
     }
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
+}
+
+/// Most jobs `GET /v1/jobs` lists.
+pub const MAX_JOBS_LISTED: usize = 200;
+
+/// The newest jobs first (50 unless `limit` says, at most 200), optionally of one site and in
+/// one state: a dashboard's view of running work with its progress.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
+    params(("site" = Option<String>, Query, description = "Only jobs whose parameters name this site", min_length = 1, max_length = 64, pattern = r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}$"),
+        ("state" = Option<JobState>, Query, description = "Only jobs in this state"),
+        ("limit" = Option<u32>, Query, description = "Most jobs listed (default 50)", minimum = 1, maximum = 200)),
+    responses((status = 200, body = Vec<JobRecord>), (status = 400, body = ErrorBody, description = "a malformed query string"),
+        (status = 422, body = ErrorBody, description = "a malformed site id, an unknown state, a limit outside 1–200, or an unknown parameter"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+pub async fn list_jobs(
+    State(state): St,
+    query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
+) -> AppResult<Json<Vec<JobRecord>>> {
+    let params = query_params(query, &["site", "state", "limit"])?;
+    let site = params.get("site").map(String::as_str);
+    if let Some(site) = site {
+        check_site_id(site, "site")?;
+    }
+    let job_state = params
+        .get("state")
+        .map(|s| {
+            serde_json::from_value::<JobState>(serde_json::Value::String(s.clone())).map_err(|_| {
+                let states: Vec<&str> = JobState::ALL.iter().map(|s| s.as_str()).collect();
+                ApiError::invalid("state", format!("must be one of {}", states.join(", ")))
+            })
+        })
+        .transpose()?;
+    let limit = match params.get("limit") {
+        None => 50,
+        Some(v) => v
+            .trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_JOBS_LISTED).contains(n))
+            .ok_or_else(|| ApiError::invalid("limit", format!("must be an integer 1–{MAX_JOBS_LISTED}")))?,
+    };
+    Ok(Json(state.jobs.store().list(site, job_state, limit).await?))
 }
 
 /// A job's state, progress and result.
