@@ -4,7 +4,8 @@
 //! * [`error`]: the `{error: {code, message, field}}` shape and the strict JSON extractor;
 //! * [`auth`]: API keys on every mutating route (401 missing, 403 wrong);
 //! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads;
-//! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core.
+//! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core;
+//! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`.
 
 pub mod auth;
 pub mod batcher;
@@ -14,6 +15,7 @@ pub mod oip;
 pub mod openapi;
 pub mod routes;
 pub mod upload;
+pub mod viewer;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -200,6 +202,7 @@ async fn track_metrics(req: Request, next: Next) -> Response {
 pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
     routes::routes()
         .merge(oip::routes())
+        .merge(viewer::routes())
         .merge(openapi::docs())
         .fallback(routes::not_found)
         .layer(axum::middleware::from_fn(track_metrics))
