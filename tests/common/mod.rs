@@ -1,7 +1,7 @@
 //! Shared by the service tests: the real binary on a random loopback port, a minimal HTTP/1.1
 //! client over `std::net`, and a tiny checkpoint trained on a recording; for the harmonizer's
 //! tests, a scene's tokens as one feature list; for the SUMO tests, the skip switch and
-//! `bench generate`.
+//! `bench generate`; for the browser test, its skip switch.
 
 #![allow(dead_code)]
 
@@ -340,6 +340,27 @@ pub fn skip_sumo() -> bool {
         return true;
     }
     false
+}
+
+/// Debian's Chromium, which the browser test drives.
+pub const CHROMIUM: &str = "/usr/bin/chromium";
+
+/// Whether the browser test must skip because Chromium or Python's Playwright is missing here
+/// (it says which on stderr); with `PHASESHIFT_REQUIRE_BROWSER` set (CI) a missing part fails
+/// the test instead.
+pub fn skip_browser() -> bool {
+    let playwright = Command::new("python3").args(["-c", "import playwright.sync_api"]).output().is_ok_and(|o| o.status.success());
+    let missing: Vec<&str> = [(!Path::new(CHROMIUM).exists()).then_some(CHROMIUM), (!playwright).then_some("python3 -m playwright")]
+        .into_iter()
+        .flatten()
+        .collect();
+    if missing.is_empty() {
+        return false;
+    }
+    let why = format!("{} missing (apt-get install chromium; pip install playwright)", missing.join(" and "));
+    assert!(std::env::var_os("PHASESHIFT_REQUIRE_BROWSER").is_none(), "PHASESHIFT_REQUIRE_BROWSER is set but {why}");
+    eprintln!("skipping the browser test: {why}");
+    true
 }
 
 /// Runs `phaseshift bench generate --out OUT SELECTION --minutes M --seed S`, where `selection`
