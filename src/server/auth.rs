@@ -1,11 +1,12 @@
 //! API keys for mutating routes: `Authorization: Bearer <key>` or `X-API-Key: <key>`. A request
-//! without a key is 401, one with a key that is not configured 403.
+//! without a key is 401, one with a key that is not configured 403. gRPC calls present the same
+//! keys in their metadata ([`check`]).
 
 use std::sync::Arc;
 
 use axum::extract::FromRequestParts;
 use axum::http::request::Parts;
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderMap, StatusCode, header};
 
 use super::AppState;
 use super::error::ApiError;
@@ -24,30 +25,36 @@ fn same(a: &[u8], b: &[u8]) -> bool {
 }
 
 /// The key a request presents, if any.
-fn presented(parts: &Parts) -> Option<&str> {
-    if let Some(v) = parts.headers.get("x-api-key").and_then(|v| v.to_str().ok()) {
+fn presented(headers: &HeaderMap) -> Option<&str> {
+    if let Some(v) = headers.get("x-api-key").and_then(|v| v.to_str().ok()) {
         return Some(v.trim());
     }
-    let auth = parts.headers.get(header::AUTHORIZATION)?.to_str().ok()?;
+    let auth = headers.get(header::AUTHORIZATION)?.to_str().ok()?;
     let (scheme, key) = auth.split_once(' ')?;
     scheme.eq_ignore_ascii_case("bearer").then(|| key.trim())
+}
+
+/// Whether `headers` (HTTP headers or gRPC metadata) present one of `keys`: 401 naming
+/// `authorization` without a key, 403 with one that is not accepted.
+pub fn check(headers: &HeaderMap, keys: &[String]) -> Result<ApiKey, ApiError> {
+    match presented(headers).filter(|k| !k.is_empty()) {
+        None => Err(ApiError {
+            field: Some("authorization".into()),
+            ..ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "this route needs an API key (Authorization: Bearer <key>)")
+        }),
+        Some(key) if keys.iter().any(|k| same(k.as_bytes(), key.as_bytes())) => Ok(ApiKey),
+        Some(_) => Err(ApiError {
+            field: Some("authorization".into()),
+            ..ApiError::new(StatusCode::FORBIDDEN, "forbidden", "the API key is not accepted")
+        }),
+    }
 }
 
 impl FromRequestParts<Arc<AppState>> for ApiKey {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &Arc<AppState>) -> Result<Self, ApiError> {
-        match presented(parts).filter(|k| !k.is_empty()) {
-            None => Err(ApiError {
-                field: Some("authorization".into()),
-                ..ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "this route needs an API key (Authorization: Bearer <key>)")
-            }),
-            Some(key) if state.api_keys.iter().any(|k| same(k.as_bytes(), key.as_bytes())) => Ok(ApiKey),
-            Some(_) => Err(ApiError {
-                field: Some("authorization".into()),
-                ..ApiError::new(StatusCode::FORBIDDEN, "forbidden", "the API key is not accepted")
-            }),
-        }
+        check(&parts.headers, &state.api_keys)
     }
 }
 

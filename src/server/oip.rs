@@ -318,13 +318,14 @@ async fn resolve(state: &AppState, name: &str, version: Option<&str>) -> OipResu
     Ok(Model::Checkpoint(checkpoint))
 }
 
-async fn metadata(state: &AppState, name: String, version: Option<String>) -> OipResult<Json<ModelMetadata>> {
+/// A model's metadata (REST and gRPC): its versions and the shared signature.
+pub(super) async fn metadata(state: &AppState, name: String, version: Option<String>) -> OipResult<ModelMetadata> {
     let versions = match resolve(state, &name, version.as_deref()).await? {
         Model::Site(..) => state.registry.checkpoints().await.map_err(ApiError::from)?.into_iter().map(|c| c.id).collect(),
         Model::Checkpoint(_) => vec![CHECKPOINT_VERSION.to_string()],
     };
     let (inputs, outputs) = signature();
-    Ok(Json(ModelMetadata { name, versions, platform: "phaseshift", inputs, outputs }))
+    Ok(ModelMetadata { name, versions, platform: "phaseshift", inputs, outputs })
 }
 
 /// A model's metadata: its versions and tensor signature.
@@ -332,7 +333,7 @@ async fn metadata(state: &AppState, name: String, version: Option<String>) -> Oi
     params(("name" = String, Path, description = "A checkpoint id, or `site-{id}` for a site's routed model")),
     responses((status = 200, body = ModelMetadata), (status = 404, body = OipErrorBody), (status = 503, body = OipErrorBody)))]
 pub async fn model_metadata(State(state): St, Path(name): Path<String>) -> OipResult<Json<ModelMetadata>> {
-    metadata(&state, name, None).await
+    metadata(&state, name, None).await.map(Json)
 }
 
 /// A model version's metadata.
@@ -341,11 +342,12 @@ pub async fn model_metadata(State(state): St, Path(name): Path<String>) -> OipRe
         ("version" = String, Path, description = "`1` for a checkpoint; a checkpoint id for a site model")),
     responses((status = 200, body = ModelMetadata), (status = 404, body = OipErrorBody), (status = 503, body = OipErrorBody)))]
 pub async fn model_version_metadata(State(state): St, Path((name, version)): Path<(String, String)>) -> OipResult<Json<ModelMetadata>> {
-    metadata(&state, name, Some(version)).await
+    metadata(&state, name, Some(version)).await.map(Json)
 }
 
-async fn readiness_of(state: &AppState, name: String, version: Option<String>) -> OipResult<Response> {
-    let (site_ready, checkpoint) = match resolve(state, &name, version.as_deref()).await? {
+/// Whether a model can serve now (REST and gRPC): 404 when it is unknown.
+pub(super) async fn model_is_ready(state: &AppState, name: &str, version: Option<&str>) -> OipResult<bool> {
+    let (site_ready, checkpoint) = match resolve(state, name, version).await? {
         Model::Site(site, pinned) => (site.status == SiteStatus::Ready, pinned),
         Model::Checkpoint(c) => (true, Some(c)),
     };
@@ -354,6 +356,11 @@ async fn readiness_of(state: &AppState, name: String, version: Option<String>) -
             Some(c) => c.regime == Regime::Physics || routes::loaded(state, &c).await.is_ok(),
             None => true,
         };
+    Ok(ready)
+}
+
+async fn readiness_of(state: &AppState, name: String, version: Option<String>) -> OipResult<Response> {
+    let ready = model_is_ready(state, &name, version.as_deref()).await?;
     let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     Ok((status, Json(ModelReady { name, ready })).into_response())
 }
@@ -532,6 +539,31 @@ async fn run_infer(state: &Arc<AppState>, name: String, version: Option<String>,
     // The model first: an unknown one is 404 whatever the body.
     let model = resolve(state, &name, version.as_deref()).await?;
     let JsonBody(body) = <JsonBody<InferenceRequest> as axum::extract::FromRequest<Arc<AppState>>>::from_request(req, state).await?;
+    infer_resolved(state, model, name, version, body, deadline).await.map(Json)
+}
+
+/// Runs an infer request decoded from another protocol (gRPC's `ModelInfer`) on model `name`.
+pub(super) async fn infer_request(
+    state: &AppState,
+    name: String,
+    version: Option<String>,
+    body: InferenceRequest,
+) -> OipResult<InferenceResponse> {
+    let deadline = Instant::now() + state.predict_deadline;
+    let model = resolve(state, &name, version.as_deref()).await?;
+    infer_resolved(state, model, name, version, body, deadline).await
+}
+
+/// Runs `body` on the resolved `model` before `deadline`: decodes the tensors, predicts on the
+/// shared core, encodes the samples.
+async fn infer_resolved(
+    state: &AppState,
+    model: Model,
+    name: String,
+    version: Option<String>,
+    body: InferenceRequest,
+    deadline: Instant,
+) -> OipResult<InferenceResponse> {
     let (site_id, serving) = match model {
         Model::Site(site, pinned) => {
             if let Some(given) = body.parameters.site_id.as_deref().filter(|s| *s != site.id) {
@@ -560,7 +592,7 @@ async fn run_infer(state: &Arc<AppState>, name: String, version: Option<String>,
     let outputs = encode(&answer, &wanted);
     let warnings = (!answer.warnings.is_empty())
         .then(|| answer.warnings.iter().map(|w| format!("{}: {}", w.track_id, w.message)).collect::<Vec<_>>().join("; "));
-    Ok(Json(InferenceResponse {
+    Ok(InferenceResponse {
         model_name: name,
         model_version: version,
         id: body.id,
@@ -574,7 +606,7 @@ async fn run_infer(state: &Arc<AppState>, name: String, version: Option<String>,
             warnings,
         },
         outputs,
-    }))
+    })
 }
 
 /// The outputs to return, in the protocol's order of the request (all by default).

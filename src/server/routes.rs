@@ -214,6 +214,12 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
     }
     let req = req.map(|body| axum::body::Body::new(http_body_util::Limited::new(body, SITES_BODY_LIMIT)));
     let JsonBody(body) = JsonBody::<RegisterSite>::from_request_checked(req, &state).await?;
+    register_json(&state, body).await
+}
+
+/// Registers a site from `POST /v1/sites`'s JSON body (also the gRPC `RegisterSite`): 201 with
+/// a geometry, 202 with a recording and its induction job.
+pub(super) async fn register_json(state: &AppState, body: RegisterSite) -> AppResult<Response> {
     check_site_id(&body.site_id, "site_id")?;
     if let Some(origin) = &body.origin {
         origin.validate("origin").map_err(|e| ApiError::invalid(e.field, e.message))?;
@@ -226,11 +232,11 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
                 return Err(ApiError::invalid("geometry.site_id", format!("must equal site_id {:?}", body.site_id)));
             }
             geometry.site_id = body.site_id.clone();
-            register_geometry(&state, &geometry, body.origin, "uploaded").await
+            register_geometry(state, &geometry, body.origin, "uploaded").await
         }
         (None, Some(r)) => {
             let (recording, report) = json_recording(&r, body.repair, &body.site_id, "site_id")?;
-            let registered = register_recording(&state, recording, report, body.origin).await;
+            let registered = register_recording(state, recording, report, body.origin).await;
             crate::util::release_freed_memory();
             registered
         }
@@ -896,7 +902,18 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
     let deadline = Instant::now() + state.predict_deadline;
     let accept_geojson = geojson::wants_geojson(req.headers());
     let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
-    let site = ready_site(&state, &request.site_id, "site_id").await?;
+    predict_answer(&state, request, accept_geojson, deadline).await
+}
+
+/// Answers a parsed `/v1/predict` request (also the gRPC `Predict`): JSON, or GeoJSON when its
+/// `format` says so or, without one, when `accept_geojson`.
+pub(super) async fn predict_answer(
+    state: &AppState,
+    request: PredictRequest,
+    accept_geojson: bool,
+    deadline: Instant,
+) -> AppResult<Response> {
+    let site = ready_site(state, &request.site_id, "site_id").await?;
     let geo = match request.format {
         Some(predict::AnswerFormat::Geojson) => true,
         Some(predict::AnswerFormat::Json) => false,
@@ -905,7 +922,7 @@ pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response
     let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
     let starts: Vec<(f64, [f64; 2])> =
         request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
-    let answer = predict_at(&state, site, request, Serving::Routed, deadline).await?;
+    let answer = predict_at(state, site, request, Serving::Routed, deadline).await?;
     Ok(match geo {
         Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
         None => Json(answer).into_response(),
