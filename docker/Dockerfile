@@ -17,6 +17,6 @@ COPY models /srv/phaseshift/models
 WORKDIR /srv/phaseshift
 USER phaseshift
 VOLUME ["/data"]
-EXPOSE 8080
-ENV PHASESHIFT_ADDR=0.0.0.0:8080 PHASESHIFT_DATA_DIR=/data PHASESHIFT_MODELS_DIR=/srv/phaseshift/models
+EXPOSE 8080 50051
+ENV PHASESHIFT_ADDR=0.0.0.0:8080 PHASESHIFT_GRPC_ADDR=0.0.0.0:50051 PHASESHIFT_DATA_DIR=/data PHASESHIFT_MODELS_DIR=/srv/phaseshift/models
 ENTRYPOINT ["/usr/local/bin/phaseshift", "serve"]

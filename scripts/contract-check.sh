@@ -24,7 +24,7 @@ KEY=contract-key
 DIR=$(mktemp -d)
 PORT=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
 URL=http://127.0.0.1:$PORT
-RUST_LOG=warn "$BIN" serve --addr 127.0.0.1:$PORT --data-dir "$DIR/data" --models-dir models --api-keys $KEY > "$DIR/serve.log" 2>&1 &
+RUST_LOG=warn "$BIN" serve --no-grpc --addr 127.0.0.1:$PORT --data-dir "$DIR/data" --models-dir models --api-keys $KEY > "$DIR/serve.log" 2>&1 &
 PID=$!
 trap 'kill $PID 2> /dev/null || true; rm -rf "$DIR"' EXIT
 for _ in $(seq 300); do curl -fs $URL/health > /dev/null && break; sleep 0.2; done

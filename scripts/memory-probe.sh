@@ -21,7 +21,7 @@ URL=http://127.0.0.1:$PORT
 [ -d "$DIR/b60/s7" ] || "$BIN" bench generate --out "$DIR/b60" --sites s7 --minutes 60 > /dev/null
 [ -d "$DIR/b30/s22" ] || "$BIN" bench generate --out "$DIR/b30" --minutes 30 --seed 11 > /dev/null
 rm -rf "$DIR/state"
-"$BIN" serve --addr 127.0.0.1:$PORT --data-dir "$DIR/state" --api-keys $KEY > "$DIR/serve.log" 2>&1 &
+"$BIN" serve --no-grpc --addr 127.0.0.1:$PORT --data-dir "$DIR/state" --api-keys $KEY > "$DIR/serve.log" 2>&1 &
 PID=$!
 trap 'kill $PID 2> /dev/null || true' EXIT
 for _ in $(seq 100); do curl -fs $URL/ready > /dev/null && break; sleep 0.2; done

@@ -24,9 +24,9 @@ pids=()
 trap 'kill "${pids[@]}" 2> /dev/null' EXIT
 for replica in a:8081 b:8082; do
     name=${replica%%:*} port=${replica##*:}
-    target/release/phaseshift serve --addr "127.0.0.1:$port" --data-dir "$state/replica-$name" \
-        --replica-id "replica-$name" &
+    target/release/phaseshift serve --addr "127.0.0.1:$port" --grpc-addr "127.0.0.1:$((port + 42000))" \
+        --data-dir "$state/replica-$name" --replica-id "replica-$name" &
     pids+=($!)
 done
-echo "replicas on http://127.0.0.1:8081 and http://127.0.0.1:8082 (database $PHASESHIFT_DATABASE_URL, objects $PHASESHIFT_OBJECT_STORE_URL)" >&2
+echo "replicas on http://127.0.0.1:8081 and http://127.0.0.1:8082, gRPC on 50081 and 50082 (database $PHASESHIFT_DATABASE_URL, objects $PHASESHIFT_OBJECT_STORE_URL)" >&2
 wait

@@ -169,6 +169,12 @@ struct ServeArgs {
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1:8080", env = "PHASESHIFT_ADDR")]
     addr: SocketAddr,
+    /// Address the gRPC services listen on (the Open Inference Protocol, phaseshift.v1, health).
+    #[arg(long, default_value = "127.0.0.1:50051", env = "PHASESHIFT_GRPC_ADDR")]
+    grpc_addr: SocketAddr,
+    /// Serve REST only.
+    #[arg(long, env = "PHASESHIFT_NO_GRPC")]
+    no_grpc: bool,
     /// This replica's data directory: the SQLite registry and the checkpoint objects with the
     /// defaults; a remote store's cache and fine-tune runs always.
     #[arg(long, default_value = "data", env = "PHASESHIFT_DATA_DIR")]
@@ -338,6 +344,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve(args) => {
             let mut config = phaseshift::server::ServeConfig::new(args.addr, args.data_dir);
+            config.grpc_addr = (!args.no_grpc).then_some(args.grpc_addr);
             config.models_dir = args.models_dir;
             config.database_url = args.database_url;
             config.object_store_url = args.object_store_url;

@@ -5,12 +5,15 @@
 //! * [`auth`]: API keys on every mutating route (401 missing, 403 wrong);
 //! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads;
 //! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core;
+//! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
+//!   `phaseshift.v1`, `grpc.health.v1`);
 //! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`.
 
 pub mod auth;
 pub mod batcher;
 pub mod error;
 pub mod geojson;
+pub mod grpc;
 pub mod oip;
 pub mod openapi;
 pub mod routes;
@@ -56,6 +59,8 @@ const fn nonzero(n: usize) -> std::num::NonZeroUsize {
 pub struct ServeConfig {
     /// Address to listen on.
     pub addr: SocketAddr,
+    /// Address gRPC listens on; none serves REST only.
+    pub grpc_addr: Option<SocketAddr>,
     /// This replica's data directory (the SQLite registry and objects by default; the cache of a
     /// remote store and fine-tune runs always).
     pub data_dir: PathBuf,
@@ -82,10 +87,11 @@ pub struct ServeConfig {
 }
 
 impl ServeConfig {
-    /// Defaults for `addr` and `data_dir` (models under `models/`, no keys).
+    /// Defaults for `addr` and `data_dir` (models under `models/`, no keys, no gRPC).
     pub fn new(addr: SocketAddr, data_dir: PathBuf) -> Self {
         ServeConfig {
             addr,
+            grpc_addr: None,
             data_dir,
             database_url: None,
             object_store_url: None,
@@ -210,12 +216,33 @@ pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
         .with_state(state)
 }
 
-/// Serves the service on `config.addr` until SIGINT or SIGTERM, then drains in-flight requests.
+/// Serves the service on `config.addr` (and gRPC on `config.grpc_addr`) until SIGINT or
+/// SIGTERM, then drains in-flight requests of both.
 pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
+    use anyhow::Context;
     let state = build_state(&config).await?;
-    let listener = tokio::net::TcpListener::bind(config.addr).await?;
+    let listener = tokio::net::TcpListener::bind(config.addr).await.with_context(|| format!("binding {}", config.addr))?;
+    let grpc_listener = match config.grpc_addr {
+        Some(addr) => Some(tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding gRPC on {addr}"))?),
+        None => None,
+    };
     tracing::info!(addr = %listener.local_addr()?, data_dir = %config.data_dir.display(), "serving");
-    axum::serve(listener, router(state, config.request_timeout)).with_graceful_shutdown(shutdown_signal()).await?;
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        let _ = stop.send(true);
+    });
+    let until_stopped = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = stopped.wait_for(|s| *s).await;
+    };
+    let http = axum::serve(listener, router(state.clone(), config.request_timeout)).with_graceful_shutdown(until_stopped(stopped.clone()));
+    let grpc = async {
+        match grpc_listener {
+            Some(l) => grpc::serve(l, state.clone(), config.request_timeout, until_stopped(stopped.clone())).await,
+            None => Ok(()),
+        }
+    };
+    tokio::try_join!(async { http.await.context("serving HTTP") }, grpc)?;
     Ok(())
 }
 
