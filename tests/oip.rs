@@ -6,17 +6,8 @@
 
 mod common;
 
-use common::{LANE_SITE, Server, lane_geometry, ship_untrained};
+use common::{LANE_SITE, lane_server};
 use serde_json::{Value, json};
-
-/// A server with an untrained `pooled` checkpoint and the lane site registered.
-fn lane_server(data: &std::path::Path, models: &std::path::Path) -> Server {
-    ship_untrained(models, "pooled");
-    let server = Server::start(data, models, &[]);
-    let r = server.post("/v1/sites", &json!({"site_id": LANE_SITE, "geometry": lane_geometry()}));
-    assert_eq!(r.status, 201, "{}", r.text());
-    server
-}
 
 /// x, y of `n` 10-Hz steps of a car at 8 m/s along the lane from x = `x0`.
 fn lane_points(n: usize, x0: f64) -> Vec<[f64; 2]> {

@@ -61,6 +61,15 @@ pub fn ship_untrained(models: &Path, name: &str) {
     save_checkpoint(&models.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, serde_json::json!({"regime": "pooled"}))).unwrap();
 }
 
+/// A server with an untrained `pooled` checkpoint and the lane site registered.
+pub fn lane_server(data: &Path, models: &Path) -> Server {
+    ship_untrained(models, "pooled");
+    let server = Server::start(data, models, &[]);
+    let r = server.post("/v1/sites", &serde_json::json!({"site_id": LANE_SITE, "geometry": lane_geometry()}));
+    assert_eq!(r.status, 201, "{}", r.text());
+    server
+}
+
 /// A `multipart/form-data` body of `(name, file name, bytes)` parts.
 pub fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
     let boundary = "phaseshift-test-boundary-7d1f";
@@ -87,6 +96,8 @@ pub fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
 pub struct Server {
     pub child: Child,
     pub addr: SocketAddr,
+    /// Where its gRPC services listen.
+    pub grpc_addr: SocketAddr,
     pub data_dir: PathBuf,
     pub models_dir: PathBuf,
 }
@@ -96,7 +107,7 @@ fn free_port() -> u16 {
 }
 
 impl Server {
-    /// Starts the binary on a free port and waits for `/health`.
+    /// Starts the binary on a free port (gRPC on another) and waits for `/health`.
     pub fn start(data_dir: &Path, models_dir: &Path, extra: &[&str]) -> Server {
         Server::start_with_env(data_dir, models_dir, extra, &[])
     }
@@ -104,9 +115,10 @@ impl Server {
     /// As [`Server::start`], with extra environment variables.
     pub fn start_with_env(data_dir: &Path, models_dir: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let addr: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
+        let grpc_addr: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let child = Command::new(env!("CARGO_BIN_EXE_phaseshift"))
             .envs(env.iter().copied())
-            .args(["serve", "--addr", &addr.to_string()])
+            .args(["serve", "--addr", &addr.to_string(), "--grpc-addr", &grpc_addr.to_string()])
             .arg("--data-dir")
             .arg(data_dir)
             .arg("--models-dir")
@@ -118,7 +130,7 @@ impl Server {
             .stderr(Stdio::inherit())
             .spawn()
             .expect("the phaseshift binary starts");
-        let server = Server { child, addr, data_dir: data_dir.to_path_buf(), models_dir: models_dir.to_path_buf() };
+        let server = Server { child, addr, grpc_addr, data_dir: data_dir.to_path_buf(), models_dir: models_dir.to_path_buf() };
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(60) {
             if let Ok(r) = server.try_request("GET", "/health", &[], None) {
