@@ -1,18 +1,27 @@
 #!/usr/bin/env bash
 # Drives a running PhaseShift service with a real load generator on loopback, bounded in time,
-# and prints p50/p99 latency, throughput and error rate of POST /v1/predict.
+# and prints p50/p99 latency, throughput and error rate of POST /v1/predict, then (when GRPC_URL
+# is not `off`) of the same request body through gRPC's phaseshift.v1.PhaseShift/Predict, in the
+# same run against the same server.
 #
-#   load-tests/run.sh [BASE_URL] [DURATION_S] [CONNECTIONS] [REQUEST_JSON]
+#   load-tests/run.sh [BASE_URL] [DURATION_S] [CONNECTIONS] [REQUEST_JSON] [GRPC_URL]
 #
-# Defaults: http://127.0.0.1:8080, 20 s, 8 connections, examples/predict.json. Uses `oha`
-# (cargo install oha) when it is on PATH, else `wrk` (apt-get install wrk).
+# Defaults: http://127.0.0.1:8080, 20 s, 8 connections, examples/predict.json,
+# http://127.0.0.1:50051. REST uses `oha` (cargo install oha) when it is on PATH, else `wrk`
+# (apt-get install wrk); gRPC uses examples/grpc_load.rs (built here with cargo).
 set -euo pipefail
 base=${1:-http://127.0.0.1:8080}
 duration=${2:-20}
 connections=${3:-8}
 body=${4:-examples/predict.json}
+grpc=${5:-http://127.0.0.1:50051}
 [ -f "$body" ] || { echo "no request body $body" >&2; exit 2; }
 curl -fsS "$base/ready" >/dev/null || { echo "$base is not ready" >&2; exit 2; }
+if [ "$grpc" != off ]; then
+  cargo build --release --quiet --example grpc_load
+fi
+
+echo "== REST POST /v1/predict"
 
 if command -v oha >/dev/null; then
   oha -z "${duration}s" -c "$connections" --no-tui --output-format json -m POST \
@@ -50,4 +59,9 @@ done = function(summary, latency, requests)
 end''')
 PY
   wrk -t 2 -c "$connections" -d "${duration}s" --timeout 30s -s "$script" "$base/v1/predict" | tail -3
+fi
+
+if [ "$grpc" != off ]; then
+  echo "== gRPC phaseshift.v1.PhaseShift/Predict ($grpc)"
+  target/release/examples/grpc_load "$grpc" "$duration" "$connections" "$body"
 fi
