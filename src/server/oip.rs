@@ -7,6 +7,8 @@
 //! decoded into a [`PredictRequest`] and served by the same core as `/v1/predict`
 //! ([`routes::predict_at`]); the answer's samples come back as tensors. Errors are the
 //! protocol's `{"error": "<field>: <message>"}`: bad input 400, unknown model 404.
+//! gRPC's `ModelInfer` ([`super::grpc`]) is decoded into the same [`InferenceRequest`] and served
+//! by `infer_request`.
 //!
 //! Tensor layout (T targets, H history steps, N samples, S context steps, G signal groups, F
 //! observed future steps; 10 Hz; site frame, metres):

@@ -1,7 +1,7 @@
 //! gRPC beside REST, from the same binary on its own port, over the same [`AppState`] (registry,
 //! job pool, batching queues, API keys, limits): the Open Inference Protocol's
-//! `inference.GRPCInferenceService` ([`inference`]), PhaseShift's `phaseshift.v1.PhaseShift`
-//! mirroring `/v1` ([`v1`]), and `grpc.health.v1` (tonic-health) following `/ready`.
+//! `inference.GRPCInferenceService` (`inference.rs`), PhaseShift's `phaseshift.v1.PhaseShift`
+//! mirroring `/v1` (`v1.rs`), and `grpc.health.v1` (tonic-health) following `/ready`.
 //!
 //! The protos are committed under `proto/` and compiled by `build.rs`; the generated messages,
 //! servers and clients are [`proto`]. Errors are the shared core's, as gRPC statuses whose
