@@ -51,8 +51,8 @@ pub struct TargetInput {
     pub class: AgentClass,
     /// Observed states at 10 Hz, oldest first, site frame; at least 20, the last 20 on
     /// consecutive steps. The last one is the current state. Each of the last 20 needs a
-    /// heading: `heading_rad`, or one derived from the step before it (without `heading_rad`,
-    /// send at least 21).
+    /// heading: `heading_rad`, or one derived from earlier positions (the backward chord of
+    /// `data::kinematics`; without `heading_rad`, send at least 21).
     #[schema(min_items = 20, max_items = 600)]
     pub history: Vec<Sample>,
     /// The observed future after the history (consecutive steps from one step after the last

@@ -162,6 +162,9 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
         }
     }
     let train_ids: Vec<String> = sites.iter().map(|s| s.site_id.clone()).collect();
+    if let Some(twice) = train_ids.iter().enumerate().find(|(i, id)| train_ids[..*i].contains(id)).map(|(_, id)| id) {
+        anyhow::bail!("site {twice} is both under --data and under --random: a held-out site would be trained on");
+    }
 
     let b = &cfg.budget;
     let need = b.windows_per_site.max(b.fine_tune_windows);
@@ -327,7 +330,8 @@ fn evaluate_extra_site(
     checkpoints: &Path,
 ) -> anyhow::Result<Vec<generalization::Row>> {
     let id = &site.site_id;
-    let calibration = calibrate_idm(cfg, site)?;
+    // A site too small to calibrate IDM on loses the IDM rows, not the run's report.
+    let calibration = calibrate_idm(cfg, site).map_err(|e| tracing::warn!(site = %id, error = %e, "no IDM rows")).ok();
     let mut learned = vec![("pooled", checkpoints.join("pooled"))];
     let tuned = checkpoints.join(format!("fine_tuned-{id}"));
     if group == Group::RandomHeldout && tuned.with_extension("json").exists() {
@@ -346,10 +350,12 @@ fn evaluate_extra_site(
             let set = scenario_set(site, dir, split, h, cfg.generalization_scenarios, cfg.seed)?;
             moved_m.extend(displacements(&set));
             by_method.entry("cv").or_default().extend(evaluate_baseline(&set, cv::predict));
-            by_method
-                .entry("idm")
-                .or_default()
-                .extend(evaluate_baseline(&set, |scene, steps| idm::predict(scene, &calibration.posterior_mean, steps)));
+            if let Some(c) = &calibration {
+                by_method
+                    .entry("idm")
+                    .or_default()
+                    .extend(evaluate_baseline(&set, |scene, steps| idm::predict(scene, &c.posterior_mean, steps)));
+            }
             for (method, model) in &models {
                 by_method.entry(method).or_default().extend(evaluate_model(model, &set, SAMPLES, seed, ROLLOUT_CHUNK)?);
             }
