@@ -69,7 +69,8 @@ fn aws_env(services: &Services) -> Vec<(&'static str, String)> {
 }
 
 /// Replica `id` on its own data directory, sharing the database and the bucket.
-fn replica(services: &Services, id: &str, data: &Path, models: &Path) -> Server {
+/// A replica on the shared database and bucket, with `extra` serve arguments.
+fn replica_with(services: &Services, id: &str, data: &Path, models: &Path, extra: &[&str]) -> Server {
     let env = aws_env(services);
     let env: Vec<(&str, &str)> = env.iter().map(|(k, v)| (*k, v.as_str())).collect();
     let store = format!("s3://{}/registry", services.bucket);
@@ -86,7 +87,12 @@ fn replica(services: &Services, id: &str, data: &Path, models: &Path) -> Server 
         "--job-poll-ms",
         "200",
     ];
+    let args: Vec<&str> = args.iter().chain(extra).copied().collect();
     Server::start_with_env(data, models, &args, &env)
+}
+
+fn replica(services: &Services, id: &str, data: &Path, models: &Path) -> Server {
+    replica_with(services, id, data, models, &[])
 }
 
 fn wait_state(server: &Server, job: &str, wanted: &str, limit: Duration) -> serde_json::Value {
@@ -198,7 +204,9 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
     let specialist = job["result"]["checkpoint_id"].as_str().unwrap().to_string();
 
     // Nothing is lost: a new replica on an empty data directory sees every site, checkpoint and job.
-    let fresh = replica(&services, "replica-c", data_c.path(), models.path());
+    // No gRPC listener: its health mirror checks readiness every few seconds, which loads the
+    // pooled checkpoint, and this replica must not have loaded it before the corruption below.
+    let fresh = replica_with(&services, "replica-c", data_c.path(), models.path(), &["--no-grpc"]);
     assert_eq!(fresh.get("/v1/sites/big").json()["status"], "ready");
     assert_eq!(fresh.get(&format!("/v1/sites/{}", common::LANE_SITE)).json()["status"], "ready");
     let checkpoints = fresh.get("/v1/checkpoints").json();
