@@ -31,8 +31,10 @@ for _ in $(seq 300); do curl -fs $URL/health > /dev/null && break; sleep 0.2; do
 curl -fs $URL/health > /dev/null || { echo "the service did not start:" >&2; cat "$DIR/serve.log" >&2; exit 1; }
 
 status=0
+# One worker: with two, schemathesis's coverage phase sometimes fails inside schemathesis itself
+# (a KeyError in its own generation cache, a "Runtime Error" with no request behind it).
 "$ST" run "$URL/openapi.json" --checks all -H "Authorization: Bearer $KEY" \
-    --max-examples "$EXAMPLES" --seed "$SEED" --workers 2 --exclude-deprecated --no-color || status=$?
+    --max-examples "$EXAMPLES" --seed "$SEED" --workers 1 --exclude-deprecated --no-color || status=$?
 if ! kill -0 $PID 2> /dev/null; then
     echo "the service died during the run:" >&2
     cat "$DIR/serve.log" >&2
