@@ -91,7 +91,8 @@ pub struct Row {
     pub classes: Vec<ClassRow>,
 }
 
-fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
+/// The mean of `values`; `None` when there are none.
+pub(super) fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| s / n as f64)
 }

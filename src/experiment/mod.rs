@@ -227,7 +227,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
                 val_rollout: r.outcome.best_rollout().cloned(),
                 history: r.outcome.history.clone(),
                 seconds: r.seconds,
-                windows_per_s: mean(r.outcome.history.iter().map(|e| e.windows_per_s)),
+                windows_per_s: generalization::mean(r.outcome.history.iter().map(|e| e.windows_per_s)).unwrap_or(f64::NAN),
             })
             .collect(),
         targets: Vec::new(),
@@ -416,11 +416,6 @@ fn record_routing_evidence(cfg: &ExperimentConfig, sites: &[SiteData], results: 
     Ok(())
 }
 
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
-    let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    if n == 0 { f64::NAN } else { s / n as f64 }
-}
-
 /// Evaluates every method (and the sweep, at the sweep site) at every horizon of one site
 /// (recorded in `dir`), handing each method's scenario results to `cell` too.
 #[allow(clippy::too_many_arguments)]
@@ -496,14 +491,8 @@ fn evaluate_site(
 
 /// Writes `report.json`, `report.md` and `heatmap.png` into `dir`, each atomically.
 pub fn write_report(report: &Report, dir: &Path) -> anyhow::Result<()> {
-    let write = |name: &str, bytes: &[u8]| -> anyhow::Result<()> {
-        let tmp = dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, bytes)?;
-        std::fs::rename(&tmp, dir.join(name))?;
-        Ok(())
-    };
-    write("report.json", &serde_json::to_vec_pretty(report)?)?;
-    write("report.md", report.to_markdown("heatmap.png").as_bytes())?;
+    write_atomically(&dir.join("report.json"), &serde_json::to_vec_pretty(report)?)?;
+    write_atomically(&dir.join("report.md"), report.to_markdown("heatmap.png").as_bytes())?;
     let tmp = dir.join(".heatmap.tmp.png");
     report.draw_heatmap(&tmp)?;
     std::fs::rename(&tmp, dir.join("heatmap.png"))?;
