@@ -236,6 +236,24 @@ struct ServeArgs {
     /// Domain-diagnosis threshold on pooled − best objective.
     #[arg(long, default_value_t = 0.5)]
     domain_threshold: f64,
+    /// Scored live outcomes each of two or more candidates needs before routing decides on live evidence.
+    #[arg(long, default_value_t = 30)]
+    live_min_outcomes: u64,
+    /// Share of one core the live-outcome scorer may use on average, 0.01–1.
+    #[arg(long, default_value_t = 0.25)]
+    live_cpu_share: f64,
+    /// Seconds a prediction stays open for its outcome on the replica that answered it.
+    #[arg(long, default_value_t = 300)]
+    live_open_s: u64,
+    /// Days scored live evidence is kept.
+    #[arg(long, default_value_t = 7)]
+    live_retention_days: u64,
+    /// Most scored live outcomes kept per site (the oldest go first).
+    #[arg(long, default_value_t = 5000)]
+    live_max_outcomes_per_site: u64,
+    /// Do not take a later request's tracks as the outcome of an open prediction.
+    #[arg(long)]
+    no_outcomes_from_requests: bool,
 }
 
 #[derive(Subcommand)]
@@ -375,6 +393,15 @@ fn main() -> anyhow::Result<()> {
             config.predict_deadline = std::time::Duration::from_millis(args.predict_deadline_ms);
             config.policy.objective = args.objective.parse().map_err(anyhow::Error::msg)?;
             config.policy.domain_threshold = args.domain_threshold;
+            anyhow::ensure!(args.live_min_outcomes >= 1, "--live-min-outcomes must be at least 1");
+            anyhow::ensure!((0.01..=1.0).contains(&args.live_cpu_share), "--live-cpu-share must be 0.01–1");
+            anyhow::ensure!(args.live_open_s >= 1, "--live-open-s must be at least 1");
+            config.policy.live_min_outcomes = args.live_min_outcomes;
+            config.live.cpu_share = args.live_cpu_share;
+            config.live.open_ttl = std::time::Duration::from_secs(args.live_open_s);
+            config.live.retention.max_age_s = (args.live_retention_days * 86_400) as i64;
+            config.live.retention.max_outcomes_per_site = args.live_max_outcomes_per_site.max(1);
+            config.live.outcomes_from_requests = !args.no_outcomes_from_requests;
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(phaseshift::server::serve(config)).context("serving")?;
         }

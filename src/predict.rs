@@ -40,7 +40,7 @@ pub const MAX_HISTORY_SAMPLES: usize = 600;
 pub const MAX_COORDINATE_M: f64 = 1.0e6;
 
 /// One target to predict.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TargetInput {
     /// The target's id (unique in the request, distinct from context track ids).
@@ -57,7 +57,7 @@ pub struct TargetInput {
     pub history: Vec<Sample>,
     /// The observed future after the history (consecutive steps from one step after the last
     /// history sample, at most the horizon): when given, its teacher-forced NLL is returned.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(min_items = 1, max_items = 100)]
     pub observed_future: Option<Vec<Sample>>,
 }
@@ -68,7 +68,7 @@ fn default_class() -> AgentClass {
 
 /// The replayed context: other road users and the signal log, site frame, over the history
 /// and horizon.
-#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ContextInput {
     /// Neighbour and pedestrian tracks (at most 256; ids distinct from each other and from
@@ -83,7 +83,7 @@ pub struct ContextInput {
 }
 
 /// `POST /v1/predict`'s body.
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PredictRequest {
     /// A registered, ready site.
@@ -106,12 +106,12 @@ pub struct PredictRequest {
     pub context: ContextInput,
     /// Answer format: `json` (default) or `geojson` (RFC 7946 in WGS84, for a site with an
     /// origin); `Accept: application/geo+json` asks for GeoJSON too.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub format: Option<AnswerFormat>,
 }
 
 /// The shape of a prediction answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum AnswerFormat {
     /// The JSON answer, site frame.
@@ -135,7 +135,7 @@ fn field_err(field: impl Into<String>, message: impl Into<String>) -> FieldError
 }
 
 /// One generated pose.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct PosePoint {
     /// Time, seconds, on the request's clock.
     pub t_s: f64,
@@ -148,7 +148,7 @@ pub struct PosePoint {
 }
 
 /// One sampled future.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct SampleOutput {
     /// The poses after each generated step.
     pub trajectory: Vec<PosePoint>,
@@ -157,7 +157,7 @@ pub struct SampleOutput {
 }
 
 /// The prediction of one target.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct TargetOutput {
     /// The target's id.
     pub id: String,

@@ -236,10 +236,14 @@ async fn predict_register_submit_and_watch() {
     // Predict answers what /v1/predict answers for the same body.
     let body = lane_predict_request();
     let answer = ps.predict(v1::PredictRequest { json: serde_json::to_vec(&body).unwrap() }).await.unwrap().into_inner();
-    let answer: Value = serde_json::from_slice(&answer.json).unwrap();
+    let mut answer: Value = serde_json::from_slice(&answer.json).unwrap();
     let rest = server.post("/v1/predict", &body);
     assert_eq!(rest.status, 200, "{}", rest.text());
-    assert_eq!(answer, rest.json());
+    // Each prediction has its own id; the rest is the same answer.
+    let mut rest = rest.json();
+    let ids = [answer.as_object_mut().unwrap().remove("prediction_id"), rest.as_object_mut().unwrap().remove("prediction_id")];
+    assert!(ids[0].is_some() && ids[0] != ids[1], "{ids:?}");
+    assert_eq!(answer, rest);
     assert_eq!(answer["targets"][0]["samples"].as_array().unwrap().len(), 3);
 
     // RegisterSite needs a key, as POST /v1/sites does.

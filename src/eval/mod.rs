@@ -97,11 +97,13 @@ impl ScenarioResult {
         })
     }
 
-    fn min_ade(&self) -> f64 {
+    /// The smallest ADE over the samples, metres.
+    pub fn min_ade(&self) -> f64 {
         self.ade_m.iter().copied().fold(f64::INFINITY, f64::min)
     }
 
-    fn min_fde(&self) -> f64 {
+    /// The smallest FDE over the samples, metres.
+    pub fn min_fde(&self) -> f64 {
         self.fde_m.iter().copied().fold(f64::INFINITY, f64::min)
     }
 

@@ -52,10 +52,12 @@ impl Backend {
                 migration(2, "idm_calibrations", include_str!("../../migrations/sqlite/0002_idm_calibrations.sql")),
                 migration(3, "leases_and_hashes", include_str!("../../migrations/sqlite/0003_leases_and_hashes.sql")),
                 migration(4, "site_origin", include_str!("../../migrations/sqlite/0004_site_origin.sql")),
+                migration(5, "live_outcomes", include_str!("../../migrations/sqlite/0005_live_outcomes.sql")),
             ],
             Backend::Postgres => vec![
                 migration(1, "registry", include_str!("../../migrations/postgres/0001_registry.sql")),
                 migration(2, "site_origin", include_str!("../../migrations/postgres/0002_site_origin.sql")),
+                migration(3, "live_outcomes", include_str!("../../migrations/postgres/0003_live_outcomes.sql")),
             ],
         })
     }

@@ -21,6 +21,7 @@
 
 pub mod db;
 pub mod jobs;
+pub mod live;
 pub mod physics;
 pub mod refine;
 pub mod routing;
@@ -725,8 +726,9 @@ impl Registry {
     pub async fn put_decision(&self, decision: &Decision) -> Result<(), RegistryError> {
         let evidence = serde_json::to_string(&decision.candidates).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
         sqlx::query(
-            "INSERT INTO routing_decisions (site_id, horizon_steps, checkpoint_id, objective, reason, domain_flag, evidence_json, decided_unix_s)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+            "INSERT INTO routing_decisions (site_id, horizon_steps, checkpoint_id, objective, reason, domain_flag, evidence_json, decided_unix_s,
+               basis, live_min_outcomes)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)",
         )
         .bind(&decision.site_id)
         .bind(decision.horizon_steps as i64)
@@ -736,6 +738,8 @@ impl Registry {
         .bind(i64::from(decision.domain_flag))
         .bind(evidence)
         .bind(decision.decided_unix_s)
+        .bind(decision.basis.as_str())
+        .bind(decision.live_min_outcomes as i64)
         .execute(self.pool())
         .await?;
         Ok(())
@@ -758,6 +762,8 @@ impl Registry {
                     horizon_steps: r.get::<i64, _>("horizon_steps") as u32,
                     checkpoint_id: r.get("checkpoint_id"),
                     objective: r.get::<String, _>("objective").parse().map_err(RegistryError::Corrupt)?,
+                    basis: r.get::<String, _>("basis").parse().map_err(RegistryError::Corrupt)?,
+                    live_min_outcomes: r.get::<i64, _>("live_min_outcomes") as u64,
                     reason: r.get("reason"),
                     domain_flag: r.get::<i64, _>("domain_flag") != 0,
                     residual: None,
@@ -773,17 +779,57 @@ impl Registry {
     /// (the physics candidates among them, IDM only where the site's calibration kept posterior
     /// draws) and stored evaluations, stores the decisions and returns them.
     pub async fn reroute(&self, site: &str, policy: &RoutingPolicy) -> Result<Vec<Decision>, RegistryError> {
-        let checkpoints = self.checkpoints().await?;
-        let evaluations = self.evaluations(site).await?;
-        let idm = self.idm_calibration(site).await?.is_some_and(|c| !c.posterior_draws.is_empty());
         let mut out = Vec::new();
         for &h in &policy.horizons_steps {
-            if let Some(decision) = routing::decide(site, h, &checkpoints, &evaluations, idm, policy, now_unix_s()) {
+            if let Some(decision) = self.decide(site, h, policy).await? {
                 self.put_decision(&decision).await?;
                 out.push(decision);
             }
         }
         Ok(out)
+    }
+
+    /// Decides `site` at `horizon_steps` on its validation and live evidence, without storing.
+    async fn decide(&self, site: &str, horizon_steps: u32, policy: &RoutingPolicy) -> Result<Option<Decision>, RegistryError> {
+        let checkpoints = self.checkpoints().await?;
+        let mut evaluations = self.evaluations(site).await?;
+        evaluations.extend(self.live_evaluations(site).await?);
+        let idm = self.idm_calibration(site).await?.is_some_and(|c| !c.posterior_draws.is_empty());
+        Ok(routing::decide(site, horizon_steps, &checkpoints, &evaluations, idm, policy, now_unix_s()))
+    }
+
+    /// Re-decides `site` at `horizon_steps` after new live evidence: a decision that keeps the
+    /// serving checkpoint and basis refreshes the latest stored one in place (its evidence and
+    /// reason), a changed one is stored as new, so the history holds changes, not every outcome.
+    /// Returns the decision and whether it changed.
+    pub async fn reroute_on_live(
+        &self,
+        site: &str,
+        horizon_steps: u32,
+        policy: &RoutingPolicy,
+    ) -> Result<Option<(Decision, bool)>, RegistryError> {
+        let Some(decision) = self.decide(site, horizon_steps, policy).await? else { return Ok(None) };
+        let latest = self.decisions(site).await?.into_iter().find(|d| d.horizon_steps == horizon_steps);
+        let same = latest.as_ref().is_some_and(|l| l.checkpoint_id == decision.checkpoint_id && l.basis == decision.basis);
+        if same {
+            let evidence = serde_json::to_string(&decision.candidates).map_err(|e| RegistryError::Corrupt(e.to_string()))?;
+            sqlx::query(
+                "UPDATE routing_decisions SET reason = $1, domain_flag = $2, evidence_json = $3, decided_unix_s = $4, live_min_outcomes = $5
+                 WHERE id = (SELECT MAX(id) FROM routing_decisions WHERE site_id = $6 AND horizon_steps = $7)",
+            )
+            .bind(&decision.reason)
+            .bind(i64::from(decision.domain_flag))
+            .bind(evidence)
+            .bind(decision.decided_unix_s)
+            .bind(decision.live_min_outcomes as i64)
+            .bind(site)
+            .bind(horizon_steps as i64)
+            .execute(self.pool())
+            .await?;
+        } else {
+            self.put_decision(&decision).await?;
+        }
+        Ok(Some((decision, !same)))
     }
 }
 

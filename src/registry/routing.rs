@@ -8,12 +8,18 @@
 //! A candidate competes only with validation evidence *at this site and horizon* (an
 //! [`Evaluation`]); without any, the site is served zero-shot by the newest pooled checkpoint.
 //! The physics candidates follow the same rule: before evidence, pooled serves.
+//!
+//! Live evidence ([`super::live`]: every candidate scored on the outcomes clients report) takes
+//! over once it is enough: when at least two candidates each have
+//! [`RoutingPolicy::live_min_outcomes`] scored outcomes at this site and horizon, the decision is
+//! made among those on their live objective alone, with the outcome count beside each figure.
 
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::live::LIVE_SOURCE;
 use super::{CheckpointRecord, Evaluation, Regime, physics};
 
 /// The validation objective routing minimises.
@@ -70,6 +76,9 @@ pub struct RoutingPolicy {
     pub domain_threshold: f64,
     /// The horizons (steps) decided separately.
     pub horizons_steps: Vec<u32>,
+    /// Scored live outcomes a candidate needs at a site and horizon before its live evidence
+    /// counts (at least 1).
+    pub live_min_outcomes: u64,
 }
 
 impl Default for RoutingPolicy {
@@ -78,6 +87,7 @@ impl Default for RoutingPolicy {
             objective: Objective::Nll,
             domain_threshold: 0.5,
             horizons_steps: crate::data::windows::EVAL_HORIZON_STEPS.iter().map(|&h| h as u32).collect(),
+            live_min_outcomes: 30,
         }
     }
 }
@@ -99,6 +109,57 @@ pub struct Candidate {
     pub window_counts: std::collections::BTreeMap<String, u64>,
     /// Where the evidence came from (`checkpoint_meta`, `evaluate_job`), if any.
     pub evidence_source: Option<String>,
+    /// Live outcomes scored for it at this site and horizon.
+    #[serde(default)]
+    pub live_outcomes: u64,
+    /// The objective's mean over those outcomes.
+    #[serde(default)]
+    pub live_objective_value: Option<f64>,
+    /// Every live metric's mean (`nll`, `min_ade_m`, `min_fde_m`).
+    #[serde(default)]
+    pub live_metrics: std::collections::BTreeMap<String, f64>,
+}
+
+impl Candidate {
+    /// Its objective value on `basis`'s evidence (live only with at least `min_outcomes`).
+    fn value(&self, basis: Basis, min_outcomes: u64) -> Option<f64> {
+        match basis {
+            Basis::Validation => self.objective_value,
+            Basis::Live => self.live_objective_value.filter(|_| self.live_outcomes >= min_outcomes),
+        }
+    }
+}
+
+/// The evidence a decision was made on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Basis {
+    /// Validation windows (evaluate jobs, the checkpoints' own validation).
+    #[default]
+    Validation,
+    /// Outcomes reported by clients after live predictions, every candidate scored on each.
+    Live,
+}
+
+impl Basis {
+    /// The name used in the API and the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Basis::Validation => "validation",
+            Basis::Live => "live",
+        }
+    }
+}
+
+impl FromStr for Basis {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "validation" => Ok(Basis::Validation),
+            "live" => Ok(Basis::Live),
+            other => Err(format!("unknown routing basis {other:?}")),
+        }
+    }
 }
 
 /// Which checkpoint serves a site at a horizon, and why.
@@ -112,6 +173,12 @@ pub struct Decision {
     pub checkpoint_id: String,
     /// The objective it was chosen by.
     pub objective: Objective,
+    /// The evidence it was chosen on.
+    #[serde(default)]
+    pub basis: Basis,
+    /// Live outcomes a candidate needed for its live evidence to count.
+    #[serde(default)]
+    pub live_min_outcomes: u64,
     /// Why, in words.
     pub reason: String,
     /// Domain diagnosis: the best candidate beats the pooled model by more than the threshold.
@@ -125,9 +192,10 @@ pub struct Decision {
 }
 
 impl Decision {
-    /// Fills `residual` from the stored candidates (pooled − chosen).
+    /// Fills `residual` from the stored candidates (pooled − chosen, on the decision's basis).
     pub fn with_residual(mut self) -> Self {
-        let value = |c: &Candidate| c.objective_value;
+        let (basis, min) = (self.basis, self.live_min_outcomes);
+        let value = |c: &Candidate| c.value(basis, min);
         let pooled = self.candidates.iter().find(|c| c.regime == Regime::Pooled).and_then(value);
         let chosen = self.candidates.iter().find(|c| c.checkpoint_id == self.checkpoint_id).and_then(value);
         self.residual = pooled.zip(chosen).map(|(p, c)| p - c);
@@ -135,9 +203,21 @@ impl Decision {
     }
 }
 
+/// The checkpoints that compete to serve `site`: the newest pooled one, the site's zero-shot and
+/// fine-tuned specialists, and the physics baselines (IDM only when `idm_calibrated`).
+pub fn candidate_checkpoints<'a>(site: &str, checkpoints: &'a [CheckpointRecord], idm_calibrated: bool) -> Vec<&'a CheckpointRecord> {
+    let pooled =
+        checkpoints.iter().filter(|c| c.regime == Regime::Pooled).max_by(|a, b| (a.created_unix_s, &a.id).cmp(&(b.created_unix_s, &b.id)));
+    let specialists =
+        checkpoints.iter().filter(|c| matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site));
+    let physics_ok = |c: &&CheckpointRecord| c.regime == Regime::Physics && (c.id != physics::IDM_ID || idm_calibrated);
+    pooled.into_iter().chain(specialists).chain(checkpoints.iter().filter(physics_ok)).collect()
+}
+
 /// Decides which checkpoint serves `site` at `horizon_steps`; `idm_calibrated` says whether
 /// the site's IDM calibration kept posterior draws (without, [`physics::IDM_ID`] is no
-/// candidate and the reason says so). `None` when no checkpoint can serve it (no pooled
+/// candidate and the reason says so). `evaluations` may hold both validation evidence and live
+/// aggregates (source [`LIVE_SOURCE`]). `None` when no checkpoint can serve it (no pooled
 /// checkpoint and no evaluated candidate).
 pub fn decide(
     site: &str,
@@ -148,46 +228,60 @@ pub fn decide(
     policy: &RoutingPolicy,
     now_unix_s: i64,
 ) -> Option<Decision> {
-    let pooled =
-        checkpoints.iter().filter(|c| c.regime == Regime::Pooled).max_by(|a, b| (a.created_unix_s, &a.id).cmp(&(b.created_unix_s, &b.id)));
-    let specialists =
-        checkpoints.iter().filter(|c| matches!(c.regime, Regime::ZeroShot | Regime::FineTuned) && c.target_site.as_deref() == Some(site));
-    let physics_ok = |c: &&CheckpointRecord| c.regime == Regime::Physics && (c.id != physics::IDM_ID || idm_calibrated);
-    let physics = checkpoints.iter().filter(physics_ok);
-    let candidates: Vec<Candidate> = pooled
-        .into_iter()
-        .chain(specialists)
-        .chain(physics)
+    let competing = candidate_checkpoints(site, checkpoints, idm_calibrated);
+    let pooled = competing.first().copied().filter(|c| c.regime == Regime::Pooled);
+    let key = policy.objective.metric_key();
+    let candidates: Vec<Candidate> = competing
+        .iter()
         .map(|c| {
-            let eval = evaluations.iter().find(|e| e.checkpoint_id == c.id && e.site_id == site && e.horizon_steps == horizon_steps);
+            let found = |live: bool| {
+                evaluations.iter().find(|e| {
+                    e.checkpoint_id == c.id && e.site_id == site && e.horizon_steps == horizon_steps && (e.source == LIVE_SOURCE) == live
+                })
+            };
+            let (eval, live) = (found(false), found(true));
             Candidate {
                 checkpoint_id: c.id.clone(),
                 regime: c.regime,
-                objective_value: eval.and_then(|e| e.metrics.get(policy.objective.metric_key()).copied()).filter(|v| v.is_finite()),
+                objective_value: eval.and_then(|e| e.metrics.get(key).copied()).filter(|v| v.is_finite()),
                 metrics: eval.map(|e| e.metrics.clone()).unwrap_or_default(),
                 windows: eval.map_or(0, |e| e.windows),
                 window_counts: c.window_counts.clone(),
                 evidence_source: eval.map(|e| e.source.clone()),
+                live_outcomes: live.map_or(0, |e| e.windows),
+                live_objective_value: live.and_then(|e| e.metrics.get(key).copied()).filter(|v| v.is_finite()),
+                live_metrics: live.map(|e| e.metrics.clone()).unwrap_or_default(),
             }
         })
         .collect();
+    let min_live = policy.live_min_outcomes.max(1);
+    let basis =
+        if candidates.iter().filter(|c| c.value(Basis::Live, min_live).is_some()).count() >= 2 { Basis::Live } else { Basis::Validation };
+    let value = |c: &Candidate| c.value(basis, min_live);
     let best = candidates
         .iter()
-        .filter_map(|c| c.objective_value.map(|v| (v, c)))
+        .filter_map(|c| value(c).map(|v| (v, c)))
         .min_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.checkpoint_id.cmp(&b.1.checkpoint_id)));
     let objective = policy.objective.as_str();
     let (chosen, mut reason) = match (best, pooled) {
-        (Some((value, c)), _) => {
-            let evaluated = candidates.iter().filter(|c| c.objective_value.is_some()).count();
-            let mut reason = format!(
-                "lowest validation {objective} ({value:.4}) among {evaluated} evaluated candidate(s) of {} at {horizon_steps} steps",
-                candidates.len()
-            );
+        (Some((v, c)), _) => {
+            let evaluated = candidates.iter().filter(|c| value(c).is_some()).count();
+            let mut reason = match basis {
+                Basis::Validation => format!(
+                    "lowest validation {objective} ({v:.4}) among {evaluated} evaluated candidate(s) of {} at {horizon_steps} steps",
+                    candidates.len()
+                ),
+                Basis::Live => format!(
+                    "lowest live {objective} ({v:.4} over {} outcomes) among {evaluated} candidate(s) of {} with at least {min_live} live outcomes at {horizon_steps} steps",
+                    c.live_outcomes,
+                    candidates.len()
+                ),
+            };
             if c.regime == Regime::Physics {
                 let learned = candidates
                     .iter()
                     .filter(|c| c.regime != Regime::Physics)
-                    .filter_map(|c| c.objective_value.map(|v| (v, &c.checkpoint_id)))
+                    .filter_map(|c| value(c).map(|v| (v, &c.checkpoint_id)))
                     .min_by(|a, b| a.0.total_cmp(&b.0));
                 reason += &match learned {
                     Some((v, id)) => {
@@ -212,6 +306,8 @@ pub fn decide(
         horizon_steps,
         checkpoint_id: chosen,
         objective: policy.objective,
+        basis,
+        live_min_outcomes: min_live,
         reason,
         domain_flag: false,
         residual: None,
@@ -364,5 +460,36 @@ mod tests {
         assert_eq!(d.checkpoint_id, "pool");
         assert!(d.reason.contains("zero-shot"), "{}", d.reason);
         assert_eq!(d.candidates.len(), 3, "pooled and both physics candidates, none evaluated");
+    }
+
+    fn live(id: &str, site: &str, h: u32, nll: f64, outcomes: u64) -> Evaluation {
+        Evaluation { source: LIVE_SOURCE.into(), windows: outcomes, ..eval(id, site, h, nll) }
+    }
+
+    #[test]
+    fn live_evidence_decides_once_two_candidates_have_enough_outcomes() {
+        let policy = RoutingPolicy { live_min_outcomes: 30, ..RoutingPolicy::default() };
+        let validation = vec![eval("pool", "a", 20, 1.0), eval("ft-a", "a", 20, 0.8)];
+        // Too few outcomes: validation decides, the live figures are shown with their counts.
+        let few = [validation.clone(), vec![live("pool", "a", 20, 0.5, 29), live("ft-a", "a", 20, 0.9, 29)]].concat();
+        let d = decide("a", 20, &zoo(), &few, false, &policy, 0).unwrap();
+        assert_eq!((d.checkpoint_id.as_str(), d.basis), ("ft-a", Basis::Validation));
+        let pool = d.candidates.iter().find(|c| c.checkpoint_id == "pool").unwrap();
+        assert_eq!((pool.live_outcomes, pool.live_objective_value, pool.objective_value), (29, Some(0.5), Some(1.0)));
+        // Enough for two candidates: live decides among them, and the residual is on live values.
+        let enough = [validation.clone(), vec![live("pool", "a", 20, 0.5, 30), live("ft-a", "a", 20, 0.9, 31)]].concat();
+        let d = decide("a", 20, &zoo(), &enough, false, &policy, 0).unwrap();
+        assert_eq!((d.checkpoint_id.as_str(), d.basis), ("pool", Basis::Live));
+        assert!(d.reason.contains("lowest live nll (0.5000 over 30 outcomes) among 2 candidate(s)"), "{}", d.reason);
+        assert_eq!(d.residual, Some(0.0));
+        // A candidate without enough outcomes does not compete on live evidence, however good.
+        let mixed = [enough.clone(), vec![live("loso-a", "a", 20, 0.1, 5)]].concat();
+        assert_eq!(decide("a", 20, &zoo(), &mixed, false, &policy, 0).unwrap().checkpoint_id, "pool");
+        // One candidate with enough live outcomes is no comparison: validation decides.
+        let lone = [validation, vec![live("pool", "a", 20, 0.5, 100)]].concat();
+        assert_eq!(decide("a", 20, &zoo(), &lone, false, &policy, 0).unwrap().basis, Basis::Validation);
+        // Live evidence at another horizon or site does not count here.
+        assert_eq!(decide("a", 50, &zoo(), &enough, false, &policy, 0).unwrap().basis, Basis::Validation);
+        assert_eq!(decide("b", 20, &zoo(), &enough, false, &policy, 0).unwrap().basis, Basis::Validation);
     }
 }

@@ -259,3 +259,80 @@ fn jobs_list_newest_first_filtered_by_site_and_state() {
         assert!(store.list(None, Some(JobState::Running), 10).await.unwrap().is_empty());
     });
 }
+
+fn live_outcome(id: &str, site: &str) -> live::LiveOutcome {
+    live::LiveOutcome {
+        id: id.into(),
+        site_id: site.into(),
+        routed_horizon_steps: 20,
+        serving_checkpoint: "physics-cv".into(),
+        request: serde_json::json!({"site_id": site}),
+        answer: serde_json::json!([]),
+        predicted_unix_s: 1,
+    }
+}
+
+fn live_score(target: &str, checkpoint: &str, ade: f64, nll: Option<f64>) -> live::LiveScore {
+    live::LiveScore {
+        target_id: target.into(),
+        checkpoint_id: checkpoint.into(),
+        serving: checkpoint == "physics-cv",
+        min_ade_m: ade,
+        min_fde_m: 2.0 * ade,
+        nll,
+        future_steps: 20,
+    }
+}
+
+#[test]
+fn live_outcomes_are_stored_once_claimed_once_aggregated_and_pruned_by_count() {
+    let data = tempfile::tempdir().unwrap();
+    runtime().block_on(async {
+        let reg = Registry::open(data.path()).await.unwrap();
+        assert!(reg.put_live_outcome(&live_outcome("p1", "a")).await.unwrap());
+        assert!(!reg.put_live_outcome(&live_outcome("p1", "a")).await.unwrap(), "one outcome per prediction");
+        assert!(reg.put_live_outcome(&live_outcome("p2", "a")).await.unwrap());
+        assert_eq!(reg.live_backlog().await.unwrap(), 2);
+        // Claims go oldest first and never twice while held; a lapsed claim is taken over.
+        let held = std::time::Duration::from_secs(60);
+        let first = reg.claim_live_outcome("r1", held).await.unwrap().unwrap();
+        let second = reg.claim_live_outcome("r2", held).await.unwrap().unwrap();
+        assert_ne!(first.id, second.id);
+        assert!(reg.claim_live_outcome("r3", held).await.unwrap().is_none());
+        assert_eq!(first.request, serde_json::json!({"site_id": "a"}));
+        // A restarted SQLite process hands its claims back.
+        assert_eq!(reg.recover_live_claims().await.unwrap(), 2);
+        let first = reg.claim_live_outcome("r1", held).await.unwrap().unwrap();
+        let second = reg.claim_live_outcome("r1", held).await.unwrap().unwrap();
+        reg.finish_live_outcome(
+            &first,
+            &[live_score("ego", "physics-cv", 1.0, Some(2.0)), live_score("ego", "pool", 3.0, Some(1.0))],
+            None,
+        )
+        .await
+        .unwrap();
+        reg.finish_live_outcome(&second, &[live_score("ego", "physics-cv", 2.0, Some(4.0)), live_score("ego", "pool", 5.0, None)], None)
+            .await
+            .unwrap();
+        assert_eq!(reg.live_backlog().await.unwrap(), 0);
+        let view = reg.live_outcome("p1").await.unwrap().unwrap();
+        assert_eq!((view.state, view.scores.len()), (live::OutcomeState::Scored, 2));
+        let evals = reg.live_evaluations("a").await.unwrap();
+        let cv = evals.iter().find(|e| e.checkpoint_id == "physics-cv").unwrap();
+        assert_eq!((cv.windows, cv.source.as_str(), cv.horizon_steps), (2, live::LIVE_SOURCE, 20));
+        assert_eq!((cv.metrics["min_ade_m"], cv.metrics["min_fde_m"], cv.metrics["nll"]), (1.5, 3.0, 3.0));
+        let pool = evals.iter().find(|e| e.checkpoint_id == "pool").unwrap();
+        assert!(!pool.metrics.contains_key("nll"), "a mean NLL needs every outcome's NLL");
+        assert!(reg.live_evaluations("b").await.unwrap().is_empty());
+        // Retention by count keeps the newest outcome only (ties in time break by id).
+        let one = live::LiveRetention { max_age_s: 3600, max_outcomes_per_site: 1 };
+        assert_eq!(reg.prune_live("a", one).await.unwrap(), 1);
+        assert!(reg.live_outcome("p1").await.unwrap().is_none());
+        assert_eq!(reg.live_outcome("p2").await.unwrap().unwrap().scores.len(), 2);
+        assert_eq!(reg.live_evaluations("a").await.unwrap().iter().map(|e| e.windows).collect::<Vec<_>>(), [1, 1]);
+        // Retention by age.
+        let none = live::LiveRetention { max_age_s: -10, max_outcomes_per_site: 100 };
+        assert_eq!(reg.prune_live("a", none).await.unwrap(), 1);
+        assert!(reg.live_evaluations("a").await.unwrap().is_empty());
+    });
+}

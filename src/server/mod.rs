@@ -7,13 +7,15 @@
 //! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core;
 //! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
 //!   `phaseshift.v1`, `grpc.health.v1`);
-//! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`.
+//! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`;
+//! * [`live`]: prediction ids, outcomes reported after them and their background scoring.
 
 pub mod auth;
 pub mod batcher;
 pub mod error;
 pub mod geojson;
 pub mod grpc;
+pub mod live;
 pub mod oip;
 pub mod openapi;
 pub mod routes;
@@ -84,6 +86,8 @@ pub struct ServeConfig {
     pub predict_deadline: Duration,
     /// Limit of any request.
     pub request_timeout: Duration,
+    /// Live outcomes: open predictions, scoring share, retention.
+    pub live: live::LiveConfig,
 }
 
 impl ServeConfig {
@@ -103,6 +107,7 @@ impl ServeConfig {
             job_workers: 1,
             predict_deadline: Duration::from_secs(10),
             request_timeout: Duration::from_secs(30),
+            live: live::LiveConfig::default(),
         }
     }
 }
@@ -138,6 +143,8 @@ pub struct AppState {
     pub maps: Mutex<LruCache<String, (i64, Arc<SceneMap>)>>,
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
+    /// Open predictions and the live-outcome scorer's state.
+    pub live: live::Live,
 }
 
 /// The process-wide Prometheus recorder (installed once).
@@ -171,13 +178,17 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
             registry.reroute(site, &config.policy).await?;
         }
     }
+    let recovered = registry.recover_live_claims().await?;
+    if recovered > 0 {
+        tracing::info!(outcomes = recovered, "live outcomes interrupted while scoring are pending again");
+    }
     let work = Arc::new(Work { registry: registry.clone(), policy: config.policy.clone() });
     let jobs = JobRunner::start(JobStore::new(registry.clone()), config.job_workers, work::body(work), config.queue.clone()).await?;
     tracing::info!(replica = %config.queue.replica_id, backend = ?registry.backend(), objects = %registry.blobs().url(), "registry open");
     if config.api_keys.is_empty() {
         tracing::warn!("no API keys configured (PHASESHIFT_API_KEYS): mutating routes answer 401");
     }
-    Ok(Arc::new(AppState {
+    let state = Arc::new(AppState {
         registry,
         jobs,
         api_keys: config.api_keys.clone(),
@@ -187,7 +198,10 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
         maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
-    }))
+        live: live::Live::new(config.live, &config.queue.replica_id),
+    });
+    live::spawn_scorer(state.clone());
+    Ok(state)
 }
 
 /// Counts and times every request by matched route and status.

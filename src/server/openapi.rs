@@ -10,7 +10,7 @@ use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
 use super::AppState;
-use super::{oip, routes};
+use super::{live, oip, routes};
 
 struct Security;
 
@@ -98,7 +98,7 @@ impl Modify for DescribedResponses {
     paths(
         routes::health, routes::ready, routes::metrics_text,
         routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing, routes::get_recording,
-        routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
+        routes::predict_route, live::post_outcome, live::get_outcome, routes::list_checkpoints, routes::get_checkpoint,
         routes::submit_job, routes::list_jobs, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,

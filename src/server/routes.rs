@@ -15,8 +15,8 @@ use utoipa::ToSchema;
 use super::auth::ApiKey;
 use super::batcher::{BatchError, Batcher};
 use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
-use super::geojson;
 use super::{AppState, Health};
+use super::{geojson, live};
 use crate::data::hints::HintWarning;
 use crate::data::repair::{self, IngestReport, RepairConfig};
 use crate::data::{CanonicalSignal, ImportError, Recording, Track};
@@ -53,6 +53,10 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/v1/sites/{id}/routing", get(get_routing))
         .route("/v1/sites/{id}/recording", get(get_recording))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
+        .route(
+            "/v1/predictions/{id}/outcome",
+            post(live::post_outcome).get(live::get_outcome).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)),
+        )
         .route("/v1/checkpoints", get(list_checkpoints))
         .route("/v1/checkpoints/{id}", get(get_checkpoint))
         .route("/v1/jobs", post(submit_job).get(list_jobs).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
@@ -842,6 +846,10 @@ pub struct PredictResponse {
     pub seed: u64,
     /// Which checkpoint served, and why.
     pub served_by: ServedBy,
+    /// The prediction's id, for reporting what happened (`POST /v1/predictions/{id}/outcome`);
+    /// routed predictions only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prediction_id: Option<String>,
     /// One entry per target, in request order.
     pub targets: Vec<TargetOutput>,
     /// Speed or heading hints that disagreed with their track's positions and were ignored
@@ -856,7 +864,7 @@ fn routed_horizon(policy: &registry::RoutingPolicy, horizon_steps: u32) -> u32 {
     hs.iter().copied().find(|&h| h >= horizon_steps).or_else(|| hs.last().copied()).unwrap_or(horizon_steps)
 }
 
-async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMap>> {
+pub(super) async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMap>> {
     if let Some((updated, map)) = state.maps.lock().expect("map cache").get(&site.id)
         && *updated == site.updated_unix_s
     {
@@ -958,6 +966,8 @@ pub(super) async fn predict_at(
     deadline: Instant,
 ) -> AppResult<PredictResponse> {
     let routed = routed_horizon(&state.policy, request.horizon_steps);
+    // A routed prediction is kept open for its outcome (`live`).
+    let routed_request = matches!(serving, Serving::Routed).then(|| request.clone());
     let (checkpoint, reason) = match serving {
         Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),
         Serving::Routed => {
@@ -998,12 +1008,14 @@ pub(super) async fn predict_at(
             BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
         })?,
     };
+    let prediction_id = routed_request.map(|r| state.live.open_prediction(r, routed, &checkpoint.id, &targets, seed));
     Ok(PredictResponse {
         site_id: site.id,
         horizon_steps,
         samples,
         seed,
         served_by: ServedBy { checkpoint_id: checkpoint.id, regime: checkpoint.regime, routed_horizon_steps: routed, reason },
+        prediction_id,
         targets,
         warnings,
     })

@@ -1,0 +1,631 @@
+//! Scoring from live outcomes: every routed prediction gets an id and stays *open* on the
+//! replica that answered it for [`LiveConfig::open_ttl`]; what happened next arrives either from
+//! the client (`POST /v1/predictions/{id}/outcome`) or from a later `/v1/predict` request at the
+//! same site whose history covers the earlier prediction's horizon for the same target. The
+//! outcome is stored durably ([`crate::registry::live`]) and a background scorer, off the
+//! request path and held to [`LiveConfig::cpu_share`] of one core, scores every candidate the
+//! site has on it (the serving checkpoint from the samples it answered with, the others in
+//! shadow on the same request and seed), then lets routing re-decide on the live evidence.
+//!
+//! Open predictions are bounded by count and by the samples they hold; scored evidence by age
+//! and count per site ([`LiveRetention`]); the pending backlog by [`LiveConfig::max_backlog`].
+
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::AppState;
+use super::auth::ApiKey;
+use super::error::{ApiError, ErrorBody, JsonBody};
+use super::routes::{self, Serving};
+use crate::data::{DT_S, Sample};
+use crate::eval::ScenarioResult;
+use crate::harmonize::Pose;
+use crate::predict::{self, PredictRequest, TargetOutput};
+use crate::registry::live::{LiveOutcome, LiveRetention, LiveScore, OutcomeState, OutcomeView};
+use crate::registry::{self, CheckpointRecord, SiteRecord, now_unix_s};
+
+/// How live outcomes are kept and scored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveConfig {
+    /// Most predictions a replica keeps open for an outcome.
+    pub open_capacity: usize,
+    /// Most samples (history, context and answered) the open predictions hold together.
+    pub open_max_samples: usize,
+    /// How long a prediction stays open for its outcome.
+    pub open_ttl: Duration,
+    /// Share of one core the scorer may use on average, (0, 1].
+    pub cpu_share: f64,
+    /// Most outcomes waiting to be scored before new ones are refused (503).
+    pub max_backlog: u64,
+    /// Whether a later `/v1/predict` request that covers an open prediction's horizon is taken
+    /// as its outcome.
+    pub outcomes_from_requests: bool,
+    /// How long scored evidence is kept.
+    pub retention: LiveRetention,
+    /// How long a scorer's claim on an outcome holds before another may take it over.
+    pub claim: Duration,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        LiveConfig {
+            open_capacity: 4096,
+            open_max_samples: 4_000_000,
+            open_ttl: Duration::from_secs(300),
+            cpu_share: 0.25,
+            max_backlog: 1000,
+            outcomes_from_requests: true,
+            retention: LiveRetention::default(),
+            claim: Duration::from_secs(120),
+        }
+    }
+}
+
+/// A routed prediction waiting for its outcome.
+#[derive(Debug, Clone)]
+pub struct OpenPrediction {
+    /// Its id.
+    pub id: String,
+    /// Its site.
+    pub site_id: String,
+    /// The horizon of the decision that served it, steps.
+    pub routed_horizon_steps: u32,
+    /// The checkpoint that served it.
+    pub serving_checkpoint: String,
+    /// The request, with the seed it was answered with.
+    pub request: PredictRequest,
+    /// The answer per target.
+    pub answer: Vec<TargetOutput>,
+    /// When it was answered, seconds since the Unix epoch.
+    pub predicted_unix_s: i64,
+}
+
+impl OpenPrediction {
+    /// Samples it holds (histories, context tracks, answered poses): its share of the bound.
+    fn samples_held(&self) -> usize {
+        let r = &self.request;
+        let answered: usize = self.answer.iter().flat_map(|t| &t.samples).map(|s| s.trajectory.len()).sum();
+        r.targets.iter().map(|t| t.history.len()).sum::<usize>()
+            + r.context.tracks.iter().map(|t| t.samples.len()).sum::<usize>()
+            + answered
+    }
+}
+
+struct OpenEntry {
+    prediction: Arc<OpenPrediction>,
+    opened: Instant,
+    samples: usize,
+}
+
+#[derive(Default)]
+struct OpenInner {
+    order: VecDeque<String>,
+    entries: HashMap<String, OpenEntry>,
+    samples: usize,
+}
+
+/// This replica's open predictions, oldest evicted first when over a bound or expired.
+pub struct OpenPredictions {
+    inner: Mutex<OpenInner>,
+    config: LiveConfig,
+}
+
+impl OpenPredictions {
+    /// An empty store bounded by `config`.
+    pub fn new(config: LiveConfig) -> Self {
+        OpenPredictions { inner: Mutex::new(OpenInner::default()), config }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, OpenInner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Opens `prediction`, evicting the oldest ones over the bounds.
+    pub fn insert(&self, prediction: OpenPrediction) {
+        let samples = prediction.samples_held();
+        let mut inner = self.lock();
+        inner.samples += samples;
+        inner.order.push_back(prediction.id.clone());
+        inner.entries.insert(prediction.id.clone(), OpenEntry { prediction: Arc::new(prediction), opened: Instant::now(), samples });
+        self.evict(&mut inner);
+        metrics::gauge!("phaseshift_live_open_predictions").set(inner.entries.len() as f64);
+    }
+
+    fn evict(&self, inner: &mut OpenInner) {
+        while let Some(id) = inner.order.front().cloned() {
+            let over = inner.entries.len() > self.config.open_capacity || inner.samples > self.config.open_max_samples;
+            let expired = inner.entries.get(&id).is_none_or(|e| e.opened.elapsed() > self.config.open_ttl);
+            if !over && !expired {
+                break;
+            }
+            inner.order.pop_front();
+            if let Some(e) = inner.entries.remove(&id) {
+                inner.samples -= e.samples;
+            }
+        }
+    }
+
+    /// The open prediction `id`, unless unknown here or expired.
+    pub fn get(&self, id: &str) -> Option<Arc<OpenPrediction>> {
+        let mut inner = self.lock();
+        self.evict(&mut inner);
+        inner.entries.get(id).filter(|e| e.opened.elapsed() <= self.config.open_ttl).map(|e| e.prediction.clone())
+    }
+
+    /// Closes `id` (its outcome arrived).
+    pub fn remove(&self, id: &str) {
+        let mut inner = self.lock();
+        if let Some(e) = inner.entries.remove(id) {
+            inner.samples -= e.samples;
+            inner.order.retain(|o| o != id);
+        }
+        metrics::gauge!("phaseshift_live_open_predictions").set(inner.entries.len() as f64);
+    }
+
+    /// The open predictions at `site`.
+    fn at_site(&self, site: &str) -> Vec<Arc<OpenPrediction>> {
+        let mut inner = self.lock();
+        self.evict(&mut inner);
+        inner.entries.values().filter(|e| e.prediction.site_id == site).map(|e| e.prediction.clone()).collect()
+    }
+}
+
+/// Outcomes found in later requests (an open prediction and its futures: outcome index, target
+/// index, samples), on their way to be checked and stored.
+type Found = (Arc<OpenPrediction>, Vec<(usize, usize, Vec<Sample>)>);
+
+/// Most outcomes found in requests waiting to be checked and stored; more are dropped (counted).
+const FOUND_QUEUE: usize = 256;
+
+/// The live-outcome state of a replica: its open predictions, the scorer's wake-up and config.
+pub struct Live {
+    /// Predictions waiting for their outcome.
+    pub open: OpenPredictions,
+    /// Wakes the scorer when an outcome arrives.
+    wake: tokio::sync::Notify,
+    /// The configuration.
+    pub config: LiveConfig,
+    /// This replica's name in the outcomes it claims.
+    replica: String,
+    found: tokio::sync::mpsc::Sender<Found>,
+    found_rx: Mutex<Option<tokio::sync::mpsc::Receiver<Found>>>,
+}
+
+impl Live {
+    /// The live state for `replica` under `config`.
+    pub fn new(config: LiveConfig, replica: &str) -> Self {
+        let (found, found_rx) = tokio::sync::mpsc::channel(FOUND_QUEUE);
+        Live {
+            open: OpenPredictions::new(config),
+            wake: tokio::sync::Notify::new(),
+            config,
+            replica: replica.to_string(),
+            found,
+            found_rx: Mutex::new(Some(found_rx)),
+        }
+    }
+
+    /// Opens the routed prediction `answer` of `request` (seed as answered) for its outcome,
+    /// after taking as outcomes the open predictions at its site that `request`'s tracks cover.
+    /// Returns its id.
+    pub(super) fn open_prediction(
+        &self,
+        mut request: PredictRequest,
+        routed_horizon_steps: u32,
+        serving: &str,
+        answer: &[TargetOutput],
+        seed: u64,
+    ) -> String {
+        if self.config.outcomes_from_requests {
+            self.outcomes_from_request(&request);
+        }
+        request.seed = Some(seed);
+        request.format = None;
+        for t in &mut request.targets {
+            t.observed_future = None;
+        }
+        let id = new_prediction_id();
+        self.open.insert(OpenPrediction {
+            id: id.clone(),
+            site_id: request.site_id.clone(),
+            routed_horizon_steps,
+            serving_checkpoint: serving.to_string(),
+            answer: answer.to_vec(),
+            request,
+            predicted_unix_s: now_unix_s(),
+        });
+        id
+    }
+
+    /// Takes every open prediction at `request`'s site whose horizon `request`'s tracks now
+    /// cover for at least one of its targets as its outcome, to be checked and stored.
+    fn outcomes_from_request(&self, request: &PredictRequest) {
+        let observed: HashMap<&str, &[Sample]> = request
+            .targets
+            .iter()
+            .map(|t| (t.id.as_str(), t.history.as_slice()))
+            .chain(request.context.tracks.iter().map(|t| (t.id.as_str(), t.samples.as_slice())))
+            .collect();
+        for open in self.open.at_site(&request.site_id) {
+            let futures: Vec<(usize, usize, Vec<Sample>)> = open
+                .request
+                .targets
+                .iter()
+                .enumerate()
+                .filter_map(|(j, t)| {
+                    let last = t.history.last()?;
+                    let samples = observed.get(t.id.as_str())?;
+                    covered_future(samples, last.t_s, open.request.horizon_steps as usize).map(|f| (j, j, f))
+                })
+                .collect();
+            if futures.is_empty() {
+                continue;
+            }
+            self.open.remove(&open.id);
+            if self.found.try_send((open, futures)).is_err() {
+                metrics::counter!("phaseshift_live_outcomes_total", "source" => "request", "result" => "queue_full").increment(1);
+            }
+        }
+    }
+}
+
+/// A fresh prediction id.
+pub fn new_prediction_id() -> String {
+    format!("pr-{:016x}", rand::random::<u64>())
+}
+
+/// One target's observed future.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TargetOutcome {
+    /// A target id of the prediction.
+    pub id: String,
+    /// What it did: exactly the prediction's `horizon_steps` consecutive 10 Hz samples, from one
+    /// step after its last history sample.
+    #[schema(min_items = 1, max_items = 100)]
+    pub observed_future: Vec<Sample>,
+}
+
+/// `POST /v1/predictions/{id}/outcome`'s body.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutcomeRequest {
+    /// The observed futures of one or more of the prediction's targets (1–16, distinct ids).
+    #[schema(min_items = 1, max_items = 16)]
+    pub targets: Vec<TargetOutcome>,
+}
+
+/// `POST /v1/predictions/{id}/outcome`'s answer.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct OutcomeAccepted {
+    /// The prediction.
+    pub prediction_id: String,
+    /// `pending`: stored, to be scored.
+    pub state: OutcomeState,
+    /// Targets whose futures will be scored.
+    pub targets: usize,
+}
+
+/// Reports what one or more targets of an earlier prediction did; every candidate the site has
+/// is scored on it in the background (`GET` the same path for the scores), and routing may
+/// switch on this live evidence.
+#[utoipa::path(post, path = "/v1/predictions/{id}/outcome", tag = "predict", request_body = OutcomeRequest,
+    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
+    security(("api_key" = []), ("api_key_header" = [])),
+    responses((status = 202, body = OutcomeAccepted, description = "Stored; scored in the background", headers(("Location" = String, description = "Where the scores will be"))),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody, description = "unknown prediction, its outcome window passed, or another replica answered it"),
+        (status = 409, body = ErrorBody, description = "the prediction already has an outcome"),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody),
+        (status = 503, body = ErrorBody, description = "the scoring backlog is full, or the registry does not answer; see Retry-After")))]
+pub async fn post_outcome(
+    State(state): State<Arc<AppState>>,
+    _key: ApiKey,
+    Path(id): Path<String>,
+    JsonBody(body): JsonBody<OutcomeRequest>,
+) -> Result<Response, ApiError> {
+    let Some(open) = state.live.open.get(&id) else {
+        if state.registry.has_live_outcome(&id).await? {
+            return Err(ApiError {
+                field: Some("id".into()),
+                ..ApiError::new(StatusCode::CONFLICT, "conflict", format!("prediction {id} already has an outcome"))
+            });
+        }
+        return Err(ApiError::not_found(
+            "id",
+            format!(
+                "unknown prediction {id:?}: ids stay open for {} s on the replica that answered them",
+                state.live.config.open_ttl.as_secs()
+            ),
+        ));
+    };
+    if body.targets.is_empty() || body.targets.len() > predict::MAX_TARGETS {
+        return Err(ApiError::invalid("targets", format!("needs 1–{} targets", predict::MAX_TARGETS)));
+    }
+    let horizon = open.request.horizon_steps as usize;
+    let mut futures = Vec::with_capacity(body.targets.len());
+    let mut seen = HashSet::new();
+    for (i, t) in body.targets.into_iter().enumerate() {
+        let Some(j) = open.request.targets.iter().position(|p| p.id == t.id) else {
+            return Err(ApiError::invalid(format!("targets[{i}].id"), format!("{:?} is no target of prediction {id}", t.id)));
+        };
+        if !seen.insert(j) {
+            return Err(ApiError::invalid(format!("targets[{i}].id"), format!("duplicate target {:?}", t.id)));
+        }
+        if t.observed_future.len() != horizon {
+            return Err(ApiError::invalid(
+                format!("targets[{i}].observed_future"),
+                format!("needs exactly {horizon} samples, the prediction's horizon (got {})", t.observed_future.len()),
+            ));
+        }
+        futures.push((i, j, t.observed_future));
+    }
+    let outcome = checked_outcome(&state, &open, &futures).await?;
+    if state.registry.live_backlog().await? >= state.live.config.max_backlog {
+        metrics::counter!("phaseshift_live_outcomes_refused_total", "reason" => "backlog_full").increment(1);
+        return Err(ApiError::unavailable("live_backlog_full", "too many outcomes wait to be scored; retry later", 10));
+    }
+    if !state.registry.put_live_outcome(&outcome).await? {
+        return Err(ApiError {
+            field: Some("id".into()),
+            ..ApiError::new(StatusCode::CONFLICT, "conflict", format!("prediction {id} already has an outcome"))
+        });
+    }
+    state.live.open.remove(&id);
+    state.live.wake.notify_one();
+    metrics::counter!("phaseshift_live_outcomes_total", "source" => "client", "result" => "stored").increment(1);
+    let accepted = OutcomeAccepted { prediction_id: id.clone(), state: OutcomeState::Pending, targets: futures.len() };
+    Ok((StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/predictions/{id}/outcome"))], Json(accepted)).into_response())
+}
+
+/// The outcome of a prediction: its scoring state and every candidate's score per target.
+#[utoipa::path(get, path = "/v1/predictions/{id}/outcome", tag = "predict",
+    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
+    responses((status = 200, body = OutcomeView), (status = 404, body = ErrorBody, description = "no outcome was received for this prediction"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+pub async fn get_outcome(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Result<Json<OutcomeView>, ApiError> {
+    state
+        .registry
+        .live_outcome(&id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found("id", format!("no outcome received for prediction {id:?}")))
+}
+
+/// Validates the observed futures `futures` (outcome index, target index, samples) of `open`
+/// the way `/v1/predict` validates an observed future, and builds the outcome to store.
+async fn checked_outcome(
+    state: &AppState,
+    open: &OpenPrediction,
+    futures: &[(usize, usize, Vec<Sample>)],
+) -> Result<LiveOutcome, ApiError> {
+    let site = routes::ready_site(state, &open.site_id, "id").await?;
+    let serving = state.registry.checkpoint(&open.serving_checkpoint).await?;
+    let history_steps = serving.as_ref().map_or(crate::data::windows::HISTORY_STEPS, routes::checkpoint_history_steps);
+    let mut request = open.request.clone();
+    for (_, j, samples) in futures {
+        request.targets[*j].observed_future = Some(samples.clone());
+    }
+    let map = routes::scene_map(state, &site).await?;
+    let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
+    let checked = request.clone();
+    let index: Vec<(usize, usize)> = futures.iter().map(|(i, j, _)| (*i, *j)).collect();
+    tokio::task::spawn_blocking(move || predict::prepare(checked, map, &mapping, history_steps, 0))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(|e| ApiError::invalid(outcome_field(&e.field, &index), e.message))?;
+    let answer: Vec<&TargetOutput> = futures.iter().map(|(_, j, _)| &open.answer[*j]).collect();
+    Ok(LiveOutcome {
+        id: open.id.clone(),
+        site_id: open.site_id.clone(),
+        routed_horizon_steps: open.routed_horizon_steps,
+        serving_checkpoint: open.serving_checkpoint.clone(),
+        request: serde_json::to_value(&request).map_err(ApiError::internal)?,
+        answer: serde_json::to_value(answer).map_err(ApiError::internal)?,
+        predicted_unix_s: open.predicted_unix_s,
+    })
+}
+
+/// `targets[j].observed_future…` of the prediction as the outcome body's `targets[i].observed_future…`.
+fn outcome_field(field: &str, index: &[(usize, usize)]) -> String {
+    for &(i, j) in index {
+        if let Some(rest) = field.strip_prefix(&format!("targets[{j}].observed_future")) {
+            return format!("targets[{i}].observed_future{rest}");
+        }
+    }
+    field.to_string()
+}
+
+/// Checks and stores the outcomes found in later requests, one at a time.
+async fn store_found(state: Arc<AppState>, mut found: tokio::sync::mpsc::Receiver<Found>) {
+    while let Some((open, futures)) = found.recv().await {
+        let stored = async {
+            let outcome = checked_outcome(&state, &open, &futures).await?;
+            if state.registry.live_backlog().await? >= state.live.config.max_backlog {
+                return Ok::<_, ApiError>("backlog_full");
+            }
+            Ok(if state.registry.put_live_outcome(&outcome).await? { "stored" } else { "duplicate" })
+        };
+        let result = stored.await.unwrap_or_else(|e| {
+            tracing::debug!(prediction = %open.id, error = %e.message, "a later request's track is no usable outcome");
+            "invalid"
+        });
+        metrics::counter!("phaseshift_live_outcomes_total", "source" => "request", "result" => result).increment(1);
+        if result == "stored" {
+            state.live.wake.notify_one();
+        }
+    }
+}
+
+/// The `horizon_steps` samples of `samples` on consecutive 10 Hz steps after `last_t_s`, if all
+/// are there.
+fn covered_future(samples: &[Sample], last_t_s: f64, horizon_steps: usize) -> Option<Vec<Sample>> {
+    let start = samples.iter().position(|s| (s.t_s - last_t_s - DT_S).abs() <= 0.01 * DT_S)?;
+    let future = samples.get(start..start + horizon_steps)?;
+    let consecutive = future.windows(2).all(|w| (w[1].t_s - w[0].t_s - DT_S).abs() <= 0.01 * DT_S);
+    consecutive.then(|| future.to_vec())
+}
+
+/// Why an outcome was not scored now.
+enum ScoreError {
+    /// A queue was full or a deadline passed: hand it back and try later.
+    Retry(String),
+    /// It cannot be scored.
+    Fail(String),
+}
+
+/// Starts the scorer: claims stored outcomes one at a time, scores them, re-decides routing and
+/// prunes, sleeping after each so that it uses at most `cpu_share` of one core.
+pub fn spawn_scorer(state: Arc<AppState>) {
+    if let Some(found) = state.live.found_rx.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        tokio::spawn(store_found(state.clone(), found));
+    }
+    tokio::spawn(async move {
+        let share = state.live.config.cpu_share.clamp(0.01, 1.0);
+        loop {
+            let claimed = state.registry.claim_live_outcome(&state.live.replica, state.live.config.claim).await;
+            let outcome = match claimed {
+                Ok(Some(outcome)) => outcome,
+                Ok(None) => {
+                    let _ = tokio::time::timeout(Duration::from_secs(5), state.live.wake.notified()).await;
+                    continue;
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "live scorer: claiming failed");
+                    tokio::time::sleep(Duration::from_secs(5)).await;
+                    continue;
+                }
+            };
+            let started = Instant::now();
+            let result = score(&state, &outcome).await;
+            let busy = started.elapsed();
+            metrics::histogram!("phaseshift_live_scoring_seconds").record(busy.as_secs_f64());
+            if let Err(e) = finish(&state, &outcome, result).await {
+                tracing::warn!(prediction = %outcome.id, error = %e, "live scorer: storing the scores failed; the outcome goes back to the queue");
+                let _ = state.registry.release_live_outcome(&outcome.id).await;
+            }
+            tokio::time::sleep(busy.mul_f64(1.0 / share - 1.0)).await;
+        }
+    });
+}
+
+/// Stores `result` for `outcome`, re-decides its site and horizon, and prunes the site.
+async fn finish(
+    state: &AppState,
+    outcome: &LiveOutcome,
+    result: Result<Vec<LiveScore>, ScoreError>,
+) -> Result<(), registry::RegistryError> {
+    let label = match result {
+        Err(ScoreError::Retry(why)) => {
+            tracing::debug!(prediction = %outcome.id, %why, "live scorer: retrying later");
+            state.registry.release_live_outcome(&outcome.id).await?;
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            "retry"
+        }
+        Err(ScoreError::Fail(why)) => {
+            tracing::warn!(prediction = %outcome.id, %why, "live scorer: outcome cannot be scored");
+            state.registry.finish_live_outcome(outcome, &[], Some(&why)).await?;
+            "failed"
+        }
+        Ok(scores) => {
+            state.registry.finish_live_outcome(outcome, &scores, None).await?;
+            if let Some((decision, true)) =
+                state.registry.reroute_on_live(&outcome.site_id, outcome.routed_horizon_steps, &state.policy).await?
+            {
+                tracing::info!(site = %decision.site_id, horizon_steps = decision.horizon_steps, checkpoint = %decision.checkpoint_id,
+                    basis = decision.basis.as_str(), reason = %decision.reason, "routing changed on live evidence");
+                metrics::counter!("phaseshift_live_reroutes_total").increment(1);
+            }
+            state.registry.prune_live(&outcome.site_id, state.live.config.retention).await?;
+            "scored"
+        }
+    };
+    metrics::counter!("phaseshift_live_scored_total", "result" => label).increment(1);
+    Ok(())
+}
+
+/// Scores every candidate of the outcome's site on each target's observed future.
+async fn score(state: &AppState, outcome: &LiveOutcome) -> Result<Vec<LiveScore>, ScoreError> {
+    let fail = |what: &str, e: &dyn std::fmt::Display| ScoreError::Fail(format!("{what}: {e}"));
+    let mut request: PredictRequest = serde_json::from_value(outcome.request.clone()).map_err(|e| fail("stored request", &e))?;
+    request.format = None;
+    let served: Vec<TargetOutput> = serde_json::from_value(outcome.answer.clone()).map_err(|e| fail("stored answer", &e))?;
+    let site = state.registry.site(&outcome.site_id).await.map_err(|e| ScoreError::Retry(e.to_string()))?;
+    let Some(site) = site.filter(|s| s.geometry.is_some()) else {
+        return Err(ScoreError::Fail(format!("site {} is gone or has no geometry", outcome.site_id)));
+    };
+    let checkpoints = state.registry.checkpoints().await.map_err(|e| ScoreError::Retry(e.to_string()))?;
+    let idm = state.registry.idm_calibration(&site.id).await.map_err(|e| ScoreError::Retry(e.to_string()))?;
+    let idm_calibrated = idm.is_some_and(|c| !c.posterior_draws.is_empty());
+    let truths: Vec<(String, Vec<Pose>)> = request
+        .targets
+        .iter()
+        .filter_map(|t| {
+            Some((t.id.clone(), t.observed_future.as_ref()?.iter().map(|s| Pose { x_m: s.x_m, y_m: s.y_m, heading_rad: 0.0 }).collect()))
+        })
+        .collect();
+    let mut scores = Vec::new();
+    let mut skipped = Vec::new();
+    for candidate in registry::routing::candidate_checkpoints(&site.id, &checkpoints, idm_calibrated) {
+        let serving = candidate.id == outcome.serving_checkpoint;
+        // The serving checkpoint's samples are the ones it answered with; only its NLL is
+        // recomputed (teacher forcing needs no samples, so one is drawn).
+        let run = PredictRequest { samples: if serving { 1 } else { request.samples }, ..request.clone() };
+        let answer = match shadow(state, &site, candidate, run).await {
+            Ok(answer) => answer,
+            Err(ApiError { code: "queue_full" | "deadline_exceeded" | "registry_unavailable", message, .. }) => {
+                return Err(ScoreError::Retry(message));
+            }
+            Err(e) => {
+                skipped.push(format!("{}: {}", candidate.id, e.message));
+                continue;
+            }
+        };
+        for (target_id, truth) in &truths {
+            let Some(ran) = answer.iter().find(|t| &t.id == target_id) else { continue };
+            let sampled = if serving { served.iter().find(|t| &t.id == target_id).unwrap_or(ran) } else { ran };
+            let trajectories: Vec<Vec<Pose>> = sampled
+                .samples
+                .iter()
+                .map(|s| s.trajectory.iter().map(|p| Pose { x_m: p.x_m, y_m: p.y_m, heading_rad: p.heading_rad }).collect())
+                .collect();
+            let result = ScenarioResult::from_trajectories(&trajectories, truth);
+            scores.push(LiveScore {
+                target_id: target_id.clone(),
+                checkpoint_id: candidate.id.clone(),
+                serving,
+                min_ade_m: result.min_ade(),
+                min_fde_m: result.min_fde(),
+                nll: ran.observed_future_nll.filter(|v| v.is_finite()),
+                future_steps: truth.len() as u32,
+            });
+        }
+    }
+    if !skipped.is_empty() {
+        tracing::warn!(prediction = %outcome.id, skipped = ?skipped, "live scorer: candidates not scored");
+    }
+    if scores.is_empty() {
+        return Err(ScoreError::Fail(format!("no candidate could be scored ({})", skipped.join("; "))));
+    }
+    Ok(scores)
+}
+
+/// `request` answered by `candidate` through the prediction core.
+async fn shadow(
+    state: &AppState,
+    site: &SiteRecord,
+    candidate: &CheckpointRecord,
+    request: PredictRequest,
+) -> Result<Vec<TargetOutput>, ApiError> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let answer = routes::predict_at(state, site.clone(), request, Serving::Named(candidate.clone()), deadline).await?;
+    Ok(answer.targets)
+}
