@@ -120,7 +120,7 @@ impl<const D: usize> Chain<D> {
             if adapt {
                 self.warm.push(self.x);
                 self.log_scale += (accept_prob - TARGET_ACCEPTANCE) / (self.iteration as f64).powf(0.6);
-                if self.iteration % ADAPT_EVERY == 0
+                if self.iteration.is_multiple_of(ADAPT_EVERY)
                     && self.warm.len() >= 4 * D
                     && let Some(l) = cholesky(&covariance(&self.warm[self.warm.len() / 2..]))
                 {

@@ -237,10 +237,8 @@ fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
                 }
                 let get = |k: &str| attrs.get(k).cloned().unwrap_or_default();
                 match e.name().as_ref() {
-                    b"edge" => {
-                        if get("function") == "crossing" {
-                            net.crossing_edges.insert(get("id"), get("crossingEdges").split_whitespace().map(String::from).collect());
-                        }
+                    b"edge" if get("function") == "crossing" => {
+                        net.crossing_edges.insert(get("id"), get("crossingEdges").split_whitespace().map(String::from).collect());
                     }
                     b"lane" => {
                         net.lane_shapes.insert(get("id"), parse_shape(&get("shape")));

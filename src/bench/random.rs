@@ -253,7 +253,7 @@ fn crossing_turn(lefthand: bool) -> Turn {
 pub fn draw(seed: u64, index: usize) -> RandomSite {
     let id = site_id(seed, index);
     let site_seed = super::generate::site_seed(&id, seed);
-    let mut rng = ChaCha8Rng::seed_from_u64(site_seed ^ 0x5eed_0f_da7a);
+    let mut rng = ChaCha8Rng::seed_from_u64(site_seed ^ 0x005e_ed0f_da7a);
     let lefthand = rng.random_bool(0.3);
     let n = rng.random_range(3..=5usize);
     let spacing = 360.0 / n as f64;

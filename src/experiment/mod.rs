@@ -432,10 +432,10 @@ fn evaluate_site(
     let id = &site.site_id;
     let mut sweep_runs: Vec<&RunResult> =
         results.values().filter(|r| r.spec.regime == Regime::Mixture && r.spec.target_site.as_deref() == Some(id.as_str())).collect();
-    if id == &cfg.budget.sweep_site {
-        if let Some(local) = results.get(&format!("local-{id}")) {
-            sweep_runs.insert(0, local);
-        }
+    if id == &cfg.budget.sweep_site
+        && let Some(local) = results.get(&format!("local-{id}"))
+    {
+        sweep_runs.insert(0, local);
     }
     for &h in &cfg.horizons_steps {
         let set = scenario_set(site, Some(dir), Split::Test, h, cfg.scenarios_per_site, cfg.seed)?;

@@ -85,7 +85,7 @@ fn turn_of(k: usize, j: usize) -> Turn {
 }
 
 fn group_of(k: usize) -> &'static str {
-    if k % 2 == 0 { "A" } else { "B" }
+    if k.is_multiple_of(2) { "A" } else { "B" }
 }
 
 /// Whether `group` is green (0), yellow (1) or red (2) at `t`.

@@ -249,7 +249,7 @@ pub fn find_zones(center: P, starts: &[P], ends: &[P], gap_m: f64, min_points: u
 }
 
 /// The zone of `kind` containing `p` (the first, in order).
-pub fn zone_of<'a>(zones: &'a [Zone], kind: ZoneKind, p: P) -> Option<&'a Zone> {
+pub fn zone_of(zones: &[Zone], kind: ZoneKind, p: P) -> Option<&Zone> {
     zones.iter().find(|z| z.kind == kind && z.contains(p))
 }
 

@@ -338,6 +338,34 @@ pub(crate) fn resample(polyline: &[[f64; 2]], step_m: f64) -> Vec<[f64; 2]> {
     out
 }
 
+impl SceneMap {
+    /// The harmonizer's map of an induced or uploaded site geometry. A stop line without a
+    /// known signal group still becomes a token, with an unknown signal state.
+    pub fn from_geometry(geometry: &crate::geometry::SiteGeometry, radius_m: f64) -> SceneMap {
+        let movements: Vec<MapMovement> = geometry
+            .movements
+            .iter()
+            .map(|m| MapMovement {
+                id: m.id.clone(),
+                entry_zone: m.entry_zone.clone(),
+                exit_zone: m.exit_zone.clone(),
+                turn_index: TURN_ORDER.iter().position(|t| *t == m.turn).expect("every turn is listed"),
+                polyline: m.polyline.clone(),
+            })
+            .collect();
+        let stop_lines: Vec<MapStopLine> = geometry
+            .stop_lines
+            .iter()
+            .map(|s| MapStopLine {
+                segment: s.segment,
+                movements: s.movement_ids.iter().filter_map(|id| movements.iter().position(|m| &m.id == id)).collect(),
+                signal_group: s.signal_group.clone().unwrap_or_default(),
+            })
+            .collect();
+        SceneMap::new(&movements, &stop_lines, radius_m)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -373,33 +401,5 @@ mod tests {
         assert_eq!(map.stop_lines[1].yields_to, vec![0], "the left turn yields to group 2");
         assert!(map.stop_lines[0].yields_to.is_empty(), "the through movement yields to nobody");
         assert!((map.stop_lines[1].heading_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-9);
-    }
-}
-
-impl SceneMap {
-    /// The harmonizer's map of an induced or uploaded site geometry. A stop line without a
-    /// known signal group still becomes a token, with an unknown signal state.
-    pub fn from_geometry(geometry: &crate::geometry::SiteGeometry, radius_m: f64) -> SceneMap {
-        let movements: Vec<MapMovement> = geometry
-            .movements
-            .iter()
-            .map(|m| MapMovement {
-                id: m.id.clone(),
-                entry_zone: m.entry_zone.clone(),
-                exit_zone: m.exit_zone.clone(),
-                turn_index: TURN_ORDER.iter().position(|t| *t == m.turn).expect("every turn is listed"),
-                polyline: m.polyline.clone(),
-            })
-            .collect();
-        let stop_lines: Vec<MapStopLine> = geometry
-            .stop_lines
-            .iter()
-            .map(|s| MapStopLine {
-                segment: s.segment,
-                movements: s.movement_ids.iter().filter_map(|id| movements.iter().position(|m| &m.id == id)).collect(),
-                signal_group: s.signal_group.clone().unwrap_or_default(),
-            })
-            .collect();
-        SceneMap::new(&movements, &stop_lines, radius_m)
     }
 }

@@ -134,7 +134,7 @@ impl EgoFrame {
 
     /// A point in the ego frame, metres.
     #[inline]
-    fn to_local(&self, x: f64, y: f64) -> (f64, f64) {
+    fn to_local(self, x: f64, y: f64) -> (f64, f64) {
         let (dx, dy) = (x - self.x_m, y - self.y_m);
         (self.cos * dx + self.sin * dy, -self.sin * dx + self.cos * dy)
     }

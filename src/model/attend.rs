@@ -113,7 +113,7 @@ mod avx2 {
 
     /// Whether this CPU has AVX2 and FMA and d fills whole registers.
     pub fn available(d: usize) -> bool {
-        d % LANES == 0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        d.is_multiple_of(LANES) && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
     }
 
     /// The heads of each row in groups of up to four, which share every load of a slot.

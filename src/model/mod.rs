@@ -170,7 +170,7 @@ impl ModelConfig {
             candle_core::bail!("d_model, mixtures and history_steps must be positive");
         }
         for heads in [self.spatial_heads, self.temporal_heads] {
-            if heads == 0 || self.d_model % heads != 0 {
+            if heads == 0 || !self.d_model.is_multiple_of(heads) {
                 candle_core::bail!("d_model {} is not divisible by {heads} heads", self.d_model);
             }
         }

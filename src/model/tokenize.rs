@@ -159,7 +159,7 @@ mod avx2 {
 
     /// Whether this CPU has AVX2 and FMA and d fills whole registers.
     pub fn available(d: usize) -> bool {
-        d % LANES == 0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        d.is_multiple_of(LANES) && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
     }
 
     /// [`super::compose_body`] with each token's embedding held in registers, 64 floats of d

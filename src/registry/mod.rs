@@ -591,11 +591,9 @@ impl Registry {
         .await?
         .rows_affected()
             == 1;
-        if inserted {
-            if let Err(e) = self.blobs.put_streamed(&key, |w| crate::data::json::write_json(recording, w)).await {
-                sqlx::query("DELETE FROM sites WHERE id = $1").bind(&recording.site_id).execute(self.pool()).await?;
-                return Err(e);
-            }
+        if inserted && let Err(e) = self.blobs.put_streamed(&key, |w| crate::data::json::write_json(recording, w)).await {
+            sqlx::query("DELETE FROM sites WHERE id = $1").bind(&recording.site_id).execute(self.pool()).await?;
+            return Err(e);
         }
         Ok(inserted)
     }
@@ -757,7 +755,7 @@ impl Registry {
         .await?;
         rows.iter()
             .map(|r| {
-                Ok(Decision {
+                Ok(Decision::with_residual(Decision {
                     site_id: r.get("site_id"),
                     horizon_steps: r.get::<i64, _>("horizon_steps") as u32,
                     checkpoint_id: r.get("checkpoint_id"),
@@ -769,8 +767,7 @@ impl Registry {
                     residual: None,
                     candidates: serde_json::from_str(r.get("evidence_json")).map_err(|e| RegistryError::Corrupt(e.to_string()))?,
                     decided_unix_s: r.get("decided_unix_s"),
-                })
-                .map(Decision::with_residual)
+                }))
             })
             .collect()
     }

@@ -403,24 +403,24 @@ pub fn fit_selecting(
     let files = run_dir.map(RunFiles::new);
     let mut adam = Adam::new(varmap)?;
     let mut outcome = None;
-    if let (Some(f), true) = (&files, resume) {
-        if f.state.exists() {
-            let state: FitOutcome =
-                serde_json::from_slice(&std::fs::read(&f.state)?).with_context(|| format!("reading {}", f.state.display()))?;
-            if state.selection != cfg.selection {
-                anyhow::bail!(
-                    "{} was selected by {}, not {}: resume it with the same criterion",
-                    f.state.display(),
-                    state.selection.label(),
-                    cfg.selection.label()
-                );
-            }
-            let mut vm = varmap.clone();
-            vm.load(&f.weights)?;
-            adam.load(&f.adam, state.steps)?;
-            tracing::info!(epoch = state.history.len(), "resuming run");
-            outcome = Some(state);
+    if let (Some(f), true) = (&files, resume)
+        && f.state.exists()
+    {
+        let state: FitOutcome =
+            serde_json::from_slice(&std::fs::read(&f.state)?).with_context(|| format!("reading {}", f.state.display()))?;
+        if state.selection != cfg.selection {
+            anyhow::bail!(
+                "{} was selected by {}, not {}: resume it with the same criterion",
+                f.state.display(),
+                state.selection.label(),
+                cfg.selection.label()
+            );
         }
+        let mut vm = varmap.clone();
+        vm.load(&f.weights)?;
+        adam.load(&f.adam, state.steps)?;
+        tracing::info!(epoch = state.history.len(), "resuming run");
+        outcome = Some(state);
     }
     let mut outcome = match outcome {
         Some(o) => o,

@@ -133,10 +133,10 @@ impl Server {
         let server = Server { child, addr, grpc_addr, data_dir: data_dir.to_path_buf(), models_dir: models_dir.to_path_buf() };
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(60) {
-            if let Ok(r) = server.try_request("GET", "/health", &[], None) {
-                if r.status == 200 {
-                    return server;
-                }
+            if let Ok(r) = server.try_request("GET", "/health", &[], None)
+                && r.status == 200
+            {
+                return server;
             }
             std::thread::sleep(Duration::from_millis(100));
         }

@@ -127,7 +127,7 @@ fn frame(net: &RoadNetwork, file: &str, options: MapOptions) -> Result<(Option<G
     let (offset_m, hdg_rad) = geo.offset.map_or(([0.0, 0.0], 0.0), |o| ([o.x, o.y], o.hdg));
     let frame = ProjectedFrame::new(proj, offset_m, hdg_rad).map_err(|e| MapError::new(file, "header.geoReference", e))?;
     let (origin, to_plane) = frame.tangent_plane().map_err(|e| MapError::new(file, "header.geoReference", e))?;
-    Ok((Some(origin), Box::new(move |p| to_plane(p))))
+    Ok((Some(origin), Box::new(to_plane)))
 }
 
 /// A movement's path with the lane it enters the junction from and its turn.

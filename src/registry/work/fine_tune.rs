@@ -122,10 +122,10 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
     let result = tune(work, job, ctx.clone(), &job_dir, mirror.clone()).await;
     let _ = std::fs::remove_dir_all(&job_dir);
     // A replica that lost the job to another leaves the mirror to the new owner.
-    if let (Some(mut mirror), false) = (mirror, ctx.lease_lost()) {
-        if let Err(e) = mirror.remove().await {
-            tracing::warn!(job = %job.id, error = %e, "removing the mirrored run failed");
-        }
+    if let (Some(mut mirror), false) = (mirror, ctx.lease_lost())
+        && let Err(e) = mirror.remove().await
+    {
+        tracing::warn!(job = %job.id, error = %e, "removing the mirrored run failed");
     }
     result
 }

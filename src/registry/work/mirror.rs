@@ -94,10 +94,10 @@ impl RunMirror {
 
     /// Deletes the mirror (the job ended).
     pub async fn remove(&mut self) -> Result<(), RegistryError> {
-        if self.current.is_none() {
-            if let Some(bytes) = self.blobs.get_optional(&format!("{}/latest", self.prefix)).await? {
-                self.current = serde_json::from_slice(&bytes).ok();
-            }
+        if self.current.is_none()
+            && let Some(bytes) = self.blobs.get_optional(&format!("{}/latest", self.prefix)).await?
+        {
+            self.current = serde_json::from_slice(&bytes).ok();
         }
         self.blobs.delete(&format!("{}/latest", self.prefix)).await?;
         if let Some(old) = self.current.take() {
