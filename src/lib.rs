@@ -6,6 +6,7 @@
 
 pub mod baselines;
 pub mod bench;
+pub mod cli;
 pub mod data;
 pub mod eval;
 pub mod experiment;
