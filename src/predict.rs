@@ -11,6 +11,7 @@
 //!   [`target_seed`]`(s, j)`, so a request's trajectories do not depend on which other requests
 //!   share its batch.
 
+pub mod live;
 pub mod physics;
 
 use std::collections::HashSet;
@@ -211,15 +212,24 @@ pub fn target_seed(seed: u64, index: usize) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A number a client sent (a coordinate, a time, a speed) must be finite and within
+/// ±[`MAX_COORDINATE_M`]; `field` names it.
+fn check_finite(field: impl FnOnce() -> String, v: f64) -> Result<(), FieldError> {
+    if !v.is_finite() || v.abs() > MAX_COORDINATE_M {
+        return Err(field_err(field(), format!("must be finite and within ±{MAX_COORDINATE_M} ({v})")));
+    }
+    Ok(())
+}
+
+/// Every value of `samples` finite and in range ([`check_finite`]), speeds not negative; errors
+/// name `field[i].name`.
 fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
     for (i, s) in samples.iter().enumerate() {
         for (name, v) in
             [("t_s", Some(s.t_s)), ("x_m", Some(s.x_m)), ("y_m", Some(s.y_m)), ("heading_rad", s.heading_rad), ("speed_mps", s.speed_mps)]
         {
-            if let Some(v) = v
-                && (!v.is_finite() || v.abs() > MAX_COORDINATE_M)
-            {
-                return Err(field_err(format!("{field}[{i}].{name}"), format!("must be finite and within ±{MAX_COORDINATE_M} ({v})")));
+            if let Some(v) = v {
+                check_finite(|| format!("{field}[{i}].{name}"), v)?;
             }
         }
         if s.speed_mps.is_some_and(|v| v < 0.0) {
@@ -229,7 +239,8 @@ fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
     Ok(())
 }
 
-/// Steps between consecutive samples must be exactly one (within 1 % of Δt).
+/// Steps between consecutive samples (from index `from` on) must be exactly one (within 1 % of
+/// Δt); errors name `field[i].t_s`.
 fn check_consecutive(field: &str, samples: &[Sample], from: usize) -> Result<(), FieldError> {
     for i in from.max(1)..samples.len() {
         let dt = samples[i].t_s - samples[i - 1].t_s;
