@@ -236,6 +236,12 @@ struct ServeArgs {
     /// Domain-diagnosis threshold on pooled − best objective.
     #[arg(long, default_value_t = 0.5)]
     domain_threshold: f64,
+    /// Updates a prediction stream's subscriber may leave unread before it is dropped.
+    #[arg(long, default_value_t = 8)]
+    stream_queue: usize,
+    /// Seconds between keep-alive comments on a quiet prediction stream.
+    #[arg(long, default_value_t = 15.0)]
+    stream_keep_alive_s: f64,
 }
 
 #[derive(Subcommand)]
@@ -375,6 +381,13 @@ fn main() -> anyhow::Result<()> {
             config.predict_deadline = std::time::Duration::from_millis(args.predict_deadline_ms);
             config.policy.objective = args.objective.parse().map_err(anyhow::Error::msg)?;
             config.policy.domain_threshold = args.domain_threshold;
+            anyhow::ensure!(args.stream_queue >= 1, "--stream-queue must be at least 1");
+            anyhow::ensure!(
+                args.stream_keep_alive_s.is_finite() && (0.1..=3600.0).contains(&args.stream_keep_alive_s),
+                "--stream-keep-alive-s must be 0.1–3600"
+            );
+            config.stream.queue_capacity = args.stream_queue;
+            config.stream.keep_alive = std::time::Duration::from_secs_f64(args.stream_keep_alive_s);
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(phaseshift::server::serve(config)).context("serving")?;
         }

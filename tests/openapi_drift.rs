@@ -18,6 +18,8 @@ fn committed_openapi_matches_the_generated_spec() {
         "/v1/sites",
         "/v1/sites/{id}",
         "/v1/sites/{id}/routing",
+        "/v1/sites/{id}/live",
+        "/v1/sites/{id}/stream",
         "/v1/checkpoints",
         "/v1/checkpoints/{id}",
         "/v1/jobs",

@@ -7,7 +7,9 @@
 //! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core;
 //! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
 //!   `phaseshift.v1`, `grpc.health.v1`);
-//! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`.
+//! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`;
+//! * [`stream`]: live feeds a dashboard posts to and the server-sent prediction streams it
+//!   subscribes to.
 
 pub mod auth;
 pub mod batcher;
@@ -17,6 +19,7 @@ pub mod grpc;
 pub mod oip;
 pub mod openapi;
 pub mod routes;
+pub mod stream;
 pub mod upload;
 pub mod viewer;
 
@@ -84,6 +87,8 @@ pub struct ServeConfig {
     pub predict_deadline: Duration,
     /// Limit of any request.
     pub request_timeout: Duration,
+    /// Prediction streams' queues and keep-alives.
+    pub stream: stream::StreamConfig,
 }
 
 impl ServeConfig {
@@ -103,6 +108,7 @@ impl ServeConfig {
             job_workers: 1,
             predict_deadline: Duration::from_secs(10),
             request_timeout: Duration::from_secs(30),
+            stream: stream::StreamConfig::default(),
         }
     }
 }
@@ -138,6 +144,8 @@ pub struct AppState {
     pub maps: Mutex<LruCache<String, (i64, Arc<SceneMap>)>>,
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
+    /// Live buffers and prediction streams.
+    pub live: stream::Live,
 }
 
 /// The process-wide Prometheus recorder (installed once).
@@ -187,6 +195,7 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
         maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
+        live: stream::Live::new(config.stream),
     }))
 }
 
@@ -207,6 +216,7 @@ async fn track_metrics(req: Request, next: Next) -> Response {
 /// The service's routes over `state`, with limits, timeouts and metrics.
 pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
     routes::routes()
+        .merge(stream::routes())
         .merge(oip::routes())
         .merge(viewer::routes())
         .merge(openapi::docs())
@@ -228,8 +238,11 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     };
     tracing::info!(addr = %listener.local_addr()?, data_dir = %config.data_dir.display(), "serving");
     let (stop, stopped) = tokio::sync::watch::channel(false);
+    let streams = state.clone();
     tokio::spawn(async move {
         shutdown_signal().await;
+        // Streams never end by themselves: end them, or the drain below would wait for ever.
+        streams.live.close();
         let _ = stop.send(true);
     });
     let until_stopped = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {

@@ -10,7 +10,7 @@ use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
 use super::AppState;
-use super::{oip, routes};
+use super::{oip, routes, stream};
 
 struct Security;
 
@@ -100,15 +100,18 @@ impl Modify for DescribedResponses {
         routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing, routes::get_recording,
         routes::predict_route, routes::list_checkpoints, routes::get_checkpoint,
         routes::submit_job, routes::list_jobs, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
+        stream::post_live, stream::stream,
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),
+    components(schemas(stream::Subscribed, stream::LiveUpdate, stream::LiveWaiting, stream::LiveError, stream::Dropped)),
     modifiers(&Security, &ClosedJobVariants, &DescribedResponses),
     tags(
         (name = "predict", description = "Sampled futures with likelihoods"),
         (name = "sites", description = "Intersections and their routing"),
         (name = "checkpoints", description = "Registered model checkpoints"),
         (name = "jobs", description = "Background work"),
+        (name = "streaming", description = "Live observations in, server-sent prediction updates out"),
         (name = "operations", description = "Health, readiness, metrics"),
         (name = "open inference", description = "The Open Inference Protocol v2 (KServe v2) over REST: checkpoints and `site-{id}` as models"),
     )

@@ -463,7 +463,7 @@ const MAX_RECORDING_TIME_S: f64 = 1.0e6;
 
 /// A query string's parameters by name, strictly: a malformed query is 400, an unknown
 /// parameter 422 naming it.
-fn query_params(
+pub(super) fn query_params(
     query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
     known: &[&str],
 ) -> AppResult<std::collections::BTreeMap<String, String>> {
