@@ -145,7 +145,7 @@ pub struct AppState {
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
     /// Live buffers and prediction streams.
-    pub live: stream::Live,
+    pub streams: stream::Streams,
 }
 
 /// The process-wide Prometheus recorder (installed once).
@@ -195,7 +195,7 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
         maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
-        live: stream::Live::new(config.stream),
+        streams: stream::Streams::new(config.stream),
     }))
 }
 
@@ -238,11 +238,11 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     };
     tracing::info!(addr = %listener.local_addr()?, data_dir = %config.data_dir.display(), "serving");
     let (stop, stopped) = tokio::sync::watch::channel(false);
-    let streams = state.clone();
+    let for_streams = state.clone();
     tokio::spawn(async move {
         shutdown_signal().await;
         // Streams never end by themselves: end them, or the drain below would wait for ever.
-        streams.live.close();
+        for_streams.streams.close();
         let _ = stop.send(true);
     });
     let until_stopped = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {

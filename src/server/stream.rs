@@ -72,8 +72,8 @@ impl Default for StreamConfig {
     }
 }
 
-/// The live buffers and the prediction tasks of every site.
-pub struct Live {
+/// The live buffers and the prediction tasks of every site (`AppState::streams`).
+pub struct Streams {
     config: StreamConfig,
     feeds: Mutex<HashMap<String, (Instant, SiteFeed)>>,
     hubs: Mutex<HashMap<HubKey, Arc<Hub>>>,
@@ -190,11 +190,11 @@ pub struct Dropped {
     pub message: String,
 }
 
-impl Live {
+impl Streams {
     /// No buffers and no tasks yet.
     pub fn new(config: StreamConfig) -> Self {
         let config = StreamConfig { queue_capacity: config.queue_capacity.max(1), ..config };
-        Live {
+        Streams {
             config,
             feeds: Mutex::new(HashMap::new()),
             hubs: Mutex::new(HashMap::new()),
@@ -386,44 +386,44 @@ fn message<T: Serialize>(event: &'static str, id: u64, body: &T) -> Arc<Message>
 /// The task behind one (site, parameters): predicts on each tick when the buffer changed, and
 /// ends when its last subscriber goes or the server shuts down.
 async fn run(state: Arc<AppState>, hub: Arc<Hub>) {
-    let live = &state.live;
+    let streams = &state.streams;
     let period = Duration::from_secs_f64(1000.0 / hub.key.rate_mhz as f64);
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut shutdown = live.shutdown.subscribe();
+    let mut shutdown = streams.shutdown.subscribe();
     let (mut predicted_version, mut tick) = (0u64, 0u64);
     loop {
         let ticked = tokio::select! {
             _ = ticker.tick() => true,
             _ = hub.left.notified() => false,
             _ = shutdown.wait_for(|stop| *stop) => {
-                live.end_all(&hub, "shutdown", "the server is shutting down; reconnect to another replica or later");
+                streams.end_all(&hub, "shutdown", "the server is shutting down; reconnect to another replica or later");
                 return;
             }
         };
-        if live.retire_if_empty(&hub) {
+        if streams.retire_if_empty(&hub) {
             return;
         }
-        if !ticked || live.version(&hub.key.site_id) == predicted_version {
+        if !ticked || streams.version(&hub.key.site_id) == predicted_version {
             continue;
         }
         tick += 1;
         let site = match routes::ready_site(&state, &hub.key.site_id, "id").await {
             Ok(site) => site,
             Err(e) => {
-                predicted_version = live.version(&hub.key.site_id);
-                live.send(&hub, message("error", tick, &LiveError { tick, buffer_end_s: None, error: detail(e) }));
+                predicted_version = streams.version(&hub.key.site_id);
+                streams.send(&hub, message("error", tick, &LiveError { tick, buffer_end_s: None, error: detail(e) }));
                 continue;
             }
         };
         let anchor = site.geometry.as_ref().map_or([0.0, 0.0], live::anchor_of);
-        let (version, buffer_end_s, scene) = live.scene(&hub.key, anchor);
+        let (version, buffer_end_s, scene) = streams.scene(&hub.key, anchor);
         predicted_version = version;
         let update = match scene {
             None => message("waiting", tick, &waiting(tick, buffer_end_s, Vec::new())),
             Some(scene) => predict(&state, site, scene, tick).await,
         };
-        live.send(&hub, update);
+        streams.send(&hub, update);
     }
 }
 
@@ -510,7 +510,7 @@ pub async fn post_live(
 ) -> Result<Json<FeedState>, ApiError> {
     routes::ready_site(&state, &id, "id").await?;
     let JsonBody(posted) = body;
-    Ok(Json(state.live.post(&id, posted)?))
+    Ok(Json(state.streams.post(&id, posted)?))
 }
 
 /// A query parameter as a number within `[lo, hi]`, `default` when absent (422 naming it).
@@ -559,8 +559,8 @@ pub async fn stream(
     routes::ready_site(&state, &id, "id").await?;
     let rate_mhz = (rate_hz * 1000.0).round() as u32;
     let key = HubKey { site_id: id.clone(), rate_mhz, horizon_steps, samples };
-    let (hub, rx) = state.live.subscribe(&state, key)?;
-    let config = state.live.config;
+    let (hub, rx) = state.streams.subscribe(&state, key)?;
+    let config = state.streams.config;
     let first = Subscribed {
         site_id: id.clone(),
         rate_hz: rate_mhz as f64 / 1000.0,
@@ -568,7 +568,7 @@ pub async fn stream(
         samples,
         queue_capacity: config.queue_capacity,
         keep_alive_s: config.keep_alive.as_secs_f64(),
-        feed: state.live.feed_state(&id),
+        feed: state.streams.feed_state(&id),
     };
     let first = Event::default().event("subscribed").data(serde_json::to_string(&first).map_err(ApiError::internal)?);
     let updates = futures_util::stream::unfold((rx, Leave(hub), false), |(mut rx, leave, ended)| async move {
