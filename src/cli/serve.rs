@@ -83,6 +83,12 @@ pub struct ServeArgs {
     /// Do not take a later request's tracks as the outcome of an open prediction.
     #[arg(long)]
     no_outcomes_from_requests: bool,
+    /// Updates a prediction stream's subscriber may leave unread before it is dropped.
+    #[arg(long, default_value_t = 8)]
+    stream_queue: usize,
+    /// Seconds between keep-alive comments on a quiet prediction stream.
+    #[arg(long, default_value_t = 15.0)]
+    stream_keep_alive_s: f64,
 }
 
 /// Serves until SIGINT or SIGTERM with the configuration `args` gives.
@@ -115,6 +121,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     config.live.retention.max_age_s = (args.live_retention_days * 86_400) as i64;
     config.live.retention.max_outcomes_per_site = args.live_max_outcomes_per_site.max(1);
     config.live.outcomes_from_requests = !args.no_outcomes_from_requests;
+    anyhow::ensure!(args.stream_queue >= 1, "--stream-queue must be at least 1");
+    anyhow::ensure!(
+        args.stream_keep_alive_s.is_finite() && (0.1..=3600.0).contains(&args.stream_keep_alive_s),
+        "--stream-keep-alive-s must be 0.1–3600"
+    );
+    config.stream.queue_capacity = args.stream_queue;
+    config.stream.keep_alive = std::time::Duration::from_secs_f64(args.stream_keep_alive_s);
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(crate::server::serve(config)).context("serving")?;
     Ok(())

@@ -9,6 +9,8 @@
 //!   `phaseshift.v1`, `grpc.health.v1`);
 //! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`;
 //! * [`live`]: prediction ids, outcomes reported after them and their background scoring.
+//! * [`stream`]: live feeds a dashboard posts to and the server-sent prediction streams it
+//!   subscribes to.
 
 pub mod auth;
 pub mod batcher;
@@ -19,6 +21,7 @@ pub mod live;
 pub mod oip;
 pub mod openapi;
 pub mod routes;
+pub mod stream;
 pub mod upload;
 pub mod viewer;
 
@@ -88,6 +91,8 @@ pub struct ServeConfig {
     pub request_timeout: Duration,
     /// Live outcomes: open predictions, scoring share, retention.
     pub live: live::LiveConfig,
+    /// Prediction streams' queues and keep-alives.
+    pub stream: stream::StreamConfig,
 }
 
 impl ServeConfig {
@@ -108,6 +113,7 @@ impl ServeConfig {
             predict_deadline: Duration::from_secs(10),
             request_timeout: Duration::from_secs(30),
             live: live::LiveConfig::default(),
+            stream: stream::StreamConfig::default(),
         }
     }
 }
@@ -145,6 +151,8 @@ pub struct AppState {
     pub metrics: PrometheusHandle,
     /// Open predictions and the live-outcome scorer's state.
     pub live: live::Live,
+    /// Live buffers and prediction streams.
+    pub streams: stream::Streams,
 }
 
 /// The process-wide Prometheus recorder (installed once).
@@ -199,6 +207,7 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
         live: live::Live::new(config.live, &config.queue.replica_id),
+        streams: stream::Streams::new(config.stream),
     });
     live::spawn_scorer(state.clone());
     Ok(state)
@@ -221,6 +230,7 @@ async fn track_metrics(req: Request, next: Next) -> Response {
 /// The service's routes over `state`, with limits, timeouts and metrics.
 pub fn router(state: Arc<AppState>, request_timeout: Duration) -> Router {
     routes::routes()
+        .merge(stream::routes())
         .merge(oip::routes())
         .merge(viewer::routes())
         .merge(openapi::docs())
@@ -242,8 +252,11 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     };
     tracing::info!(addr = %listener.local_addr()?, data_dir = %config.data_dir.display(), "serving");
     let (stop, stopped) = tokio::sync::watch::channel(false);
+    let for_streams = state.clone();
     tokio::spawn(async move {
         shutdown_signal().await;
+        // Streams never end by themselves: end them, or the drain below would wait for ever.
+        for_streams.streams.close();
         let _ = stop.send(true);
     });
     let until_stopped = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {

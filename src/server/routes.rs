@@ -467,7 +467,7 @@ const MAX_RECORDING_TIME_S: f64 = 1.0e6;
 
 /// A query string's parameters by name, strictly: a malformed query is 400, an unknown
 /// parameter 422 naming it.
-fn query_params(
+pub(super) fn query_params(
     query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
     known: &[&str],
 ) -> AppResult<std::collections::BTreeMap<String, String>> {
@@ -949,8 +949,12 @@ pub(super) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppRe
 
 /// How a prediction's checkpoint is chosen.
 pub(super) enum Serving {
-    /// The site's routing decision for the request's horizon (`/v1/predict`, OIP `site-{id}`).
+    /// The site's routing decision for the request's horizon (`/v1/predict`, OIP `site-{id}`),
+    /// the prediction kept open for its outcome ([`super::live`]).
     Routed,
+    /// The site's routing decision, for a stream update: not kept open (a stream at 10 Hz would
+    /// crowd clients' own predictions out of the bounded open store).
+    Streamed,
     /// This checkpoint, whatever routing says (OIP models named by checkpoint).
     Named(CheckpointRecord),
 }
@@ -970,7 +974,7 @@ pub(super) async fn predict_at(
     let routed_request = matches!(serving, Serving::Routed).then(|| request.clone());
     let (checkpoint, reason) = match serving {
         Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),
-        Serving::Routed => {
+        Serving::Routed | Serving::Streamed => {
             let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
                 Some(d) => d,
                 None => state
