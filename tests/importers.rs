@@ -1,7 +1,7 @@
 //! The SinD and JSON importers on real SinD sample files and on deliberately broken inputs.
 //!
 //! Expected counts and state sequences below were counted independently from the files in
-//! `../shared/data/sind/` (Python's `csv` module), not from this crate's output.
+//! `tests/fixtures/sind/` (Python's `csv` module), not from this crate's output.
 
 use std::path::{Path, PathBuf};
 
@@ -11,7 +11,7 @@ use phaseshift::data::{
     AgentClass, CanonicalSignal, ImportError, Location, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track,
 };
 
-const SIND: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/sind/");
+const SIND: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sind/");
 
 fn sind(name: &str) -> PathBuf {
     Path::new(SIND).join(name)

@@ -9,7 +9,7 @@ use phaseshift::harmonize::map::{MapMovement, MapStopLine, SceneMap};
 use phaseshift::harmonize::{GreenResolution, HarmonizeConfig, Harmonizer};
 
 fn sind_file(name: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/sind/")).join(name)
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/sind/")).join(name)
 }
 
 const LOGS: [&str; 4] = [
