@@ -14,3 +14,5 @@ pub fn release_freed_memory() {
         libc::malloc_trim(0);
     }
 }
+
+pub mod figure;
