@@ -124,8 +124,8 @@ struct ExperimentArgs {
     #[arg(long, default_value = "cpu")]
     preset: String,
     /// Benchmark directory.
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "render_only")]
+    data: Option<PathBuf>,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -159,7 +159,8 @@ struct ExperimentArgs {
     /// Reuse finished runs and continue interrupted ones.
     #[arg(long)]
     resume: bool,
-    /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out`.
+    /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out` (no `--data`
+    /// needed): a change to the report's layout without re-running the experiment.
     #[arg(long)]
     render_only: bool,
     /// Randomized sites (`bench generate --random`) beside the benchmark: Pooled also trains
@@ -611,7 +612,7 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     budget.fine_tune.seed = train_seed;
     let cfg = phaseshift::experiment::ExperimentConfig {
         preset: args.preset.clone(),
-        data_dir: args.data,
+        data_dir: args.data.context("--data is required")?,
         out_dir: args.out.clone(),
         sites: args.sites,
         budget,
