@@ -8,7 +8,8 @@
 //! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
 //!   `phaseshift.v1`, `grpc.health.v1`);
 //! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`;
-//! * [`live`]: prediction ids, outcomes reported after them and their background scoring.
+//! * [`live`]: prediction ids, outcomes reported after them and their background scoring
+//!   ([`live::spawn_scorer`]);
 //! * [`stream`]: live feeds a dashboard posts to and the server-sent prediction streams it
 //!   subscribes to.
 
