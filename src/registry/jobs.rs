@@ -25,7 +25,7 @@ use sqlx::Row;
 use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
-use super::{Backend, Registry, RegistryError, now_unix_s};
+use super::{Backend, Registry, RegistryError, now_unix_ms, now_unix_s};
 
 /// What a job does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
@@ -186,10 +186,6 @@ pub(crate) enum Lease {
     Held { cancel_requested: bool },
     /// Another replica took the job over (our lease lapsed) or it ended: stop, write nothing.
     Lost,
-}
-
-fn now_unix_ms() -> i64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
 }
 
 fn new_job_id() -> String {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use sqlx::Row;
 use utoipa::ToSchema;
 
-use super::{Evaluation, Registry, RegistryError, now_unix_s};
+use super::{Evaluation, Registry, RegistryError, now_unix_ms, now_unix_s};
 
 /// The `source` of an evaluation aggregated from live outcomes.
 pub const LIVE_SOURCE: &str = "live";
@@ -121,14 +121,6 @@ pub struct OutcomeView {
     pub scores: Vec<LiveScore>,
 }
 
-fn now_unix_ms() -> i64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
-}
-
-fn to_json(value: &serde_json::Value) -> String {
-    value.to_string()
-}
-
 fn parse_json(id: &str, text: &str) -> Result<serde_json::Value, RegistryError> {
     serde_json::from_str(text).map_err(|e| RegistryError::Corrupt(format!("live outcome {id}: {e}")))
 }
@@ -145,8 +137,8 @@ impl Registry {
         .bind(&outcome.site_id)
         .bind(outcome.routed_horizon_steps as i64)
         .bind(&outcome.serving_checkpoint)
-        .bind(to_json(&outcome.request))
-        .bind(to_json(&outcome.answer))
+        .bind(outcome.request.to_string())
+        .bind(outcome.answer.to_string())
         .bind(outcome.predicted_unix_s)
         .bind(now_unix_s())
         .execute(self.pool())

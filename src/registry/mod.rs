@@ -86,6 +86,11 @@ pub fn now_unix_s() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs() as i64).unwrap_or(0)
 }
 
+/// Milliseconds since the Unix epoch (job leases, outcome claims).
+pub(crate) fn now_unix_ms() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
+}
+
 /// Writes `bytes` to `path` through a temporary sibling, fsync and rename.
 pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
     use std::io::Write;

@@ -336,10 +336,7 @@ pub async fn post_outcome(
 ) -> Result<Response, ApiError> {
     let Some(open) = state.live.open.get(&id) else {
         if state.registry.has_live_outcome(&id).await? {
-            return Err(ApiError {
-                field: Some("id".into()),
-                ..ApiError::new(StatusCode::CONFLICT, "conflict", format!("prediction {id} already has an outcome"))
-            });
+            return Err(routes::conflict("id", format!("prediction {id} already has an outcome")));
         }
         return Err(ApiError::not_found(
             "id",
@@ -370,16 +367,13 @@ pub async fn post_outcome(
         }
         futures.push((i, j, t.observed_future));
     }
-    let outcome = checked_outcome(&state, &open, &futures).await?;
     if state.registry.live_backlog().await? >= state.live.config.max_backlog {
         metrics::counter!("phaseshift_live_outcomes_refused_total", "reason" => "backlog_full").increment(1);
         return Err(ApiError::unavailable("live_backlog_full", "too many outcomes wait to be scored; retry later", 10));
     }
+    let outcome = checked_outcome(&state, &open, &futures).await?;
     if !state.registry.put_live_outcome(&outcome).await? {
-        return Err(ApiError {
-            field: Some("id".into()),
-            ..ApiError::new(StatusCode::CONFLICT, "conflict", format!("prediction {id} already has an outcome"))
-        });
+        return Err(routes::conflict("id", format!("prediction {id} already has an outcome")));
     }
     state.live.open.remove(&id);
     state.live.wake.notify_one();

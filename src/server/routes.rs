@@ -353,7 +353,8 @@ fn json_recording(value: &serde_json::Value, repair: bool, site_id: &str, named:
     repair::ingest(recording, "recording", repair.then(RepairConfig::default)).map_err(invalid)
 }
 
-fn conflict(field: &str, message: String) -> ApiError {
+/// 409 naming `field`.
+pub(super) fn conflict(field: &str, message: String) -> ApiError {
     ApiError { field: Some(field.into()), ..ApiError::new(StatusCode::CONFLICT, "conflict", message) }
 }
 
