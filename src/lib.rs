@@ -5,14 +5,16 @@
 //! stands in for field data, and [`server`] is the thin HTTP adapter over the library.
 
 pub mod baselines;
-pub mod bench;
+pub mod benchmark;
 pub mod cli;
 pub mod data;
+pub mod dataset;
 pub mod eval;
 pub mod experiment;
 pub mod geometry;
 pub mod harmonize;
 pub mod model;
+pub mod perf;
 pub mod predict;
 pub mod registry;
 pub mod server;

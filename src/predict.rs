@@ -17,7 +17,7 @@ pub mod physics;
 use std::collections::HashSet;
 use std::sync::Arc;
 
-use candle_core::{DType, Device};
+use candle_core::DType;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -522,15 +522,4 @@ fn observed_nll(model: &PhaseShift, recording: &Recording, map: &SceneMap, track
     let (tokens, poses) = observed_window(&h, track, len - future - w, w + future)?;
     let batch = Batch::new(&[Window { tokens: &tokens, poses: &poses, valid: None }], &model.config, model.dtype(), model.device())?;
     model.loss(&batch, &mut Mode::Infer)?.to_dtype(DType::F64)?.to_scalar::<f64>()
-}
-
-/// Loads a checkpoint's model for serving: CPU, f32 (or the first CUDA device with the
-/// `cuda` feature).
-pub fn load_model(base: &std::path::Path) -> anyhow::Result<PhaseShift> {
-    #[cfg(feature = "cuda")]
-    let device = Device::new_cuda(0)?;
-    #[cfg(not(feature = "cuda"))]
-    let device = Device::Cpu;
-    let (model, _, _) = model::load_checkpoint(base, DType::F32, &device)?;
-    Ok(model)
 }

@@ -16,3 +16,13 @@ pub fn release_freed_memory() {
 }
 
 pub mod figure;
+
+/// The `q`-quantile (nearest rank) of `values`; NaN when empty.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}

@@ -6,8 +6,8 @@
 
 mod common;
 
-use phaseshift::bench::sites::SITE_IDS;
-use phaseshift::bench::truth::SiteTruth;
+use phaseshift::benchmark::sites::SITE_IDS;
+use phaseshift::benchmark::truth::SiteTruth;
 use phaseshift::data::{AgentClass, store};
 
 #[test]

@@ -9,8 +9,8 @@ mod common;
 
 use std::process::Command;
 
-use phaseshift::bench::random::SiteDeclaration;
-use phaseshift::bench::truth::{SiteTruth, read_clean_tracks};
+use phaseshift::benchmark::random::SiteDeclaration;
+use phaseshift::benchmark::truth::{SiteTruth, read_clean_tracks};
 use phaseshift::data::store;
 
 #[test]
@@ -32,7 +32,7 @@ fn random_sites_meet_their_declared_parameters() {
         let misses = row["misses"].as_array().unwrap();
         assert!(misses.is_empty(), "{site} misses its declaration: {row}");
         // where the site keeps a complete signal log, the cycle was measured (and so checked)
-        if decl.sensing.signal_log == phaseshift::bench::camera::SignalLogMode::Complete {
+        if decl.sensing.signal_log == phaseshift::benchmark::camera::SignalLogMode::Complete {
             assert!(row["cycles"].as_u64().unwrap() >= 1, "{site}: {row}");
         }
 
@@ -91,7 +91,7 @@ fn random_generation_is_deterministic_for_a_seed() {
 /// The first seed from 100 on whose first randomized site has no position noise and whose
 /// second has at least 0.15 m (drawn without SUMO: the draw is the declaration).
 fn seed_with_clean_then_noisy_site() -> u64 {
-    use phaseshift::bench::random::draw;
+    use phaseshift::benchmark::random::draw;
     (100..)
         .find(|&seed| draw(seed, 1).declaration.sensing.noise_sigma_m == 0.0 && draw(seed, 2).declaration.sensing.noise_sigma_m >= 0.15)
         .expect("some seed")
@@ -108,7 +108,7 @@ fn eval_scores_against_the_clean_future_with_the_noise_floor_beside_it() {
     let seed = seed_with_clean_then_noisy_site();
     common::bench_generate(dir.path(), ["--random", "2"], "12", &seed.to_string());
     for (index, noisy) in [(1, false), (2, true)] {
-        let site = phaseshift::bench::random::site_id(seed, index);
+        let site = phaseshift::benchmark::random::site_id(seed, index);
         let site_dir = dir.path().join(&site);
         let sigma = SiteDeclaration::read(&site_dir).unwrap().sensing.noise_sigma_m;
 
@@ -127,7 +127,7 @@ fn eval_scores_against_the_clean_future_with_the_noise_floor_beside_it() {
 
         // Stationary egos (moved under 1 m in the 2 s): the recorded future is clean truth plus
         // the sensing error, so there the floor is the noise alone.
-        let data = phaseshift::train::dataset::SiteData::load(&site_dir).unwrap();
+        let data = phaseshift::dataset::SiteData::load(&site_dir).unwrap();
         let mut set = ScenarioSet::draw(&data, Split::Test, 20, 400, 0);
         set.attach_clean_truth(&read_clean_tracks(&site_dir).unwrap()).unwrap();
         // CV, and holding the last observed pose: (recorded, clean, floor) ADE over standing egos.

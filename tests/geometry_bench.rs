@@ -7,10 +7,10 @@
 
 use std::process::Command;
 
-use phaseshift::bench::sites::SITE_IDS;
-use phaseshift::bench::truth::SiteTruth;
+use phaseshift::benchmark::geometry_check::{check_site_with, geometry_interval};
+use phaseshift::benchmark::sites::SITE_IDS;
+use phaseshift::benchmark::truth::SiteTruth;
 use phaseshift::data::store;
-use phaseshift::geometry::check::{check_site_with, geometry_interval};
 use phaseshift::geometry::{InduceConfig, induce};
 
 #[test]

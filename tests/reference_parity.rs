@@ -8,11 +8,11 @@ use std::path::Path;
 use std::process::Command;
 
 use candle_core::{DType, Device, Tensor};
-use phaseshift::bench::perf::synthetic_track;
 use phaseshift::harmonize::{Pose, SceneTokens};
 use phaseshift::model::{
     Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout, save_checkpoint,
 };
+use phaseshift::perf::model::synthetic_track;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;

@@ -137,7 +137,7 @@ fn two_replicas_share_sites_jobs_and_checkpoints_and_survive_kill_9() {
 
     // A site registered from tracks on one replica: its recording is in the bucket, so the
     // induction job runs wherever it is claimed.
-    let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
+    let mut recording = phaseshift::benchmark::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
     recording.site_id = "big".into();
     let r = b.post("/v1/sites", &json!({"site_id": "big", "recording": serde_json::to_value(&recording).unwrap()}));
     assert_eq!(r.status, 202, "{}", r.text());

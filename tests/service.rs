@@ -9,9 +9,9 @@ mod common;
 use std::time::Duration;
 
 use common::Server;
+use phaseshift::benchmark::fixture::four_leg;
 use phaseshift::data::{Recording, Sample, Track};
 use phaseshift::geometry::SiteGeometry;
-use phaseshift::geometry::fixture::four_leg;
 use serde_json::{Value, json};
 
 const SITE: &str = "fixture-4leg";

@@ -137,7 +137,7 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let data = tempfile::tempdir().unwrap();
     let models = tempfile::tempdir().unwrap();
     common::ship_untrained(models.path(), "pooled-untrained");
-    let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
+    let mut recording = phaseshift::benchmark::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
     recording.site_id = "big".into();
     let mut server = Server::start(data.path(), models.path(), &[]);
     assert_eq!(server.post("/v1/sites", &json!({"site_id": SITE, "geometry": geometry()})).status, 201);
@@ -270,7 +270,7 @@ fn write_load_test_checkpoint() {
 #[ignore]
 fn write_fixture_site() {
     let path = std::env::var("PHASESHIFT_FIXTURE_SITE").expect("PHASESHIFT_FIXTURE_SITE");
-    let mut recording = phaseshift::geometry::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
+    let mut recording = phaseshift::benchmark::fixture::four_leg(8, 40.0, 1.1, [40.0, 90.0], (1, 2), 2).recording;
     recording.site_id = "big".into();
     std::fs::write(path, serde_json::to_vec(&json!({"site_id": "big", "recording": recording})).unwrap()).unwrap();
 }

@@ -9,7 +9,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use phaseshift::bench::stats::signal_cycles;
+use phaseshift::benchmark::stats::signal_cycles;
 use phaseshift::data::j2735::spat_from_slice;
 use phaseshift::data::signals::{Epoch, SignalFormat, SignalImport, read_signals};
 use phaseshift::data::{CanonicalSignal, ImportError, Location, SignalLog};

@@ -13,8 +13,8 @@ use std::process::Command;
 use std::time::Duration;
 
 use common::{KEY, LANE_SITE, Server, lane_geometry, ship_untrained};
+use phaseshift::benchmark::fixture::four_leg;
 use phaseshift::data::Recording;
-use phaseshift::geometry::fixture::four_leg;
 use serde_json::{Value, json};
 
 const SITE: &str = "viewer-4leg";

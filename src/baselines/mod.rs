@@ -50,7 +50,6 @@
 //! Past the polyline's last vertex the lane continues straight along its last segment.
 
 pub mod calibrate;
-pub mod cli;
 pub mod cv;
 pub mod idm;
 mod mcmc;

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::bench;
+use crate::benchmark;
 
 /// The `phaseshift bench` subcommands.
 #[derive(clap::Subcommand)]
@@ -81,9 +81,9 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             let sites = match sites {
                 Some(ids) => ids,
                 None if random > 0 => Vec::new(),
-                None => bench::sites::SITE_IDS.iter().map(|s| s.to_string()).collect(),
+                None => benchmark::sites::SITE_IDS.iter().map(|s| s.to_string()).collect(),
             };
-            bench::generate::generate(&bench::generate::GenerateOptions { out, sites, random, minutes, seed })?;
+            benchmark::generate::generate(&benchmark::generate::GenerateOptions { out, sites, random, minutes, seed })?;
         }
         BenchCommand::Harmonize { dir, sites, json, digest } => {
             let rows = harmonize_throughput(&dir, sites.as_deref(), digest)?;
@@ -113,7 +113,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
                 other => anyhow::bail!("unknown device {other}: cpu or cuda"),
             };
             let python = (!no_torch).then_some(python.as_str());
-            let figures = bench::perf::measure(&presets, runs, &device, python)?;
+            let figures = crate::perf::model::measure(&presets, runs, &device, python)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&figures)?);
             } else {
@@ -121,7 +121,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             }
         }
         BenchCommand::Stats { dir, json } => {
-            let table = bench::stats::measure_dir(&dir)?;
+            let table = benchmark::stats::measure_dir(&dir)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&table)?);
             } else {
@@ -138,7 +138,7 @@ fn harmonize_throughput(
     dir: &std::path::Path,
     sites: Option<&[String]>,
     digest: bool,
-) -> anyhow::Result<Vec<crate::harmonize::throughput::Throughput>> {
+) -> anyhow::Result<Vec<crate::perf::harmonizer::Throughput>> {
     use crate::data::partition::{PartitionSpec, Split, partition};
     let mut rows = Vec::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
@@ -153,9 +153,9 @@ fn harmonize_throughput(
         let parts = partition(&recording, &PartitionSpec::default());
         let geometry = crate::geometry::induce(&parts.get(Split::Geometry).recording, &crate::geometry::InduceConfig::default());
         let map = crate::harmonize::map::SceneMap::from_geometry(&geometry, crate::harmonize::HarmonizeConfig::default().map_radius_m);
-        let mut row = crate::harmonize::throughput::measure(&recording, &map);
+        let mut row = crate::perf::harmonizer::measure(&recording, &map);
         if digest {
-            row.tokens_digest = Some(crate::harmonize::throughput::digest(&recording, &map));
+            row.tokens_digest = Some(crate::perf::harmonizer::digest(&recording, &map));
         }
         rows.push(row);
     }

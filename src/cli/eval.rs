@@ -46,7 +46,7 @@ pub struct EvalArgs {
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     use crate::data::partition::Split;
     use crate::eval::{SAMPLES, ScenarioSet, by_displacement, coverage, evaluate_baseline, evaluate_model, summarize};
-    let site = crate::train::dataset::SiteData::load(&args.data.join(&args.site))?;
+    let site = crate::dataset::SiteData::load(&args.data.join(&args.site))?;
     let horizon_steps = (args.horizon_s / crate::data::DT_S).round() as usize;
     anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
     let split = match args.split.as_str() {
@@ -56,8 +56,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     let mut set = ScenarioSet::draw(&site, split, horizon_steps, args.scenarios, args.seed);
     let site_dir = args.data.join(&args.site);
-    if site_dir.join(crate::bench::truth::CLEAN_TRACKS_FILE).exists() {
-        set.attach_clean_truth(&crate::bench::truth::read_clean_tracks(&site_dir)?)?;
+    if site_dir.join(crate::benchmark::truth::CLEAN_TRACKS_FILE).exists() {
+        set.attach_clean_truth(&crate::benchmark::truth::read_clean_tracks(&site_dir)?)?;
     }
     let (results, coverage) = match args.method.as_str() {
         "model" => {

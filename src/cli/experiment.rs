@@ -70,7 +70,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     use crate::train::regimes::Budget;
     if args.render_only {
         let path = args.out.join("report.json");
-        let report: crate::eval::report::Report =
+        let report: crate::experiment::report::Report =
             serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?)?;
         return crate::experiment::write_report(&report, &args.out);
     }

@@ -2,6 +2,13 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
+
+use crate::benchmark::truth::SiteTruth;
+use crate::benchmark::{geometry_check, geometry_curve, geometry_render};
+use crate::data::store;
+use crate::geometry::{InduceConfig, induce};
+
 /// The `phaseshift geometry` subcommands.
 #[derive(clap::Subcommand)]
 pub enum GeometryCommand {
@@ -13,7 +20,7 @@ pub enum GeometryCommand {
         #[arg(long)]
         json: bool,
         /// Minimum complete tracks for a movement.
-        #[arg(long, default_value_t = crate::geometry::InduceConfig::default().min_support)]
+        #[arg(long, default_value_t = InduceConfig::default().min_support)]
         min_support: usize,
     },
     /// Lateral error and movement recall against tracks per movement, per site.
@@ -45,12 +52,45 @@ pub enum GeometryCommand {
     },
 }
 
-/// Runs the geometry command.
+/// Runs the geometry command, printing to stdout.
 pub fn run(command: GeometryCommand) -> anyhow::Result<()> {
-    crate::geometry::cli::run(match command {
-        GeometryCommand::Check { dir, json, min_support } => crate::geometry::cli::Action::Check { dir, json, min_support },
-        GeometryCommand::Curve { dir, json } => crate::geometry::cli::Action::Curve { dir, json },
-        GeometryCommand::Render { dir, site, out } => crate::geometry::cli::Action::Render { dir, site, out },
-        GeometryCommand::Induce { dir, out } => crate::geometry::cli::Action::Induce { dir, out },
-    })
+    match command {
+        GeometryCommand::Check { dir, json, min_support } => {
+            let cfg = InduceConfig { min_support, ..InduceConfig::default() };
+            let report = geometry_check::check_dir(&dir, &cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", report.to_markdown());
+            }
+        }
+        GeometryCommand::Curve { dir, json } => {
+            let rows = geometry_curve::curve_dir(&dir, &InduceConfig::default())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                print!("{}", geometry_curve::to_markdown(&rows));
+            }
+        }
+        GeometryCommand::Render { dir, site, out } => {
+            let site_dir = dir.join(&site);
+            let recording = store::read_dir(&site_dir).with_context(|| format!("reading {}", site_dir.display()))?;
+            let truth = SiteTruth::read(&site_dir).ok();
+            let part = geometry_check::geometry_interval(&recording);
+            let geometry = induce(&part, &InduceConfig::default());
+            geometry_render::render(&part, &geometry, truth.as_ref(), &out, (1400, 1400))?;
+            eprintln!("wrote {}", out.display());
+        }
+        GeometryCommand::Induce { dir, out } => {
+            std::fs::create_dir_all(&out)?;
+            for site_dir in geometry_check::site_dirs(&dir)? {
+                let recording = store::read_dir(&site_dir)?;
+                let geometry = induce(&geometry_check::geometry_interval(&recording), &InduceConfig::default());
+                let path = out.join(format!("{}.json", geometry.site_id));
+                store::write_atomically(&path, |f| serde_json::to_writer_pretty(f, &geometry).map_err(|e| e.to_string()))?;
+                eprintln!("wrote {} ({} movements, {} stop lines)", path.display(), geometry.movements.len(), geometry.stop_lines.len());
+            }
+        }
+    }
+    Ok(())
 }

@@ -1,5 +1,6 @@
 //! The `phaseshift` command line, one module per command: its arguments and its `run`.
 
+pub mod baselines;
 pub mod bench;
 pub mod eval;
 pub mod experiment;
@@ -40,7 +41,7 @@ pub enum Command {
     /// The least-squares and IDM baselines: per-site IDM calibration.
     Baselines {
         #[command(subcommand)]
-        command: crate::baselines::cli::Command,
+        command: baselines::BaselinesCommand,
     },
     /// The SUMO multi-intersection benchmark.
     Bench {
@@ -65,7 +66,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Geometry { command } => geometry::run(command),
-        Command::Baselines { command } => crate::baselines::cli::run(command),
+        Command::Baselines { command } => baselines::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),

@@ -44,7 +44,7 @@ pub struct TrainArgs {
 
 /// Trains the run `args` describes and prints its result as JSON.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    use crate::train::dataset::load_sites;
+    use crate::dataset::load_sites;
     use crate::train::regimes::{Budget, Corpus, Regime, RunSpec, execute};
     let regime: Regime = args.regime.parse().map_err(anyhow::Error::msg)?;
     if regime == Regime::Physics {

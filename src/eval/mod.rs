@@ -12,8 +12,6 @@
 //! against the ego's clean future, with the noise floor (the recorded future's ADE against the
 //! clean one) beside it: [`CleanErrors`], [`CleanMetrics`].
 
-pub mod report;
-
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device};
@@ -25,10 +23,10 @@ use crate::baselines::Scene;
 use crate::baselines::sampled::{self, PhysicsModel};
 use crate::data::Track;
 use crate::data::partition::Split;
+use crate::dataset::{SiteData, TokenWindow, draw_tokenized};
 use crate::harmonize::Pose;
 use crate::model::batch::displacement;
 use crate::model::{Batch, PhaseShift, RolloutConfig, Scenario, rollout};
-use crate::train::dataset::{SiteData, TokenWindow, draw_tokenized};
 
 /// Rollout samples per scenario (the paper's N).
 pub const SAMPLES: usize = 6;

@@ -5,6 +5,7 @@
 //! an interrupted one continues from its last epoch.
 
 pub mod generalization;
+pub mod report;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -17,14 +18,14 @@ use serde::{Deserialize, Serialize};
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
 use crate::data::partition::Split;
-use crate::eval::report::{MainRow, Report, RunRow, SweepRow};
+use crate::dataset::{SiteData, load_sites};
 use crate::eval::{
     SAMPLES, SCENARIOS_METRIC, ScenarioResult, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics,
 };
+use crate::experiment::report::{MainRow, Report, RunRow, SweepRow};
 use crate::model::checkpoint::checkpoint_paths;
 use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
 use crate::train::FitOutcome;
-use crate::train::dataset::{SiteData, load_sites};
 use crate::train::regimes::{Budget, Corpus, ExtraSites, Regime, RunResult, execute, protocol};
 use generalization::{GeneralizationReport, Group};
 
@@ -312,8 +313,8 @@ fn scenario_set<'a>(
     seed: u64,
 ) -> anyhow::Result<ScenarioSet<'a>> {
     let mut set = ScenarioSet::draw(site, split, horizon_steps, count, seed);
-    if let Some(dir) = dir.filter(|d| d.join(crate::bench::truth::CLEAN_TRACKS_FILE).exists()) {
-        set.attach_clean_truth(&crate::bench::truth::read_clean_tracks(dir)?)?;
+    if let Some(dir) = dir.filter(|d| d.join(crate::benchmark::truth::CLEAN_TRACKS_FILE).exists()) {
+        set.attach_clean_truth(&crate::benchmark::truth::read_clean_tracks(dir)?)?;
     }
     Ok(set)
 }

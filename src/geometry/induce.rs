@@ -284,8 +284,8 @@ fn dedupe_ids(movements: &mut [Movement]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::check::check_site;
-    use crate::geometry::fixture::four_leg;
+    use crate::benchmark::fixture::four_leg;
+    use crate::benchmark::geometry_check::check_site;
 
     #[test]
     fn induction_on_a_synthetic_fixture_recovers_every_supported_movement() {

@@ -8,18 +8,12 @@
 //! the offending field).
 
 pub mod association;
-pub mod check;
-pub mod cli;
-pub mod curve;
 pub mod geo;
 pub mod induce;
 pub mod maps;
 pub mod path;
-pub mod render;
 pub mod stop_lines;
 pub mod zones;
-
-pub mod fixture;
 
 use std::collections::HashSet;
 

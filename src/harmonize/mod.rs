@@ -8,7 +8,6 @@
 //! model only as canonical states attached to stop lines.
 
 pub mod map;
-pub mod throughput;
 
 use crate::data::{AgentClass, CanonicalSignal, DT_S, Recording, kinematics};
 use map::{SceneMap, TURN_CLASSES, VECTORS_PER_POLYLINE};

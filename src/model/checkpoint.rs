@@ -74,3 +74,14 @@ pub fn load_checkpoint(base: &Path, dtype: DType, device: &Device) -> anyhow::Re
     varmap.load(&weights)?;
     Ok((model, varmap, meta))
 }
+
+/// Loads checkpoint `base`'s model for serving: f32, on the first CUDA device with the `cuda`
+/// feature, else the CPU.
+pub fn load_for_serving(base: &Path) -> anyhow::Result<PhaseShift> {
+    #[cfg(feature = "cuda")]
+    let device = Device::new_cuda(0)?;
+    #[cfg(not(feature = "cuda"))]
+    let device = Device::Cpu;
+    let (model, _, _) = load_checkpoint(base, DType::F32, &device)?;
+    Ok(model)
+}

@@ -76,7 +76,7 @@ fn shipped_models_import_once_and_feed_routing() {
         assert!(unseen.iter().all(|d| d.checkpoint_id == "pooled-v1"));
         // Loading verifies the hash: intact weights load, a flipped byte is refused by name.
         let base = reg.checkpoint_files(&ft).await.unwrap();
-        assert!(crate::predict::load_model(&base).is_ok());
+        assert!(crate::model::checkpoint::load_for_serving(&base).is_ok());
         let mut bytes = shipped.clone();
         let middle = bytes.len() / 2;
         bytes[middle] ^= 0x01;

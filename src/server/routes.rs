@@ -890,7 +890,7 @@ async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResu
         .checkpoint_files(checkpoint)
         .await
         .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;
-    let model = tokio::task::spawn_blocking(move || predict::load_model(&base))
+    let model = tokio::task::spawn_blocking(move || crate::model::checkpoint::load_for_serving(&base))
         .await
         .map_err(ApiError::internal)?
         .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;

@@ -13,7 +13,7 @@
 //! over the sharper later epochs that roll out with lower minADE. Both NLLs are recorded every
 //! epoch when rollout scenarios are given.
 //!
-//! * [`dataset`]: sites, partitions and tokenized windows;
+//! * [`crate::dataset`]: sites, partitions and tokenized windows (the room below this one);
 //! * [`adam`]: Adam with saveable moments;
 //! * [`regimes`]: Local, Pooled, Zero-Shot, Fine-Tuned, the matched scratch control and the
 //!   fixed-budget site mixtures.
@@ -22,7 +22,6 @@
 //! generators seeded by (seed, epoch), so a resumed run repeats the uninterrupted one.
 
 pub mod adam;
-pub mod dataset;
 pub mod regimes;
 
 use std::path::{Path, PathBuf};
@@ -39,8 +38,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::{Batch, Mode, PhaseShift};
 
+use crate::dataset::{self, TokenWindow};
 use adam::Adam;
-use dataset::TokenWindow;
 
 /// Optimisation hyper-parameters of one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

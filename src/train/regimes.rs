@@ -18,9 +18,9 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
-use super::dataset::SiteData;
-use super::dataset::TokenWindow;
 use super::{FitOutcome, Progress, RolloutValidation, Selection, TrainConfig, fit_selecting};
+use crate::dataset::SiteData;
+use crate::dataset::TokenWindow;
 use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
 
 /// Which regime a run belongs to (also what the registry records of a checkpoint).
@@ -291,16 +291,16 @@ impl Corpus {
     /// site is not among `train_sites`) and the first `validation_windows` validation windows of
     /// its balanced pools under `seed`.
     pub fn draw(
-        sites: &[super::dataset::SiteData],
+        sites: &[crate::dataset::SiteData],
         train_sites: &[String],
         train_windows: usize,
         validation_windows: usize,
         seed: u64,
     ) -> Corpus {
-        use super::dataset::draw_tokenized;
         use crate::data::partition::Split;
         use crate::data::windows::TRAIN_FUTURE_STEPS;
-        let draw = |s: &super::dataset::SiteData, split: Split, n: usize| {
+        use crate::dataset::draw_tokenized;
+        let draw = |s: &crate::dataset::SiteData, split: Split, n: usize| {
             draw_tokenized(&s.harmonizer(split), &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS)
         };
         Corpus {

@@ -2,11 +2,11 @@
 
 use candle_core::{DType, Device};
 
-use super::dataset::{SiteData, TokenWindow, draw_tokenized};
 use super::regimes::{Budget, ExtraSites, Regime, protocol, sweep_shares};
 use super::{RolloutValidation, Selection, TrainConfig, fit, fit_selecting};
 use crate::data::partition::Split;
 use crate::data::windows::TRAIN_FUTURE_STEPS;
+use crate::dataset::{SiteData, TokenWindow, draw_tokenized};
 use crate::model::{ModelConfig, PhaseShift};
 
 #[test]
@@ -61,7 +61,7 @@ fn held_out_sites_are_seen_by_no_pretraining_run_and_fine_tune_from_pooled() {
 }
 
 fn fixture_site() -> SiteData {
-    let f = crate::geometry::fixture::four_leg(3, 12.0, 0.4, [250.0, -90.0], (0, 1), 3);
+    let f = crate::benchmark::fixture::four_leg(3, 12.0, 0.4, [250.0, -90.0], (0, 1), 3);
     SiteData::new(&f.recording, None)
 }
 

@@ -8,10 +8,10 @@
 
 use crate::data::Recording;
 use crate::data::partition::{PartitionSpec, partition};
+use crate::dataset::SiteData;
 use crate::geometry::SiteGeometry;
 use crate::harmonize::HarmonizeConfig;
 use crate::harmonize::map::SceneMap;
-use crate::train::dataset::SiteData;
 
 /// Train on the first 80 % of a registered recording, validate on the last 20 %.
 pub const SERVICE_SPLIT: PartitionSpec = PartitionSpec { geometry_fraction: 0.0, train: 0.8, validation: 0.2, test: 0.0 };

@@ -1,4 +1,4 @@
-//! `phaseshift baselines …`: calibrate a site's IDM from a benchmark directory and, optionally,
+//! `phaseshift baselines`: calibrate a site's IDM from a benchmark directory and, optionally,
 //! score both baselines on a few test windows.
 
 use std::path::PathBuf;
@@ -7,18 +7,16 @@ use std::time::Instant;
 use anyhow::Context;
 use serde::Serialize;
 
-use super::calibrate::{Calibration, CalibrationConfig, calibrate};
-use super::{Scene, cv, idm};
-use crate::data::partition::{PartitionSpec, Split, partition};
+use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
+use crate::baselines::{Scene, cv, idm};
+use crate::data::partition::Split;
 use crate::data::windows::{BalancedPool, EVAL_HORIZON_STEPS, eligible_windows};
-use crate::data::{DT_S, Recording, store};
-use crate::geometry::{InduceConfig, SiteGeometry, induce};
-use crate::harmonize::map::SceneMap;
-use crate::harmonize::{HarmonizeConfig, Harmonizer};
+use crate::data::{DT_S, store};
+use crate::dataset::SiteData;
 
 /// The `baselines` subcommands.
 #[derive(Debug, clap::Subcommand)]
-pub enum Command {
+pub enum BaselinesCommand {
     /// Calibrate IDM on a site's training split: posterior means and sampler diagnostics.
     Calibrate {
         /// Directory written by `bench generate` (one sub-directory per site).
@@ -61,7 +59,8 @@ struct Score {
 #[derive(Debug, Serialize)]
 struct Report {
     calibration: Calibration,
-    /// Seconds spent reading the recording, inducing geometry and calibrating.
+    /// Seconds spent reading the recording, partitioning it and inducing its geometry and map,
+    /// and calibrating.
     load_s: f64,
     geometry_s: f64,
     calibrate_s: f64,
@@ -69,21 +68,20 @@ struct Report {
 }
 
 /// Runs one subcommand, printing to stdout.
-pub fn run(command: Command) -> anyhow::Result<()> {
-    let Command::Calibrate { data, site, seed, warmup, samples, test_scenarios, json } = command;
+pub fn run(command: BaselinesCommand) -> anyhow::Result<()> {
+    let BaselinesCommand::Calibrate { data, site, seed, warmup, samples, test_scenarios, json } = command;
     let site_dir = data.join(&site);
     let started = Instant::now();
     let recording = store::read_dir(&site_dir).with_context(|| format!("reading {}", site_dir.display()))?;
     let load_s = started.elapsed().as_secs_f64();
-    let parts = partition(&recording, &PartitionSpec::default());
     let started = Instant::now();
-    let geometry = induce(&parts.get(Split::Geometry).recording, &InduceConfig::default());
+    let site = SiteData::new(&recording, None);
     let geometry_s = started.elapsed().as_secs_f64();
     let config = CalibrationConfig { seed, warmup_iterations: warmup, sample_iterations: samples, ..CalibrationConfig::default() };
     let started = Instant::now();
-    let calibration = calibrate(&parts.get(Split::Train).recording, &geometry, &config)?;
+    let calibration = calibrate(site.recording(Split::Train), &site.geometry, &config)?;
     let calibrate_s = started.elapsed().as_secs_f64();
-    let test = score(&parts.get(Split::Test).recording, &geometry, &calibration, seed, test_scenarios);
+    let test = score(&site, &calibration, seed, test_scenarios);
     let report = Report { calibration, load_s, geometry_s, calibrate_s, test };
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -95,13 +93,12 @@ pub fn run(command: Command) -> anyhow::Result<()> {
 
 /// ADE and FDE of CV and the calibrated IDM on the first `scenarios` test windows (seeded
 /// balanced order) that give a scene, at every evaluation horizon.
-fn score(test: &Recording, geometry: &SiteGeometry, calibration: &Calibration, seed: u64, scenarios: usize) -> Vec<Score> {
+fn score(site: &SiteData, calibration: &Calibration, seed: u64, scenarios: usize) -> Vec<Score> {
     if scenarios == 0 {
         return Vec::new();
     }
-    let harmonize = HarmonizeConfig::default();
-    let map = SceneMap::from_geometry(geometry, harmonize.map_radius_m);
-    let harmonizer = Harmonizer::new(test, &map, harmonize);
+    let (test, geometry) = (site.recording(Split::Test), &site.geometry);
+    let harmonizer = site.harmonizer(Split::Test);
     let mut out = Vec::new();
     for horizon in EVAL_HORIZON_STEPS {
         let pool = BalancedPool::new(&test.site_id, eligible_windows(test, horizon), seed);

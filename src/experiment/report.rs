@@ -9,7 +9,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::CellMetrics;
+use crate::eval::CellMetrics;
 
 /// One (site, method, horizon) row of the main table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

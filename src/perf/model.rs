@@ -20,6 +20,7 @@ use serde::Serialize;
 use crate::harmonize::{Pose, SceneTokens};
 use crate::model::{Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout, save_checkpoint};
 use crate::train::adam::Adam;
+use crate::util::quantile;
 
 /// Samples N per target of the timed rollouts.
 pub const SAMPLES: usize = 6;
@@ -204,13 +205,6 @@ fn train_windows_per_s(cfg: &ModelConfig, updates: usize, device: &Device) -> Re
         step()?;
     }
     Ok((updates * TRAIN_WINDOWS) as f64 / t0.elapsed().as_secs_f64())
-}
-
-/// The `q`-quantile of `xs` (nearest rank).
-fn quantile(xs: &[f64], q: f64) -> f64 {
-    let mut v = xs.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
 /// Times the PyTorch reference under `python` on `model`'s weights; `None` (with a note on

@@ -10,13 +10,14 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::SiteGeometry;
-use super::induce::{InduceConfig, induce};
-use super::path::{self, P};
-use crate::bench::stats::TARGETS;
-use crate::bench::truth::{FieldOfView, SiteTruth, TruthMovement};
+use super::stats::TARGETS;
+use crate::benchmark::truth::{FieldOfView, SiteTruth, TruthMovement};
 use crate::data::partition::{PartitionSpec, Split, partition};
 use crate::data::{ImportError, Recording, store};
+use crate::geometry::SiteGeometry;
+use crate::geometry::induce::{InduceConfig, induce};
+use crate::geometry::path::{self, P};
+use crate::util::quantile;
 
 /// Targets of the issue.
 pub const LATERAL_MEDIAN_TARGET_M: f64 = 0.5;
@@ -142,7 +143,7 @@ pub fn check_dir(dir: &Path, cfg: &InduceConfig) -> Result<CheckReport, ImportEr
 /// each of its 1-m points moved to the usage-weighted mean of the nearest points of all the
 /// movement's lane paths.
 pub fn truth_path(m: &TruthMovement, fov: &FieldOfView) -> Vec<P> {
-    let lanes: Vec<&crate::bench::truth::TruthLanePath> = m.lanes.iter().filter(|l| l.shape.len() >= 2).collect();
+    let lanes: Vec<&crate::benchmark::truth::TruthLanePath> = m.lanes.iter().filter(|l| l.shape.len() >= 2).collect();
     let Some(reference) = lanes.iter().max_by_key(|l| l.vehicles) else { return Vec::new() };
     let inside = |p: &P| path::dist(*p, fov.center) <= fov.radius_m + 5.0;
     let Some(dense) = path::resample(&reference.shape, 1.0) else { return reference.shape.clone() };
@@ -151,7 +152,7 @@ pub fn truth_path(m: &TruthMovement, fov: &FieldOfView) -> Vec<P> {
     };
     let clipped = &dense[a..=b];
     let total: f64 = lanes.iter().map(|l| l.vehicles as f64).sum();
-    let weight = |l: &crate::bench::truth::TruthLanePath| {
+    let weight = |l: &crate::benchmark::truth::TruthLanePath| {
         if total > 0.0 { l.vehicles as f64 / total } else { 1.0 / lanes.len() as f64 }
     };
     let cums: Vec<Vec<f64>> = lanes.iter().map(|l| path::cumulative(&l.shape)).collect();
@@ -221,16 +222,6 @@ pub fn match_movements(geometry: &SiteGeometry, truth: &SiteTruth, paths: &[Vec<
         }
     }
     pairs
-}
-
-/// The `q`-quantile (nearest rank) of `values`; NaN when empty.
-pub fn quantile(values: &[f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
 /// Compares one site's induced geometry (from `recording`, its geometry interval) to its truth.
@@ -372,7 +363,7 @@ pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>])
     let mut counts = vec![0; paths.len()];
     let at_edge = |x: f64, y: f64| path::dist([x, y], fov.center) >= fov.radius_m - 10.0;
     for track in &recording.tracks {
-        if !super::induce::is_lane_vehicle(track.class) {
+        if !crate::geometry::induce::is_lane_vehicle(track.class) {
             continue;
         }
         let (Some(a), Some(b)) = (track.samples.first(), track.samples.last()) else { continue };

@@ -15,11 +15,11 @@ use std::path::Path;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::SiteGeometry;
-use super::check::truth_path;
-use super::path::{self, P};
-use crate::bench::truth::SiteTruth;
+use super::geometry_check::truth_path;
+use crate::benchmark::truth::SiteTruth;
 use crate::data::Recording;
+use crate::geometry::SiteGeometry;
+use crate::geometry::path::{self, P};
 
 const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
@@ -126,7 +126,7 @@ pub fn render(
         chart.draw_series(std::iter::once(PathElement::new(circle, RGBColor(90, 90, 90).stroke_width(1)))).map_err(err)?;
     }
     for zone in &geometry.zones {
-        let color = if zone.kind == super::ZoneKind::Entry { RGBColor(0, 150, 0) } else { RGBColor(0, 0, 200) };
+        let color = if zone.kind == crate::geometry::ZoneKind::Entry { RGBColor(0, 150, 0) } else { RGBColor(0, 0, 200) };
         let mut ring: Vec<(f64, f64)> = zone.polygon.iter().map(xy).collect();
         ring.push(ring[0]);
         chart.draw_series(std::iter::once(PathElement::new(ring, color.stroke_width(2)))).map_err(err)?;
@@ -268,7 +268,7 @@ fn draw_legend<DB: DrawingBackend>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::fixture::four_leg;
+    use crate::benchmark::fixture::four_leg;
     use crate::geometry::{InduceConfig, induce};
 
     #[test]

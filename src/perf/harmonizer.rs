@@ -6,9 +6,9 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::map::SceneMap;
-use super::{HarmonizeConfig, Harmonizer, SceneTokens};
 use crate::data::Recording;
+use crate::harmonize::map::SceneMap;
+use crate::harmonize::{HarmonizeConfig, Harmonizer, SceneTokens};
 
 /// The throughput of one site.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -10,11 +10,12 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::check::{self, geometry_interval, lateral_errors, match_cost, quantile, site_dirs, truth_path};
-use super::induce::{self, InduceConfig, Prepared};
-use super::path::P;
-use crate::bench::truth::SiteTruth;
+use super::geometry_check::{self as check, geometry_interval, lateral_errors, match_cost, site_dirs, truth_path};
+use crate::benchmark::truth::SiteTruth;
 use crate::data::{ImportError, Recording, store};
+use crate::geometry::induce::{self, InduceConfig, Prepared};
+use crate::geometry::path::P;
+use crate::util::quantile;
 
 /// Tracks per movement that the curve samples.
 pub const TRACKS_PER_MOVEMENT: [usize; 5] = [1, 2, 5, 10, 20];

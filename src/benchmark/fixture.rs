@@ -8,9 +8,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::path::{self, P};
-use crate::bench::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn};
+use crate::benchmark::truth::{FieldOfView, SiteTruth, TruthLanePath, TruthMovement, Turn};
 use crate::data::{AgentClass, Recording, Sample, SignalChange, SignalLog, SignalMapping, Track};
+use crate::geometry::path::{self, P};
 
 /// Field-of-view radius, metres.
 pub const FOV_R: f64 = 50.0;
