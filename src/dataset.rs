@@ -13,7 +13,6 @@ use crate::data::{Recording, store};
 use crate::geometry::{InduceConfig, SiteGeometry, induce};
 use crate::harmonize::map::SceneMap;
 use crate::harmonize::{HarmonizeConfig, Harmonizer, Pose, SceneTokens};
-use crate::model;
 
 /// One site: partitions, geometry and map.
 pub struct SiteData {
@@ -94,11 +93,6 @@ pub struct TokenWindow {
 }
 
 impl TokenWindow {
-    /// The model's view of it (teacher forcing).
-    pub fn view(&self) -> model::Window<'_> {
-        model::Window { tokens: &self.tokens, poses: &self.poses, valid: None }
-    }
-
     /// Tokens and poses of the observed history only (a rollout's starting point).
     pub fn history(&self) -> (&[SceneTokens], &[Pose]) {
         (&self.tokens[..HISTORY_STEPS], &self.poses[..HISTORY_STEPS])

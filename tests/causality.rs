@@ -15,7 +15,7 @@ use phaseshift::data::{AgentClass, Recording, Sample, SignalMapping, Track};
 use phaseshift::harmonize::map::{MapMovement, MapStopLine, SceneMap};
 use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
 use phaseshift::model::{ModelConfig, PhaseShift};
-use phaseshift::predict::{self, PredictRequest, TargetOutput};
+use phaseshift::serve::predict::{self, PredictRequest, TargetOutput};
 
 fn map() -> SceneMap {
     let movements = vec![

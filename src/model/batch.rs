@@ -8,6 +8,7 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 
+use crate::dataset::TokenWindow;
 use crate::harmonize::map::VECTORS_PER_POLYLINE;
 use crate::harmonize::{
     AGENT_FEATURES, LANE_TOKEN, MAX_NEIGHBORS, MAX_PEDESTRIANS, MAX_POLYLINES, MAX_STOP_LINES, NEIGHBOR_TOKEN, Pose, STOP_TOKEN,
@@ -36,6 +37,13 @@ pub struct Window<'a> {
     /// Which steps were observed; `None` means all. An unobserved step is neither a key, a
     /// query nor a target.
     pub valid: Option<&'a [bool]>,
+}
+
+impl TokenWindow {
+    /// The model's view of it (teacher forcing).
+    pub fn view(&self) -> Window<'_> {
+        Window { tokens: &self.tokens, poses: &self.poses, valid: None }
+    }
 }
 
 impl Window<'_> {

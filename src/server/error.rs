@@ -70,6 +70,20 @@ impl ApiError {
     }
 }
 
+impl From<crate::serve::ServeError> for ApiError {
+    /// An invalid field is 422 naming it, "not now" is 503 with `Retry-After`, a registry
+    /// failure as [`crate::registry::RegistryError`] maps, anything else 500.
+    fn from(e: crate::serve::ServeError) -> Self {
+        use crate::serve::ServeError;
+        match e {
+            ServeError::Invalid { field, message } => ApiError::invalid(field, message),
+            ServeError::Unavailable { code, message, retry_after_s } => ApiError::unavailable(code, message, retry_after_s),
+            ServeError::Registry(e) => e.into(),
+            ServeError::Internal(detail) => ApiError::internal(detail),
+        }
+    }
+}
+
 impl From<crate::registry::RegistryError> for ApiError {
     /// A database that does not answer (down, unreachable, pool exhausted) is 503 with
     /// `Retry-After`: the request may succeed on a retry or another replica. Anything else is 500.

@@ -8,10 +8,10 @@ use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 
 use super::error::ApiError;
-use super::routes::PredictResponse;
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
 use crate::registry::SiteRecord;
+use crate::serve::PredictResponse;
 
 /// The GeoJSON media type.
 pub const GEOJSON: &str = "application/geo+json";

@@ -26,9 +26,9 @@ use super::auth::ApiKey;
 use super::error::{ApiError, ErrorBody, JsonBody};
 use super::routes;
 use crate::data::{DT_S, Sample};
-use crate::predict::{self, PredictRequest, TargetOutput};
 use crate::registry::live::{LiveOutcome, LiveRetention, OutcomeState, OutcomeView};
 use crate::registry::now_unix_s;
+use crate::serve::predict::{self, PredictRequest, TargetOutput};
 
 mod scorer;
 
@@ -405,12 +405,12 @@ async fn checked_outcome(
 ) -> Result<LiveOutcome, ApiError> {
     let site = routes::ready_site(state, &open.site_id, "id").await?;
     let serving = state.registry.checkpoint(&open.serving_checkpoint).await?;
-    let history_steps = serving.as_ref().map_or(crate::data::windows::HISTORY_STEPS, routes::checkpoint_history_steps);
+    let history_steps = serving.as_ref().map_or(crate::data::windows::HISTORY_STEPS, crate::serve::core::checkpoint_history_steps);
     let mut request = open.request.clone();
     for (_, j, samples) in futures {
         request.targets[*j].observed_future = Some(samples.clone());
     }
-    let map = routes::scene_map(state, &site).await?;
+    let map = state.core.scene_map(&site).await?;
     let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
     let checked = request.clone();
     let index: Vec<(usize, usize)> = futures.iter().map(|(i, j, _)| (*i, *j)).collect();

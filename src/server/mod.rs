@@ -1,9 +1,9 @@
-//! The HTTP service: a thin axum adapter over the library (registry, routing, predict, jobs).
+//! The HTTP service: a thin axum adapter over the library (the serving core [`crate::serve`],
+//! the registry with its routing and jobs).
 //!
 //! * [`routes`]: the handlers, utoipa-annotated; [`openapi`]: the spec and the docs page;
 //! * [`error`]: the `{error: {code, message, field}}` shape and the strict JSON extractor;
 //! * [`auth`]: API keys on every mutating route (401 missing, 403 wrong);
-//! * [`batcher`]: the per-checkpoint batching queue on blocking inference threads;
 //! * [`oip`]: the Open Inference Protocol v2 over REST (`/v2`), on the same prediction core;
 //! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
 //!   `phaseshift.v1`, `grpc.health.v1`);
@@ -14,7 +14,6 @@
 //!   subscribes to.
 
 pub mod auth;
-pub mod batcher;
 pub mod error;
 pub mod geojson;
 pub mod grpc;
@@ -28,7 +27,7 @@ pub mod viewer;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use axum::Router;
@@ -39,26 +38,11 @@ use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::harmonize::map::SceneMap;
 use crate::registry::jobs::{JobRunner, JobStore, QueueConfig};
 use crate::registry::work::{self, Work};
 use crate::registry::{Registry, RoutingPolicy};
-use batcher::{BatchConfig, Batcher};
-use lru::LruCache;
-
-/// Most checkpoints whose model a replica keeps loaded (a `cpu`-preset model is about 0.6 MB,
-/// a `paper` one about 25 MB).
-pub const MODEL_CACHE_CAPACITY: std::num::NonZeroUsize = nonzero(32);
-/// Most sites whose scene map a replica keeps built (a few hundred kilobytes each).
-pub const MAP_CACHE_CAPACITY: std::num::NonZeroUsize = nonzero(256);
-
-/// `n` as a cache capacity, evaluated at compile time (0 would become 1).
-const fn nonzero(n: usize) -> std::num::NonZeroUsize {
-    match std::num::NonZeroUsize::new(n) {
-        Some(n) => n,
-        None => std::num::NonZeroUsize::MIN,
-    }
-}
+use crate::serve::Core;
+use crate::serve::batcher::BatchConfig;
 
 /// Everything `serve` is configured with.
 #[derive(Debug, Clone)]
@@ -136,18 +120,10 @@ pub struct AppState {
     pub jobs: JobRunner,
     /// Accepted API keys.
     pub api_keys: Vec<String>,
-    /// Routing policy.
-    pub policy: RoutingPolicy,
-    /// Batching queue sizes.
-    pub batch: BatchConfig,
+    /// The serving core: routing, the loaded models behind their batching queues, the maps.
+    pub core: Core,
     /// Prediction deadline.
     pub predict_deadline: Duration,
-    /// Loaded checkpoints' queues, the [`MODEL_CACHE_CAPACITY`] most recently used (an evicted
-    /// one finishes its queued requests, then its thread and weights go).
-    pub models: tokio::sync::Mutex<LruCache<String, Arc<Batcher>>>,
-    /// Site maps by site id, with the site's `updated_unix_s` they were built from; the
-    /// [`MAP_CACHE_CAPACITY`] most recently used.
-    pub maps: Mutex<LruCache<String, (i64, Arc<SceneMap>)>>,
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
     /// Open predictions and the live-outcome scorer's state.
@@ -198,14 +174,11 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
         tracing::warn!("no API keys configured (PHASESHIFT_API_KEYS): mutating routes answer 401");
     }
     let state = Arc::new(AppState {
+        core: Core::new(registry.clone(), config.policy.clone(), config.batch),
         registry,
         jobs,
         api_keys: config.api_keys.clone(),
-        policy: config.policy.clone(),
-        batch: config.batch,
         predict_deadline: config.predict_deadline,
-        models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
-        maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
         metrics: metrics_handle(),
         live: live::Live::new(config.live, &config.queue.replica_id),
         streams: stream::Streams::new(config.stream),

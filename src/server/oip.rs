@@ -47,10 +47,11 @@ use utoipa::ToSchema;
 
 use super::AppState;
 use super::error::{ApiError, JsonBody};
-use super::routes::{self, PREDICT_BODY_LIMIT, Serving};
+use super::routes::{self, PREDICT_BODY_LIMIT};
 use crate::data::{AgentClass, DT_S, Sample, SignalChange, SignalLog, Track};
-use crate::predict::{self, ContextInput, PredictRequest, TargetInput};
 use crate::registry::{CheckpointRecord, Regime, SiteRecord, SiteStatus};
+use crate::serve::Serving;
+use crate::serve::predict::{self, ContextInput, PredictRequest, TargetInput};
 
 /// The prefix of a site's routed model name.
 pub const SITE_MODEL_PREFIX: &str = "site-";
@@ -355,7 +356,7 @@ pub(super) async fn model_is_ready(state: &AppState, name: &str, version: Option
     };
     let ready = site_ready
         && match checkpoint {
-            Some(c) => c.regime == Regime::Physics || routes::loaded(state, &c).await.is_ok(),
+            Some(c) => c.regime == Regime::Physics || state.core.batcher(&c).await.is_ok(),
             None => true,
         };
     Ok(ready)
@@ -914,7 +915,7 @@ impl Decoded {
 }
 
 /// The answer's samples as the tensors in `wanted`.
-fn encode(answer: &routes::PredictResponse, wanted: &[&'static str]) -> Vec<ResponseOutput> {
+fn encode(answer: &crate::serve::PredictResponse, wanted: &[&'static str]) -> Vec<ResponseOutput> {
     let (t, n, h) = (answer.targets.len(), answer.samples as usize, answer.horizon_steps as usize);
     let samples = || answer.targets.iter().flat_map(|target| target.samples.iter());
     wanted

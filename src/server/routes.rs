@@ -13,19 +13,16 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::auth::ApiKey;
-use super::batcher::{BatchError, Batcher};
 use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
 use super::{AppState, Health};
 use super::{geojson, live};
-use crate::data::hints::HintWarning;
 use crate::data::repair::{self, IngestReport, RepairConfig};
 use crate::data::{CanonicalSignal, ImportError, Recording, Track};
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
-use crate::harmonize::HarmonizeConfig;
-use crate::harmonize::map::SceneMap;
-use crate::predict::{self, PredictRequest, TargetOutput};
 use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord, SiteStatus};
+use crate::serve::predict::{self, PredictRequest};
+use crate::serve::{PredictResponse, Served, Serving};
 
 /// Body limits per route.
 pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
@@ -111,13 +108,13 @@ pub(super) async fn readiness(state: &AppState) -> Readiness {
         reasons.push("the registry (database or object store) does not answer".to_string());
     } else if checkpoints.is_empty() {
         reasons.push("no checkpoint is registered (ship one under models/)".to_string());
-    } else if state.models.lock().await.is_empty() {
+    } else if state.core.loaded_models().await == 0 {
         let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
-        if let Err(e) = batcher_for(state, default).await {
-            reasons.push(format!("checkpoint {} does not load: {}", default.id, e.message));
+        if let Err(e) = state.core.batcher(default).await {
+            reasons.push(e.to_string());
         }
     }
-    let loaded_models = state.models.lock().await.len();
+    let loaded_models = state.core.loaded_models().await;
     let ready = reasons.is_empty() && loaded_models > 0;
     Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons }
 }
@@ -335,7 +332,7 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
     }
     drop(recording);
     crate::util::release_freed_memory();
-    state.registry.reroute(&id, &state.policy).await?;
+    state.registry.reroute(&id, state.core.policy()).await?;
     let site = site_or_404(&state, &id, "id").await?;
     Ok(Json(TracksAdded { site, refinement, ingest_report: report }).into_response())
 }
@@ -363,7 +360,7 @@ async fn register_geometry(state: &AppState, geometry: &SiteGeometry, origin: Op
     if !state.registry.add_ready_site(geometry, origin, source).await? {
         return Err(conflict("site_id", format!("site {} is already registered", geometry.site_id)));
     }
-    state.registry.reroute(&geometry.site_id, &state.policy).await?;
+    state.registry.reroute(&geometry.site_id, state.core.policy()).await?;
     let site = state.registry.site(&geometry.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
     Ok((StatusCode::CREATED, Json(Registered { site, job: None, ingest_report: None })).into_response())
 }
@@ -448,12 +445,12 @@ pub async fn get_routing(State(state): St, Path(id): Path<String>) -> AppResult<
     site_or_404(&state, &id, "id").await?;
     let mut decisions = state.registry.decisions(&id).await?;
     if decisions.is_empty() {
-        decisions = state.registry.reroute(&id, &state.policy).await?;
+        decisions = state.registry.reroute(&id, state.core.policy()).await?;
     }
     Ok(Json(RoutingView {
         site_id: id,
-        objective: state.policy.objective,
-        domain_threshold: state.policy.domain_threshold,
+        objective: state.core.policy().objective,
+        domain_threshold: state.core.policy().domain_threshold,
         domain_flag: decisions.iter().any(|d| d.domain_flag),
         decisions,
     }))
@@ -820,85 +817,6 @@ pub async fn cancel_job_deprecated(state: St, key: ApiKey, id: Path<String>) -> 
 
 // ---------------------------------------------------------------------- predict
 
-/// Which checkpoint served a prediction, and why.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct ServedBy {
-    /// The checkpoint.
-    pub checkpoint_id: String,
-    /// Its regime.
-    pub regime: Regime,
-    /// The routing horizon the decision was made for (the smallest evaluated horizon ≥ the
-    /// request's).
-    pub routed_horizon_steps: u32,
-    /// The routing decision's reason.
-    pub reason: String,
-}
-
-/// `POST /v1/predict`'s answer.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct PredictResponse {
-    /// The site.
-    pub site_id: String,
-    /// Generated steps.
-    pub horizon_steps: u32,
-    /// Samples per target.
-    pub samples: u32,
-    /// The request's seed (drawn when it gave none).
-    pub seed: u64,
-    /// Which checkpoint served, and why.
-    pub served_by: ServedBy,
-    /// The prediction's id, for reporting what happened (`POST /v1/predictions/{id}/outcome`);
-    /// routed predictions only.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub prediction_id: Option<String>,
-    /// One entry per target, in request order.
-    pub targets: Vec<TargetOutput>,
-    /// Speed or heading hints that disagreed with their track's positions and were ignored
-    /// (derived from positions instead); absent when none.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub warnings: Vec<HintWarning>,
-}
-
-fn routed_horizon(policy: &registry::RoutingPolicy, horizon_steps: u32) -> u32 {
-    let mut hs = policy.horizons_steps.clone();
-    hs.sort_unstable();
-    hs.iter().copied().find(|&h| h >= horizon_steps).or_else(|| hs.last().copied()).unwrap_or(horizon_steps)
-}
-
-pub(super) async fn scene_map(state: &AppState, site: &SiteRecord) -> AppResult<Arc<SceneMap>> {
-    if let Some((updated, map)) = state.maps.lock().expect("map cache").get(&site.id)
-        && *updated == site.updated_unix_s
-    {
-        return Ok(map.clone());
-    }
-    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("ready site without geometry"))?;
-    let map = tokio::task::spawn_blocking(move || Arc::new(SceneMap::from_geometry(&geometry, HarmonizeConfig::default().map_radius_m)))
-        .await
-        .map_err(ApiError::internal)?;
-    state.maps.lock().expect("map cache").put(site.id.clone(), (site.updated_unix_s, map.clone()));
-    Ok(map)
-}
-
-/// The queue of `checkpoint`, loading its model on a blocking thread the first time.
-async fn batcher_for(state: &AppState, checkpoint: &CheckpointRecord) -> AppResult<Arc<Batcher>> {
-    let mut models = state.models.lock().await;
-    if let Some(b) = models.get(&checkpoint.id) {
-        return Ok(b.clone());
-    }
-    let base = state
-        .registry
-        .checkpoint_files(checkpoint)
-        .await
-        .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;
-    let model = tokio::task::spawn_blocking(move || crate::model::checkpoint::load_for_serving(&base))
-        .await
-        .map_err(ApiError::internal)?
-        .map_err(|e| ApiError::unavailable("model_unavailable", format!("checkpoint {} does not load: {e}", checkpoint.id), 30))?;
-    let batcher = Arc::new(Batcher::start(&checkpoint.id, model, state.batch).map_err(ApiError::internal)?);
-    models.put(checkpoint.id.clone(), batcher.clone());
-    Ok(batcher)
-}
-
 /// Samples future trajectories for one or more targets at a site, with each sample's
 /// log-likelihood and, given the observed future, its NLL; routed per site and horizon.
 #[utoipa::path(post, path = "/v1/predict", tag = "predict", request_body = PredictRequest,
@@ -948,21 +866,9 @@ pub(super) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppRe
     Ok(site)
 }
 
-/// How a prediction's checkpoint is chosen.
-pub(super) enum Serving {
-    /// The site's routing decision for the request's horizon (`/v1/predict`, OIP `site-{id}`),
-    /// the prediction kept open for its outcome ([`super::live`]).
-    Routed,
-    /// The site's routing decision, for a stream update: not kept open (a stream at 10 Hz would
-    /// crowd clients' own predictions out of the bounded open store).
-    Streamed,
-    /// This checkpoint, whatever routing says (OIP models named by checkpoint).
-    Named(CheckpointRecord),
-}
-
-/// The prediction core behind `/v1/predict` and the OIP infer routes: picks the checkpoint,
-/// validates and prepares `request` at the ready `site`, and samples it on the batching queue
-/// (or the physics sampler) before `deadline`.
+/// Predicts with the serving core and, for a routed prediction, keeps it open for its outcome
+/// ([`super::live`]): the one path behind `/v1/predict`, the OIP infer routes, the streams and
+/// the live scorer.
 pub(super) async fn predict_at(
     state: &AppState,
     site: SiteRecord,
@@ -970,83 +876,13 @@ pub(super) async fn predict_at(
     serving: Serving,
     deadline: Instant,
 ) -> AppResult<PredictResponse> {
-    let routed = routed_horizon(&state.policy, request.horizon_steps);
-    // A routed prediction is kept open for its outcome (`live`).
-    let routed_request = matches!(serving, Serving::Routed).then(|| request.clone());
-    let (checkpoint, reason) = match serving {
-        Serving::Named(checkpoint) => (checkpoint, "named in the request".to_string()),
-        Serving::Routed | Serving::Streamed => {
-            let decision = match state.registry.decisions(&site.id).await?.into_iter().find(|d| d.horizon_steps == routed) {
-                Some(d) => d,
-                None => state
-                    .registry
-                    .reroute(&site.id, &state.policy)
-                    .await?
-                    .into_iter()
-                    .find(|d| d.horizon_steps == routed)
-                    .ok_or_else(|| ApiError::unavailable("no_checkpoint", "no checkpoint is registered to serve this site", 60))?,
-            };
-            let checkpoint = state
-                .registry
-                .checkpoint(&decision.checkpoint_id)
-                .await?
-                .ok_or_else(|| ApiError::internal(format!("routing names unknown checkpoint {}", decision.checkpoint_id)))?;
-            (checkpoint, decision.reason)
-        }
-    };
-    let batcher = if checkpoint.regime == Regime::Physics { None } else { Some(batcher_for(state, &checkpoint).await?) };
-    let map = scene_map(state, &site).await?;
-    let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
-    let history_steps = checkpoint_history_steps(&checkpoint);
-    let drawn: u64 = rand::random();
-    let (horizon_steps, samples) = (request.horizon_steps, request.samples);
-    let prepared = tokio::task::spawn_blocking(move || predict::prepare(request, map, &mapping, history_steps, drawn))
-        .await
-        .map_err(ApiError::internal)?
-        .map_err(|e| ApiError::invalid(e.field, e.message))?;
-    let (seed, warnings) = (prepared.seed, prepared.warnings.clone());
-    let targets = match batcher {
-        None => predict_physics(state, &site, &checkpoint.id, prepared).await?,
-        Some(batcher) => batcher.predict(prepared, deadline).await.map_err(|e| match e {
-            BatchError::QueueFull => ApiError::unavailable("queue_full", e.to_string(), 1),
-            BatchError::DeadlineExceeded => ApiError::unavailable("deadline_exceeded", e.to_string(), 1),
-            BatchError::Inference(_) | BatchError::Stopped => ApiError::internal(e),
-        })?,
-    };
-    let prediction_id = routed_request.map(|r| state.live.open_prediction(r, routed, &checkpoint.id, &targets, seed));
-    Ok(PredictResponse {
-        site_id: site.id,
-        horizon_steps,
-        samples,
-        seed,
-        served_by: ServedBy { checkpoint_id: checkpoint.id, regime: checkpoint.regime, routed_horizon_steps: routed, reason },
-        prediction_id,
-        targets,
-        warnings,
-    })
-}
-
-/// The history length T_h a checkpoint was trained with (20 steps when its metadata is silent).
-pub(super) fn checkpoint_history_steps(checkpoint: &CheckpointRecord) -> usize {
-    checkpoint.meta.pointer("/config/history_steps").and_then(|v| v.as_u64()).unwrap_or(20) as usize
-}
-
-/// The queue of `checkpoint`, loaded if need be (503 when its weights do not load).
-pub(super) async fn loaded(state: &AppState, checkpoint: &CheckpointRecord) -> AppResult<()> {
-    batcher_for(state, checkpoint).await.map(|_| ())
-}
-
-/// Samples `prepared` with physics candidate `id` at `site` (its IDM calibration read when needed).
-async fn predict_physics(state: &AppState, site: &SiteRecord, id: &str, prepared: predict::Prepared) -> AppResult<Vec<TargetOutput>> {
-    let calibration = if id == registry::physics::IDM_ID { state.registry.idm_calibration(&site.id).await? } else { None };
-    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("ready site without geometry"))?;
-    let id = id.to_string();
-    tokio::task::spawn_blocking(move || {
-        let model = registry::physics::sampler(&id, calibration.as_ref()).map_err(ApiError::internal)?;
-        predict::physics::run(&prepared, &geometry, model).map_err(|e| ApiError::invalid(e.field, e.message))
-    })
-    .await
-    .map_err(ApiError::internal)?
+    let Served { mut answer, routed_request } = state.core.predict(site, request, serving, deadline).await?;
+    if let Some(request) = routed_request {
+        let by = &answer.served_by;
+        answer.prediction_id =
+            Some(state.live.open_prediction(request, by.routed_horizon_steps, &by.checkpoint_id, &answer.targets, answer.seed));
+    }
+    Ok(answer)
 }
 
 /// Parses a JSON value (job parameters) as `T`, naming the offending field under `prefix`.

@@ -1,5 +1,5 @@
 //! Live feeds and prediction streams: a dashboard posts a site's observations as they arrive
-//! (`POST /v1/sites/{id}/live`, into the bounded buffer of [`crate::predict::live`]) and
+//! (`POST /v1/sites/{id}/live`, into the bounded buffer of [`crate::serve::live`]) and
 //! subscribes to updated predictions (`GET /v1/sites/{id}/stream`, server-sent events).
 //!
 //! * One task per (site, rate, horizon, samples) predicts for all its subscribers: at most
@@ -34,10 +34,11 @@ use utoipa::ToSchema;
 use super::AppState;
 use super::auth::ApiKey;
 use super::error::{ApiError, ErrorBody, ErrorDetail, JsonBody};
-use super::routes::{self, PredictResponse, Serving};
-use crate::predict::live::{self, FeedState, LiveScene, Observations, SiteFeed};
-use crate::predict::{MAX_HORIZON_STEPS, MAX_SAMPLES};
+use super::routes;
 use crate::registry::SiteRecord;
+use crate::serve::live::{self, FeedState, LiveScene, Observations, SiteFeed};
+use crate::serve::predict::{MAX_HORIZON_STEPS, MAX_SAMPLES};
+use crate::serve::{PredictResponse, Serving};
 
 /// Body limit of `POST /v1/sites/{id}/live`: a post carries what arrived since the last one.
 pub const LIVE_BODY_LIMIT: usize = 1 << 20;

@@ -7,12 +7,13 @@ use std::time::{Duration, Instant};
 
 use super::super::AppState;
 use super::super::error::ApiError;
-use super::super::routes::{self, Serving};
+use super::super::routes;
 use crate::eval::ScenarioResult;
 use crate::harmonize::Pose;
-use crate::predict::{PredictRequest, TargetOutput};
 use crate::registry::live::{LiveOutcome, LiveScore};
 use crate::registry::{self, CheckpointRecord, SiteRecord};
+use crate::serve::Serving;
+use crate::serve::predict::{PredictRequest, TargetOutput};
 
 /// Why an outcome was not scored now.
 enum ScoreError {
@@ -78,7 +79,7 @@ async fn finish(
         Ok(scores) => {
             state.registry.finish_live_outcome(outcome, &scores, None).await?;
             if let Some((decision, true)) =
-                state.registry.reroute_on_live(&outcome.site_id, outcome.routed_horizon_steps, &state.policy).await?
+                state.registry.reroute_on_live(&outcome.site_id, outcome.routed_horizon_steps, state.core.policy()).await?
             {
                 tracing::info!(site = %decision.site_id, horizon_steps = decision.horizon_steps, checkpoint = %decision.checkpoint_id,
                     basis = decision.basis.as_str(), reason = %decision.reason, "routing changed on live evidence");

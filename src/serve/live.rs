@@ -18,7 +18,7 @@ use std::collections::{BTreeMap, HashSet};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::{
+use super::predict::{
     ContextInput, FieldError, MAX_CONTEXT_TRACKS, MAX_TARGETS, PredictRequest, TargetInput, check_consecutive, check_finite, check_samples,
     field_err,
 };

@@ -11,9 +11,6 @@
 //!   [`target_seed`]`(s, j)`, so a request's trajectories do not depend on which other requests
 //!   share its batch.
 
-pub mod live;
-pub mod physics;
-
 use std::collections::HashSet;
 use std::sync::Arc;
 
@@ -131,7 +128,7 @@ pub struct FieldError {
     pub message: String,
 }
 
-fn field_err(field: impl Into<String>, message: impl Into<String>) -> FieldError {
+pub(super) fn field_err(field: impl Into<String>, message: impl Into<String>) -> FieldError {
     FieldError { field: field.into(), message: message.into() }
 }
 
@@ -176,16 +173,19 @@ pub struct TargetOutput {
 #[derive(Debug, Clone)]
 pub struct Prepared {
     /// The rollout scene: targets' histories and the context.
-    recording: Arc<Recording>,
+    pub(super) recording: Arc<Recording>,
     /// As `recording`, with the observed futures appended (teacher forcing only).
-    observed: Option<Arc<Recording>>,
-    map: Arc<SceneMap>,
+    pub(super) observed: Option<Arc<Recording>>,
+    /// The site's scene map.
+    pub(super) map: Arc<SceneMap>,
     /// Track index of each target in both recordings.
-    targets: Vec<usize>,
-    ids: Vec<String>,
-    seeds: Vec<u64>,
+    pub(super) targets: Vec<usize>,
+    /// Target ids, in request order.
+    pub(super) ids: Vec<String>,
+    /// Each target's generator seed ([`target_seed`]).
+    pub(super) seeds: Vec<u64>,
     /// Number of observed future samples per target.
-    future_len: Vec<usize>,
+    pub(super) future_len: Vec<usize>,
     /// Generated steps.
     pub horizon_steps: usize,
     /// Samples per target.
@@ -214,7 +214,7 @@ pub fn target_seed(seed: u64, index: usize) -> u64 {
 
 /// A number a client sent (a coordinate, a time, a speed) must be finite and within
 /// ±[`MAX_COORDINATE_M`]; `field` names it.
-fn check_finite(field: impl FnOnce() -> String, v: f64) -> Result<(), FieldError> {
+pub(super) fn check_finite(field: impl FnOnce() -> String, v: f64) -> Result<(), FieldError> {
     if !v.is_finite() || v.abs() > MAX_COORDINATE_M {
         return Err(field_err(field(), format!("must be finite and within ±{MAX_COORDINATE_M} ({v})")));
     }
@@ -223,7 +223,7 @@ fn check_finite(field: impl FnOnce() -> String, v: f64) -> Result<(), FieldError
 
 /// Every value of `samples` finite and in range ([`check_finite`]), speeds not negative; errors
 /// name `field[i].name`.
-fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
+pub(super) fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
     for (i, s) in samples.iter().enumerate() {
         for (name, v) in
             [("t_s", Some(s.t_s)), ("x_m", Some(s.x_m)), ("y_m", Some(s.y_m)), ("heading_rad", s.heading_rad), ("speed_mps", s.speed_mps)]
@@ -241,7 +241,7 @@ fn check_samples(field: &str, samples: &[Sample]) -> Result<(), FieldError> {
 
 /// Steps between consecutive samples (from index `from` on) must be exactly one (within 1 % of
 /// Δt); errors name `field[i].t_s`.
-fn check_consecutive(field: &str, samples: &[Sample], from: usize) -> Result<(), FieldError> {
+pub(super) fn check_consecutive(field: &str, samples: &[Sample], from: usize) -> Result<(), FieldError> {
     for i in from.max(1)..samples.len() {
         let dt = samples[i].t_s - samples[i - 1].t_s;
         if (dt - DT_S).abs() > 0.01 * DT_S {

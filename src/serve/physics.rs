@@ -6,12 +6,12 @@
 //! A target whose history matches no movement of the site (a queued car that has not moved,
 //! a car off every mapped lane) drives along a straight lane ahead of it
 //! ([`Scene::new_or_straight_ahead`]). Target j samples from its own generator seeded
-//! [`super::target_seed`]`(seed, j)`, as with the learned model.
+//! [`super::predict::target_seed`]`(seed, j)`, as with the learned model.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{FieldError, PosePoint, Prepared, SampleOutput, TargetOutput, field_err};
+use super::predict::{FieldError, PosePoint, Prepared, SampleOutput, TargetOutput, field_err};
 use crate::baselines::Scene;
 use crate::baselines::sampled::{self, PhysicsModel};
 use crate::data::DT_S;

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
 use crate::model::PhaseShift;
-use crate::predict::{self, Prepared, TargetOutput};
+use crate::serve::predict::{self, Prepared, TargetOutput};
 
 /// Sizes and waits of the queue.
 #[derive(Debug, Clone, Copy, PartialEq)]
