@@ -25,6 +25,9 @@ pub const TRAIN_FUTURE_STEPS: usize = 20;
 /// Evaluation horizons, steps (2, 5 and 10 s); each is a separate rollout.
 pub const EVAL_HORIZON_STEPS: [usize; 3] = [20, 50, 100];
 
+/// Longest horizon served or evaluated, steps (10 s at 10 Hz).
+pub const MAX_HORIZON_STEPS: u32 = 100;
+
 /// One window: track `track` of a recording, history ending at sample index `anchor`
 /// (inclusive), future starting at `anchor + 1`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -24,8 +24,7 @@ use crate::harmonize::map::SceneMap;
 use crate::harmonize::{HarmonizeConfig, Harmonizer, Pose, SceneTokens};
 use crate::model::{self, Batch, Mode, PhaseShift, RolloutConfig, Scenario, Window};
 
-/// Longest horizon served, steps (10 s at 10 Hz).
-pub const MAX_HORIZON_STEPS: u32 = 100;
+pub use crate::data::windows::MAX_HORIZON_STEPS;
 /// Most samples per target.
 pub const MAX_SAMPLES: u32 = 64;
 /// Most targets per request.

@@ -84,6 +84,19 @@ impl From<crate::serve::ServeError> for ApiError {
     }
 }
 
+impl From<crate::registry::work::ParamError> for ApiError {
+    /// 422 out of range, 404 an unknown id, 409 a site not in the state the job needs.
+    fn from(e: crate::registry::work::ParamError) -> Self {
+        use crate::registry::work::ParamError;
+        match e {
+            ParamError::Invalid { field, message } => ApiError::invalid(field, message),
+            ParamError::NotFound { field, message } => ApiError::not_found(field, message),
+            ParamError::Conflict { field, message } => super::routes::conflict(&field, message),
+            ParamError::Registry(e) => e.into(),
+        }
+    }
+}
+
 impl From<crate::registry::RegistryError> for ApiError {
     /// A database that does not answer (down, unreachable, pool exhausted) is 503 with
     /// `Retry-After`: the request may succeed on a retry or another replica. Anything else is 500.

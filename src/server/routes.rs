@@ -20,6 +20,7 @@ use crate::data::repair::{self, IngestReport, RepairConfig};
 use crate::data::{CanonicalSignal, ImportError, Recording, Track};
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
+use crate::registry::work::JobParams;
 use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord, SiteStatus};
 use crate::serve::predict::{self, PredictRequest};
 use crate::serve::{PredictResponse, Served, Serving};
@@ -672,72 +673,14 @@ pub enum JobSubmission {
         (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a parameter out of range"),
         (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
-    let site_id = match body.kind {
-        JobKind::Evaluate => {
-            let p: registry::work::EvaluateParams = parse_value("params", &body.params)?;
-            for (i, id) in p.checkpoint_ids.iter().enumerate() {
-                if state.registry.checkpoint(id).await?.is_none() {
-                    return Err(ApiError::not_found(format!("params.checkpoint_ids[{i}]"), format!("no checkpoint {id:?}")));
-                }
-            }
-            if let Some(i) = p.horizons_steps.iter().position(|&h| h == 0 || h > predict::MAX_HORIZON_STEPS) {
-                return Err(ApiError::invalid(format!("params.horizons_steps[{i}]"), format!("must be 1–{}", predict::MAX_HORIZON_STEPS)));
-            }
-            if !(1..=1000).contains(&p.max_windows) {
-                return Err(ApiError::invalid("params.max_windows", "must be 1–1000"));
-            }
-            p.site_id
-        }
-        JobKind::FineTune => {
-            let p: registry::work::FineTuneParams = parse_value("params", &body.params)?;
-            if let Some(id) = &p.from_checkpoint
-                && state.registry.checkpoint(id).await?.is_none()
-            {
-                return Err(ApiError::not_found("params.from_checkpoint", format!("no checkpoint {id:?}")));
-            }
-            let cfg = p.train_config();
-            let ranges = [
-                ("params.windows", p.windows, 16, 100_000),
-                ("params.validation_windows", p.validation_windows, 1, 12_000),
-                ("params.max_epochs", cfg.max_epochs, 1, 1000),
-                ("params.patience_epochs", cfg.patience_epochs, 1, 1000),
-            ];
-            for (field, value, lo, hi) in ranges {
-                if !(lo..=hi).contains(&value) {
-                    return Err(ApiError::invalid(field, format!("must be {lo}–{hi}")));
-                }
-            }
-            if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0 && cfg.learning_rate <= 1.0) {
-                return Err(ApiError::invalid("params.learning_rate", "must be in (0, 1]"));
-            }
-            p.site_id
-        }
-        JobKind::CalibrateIdm => {
-            let p: registry::work::CalibrateParams = parse_value("params", &body.params)?;
-            let cfg = p.config();
-            let ranges = [
-                ("params.windows", cfg.windows, 1, 1000),
-                ("params.warmup_iterations", cfg.warmup_iterations, 100, 20_000),
-                ("params.sample_iterations", cfg.sample_iterations, 10, 20_000),
-            ];
-            for (field, value, lo, hi) in ranges {
-                if !(lo..=hi).contains(&value) {
-                    return Err(ApiError::invalid(field, format!("must be {lo}–{hi}")));
-                }
-            }
-            p.site_id
-        }
-        JobKind::InduceGeometry | JobKind::Reroute => parse_value::<registry::work::SiteParams>("params", &body.params)?.site_id,
+    let params = match body.kind {
+        JobKind::InduceGeometry => JobParams::InduceGeometry(parse_value("params", &body.params)?),
+        JobKind::Reroute => JobParams::Reroute(parse_value("params", &body.params)?),
+        JobKind::Evaluate => JobParams::Evaluate(parse_value("params", &body.params)?),
+        JobKind::FineTune => JobParams::FineTune(parse_value("params", &body.params)?),
+        JobKind::CalibrateIdm => JobParams::CalibrateIdm(parse_value("params", &body.params)?),
     };
-    let site = site_or_404(&state, &site_id, "params.site_id").await?;
-    if body.kind == JobKind::InduceGeometry && site.recording_path.is_none() {
-        return Err(conflict("params.site_id", "the site was registered without tracks: nothing to induce from".into()));
-    }
-    if matches!(body.kind, JobKind::Evaluate | JobKind::FineTune | JobKind::CalibrateIdm)
-        && (site.recording_path.is_none() || site.status != SiteStatus::Ready)
-    {
-        return Err(conflict("params.site_id", "this job needs a ready site registered with tracks".into()));
-    }
+    params.check(&state.registry).await?;
     let job = state.jobs.submit(body.kind, body.params).await?;
     Ok((StatusCode::ACCEPTED, Json(job)).into_response())
 }

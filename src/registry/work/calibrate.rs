@@ -51,6 +51,7 @@ impl CalibrateParams {
 /// Runs a `calibrate_idm` job.
 pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result<serde_json::Value, Stop> {
     let p: CalibrateParams = params(job)?;
+    p.validate().map_err(|e| e.to_string())?;
     let (geometry, recording) = site_with_tracks(&work.registry, &p.site_id).await?;
     ctx.set_progress(0.05);
     ctx.check()?;

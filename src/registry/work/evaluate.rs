@@ -46,6 +46,7 @@ fn default_max_windows() -> usize {
 /// Runs an `evaluate` job.
 pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result<serde_json::Value, Stop> {
     let p: EvaluateParams = params(job)?;
+    p.validate().map_err(|e| e.to_string())?;
     let registry = &work.registry;
     let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;
     let all = registry.checkpoints().await.map_err(|e| e.to_string())?;

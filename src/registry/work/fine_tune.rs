@@ -138,6 +138,7 @@ async fn tune(
     mut mirror: Option<RunMirror>,
 ) -> Result<serde_json::Value, Stop> {
     let p: FineTuneParams = params(job)?;
+    p.validate().map_err(|e| e.to_string())?;
     let registry = &work.registry;
     let (geometry, recording) = site_with_tracks(registry, &p.site_id).await?;
     if let Some(m) = mirror.as_mut()

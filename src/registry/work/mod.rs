@@ -6,13 +6,15 @@
 //! * [`fine_tune`]: a specialist trained with [`crate::train::fit`], resumable after a crash;
 //! * [`calibrate`]: the site's Bayesian IDM calibration, stored in the registry;
 //! * [`mirror`]: a fine-tune's run copied to the object store, for a replica taking it over;
-//! * [`split`]: the chronological train/validation split they share.
+//! * [`split`]: the chronological train/validation split they share;
+//! * [`validate`]: the parameter rules checked at submission and again before a job runs.
 
 pub mod calibrate;
 pub mod evaluate;
 pub mod fine_tune;
 pub mod mirror;
 pub mod split;
+pub mod validate;
 
 use std::sync::Arc;
 
@@ -43,6 +45,7 @@ pub struct SiteParams {
 pub use calibrate::CalibrateParams;
 pub use evaluate::EvaluateParams;
 pub use fine_tune::FineTuneParams;
+pub use validate::{JobParams, ParamError};
 
 /// The job body dispatching on kind.
 pub fn body(work: Arc<Work>) -> JobBody {
