@@ -1,134 +1,7 @@
-//! The handlers: parse and check the request, call the library, shape the answer.
+//! `/v1/sites`: registering a site (geometry, recording, files or a map), adding tracks to a
+//! map site, and reading sites, their routing and a window of their recording.
 
-use std::sync::Arc;
-use std::time::Instant;
-
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{Path, Query, Request, State};
-use axum::http::{HeaderMap, StatusCode, header};
-use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
-use axum::{Json, Router};
-use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
-
-use super::auth::ApiKey;
-use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
-use super::{AppState, Health};
-use super::{geojson, live};
-use crate::data::repair::{self, IngestReport, RepairConfig};
-use crate::data::{CanonicalSignal, ImportError, Recording, Track};
-use crate::geometry::SiteGeometry;
-use crate::geometry::geo::GeoOrigin;
-use crate::registry::work::JobParams;
-use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord, SiteStatus};
-use crate::serve::predict::{self, PredictRequest};
-use crate::serve::{PredictResponse, Served, Serving};
-
-/// Body limits per route.
-pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
-/// Site registration in JSON carries its tracks in the body, parsed in memory.
-pub const SITES_BODY_LIMIT: usize = 64 << 20;
-/// Site registration as a multipart form (SUMO, SinD files): streamed to disk, so larger.
-pub const UPLOAD_BODY_LIMIT: usize = 1 << 30;
-/// Job submissions are small.
-pub const JOBS_BODY_LIMIT: usize = 64 << 10;
-
-type AppResult<T> = Result<T, ApiError>;
-type St = State<Arc<AppState>>;
-
-/// The `/health`, `/ready`, `/metrics` and `/v1` routes.
-#[allow(deprecated)] // `DELETE /v1/jobs/{id}` is still served.
-pub fn routes() -> Router<Arc<AppState>> {
-    use axum::extract::DefaultBodyLimit;
-    Router::new()
-        .route("/health", get(health))
-        .route("/ready", get(ready))
-        .route("/metrics", get(metrics_text))
-        .route("/v1/sites", post(register_site).get(list_sites).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
-        .route("/v1/sites/{id}", get(get_site))
-        .route("/v1/sites/{id}/tracks", post(add_site_tracks).layer(DefaultBodyLimit::max(UPLOAD_BODY_LIMIT)))
-        .route("/v1/sites/{id}/routing", get(get_routing))
-        .route("/v1/sites/{id}/recording", get(get_recording))
-        .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
-        .route(
-            "/v1/predictions/{id}/outcome",
-            post(live::post_outcome).get(live::get_outcome).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)),
-        )
-        .route("/v1/checkpoints", get(list_checkpoints))
-        .route("/v1/checkpoints/{id}", get(get_checkpoint))
-        .route("/v1/jobs", post(submit_job).get(list_jobs).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))
-        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job_deprecated))
-        .route("/v1/jobs/{id}/cancel", post(cancel_job))
-}
-
-/// JSON 404 for every unknown path.
-pub async fn not_found(req: Request) -> ApiError {
-    ApiError { field: Some("path".into()), ..ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no route {}", req.uri().path())) }
-}
-
-/// Liveness.
-#[utoipa::path(get, path = "/health", tag = "operations", responses((status = 200, body = Health)))]
-pub async fn health() -> Json<Health> {
-    Json(Health { status: "ok", version: env!("CARGO_PKG_VERSION") })
-}
-
-/// Readiness answer.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct Readiness {
-    /// Whether predictions can be served.
-    pub ready: bool,
-    /// The registry answers.
-    pub registry: bool,
-    /// Registered checkpoints.
-    pub checkpoints: usize,
-    /// Checkpoints loaded for serving.
-    pub loaded_models: usize,
-    /// What is missing, when not ready.
-    pub reasons: Vec<String>,
-}
-
-/// Readiness: the registry answers and a model is loaded (the newest pooled checkpoint is
-/// loaded on the first readiness check).
-#[utoipa::path(get, path = "/ready", tag = "operations", responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
-pub async fn ready(State(state): St) -> Response {
-    let readiness = readiness(&state).await;
-    let status = if readiness.ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(readiness)).into_response()
-}
-
-/// Whether predictions can be served: the registry answers and a model is loaded (the newest
-/// pooled checkpoint is loaded on the first check). Shared by `/ready` and `/v2/health/ready`.
-pub(super) async fn readiness(state: &AppState) -> Readiness {
-    // A probe must answer fast: a registry that does not answer within 2 s is not ready.
-    let registry_ok = tokio::time::timeout(std::time::Duration::from_secs(2), state.registry.ping()).await.unwrap_or(false);
-    let mut checkpoints = if registry_ok { state.registry.checkpoints().await.unwrap_or_default() } else { Vec::new() };
-    checkpoints.retain(|c| c.regime != Regime::Physics);
-    let mut reasons = Vec::new();
-    if !registry_ok {
-        reasons.push("the registry (database or object store) does not answer".to_string());
-    } else if checkpoints.is_empty() {
-        reasons.push("no checkpoint is registered (ship one under models/)".to_string());
-    } else if state.core.loaded_models().await == 0 {
-        let default = checkpoints.iter().rev().find(|c| c.regime == Regime::Pooled).unwrap_or(&checkpoints[checkpoints.len() - 1]);
-        if let Err(e) = state.core.batcher(default).await {
-            reasons.push(e.to_string());
-        }
-    }
-    let loaded_models = state.core.loaded_models().await;
-    let ready = reasons.is_empty() && loaded_models > 0;
-    Readiness { ready, registry: registry_ok, checkpoints: checkpoints.len(), loaded_models, reasons }
-}
-
-/// Prometheus metrics.
-#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
-pub async fn metrics_text(state: St) -> Response {
-    let handle = state.0.metrics.clone();
-    super::refresh_job_gauges(state).await;
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], handle.render()).into_response()
-}
-
-// ---------------------------------------------------------------------- sites
+use super::*;
 
 /// `POST /v1/sites` with a JSON body: a geometry, or tracks to induce one from.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -166,7 +39,7 @@ pub struct Registered {
     pub ingest_report: Option<IngestReport>,
 }
 
-fn import_field(prefix: &str, e: &ImportError) -> String {
+pub(crate) fn import_field(prefix: &str, e: &ImportError) -> String {
     let loc = e.location();
     match (&loc.track, loc.row) {
         (Some(t), Some(r)) => format!("{prefix}.tracks[id={t}].samples[{r}]"),
@@ -176,7 +49,7 @@ fn import_field(prefix: &str, e: &ImportError) -> String {
     }
 }
 
-fn check_site_id(id: &str, field: &str) -> AppResult<()> {
+pub(crate) fn check_site_id(id: &str, field: &str) -> AppResult<()> {
     if registry::valid_id(id) {
         Ok(())
     } else {
@@ -193,7 +66,7 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 /// `origin_lat_deg`/`origin_lon_deg`. `repair` (a JSON field or a form field `true`) repairs
 /// instead of refusing; tracks come back with an `ingest_report`.
 #[utoipa::path(post, path = "/v1/sites", tag = "sites",
-    request_body(content((RegisterSite = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
+    request_body(content((RegisterSite = "application/json"), (crate::server::upload::SiteForm = "multipart/form-data"))),
     security(("api_key" = [])),
     responses((status = 201, body = Registered), (status = 202, body = Registered), (status = 400, body = ErrorBody),
         (status = 401, body = ErrorBody), (status = 403, body = ErrorBody), (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
@@ -202,9 +75,11 @@ fn check_site_id(id: &str, field: &str) -> AppResult<()> {
 pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppResult<Response> {
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if content_type.starts_with("multipart/form-data") {
-        let registered = match super::upload::site_from_multipart(req, &state, None).await? {
-            super::upload::Upload::Recording(recording, report, origin) => register_recording(&state, recording, report, origin).await,
-            super::upload::Upload::Map(import) => {
+        let registered = match crate::server::upload::site_from_multipart(req, &state, None).await? {
+            crate::server::upload::Upload::Recording(recording, report, origin) => {
+                register_recording(&state, recording, report, origin).await
+            }
+            crate::server::upload::Upload::Map(import) => {
                 for note in &import.notes {
                     tracing::info!(site = %import.geometry.site_id, "map import: {note}");
                 }
@@ -221,7 +96,7 @@ pub async fn register_site(State(state): St, _key: ApiKey, req: Request) -> AppR
 
 /// Registers a site from `POST /v1/sites`'s JSON body (also the gRPC `RegisterSite`): 201 with
 /// a geometry, 202 with a recording and its induction job.
-pub(super) async fn register_json(state: &AppState, body: RegisterSite) -> AppResult<Response> {
+pub(crate) async fn register_json(state: &AppState, body: RegisterSite) -> AppResult<Response> {
     check_site_id(&body.site_id, "site_id")?;
     if let Some(origin) = &body.origin {
         origin.validate("origin").map_err(|e| ApiError::invalid(e.field, e.message))?;
@@ -278,7 +153,7 @@ pub struct TracksAdded {
 /// `sind` or `interaction`; `site_id` may be left out). Tracks are taken to be in the site's
 /// frame: a form origin other than the site's is refused.
 #[utoipa::path(post, path = "/v1/sites/{id}/tracks", tag = "sites",
-    request_body(content((SiteTracks = "application/json"), (super::upload::SiteForm = "multipart/form-data"))),
+    request_body(content((SiteTracks = "application/json"), (crate::server::upload::SiteForm = "multipart/form-data"))),
     params(("id" = String, Path, description = "A site registered from a map")),
     responses((status = 200, body = TracksAdded), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
         (status = 403, body = ErrorBody), (status = 404, body = ErrorBody),
@@ -299,8 +174,8 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
     let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("a map site without geometry"))?;
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let (recording, report) = if content_type.starts_with("multipart/form-data") {
-        match super::upload::site_from_multipart(req, &state, Some(&id)).await? {
-            super::upload::Upload::Recording(recording, report, origin) => {
+        match crate::server::upload::site_from_multipart(req, &state, Some(&id)).await? {
+            crate::server::upload::Upload::Recording(recording, report, origin) => {
                 if origin.is_some() && origin != site.origin {
                     return Err(ApiError::invalid(
                         "origin_lat_deg",
@@ -309,7 +184,7 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
                 }
                 (recording, report)
             }
-            super::upload::Upload::Map(_) => {
+            crate::server::upload::Upload::Map(_) => {
                 return Err(ApiError::invalid("format", "a map: this route takes tracks (sumo, sind, interaction)"));
             }
         }
@@ -340,7 +215,7 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
 
 /// A recording sent in the JSON form (strict, or with `repair` mended), which must belong to site
 /// `site_id` (`named` says where that id came from in the error), and its ingest report.
-fn json_recording(value: &serde_json::Value, repair: bool, site_id: &str, named: &str) -> AppResult<(Recording, IngestReport)> {
+pub(crate) fn json_recording(value: &serde_json::Value, repair: bool, site_id: &str, named: &str) -> AppResult<(Recording, IngestReport)> {
     let invalid = |e: ImportError| ApiError::invalid(import_field("recording", &e), e.to_string());
     let read: fn(&str, &str) -> Result<Recording, ImportError> =
         if repair { crate::data::json::from_json_str_unvalidated } else { crate::data::json::from_json_str };
@@ -352,7 +227,7 @@ fn json_recording(value: &serde_json::Value, repair: bool, site_id: &str, named:
 }
 
 /// 409 naming `field`.
-pub(super) fn conflict(field: &str, message: String) -> ApiError {
+pub(crate) fn conflict(field: &str, message: String) -> ApiError {
     ApiError { field: Some(field.into()), ..ApiError::new(StatusCode::CONFLICT, "conflict", message) }
 }
 
@@ -368,7 +243,7 @@ async fn register_geometry(state: &AppState, geometry: &SiteGeometry, origin: Op
 
 /// Stores a recording (and the origin of its frame) for a new site and queues its induction job;
 /// the answer carries `report`.
-pub(super) async fn register_recording(
+pub(crate) async fn register_recording(
     state: &AppState,
     recording: Recording,
     report: IngestReport,
@@ -391,19 +266,13 @@ pub(super) async fn register_recording(
     Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job), ingest_report: Some(report) })).into_response())
 }
 
-impl<T: serde::de::DeserializeOwned> JsonBody<T> {
-    async fn from_request_checked(req: Request, state: &Arc<AppState>) -> AppResult<Self> {
-        <Self as axum::extract::FromRequest<Arc<AppState>>>::from_request(req, state).await
-    }
-}
-
 /// Every site.
 #[utoipa::path(get, path = "/v1/sites", tag = "sites", responses((status = 200, body = Vec<SiteRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
     Ok(Json(state.registry.sites().await?))
 }
 
-pub(super) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
+pub(crate) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
     state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
 }
 
@@ -466,7 +335,7 @@ const MAX_RECORDING_TIME_S: f64 = 1.0e6;
 
 /// A query string's parameters by name, strictly: a malformed query is 400, an unknown
 /// parameter 422 naming it.
-pub(super) fn query_params(
+pub(crate) fn query_params(
     query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
     known: &[&str],
 ) -> AppResult<std::collections::BTreeMap<String, String>> {
@@ -481,7 +350,7 @@ pub(super) fn query_params(
 }
 
 /// Query parameter `name` as a finite number, if present (422 naming it otherwise).
-fn query_f64(params: &std::collections::BTreeMap<String, String>, name: &str) -> AppResult<Option<f64>> {
+pub(crate) fn query_f64(params: &std::collections::BTreeMap<String, String>, name: &str) -> AppResult<Option<f64>> {
     params
         .get(name)
         .map(|v| {
@@ -614,227 +483,4 @@ pub async fn get_recording(
     let window = tokio::task::spawn_blocking(move || recording_window(recording, from_s, to_s)).await.map_err(ApiError::internal)?;
     crate::util::release_freed_memory();
     Ok(Json(window))
-}
-
-// ---------------------------------------------------------------------- checkpoints
-
-/// Every checkpoint with its metadata and validation metrics.
-#[utoipa::path(get, path = "/v1/checkpoints", tag = "checkpoints", responses((status = 200, body = Vec<CheckpointRecord>), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn list_checkpoints(State(state): St) -> AppResult<Json<Vec<CheckpointRecord>>> {
-    Ok(Json(state.registry.checkpoints().await?))
-}
-
-/// One checkpoint.
-#[utoipa::path(get, path = "/v1/checkpoints/{id}", tag = "checkpoints", params(("id" = String, Path, description = "Checkpoint id")),
-    responses((status = 200, body = CheckpointRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn get_checkpoint(State(state): St, Path(id): Path<String>) -> AppResult<Json<CheckpointRecord>> {
-    state.registry.checkpoint(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no checkpoint {id:?}")))
-}
-
-// ---------------------------------------------------------------------- jobs
-
-/// `POST /v1/jobs`'s body.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct SubmitJob {
-    /// What to do.
-    pub kind: JobKind,
-    /// The kind's parameters: `{"site_id"}` for `reroute` and `induce_geometry`;
-    /// `{"site_id", "checkpoint_ids"?, "horizons_steps"?, "max_windows"?}` for `evaluate`;
-    /// `{"site_id", "from_checkpoint"?, "windows"?, "validation_windows"?, "max_epochs"?,
-    /// "patience_epochs"?, "learning_rate"?}` for `fine_tune`; `{"site_id", "seed"?, "windows"?,
-    /// "warmup_iterations"?, "sample_iterations"?}` for `calibrate_idm`.
-    #[schema(value_type = Object)]
-    pub params: serde_json::Value,
-}
-
-/// `POST /v1/jobs`'s body: a job kind and its parameters, each kind with its own schema.
-// The document's form of the body; the handler reads `SubmitJob` and checks the same ranges,
-// naming the field.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(tag = "kind", content = "params", rename_all = "snake_case", deny_unknown_fields)]
-pub enum JobSubmission {
-    /// Induce a site's geometry from its registered tracks.
-    InduceGeometry(registry::work::SiteParams),
-    /// Re-route a site from the evidence held.
-    Reroute(registry::work::SiteParams),
-    /// Score checkpoints on a site's validation interval.
-    Evaluate(registry::work::EvaluateParams),
-    /// Fine-tune a specialist for a site.
-    FineTune(registry::work::FineTuneParams),
-    /// Calibrate the site's IDM.
-    CalibrateIdm(registry::work::CalibrateParams),
-}
-
-/// Submits a job; it runs on the worker pool.
-#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = JobSubmission, security(("api_key" = [])),
-    responses((status = 202, body = JobRecord), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "the site lacks the tracks or the readiness the job needs"),
-        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "a parameter out of range"),
-        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn submit_job(State(state): St, _key: ApiKey, JsonBody(body): JsonBody<SubmitJob>) -> AppResult<Response> {
-    let params = match body.kind {
-        JobKind::InduceGeometry => JobParams::InduceGeometry(parse_value("params", &body.params)?),
-        JobKind::Reroute => JobParams::Reroute(parse_value("params", &body.params)?),
-        JobKind::Evaluate => JobParams::Evaluate(parse_value("params", &body.params)?),
-        JobKind::FineTune => JobParams::FineTune(parse_value("params", &body.params)?),
-        JobKind::CalibrateIdm => JobParams::CalibrateIdm(parse_value("params", &body.params)?),
-    };
-    params.check(&state.registry).await?;
-    let job = state.jobs.submit(body.kind, body.params).await?;
-    Ok((StatusCode::ACCEPTED, Json(job)).into_response())
-}
-
-/// Most jobs `GET /v1/jobs` lists.
-pub const MAX_JOBS_LISTED: usize = 200;
-
-/// The newest jobs first (50 unless `limit` says, at most 200), optionally of one site and in
-/// one state: a dashboard's view of running work with its progress.
-#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
-    params(("site" = Option<String>, Query, description = "Only jobs whose parameters name this site", min_length = 1, max_length = 64, pattern = r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}$"),
-        ("state" = Option<JobState>, Query, description = "Only jobs in this state"),
-        ("limit" = Option<u32>, Query, description = "Most jobs listed (default 50)", minimum = 1, maximum = 200)),
-    responses((status = 200, body = Vec<JobRecord>), (status = 400, body = ErrorBody, description = "a malformed query string"),
-        (status = 422, body = ErrorBody, description = "a malformed site id, an unknown state, a limit outside 1–200, or an unknown parameter"),
-        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn list_jobs(
-    State(state): St,
-    query: Result<Query<std::collections::BTreeMap<String, String>>, QueryRejection>,
-) -> AppResult<Json<Vec<JobRecord>>> {
-    let params = query_params(query, &["site", "state", "limit"])?;
-    let site = params.get("site").map(String::as_str);
-    if let Some(site) = site {
-        check_site_id(site, "site")?;
-    }
-    let job_state = params
-        .get("state")
-        .map(|s| {
-            serde_json::from_value::<JobState>(serde_json::Value::String(s.clone())).map_err(|_| {
-                let states: Vec<&str> = JobState::ALL.iter().map(|s| s.as_str()).collect();
-                ApiError::invalid("state", format!("must be one of {}", states.join(", ")))
-            })
-        })
-        .transpose()?;
-    let limit = match params.get("limit") {
-        None => 50,
-        Some(v) => v
-            .trim()
-            .parse::<usize>()
-            .ok()
-            .filter(|n| (1..=MAX_JOBS_LISTED).contains(n))
-            .ok_or_else(|| ApiError::invalid("limit", format!("must be an integer 1–{MAX_JOBS_LISTED}")))?,
-    };
-    Ok(Json(state.jobs.store().list(site, job_state, limit).await?))
-}
-
-/// A job's state, progress and result.
-#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn get_job(State(state): St, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
-    state.jobs.store().get(&id).await?.map(Json).ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))
-}
-
-/// Cancels a job (a running one stops at its next checkpoint of work); the job stays readable
-/// with state `cancelled`.
-#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
-    responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn cancel_job(State(state): St, _key: ApiKey, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
-    let job = state.jobs.store().get(&id).await?.ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))?;
-    if job.state.is_final() {
-        return Err(conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
-    }
-    Ok(Json(state.jobs.cancel(&id).await?.ok_or_else(|| ApiError::internal("job vanished"))?))
-}
-
-/// The former spelling of [`cancel_job`]: `DELETE` cancels but does not remove the job, which a
-/// `DELETE` promises, so the document lists the `POST …/cancel` route and marks this one
-/// deprecated.
-#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")), security(("api_key" = [])),
-    responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-#[deprecated = "use POST /v1/jobs/{id}/cancel"]
-pub async fn cancel_job_deprecated(state: St, key: ApiKey, id: Path<String>) -> AppResult<Json<JobRecord>> {
-    cancel_job(state, key, id).await
-}
-
-// ---------------------------------------------------------------------- predict
-
-/// Samples future trajectories for one or more targets at a site, with each sample's
-/// log-likelihood and, given the observed future, its NLL; routed per site and horizon.
-#[utoipa::path(post, path = "/v1/predict", tag = "predict", request_body = PredictRequest,
-    responses((status = 200, description = "The prediction, or with `\"format\": \"geojson\"` or `Accept: application/geo+json` a GeoJSON FeatureCollection (WGS84, one LineString per sample)",
-            content((PredictResponse = "application/json"), ("application/geo+json"))), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
-        (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-        (status = 422, body = ErrorBody, description = "a field out of range, or a rule JSON Schema cannot state (consecutive 10 Hz history, distinct ids, a derivable heading)"),
-        (status = 503, body = ErrorBody, description = "queue full, deadline passed, a checkpoint that does not load, or registry unavailable; see Retry-After")))]
-pub async fn predict_route(State(state): St, req: Request) -> AppResult<Response> {
-    let deadline = Instant::now() + state.predict_deadline;
-    let accept_geojson = geojson::wants_geojson(req.headers());
-    let JsonBody(request) = JsonBody::<PredictRequest>::from_request_checked(req, &state).await?;
-    predict_answer(&state, request, accept_geojson, deadline).await
-}
-
-/// Answers a parsed `/v1/predict` request (also the gRPC `Predict`): JSON, or GeoJSON when its
-/// `format` says so or, without one, when `accept_geojson`.
-pub(super) async fn predict_answer(
-    state: &AppState,
-    request: PredictRequest,
-    accept_geojson: bool,
-    deadline: Instant,
-) -> AppResult<Response> {
-    let site = ready_site(state, &request.site_id, "site_id").await?;
-    let geo = match request.format {
-        Some(predict::AnswerFormat::Geojson) => true,
-        Some(predict::AnswerFormat::Json) => false,
-        None => accept_geojson,
-    };
-    let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
-    let starts: Vec<(f64, [f64; 2])> =
-        request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
-    let answer = predict_at(state, site, request, Serving::Routed, deadline).await?;
-    Ok(match geo {
-        Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
-        None => Json(answer).into_response(),
-    })
-}
-
-/// A registered site that is ready to predict at: 404 naming `field` when unknown, 409 while
-/// its geometry is being induced or failed.
-pub(super) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
-    let site = site_or_404(state, id, field).await?;
-    if site.status != SiteStatus::Ready {
-        return Err(conflict(field, format!("site {} is not ready ({})", site.id, site.status.as_str())));
-    }
-    Ok(site)
-}
-
-/// Predicts with the serving core and, for a routed prediction, keeps it open for its outcome
-/// ([`super::live`]): the one path behind `/v1/predict`, the OIP infer routes, the streams and
-/// the live scorer.
-pub(super) async fn predict_at(
-    state: &AppState,
-    site: SiteRecord,
-    request: PredictRequest,
-    serving: Serving,
-    deadline: Instant,
-) -> AppResult<PredictResponse> {
-    let Served { mut answer, routed_request } = state.core.predict(site, request, serving, deadline).await?;
-    if let Some(request) = routed_request {
-        let by = &answer.served_by;
-        answer.prediction_id =
-            Some(state.live.open_prediction(request, by.routed_horizon_steps, &by.checkpoint_id, &answer.targets, answer.seed));
-    }
-    Ok(answer)
-}
-
-/// Parses a JSON value (job parameters) as `T`, naming the offending field under `prefix`.
-fn parse_value<T: serde::de::DeserializeOwned>(prefix: &str, value: &serde_json::Value) -> AppResult<T> {
-    parse_json(value.to_string().as_bytes()).map_err(|e| ApiError {
-        field: Some(match e.field.as_deref() {
-            None | Some("body") => prefix.to_string(),
-            Some(f) => format!("{prefix}.{f}"),
-        }),
-        ..e
-    })
 }
