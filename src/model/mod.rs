@@ -14,22 +14,19 @@
 //!
 //! The model never reads recordings or knows about sites: it sees tokens and poses only.
 
-mod attend;
 pub mod batch;
 pub mod checkpoint;
 pub mod gmm;
-mod ops;
+mod kernels;
 pub mod phaseshift;
-mod project;
 pub mod rollout;
-mod tokenize;
 
 use serde::{Deserialize, Serialize};
 
 pub use batch::{Batch, SceneTensors, Window};
 pub use checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 pub use gmm::{Gmm, HostMixture};
-pub use ops::{configure_cpu_threads, split_gemm_across_threads};
+pub use kernels::cpu::ops::{configure_cpu_threads, split_gemm_across_threads};
 pub use phaseshift::{Mode, PhaseShift};
 pub use rollout::{RolloutConfig, Rollouts, Scenario, SceneSource, rollout};
 

@@ -20,7 +20,7 @@ use crate::harmonize::{AGENT_FEATURES, LANE_TOKEN, POSE_FEATURES, SIGNAL_STATES,
 use super::ModelConfig;
 use super::batch::{Batch, RPE_FEATURES, SceneTensors};
 use super::gmm::Gmm;
-use super::tokenize::{Part, TokenType};
+use super::kernels::cpu::tokenize::{Part, TokenType};
 
 /// Negative slope of every LeakyReLU.
 const LEAKY_SLOPE: f64 = 0.01;
@@ -76,9 +76,9 @@ fn apply_leaky(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
     match layer.bias() {
         Some(bias) => {
             let unbiased = Linear::new(layer.weight().clone(), None);
-            super::ops::bias_leaky_relu(&apply(&unbiased, xs)?, bias, LEAKY_SLOPE)
+            super::kernels::cpu::ops::bias_leaky_relu(&apply(&unbiased, xs)?, bias, LEAKY_SLOPE)
         }
-        None => super::ops::leaky_relu(&apply(layer, xs)?, LEAKY_SLOPE),
+        None => super::kernels::cpu::ops::leaky_relu(&apply(layer, xs)?, LEAKY_SLOPE),
     }
 }
 
@@ -106,7 +106,7 @@ impl Norm {
 
     fn forward(&self, xs: &Tensor, mode: &Mode) -> Result<Tensor> {
         if mode.infers() {
-            super::ops::layer_norm(xs, &self.weight, &self.bias, NORM_EPS)
+            super::kernels::cpu::ops::layer_norm(xs, &self.weight, &self.bias, NORM_EPS)
         } else {
             candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, NORM_EPS as f32)
         }
@@ -152,7 +152,7 @@ impl Attention {
         let q_folded = q.matmul(&per_head(self.k.weight())?)?.transpose(0, 1)?.contiguous()?; // (M, h, d)
         let scores = (q_folded.matmul(&kv.transpose(1, 2)?)? * self.scale())?; // (M, h, S)
         let scores = scores.broadcast_add(&bias.unsqueeze(1)?)?;
-        let p = if mode.infers() { super::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
+        let p = if mode.infers() { super::kernels::cpu::ops::softmax_last_dim(&scores)? } else { softmax(&scores, 2)? };
         let context = p.matmul(kv)?.transpose(0, 1)?.contiguous()?; // (h, M, d)
         let out = context.matmul(&per_head(self.v.weight())?.transpose(1, 2)?)?; // (h, M, dh)
         let mut out = out.transpose(0, 1)?.reshape((m, d))?;
@@ -166,11 +166,11 @@ impl Attention {
     /// folded attention, its products written in place by [`super::project`] and its core by
     /// [`super::attend`], the residual added in the output projection.
     fn forward_fused(&self, query: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let q = super::project::linear(query, &self.q, None, None)?;
-        let q_folded = super::project::fold_queries(&q, self.k.weight(), self.heads)?; // (M, h, d)
-        let context = super::attend::attend(&q_folded, kv, bias, self.scale())?; // (h, M, d)
-        let values = super::project::head_values(&context, &self.v)?; // (M, d)
-        super::project::linear(&values, &self.o, Some(query), None)
+        let q = super::kernels::cpu::project::linear(query, &self.q, None, None)?;
+        let q_folded = super::kernels::cpu::project::fold_queries(&q, self.k.weight(), self.heads)?; // (M, h, d)
+        let context = super::kernels::cpu::attend::attend(&q_folded, kv, bias, self.scale())?; // (h, M, d)
+        let values = super::kernels::cpu::project::head_values(&context, &self.v)?; // (M, d)
+        super::kernels::cpu::project::linear(&values, &self.o, Some(query), None)
     }
 
     /// 1 / √d_h.
@@ -212,7 +212,7 @@ impl CrossAttentionLayer {
 
     /// `x` (M, d) attends over `kv` (M, S, d) with additive `bias` (M, S).
     pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        if mode.infers() && super::ops::fusable(x) {
+        if mode.infers() && super::kernels::cpu::ops::fusable(x) {
             return self.forward_fused(x, kv, bias);
         }
         let a = self.attention.forward(x, kv, bias, mode)?;
@@ -229,8 +229,8 @@ impl CrossAttentionLayer {
     fn forward_fused(&self, x: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&self.attention.forward_fused(x, kv, bias)?, &Mode::Infer)?;
         let Some((fin, fout)) = &self.ffn else { return Ok(x) };
-        let hidden = super::project::linear(&x, fin, None, Some(LEAKY_SLOPE))?;
-        self.norm2.forward(&super::project::linear(&hidden, fout, Some(&x), None)?, &Mode::Infer)
+        let hidden = super::kernels::cpu::project::linear(&x, fin, None, Some(LEAKY_SLOPE))?;
+        self.norm2.forward(&super::kernels::cpu::project::linear(&hidden, fout, Some(&x), None)?, &Mode::Infer)
     }
 }
 
@@ -330,8 +330,8 @@ impl SpatialEncoder {
     /// e = NeighborAttention^L(φ_kin(ego), [φ_kin(ego); tokens]) for M scene-steps → (M, d).
     /// The ego's own token is always a key, so a scene with no other token is well defined.
     pub fn forward(&self, scene: &SceneTensors, mode: &mut Mode) -> Result<Tensor> {
-        let (ego, kv) = if mode.infers() && super::ops::fusable(&scene.ego) {
-            let kv = super::tokenize::compose(&self.token_types(scene), &scene.key_bias, LEAKY_SLOPE)?;
+        let (ego, kv) = if mode.infers() && super::kernels::cpu::ops::fusable(&scene.ego) {
+            let kv = super::kernels::cpu::tokenize::compose(&self.token_types(scene), &scene.key_bias, LEAKY_SLOPE)?;
             (kv.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?, kv)
         } else {
             self.tokens(scene, mode)?
@@ -372,12 +372,12 @@ impl TemporalDecoder {
     /// `query` (Q, d) = e_t; `history` (Q, W, d) = e_τ newest first; `relative` (Q, W, 5);
     /// `bias` (Q, W) → h_t (Q, d).
     pub fn forward(&self, query: &Tensor, history: &Tensor, relative: &Tensor, bias: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let kv = if mode.infers() && super::ops::fusable(relative) {
+        let kv = if mode.infers() && super::kernels::cpu::ops::fusable(relative) {
             // The first layer fused with the bias and activation (masked steps stay 0: their
             // keys never count), the second with the bias and the history.
             let part = Part { columns: 0..RPE_FEATURES, linear: &self.rpe_in };
-            let hidden = super::tokenize::compose(&[TokenType { tokens: relative, parts: vec![part] }], bias, LEAKY_SLOPE)?;
-            super::project::linear(&hidden, &self.rpe_out, Some(history), None)?
+            let hidden = super::kernels::cpu::tokenize::compose(&[TokenType { tokens: relative, parts: vec![part] }], bias, LEAKY_SLOPE)?;
+            super::kernels::cpu::project::linear(&hidden, &self.rpe_out, Some(history), None)?
         } else {
             (history + self.rpe(relative)?)?
         };

@@ -395,7 +395,7 @@ mod tests {
         for (m, heads, slots, d) in [(5, 4, 7, 16), (3, 2, 5, 32), (4, 3, 6, 8), (2, 5, 9, 24), (3, 4, 4, 12)] {
             let q: Vec<f32> = (0..m * heads * d).map(|_| rng.random_range(-1.0..1.0)).collect();
             let kv: Vec<f32> = (0..m * slots * d).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let bias: Vec<f32> = (0..m * slots).map(|i| if i % 3 == 2 { super::super::batch::MASKED } else { 0.0 }).collect();
+            let bias: Vec<f32> = (0..m * slots).map(|i| if i % 3 == 2 { crate::model::batch::MASKED } else { 0.0 }).collect();
             let shape = Rows { m, heads, slots, d };
             let fast = attend_rows(&q, &kv, &bias, shape, 0.5);
             let slow = portable(&q, &kv, &bias, shape, 0.5);

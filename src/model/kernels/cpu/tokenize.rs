@@ -13,10 +13,10 @@ use std::ops::Range;
 use candle_core::{Result, Tensor};
 use candle_nn::Linear;
 
-use super::batch::MASKED;
+use crate::model::batch::MASKED;
 
 /// One tokenizer over some columns of a token: LeakyReLU(W x[columns] + b).
-pub(super) struct Part<'a> {
+pub(in crate::model) struct Part<'a> {
     /// The columns of the token row it reads.
     pub columns: Range<usize>,
     /// Its linear layer (d × columns).
@@ -24,7 +24,7 @@ pub(super) struct Part<'a> {
 }
 
 /// The tokens of one type, (M, n, F) or (M, F) for one per row, and the parts of each token.
-pub(super) struct TokenType<'a> {
+pub(in crate::model) struct TokenType<'a> {
     /// The raw tokens.
     pub tokens: &'a Tensor,
     /// Summed into each token's embedding.
@@ -48,7 +48,7 @@ struct HostType {
 
 /// The key/value tensor (M, S, d) of the types in slot order, S = `key_bias`' width; slot s of
 /// row m is 0 where `key_bias` masks it. f32 on the CPU.
-pub(super) fn compose(types: &[TokenType<'_>], key_bias: &Tensor, slope: f64) -> Result<Tensor> {
+pub(in crate::model) fn compose(types: &[TokenType<'_>], key_bias: &Tensor, slope: f64) -> Result<Tensor> {
     let (m, slots) = key_bias.dims2()?;
     let d = types.first().and_then(|t| t.parts.first()).map_or(0, |p| p.linear.weight().dim(0).unwrap_or(0));
     let bias = key_bias.flatten_all()?.to_vec1::<f32>()?;

@@ -5,7 +5,7 @@
 //!
 //! The composite forms cost, per projection, a zero fill of the product, a bias pass and a
 //! residual pass, and around the folded attention two transpose copies of the queries and one
-//! of the values (see [`super::phaseshift::Attention::forward`]); at d_model 64 these passes
+//! of the values (see [`crate::model::phaseshift::Attention::forward`]); at d_model 64 these passes
 //! over (M, d) cost about as much as the products. f32 on the CPU ([`super::ops::fusable`]);
 //! no backward pass.
 
@@ -17,7 +17,7 @@ use super::ops::contiguous;
 /// `residual + xs Wᵀ + b` over the last dimension of `xs` (…, k), then LeakyReLU with slope
 /// `leaky` when given: a linear layer, its bias, an optional residual (…, n) and activation in
 /// one product.
-pub(super) fn linear(xs: &Tensor, layer: &Linear, residual: Option<&Tensor>, leaky: Option<f64>) -> Result<Tensor> {
+pub(in crate::model) fn linear(xs: &Tensor, layer: &Linear, residual: Option<&Tensor>, leaky: Option<f64>) -> Result<Tensor> {
     let op = Affine { bias: host_bias(layer.bias())?, leaky: leaky.map(|s| s as f32) };
     let (xs, weight) = (xs.contiguous()?, layer.weight().contiguous()?);
     match residual {
@@ -29,13 +29,13 @@ pub(super) fn linear(xs: &Tensor, layer: &Linear, residual: Option<&Tensor>, lea
 /// The queries folded into key space per head: `q` (M, d) → (M, H, d) with row (m, h) =
 /// Σ_i q[m, h·d_h + i] W_k[h·d_h + i, :], i.e. q_h W_k,h, one product per head on slices of `q`
 /// and of the output.
-pub(super) fn fold_queries(q: &Tensor, w_k: &Tensor, heads: usize) -> Result<Tensor> {
+pub(in crate::model) fn fold_queries(q: &Tensor, w_k: &Tensor, heads: usize) -> Result<Tensor> {
     q.contiguous()?.apply_op2_no_bwd(&w_k.contiguous()?, &PerHead { heads, direction: Direction::Fold, bias: None })
 }
 
 /// The value projection of per-head contexts: `context` (H, M, d) → (M, d) with slice h of row
 /// m = W_v,h context[h, m] + b_v,h, written in place of the head-major product's transpose.
-pub(super) fn head_values(context: &Tensor, layer: &Linear) -> Result<Tensor> {
+pub(in crate::model) fn head_values(context: &Tensor, layer: &Linear) -> Result<Tensor> {
     let heads = context.dim(0)?;
     let op = PerHead { heads, direction: Direction::Values, bias: host_bias(layer.bias())? };
     context.contiguous()?.apply_op2_no_bwd(&layer.weight().contiguous()?, &op)
@@ -280,7 +280,7 @@ mod tests {
             let fused = linear(&x, &layer, Some(&residual), None).unwrap();
             assert!(worst(&fused, &(&composite + &residual).unwrap()) < 1e-5, "linear with a residual");
             let leaky = linear(&x, &layer, None, Some(0.01)).unwrap();
-            let expected = crate::model::ops::leaky_relu(&composite, 0.01).unwrap();
+            let expected = crate::model::kernels::cpu::ops::leaky_relu(&composite, 0.01).unwrap();
             assert!(worst(&leaky, &expected) < 1e-5, "linear with LeakyReLU");
 
             let q = random(&[m, d], 5);

@@ -215,7 +215,7 @@ impl CustomOp2 for BiasLeakyRelu {
     }
 }
 
-pub(super) fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
+pub(in crate::model) fn contiguous<'a, T: candle_core::WithDType>(s: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
         None => candle_core::bail!("a fused kernel needs a contiguous input"),
