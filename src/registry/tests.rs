@@ -4,6 +4,7 @@
 use candle_core::{DType, Device};
 
 use super::*;
+use crate::geometry::geo::GeoOrigin;
 use crate::model::{ModelConfig, PhaseShift, save_checkpoint};
 
 fn runtime() -> tokio::runtime::Runtime {
