@@ -215,7 +215,7 @@ fn predictions_stay_on_the_movement_polyline_with_the_lane_heading() {
             assert!(dist_m < 1e-9, "{dist_m} m off the polyline");
             // The heading is the direction of a segment at that arc length.
             let tangent = s.lane.pose_at(s_m).heading_rad;
-            let d = crate::harmonize::wrap_angle(p.heading_rad - tangent).abs();
+            let d = crate::util::wrap_angle(p.heading_rad - tangent).abs();
             assert!(d < std::f64::consts::PI / 30.0 + 1e-9, "heading off the lane by {d} rad");
         }
     }

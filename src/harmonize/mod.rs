@@ -326,28 +326,10 @@ fn track_kinematics(track: &crate::data::Track) -> Vec<Kinematics> {
     }
     for i in 1..out.len() {
         if adjacent(i - 1, i) && out[i].heading_valid && out[i - 1].heading_valid {
-            let d = wrap_angle(out[i].heading_rad - out[i - 1].heading_rad);
+            let d = crate::util::wrap_angle(out[i].heading_rad - out[i - 1].heading_rad);
             out[i].yaw_rate_rps = d / DT_S;
             out[i].yaw_rate_valid = true;
         }
     }
     out
-}
-
-/// `a` wrapped into (-π, π].
-pub fn wrap_angle(a: f64) -> f64 {
-    let two_pi = std::f64::consts::TAU;
-    let w = a.rem_euclid(two_pi);
-    if w > std::f64::consts::PI { w - two_pi } else { w }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn wrap_angle_stays_in_range() {
-        assert!((wrap_angle(3.0 * std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
-        assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-12);
-    }
 }

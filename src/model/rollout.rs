@@ -19,7 +19,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::data::AgentClass;
-use crate::harmonize::{Pose, SceneTokens, wrap_angle};
+use crate::harmonize::{Pose, SceneTokens};
+use crate::util::wrap_angle;
 
 use super::batch::{MASKED, RPE_FEATURES, SceneTensors, relative_pose};
 use super::gmm::HostMixture;

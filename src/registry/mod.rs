@@ -19,6 +19,7 @@
 //! [`Registry::import_shipped`] copies a shipped `models/` directory in on first start and is a
 //! no-op for what is already registered.
 
+pub mod admission;
 pub mod db;
 pub mod jobs;
 pub mod live;

@@ -84,15 +84,15 @@ impl From<crate::serve::ServeError> for ApiError {
     }
 }
 
-impl From<crate::registry::work::ParamError> for ApiError {
-    /// 422 out of range, 404 an unknown id, 409 a site not in the state the job needs.
-    fn from(e: crate::registry::work::ParamError) -> Self {
-        use crate::registry::work::ParamError;
+impl From<crate::registry::admission::Refused> for ApiError {
+    /// 422 malformed, 404 an unknown id, 409 a site not in the state the request needs.
+    fn from(e: crate::registry::admission::Refused) -> Self {
+        use crate::registry::admission::Refused;
         match e {
-            ParamError::Invalid { field, message } => ApiError::invalid(field, message),
-            ParamError::NotFound { field, message } => ApiError::not_found(field, message),
-            ParamError::Conflict { field, message } => super::routes::conflict(&field, message),
-            ParamError::Registry(e) => e.into(),
+            Refused::Invalid { field, message } => ApiError::invalid(field, message),
+            Refused::NotFound { field, message } => ApiError::not_found(field, message),
+            Refused::Conflict { field, message } => super::routes::conflict(&field, message),
+            Refused::Registry(e) => e.into(),
         }
     }
 }

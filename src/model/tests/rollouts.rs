@@ -28,7 +28,7 @@ fn rollouts_move_with_the_site_invariance() {
         for (p, q) in ta.iter().zip(tb) {
             let want = [cos * p.x_m - sin * p.y_m + offset[0], sin * p.x_m + cos * p.y_m + offset[1]];
             assert!((want[0] - q.x_m).hypot(want[1] - q.y_m) < 1e-3, "moved {want:?} vs rolled out in the moved site {q:?}");
-            assert!(crate::harmonize::wrap_angle(p.heading_rad + angle - q.heading_rad).abs() < 1e-3);
+            assert!(crate::util::wrap_angle(p.heading_rad + angle - q.heading_rad).abs() < 1e-3);
             compared += 1;
         }
     }

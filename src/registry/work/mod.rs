@@ -45,7 +45,7 @@ pub struct SiteParams {
 pub use calibrate::CalibrateParams;
 pub use evaluate::EvaluateParams;
 pub use fine_tune::FineTuneParams;
-pub use validate::{JobParams, ParamError};
+pub use validate::JobParams;
 
 /// The job body dispatching on kind.
 pub fn body(work: Arc<Work>) -> JobBody {

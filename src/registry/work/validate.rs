@@ -4,57 +4,22 @@
 
 use super::{CalibrateParams, EvaluateParams, FineTuneParams, SiteParams};
 use crate::data::windows::MAX_HORIZON_STEPS;
-use crate::registry::{JobKind, Registry, RegistryError, SiteStatus};
-
-/// A job parameter that breaks a rule; `field` is its path in the submission (`params.…`).
-#[derive(Debug, thiserror::Error)]
-pub enum ParamError {
-    /// Out of its range or otherwise malformed.
-    #[error("{field}: {message}")]
-    Invalid {
-        /// The offending field.
-        field: String,
-        /// The rule it breaks.
-        message: String,
-    },
-    /// An id that names no site or checkpoint.
-    #[error("{field}: {message}")]
-    NotFound {
-        /// The offending field.
-        field: String,
-        /// What is missing.
-        message: String,
-    },
-    /// The site is not in the state the job needs.
-    #[error("{field}: {message}")]
-    Conflict {
-        /// The offending field.
-        field: String,
-        /// The state the site is in.
-        message: String,
-    },
-    /// The registry did not answer.
-    #[error(transparent)]
-    Registry(#[from] RegistryError),
-}
-
-fn invalid(field: impl Into<String>, message: impl Into<String>) -> ParamError {
-    ParamError::Invalid { field: field.into(), message: message.into() }
-}
+use crate::registry::admission::Refused;
+use crate::registry::{JobKind, Registry, SiteStatus};
 
 /// Checks each `(field, value, lo, hi)` lies in `lo..=hi`.
-fn in_ranges(ranges: &[(&str, usize, usize, usize)]) -> Result<(), ParamError> {
+fn in_ranges(ranges: &[(&str, usize, usize, usize)]) -> Result<(), Refused> {
     match ranges.iter().find(|(_, value, lo, hi)| !(lo..=hi).contains(&value)) {
-        Some((field, _, lo, hi)) => Err(invalid(*field, format!("must be {lo}–{hi}"))),
+        Some((field, _, lo, hi)) => Err(Refused::invalid(*field, format!("must be {lo}–{hi}"))),
         None => Ok(()),
     }
 }
 
 impl EvaluateParams {
     /// Horizons 1–[`MAX_HORIZON_STEPS`], `max_windows` 1–1000.
-    pub fn validate(&self) -> Result<(), ParamError> {
+    pub fn validate(&self) -> Result<(), Refused> {
         if let Some(i) = self.horizons_steps.iter().position(|&h| h == 0 || h > MAX_HORIZON_STEPS) {
-            return Err(invalid(format!("params.horizons_steps[{i}]"), format!("must be 1–{MAX_HORIZON_STEPS}")));
+            return Err(Refused::invalid(format!("params.horizons_steps[{i}]"), format!("must be 1–{MAX_HORIZON_STEPS}")));
         }
         in_ranges(&[("params.max_windows", self.max_windows, 1, 1000)])
     }
@@ -62,7 +27,7 @@ impl EvaluateParams {
 
 impl FineTuneParams {
     /// Window counts, epochs and patience within their ranges; a learning rate in (0, 1].
-    pub fn validate(&self) -> Result<(), ParamError> {
+    pub fn validate(&self) -> Result<(), Refused> {
         let cfg = self.train_config();
         in_ranges(&[
             ("params.windows", self.windows, 16, 100_000),
@@ -71,7 +36,7 @@ impl FineTuneParams {
             ("params.patience_epochs", cfg.patience_epochs, 1, 1000),
         ])?;
         if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0 && cfg.learning_rate <= 1.0) {
-            return Err(invalid("params.learning_rate", "must be in (0, 1]"));
+            return Err(Refused::invalid("params.learning_rate", "must be in (0, 1]"));
         }
         Ok(())
     }
@@ -79,7 +44,7 @@ impl FineTuneParams {
 
 impl CalibrateParams {
     /// Windows and sampler iterations within their ranges.
-    pub fn validate(&self) -> Result<(), ParamError> {
+    pub fn validate(&self) -> Result<(), Refused> {
         let cfg = self.config();
         in_ranges(&[
             ("params.windows", cfg.windows, 1, 1000),
@@ -127,7 +92,7 @@ impl JobParams {
     }
 
     /// The range rules of its kind.
-    pub fn validate(&self) -> Result<(), ParamError> {
+    pub fn validate(&self) -> Result<(), Refused> {
         match self {
             JobParams::InduceGeometry(_) | JobParams::Reroute(_) => Ok(()),
             JobParams::Evaluate(p) => p.validate(),
@@ -138,7 +103,7 @@ impl JobParams {
 
     /// Every rule, against `registry`: the ranges, the checkpoints named, the site known and
     /// registered with tracks, and ready for the jobs that read its recording.
-    pub async fn check(&self, registry: &Registry) -> Result<(), ParamError> {
+    pub async fn check(&self, registry: &Registry) -> Result<(), Refused> {
         let named: Vec<(String, &String)> = match self {
             JobParams::Evaluate(p) => {
                 p.checkpoint_ids.iter().enumerate().map(|(i, id)| (format!("params.checkpoint_ids[{i}]"), id)).collect()
@@ -148,15 +113,13 @@ impl JobParams {
         };
         for (field, id) in named {
             if registry.checkpoint(id).await?.is_none() {
-                return Err(ParamError::NotFound { field, message: format!("no checkpoint {id:?}") });
+                return Err(Refused::NotFound { field, message: format!("no checkpoint {id:?}") });
             }
         }
         self.validate()?;
         let site_id = self.site_id();
-        let Some(site) = registry.site(site_id).await? else {
-            return Err(ParamError::NotFound { field: "params.site_id".into(), message: format!("no site {site_id:?}") });
-        };
-        let conflict = |message: &str| Err(ParamError::Conflict { field: "params.site_id".into(), message: message.into() });
+        let site = registry.site_or_not_found(site_id, "params.site_id").await?;
+        let conflict = |message: &str| Err(Refused::conflict("params.site_id", message));
         match self {
             JobParams::InduceGeometry(_) if site.recording_path.is_none() => {
                 conflict("the site was registered without tracks: nothing to induce from")
@@ -168,5 +131,43 @@ impl JobParams {
             }
             _ => Ok(()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params<T: serde::de::DeserializeOwned>(value: serde_json::Value) -> T {
+        serde_json::from_value(value).unwrap()
+    }
+
+    fn invalid_field(result: Result<(), Refused>) -> String {
+        match result {
+            Err(Refused::Invalid { field, .. }) => field,
+            other => panic!("expected an invalid field, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn each_kind_refuses_what_is_out_of_range_and_names_the_field() {
+        let ok: EvaluateParams = params(serde_json::json!({"site_id": "s", "horizons_steps": [20, 100]}));
+        assert!(ok.validate().is_ok());
+        let horizon: EvaluateParams = params(serde_json::json!({"site_id": "s", "horizons_steps": [20, 101]}));
+        assert_eq!(invalid_field(horizon.validate()), "params.horizons_steps[1]");
+        let windows: EvaluateParams = params(serde_json::json!({"site_id": "s", "max_windows": 0}));
+        assert_eq!(invalid_field(windows.validate()), "params.max_windows");
+
+        let ok: FineTuneParams = params(serde_json::json!({"site_id": "s"}));
+        assert!(ok.validate().is_ok());
+        let rate: FineTuneParams = params(serde_json::json!({"site_id": "s", "learning_rate": -1.0}));
+        assert_eq!(invalid_field(JobParams::FineTune(rate).validate()), "params.learning_rate");
+
+        let ok: CalibrateParams = params(serde_json::json!({"site_id": "s"}));
+        assert!(ok.validate().is_ok());
+        let warmup: CalibrateParams = params(serde_json::json!({"site_id": "s", "warmup_iterations": 99}));
+        assert_eq!(invalid_field(JobParams::CalibrateIdm(warmup).validate()), "params.warmup_iterations");
+
+        assert!(JobParams::Reroute(params(serde_json::json!({"site_id": "s"}))).validate().is_ok());
     }
 }

@@ -163,15 +163,7 @@ pub struct TracksAdded {
         (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")),
     security(("api_key" = [])))]
 pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<String>, req: Request) -> AppResult<Response> {
-    let site = site_or_404(&state, &id, "id").await?;
-    let taken = |why: String| conflict("id", format!("site {id} {why}"));
-    if site.source != "map" {
-        return Err(taken(format!("was registered from {} data, not a map: its tracks are its registration", site.source)));
-    }
-    if site.recording_path.is_some() {
-        return Err(taken("already has tracks".into()));
-    }
-    let geometry = site.geometry.clone().ok_or_else(|| ApiError::internal("a map site without geometry"))?;
+    let site = state.registry.map_site_taking_tracks(&id).await?;
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let (recording, report) = if content_type.starts_with("multipart/form-data") {
         match crate::server::upload::site_from_multipart(req, &state, Some(&id)).await? {
@@ -193,23 +185,7 @@ pub async fn add_site_tracks(State(state): St, _key: ApiKey, Path(id): Path<Stri
         let JsonBody(body) = JsonBody::<SiteTracks>::from_request_checked(req, &state).await?;
         json_recording(&body.recording, body.repair, &id, "the site in the path")?
     };
-    if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
-        return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to confirm movements with"));
-    }
-    let (refined, recording, refinement) =
-        tokio::task::spawn_blocking(move || crate::registry::refine::confirm_movements(geometry, recording))
-            .await
-            .map_err(ApiError::internal)?;
-    if refinement.vehicle_tracks == 0 {
-        return Err(ApiError::invalid("recording.tracks", "no vehicle track runs inside the map's extent"));
-    }
-    if !state.registry.attach_map_tracks(&recording, &refined).await? {
-        return Err(taken("already has tracks".into()));
-    }
-    drop(recording);
-    crate::util::release_freed_memory();
-    state.registry.reroute(&id, state.core.policy()).await?;
-    let site = site_or_404(&state, &id, "id").await?;
+    let (site, refinement) = state.registry.admit_map_tracks(site, recording, state.core.policy()).await?;
     Ok(Json(TracksAdded { site, refinement, ingest_report: report }).into_response())
 }
 
@@ -233,11 +209,7 @@ pub(crate) fn conflict(field: &str, message: String) -> ApiError {
 
 /// Stores a new site's geometry (ready at once, with its origin) and routes it.
 async fn register_geometry(state: &AppState, geometry: &SiteGeometry, origin: Option<GeoOrigin>, source: &str) -> AppResult<Response> {
-    if !state.registry.add_ready_site(geometry, origin, source).await? {
-        return Err(conflict("site_id", format!("site {} is already registered", geometry.site_id)));
-    }
-    state.registry.reroute(&geometry.site_id, state.core.policy()).await?;
-    let site = state.registry.site(&geometry.site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    let site = state.registry.admit_geometry_site(geometry, origin, source, state.core.policy()).await?;
     Ok((StatusCode::CREATED, Json(Registered { site, job: None, ingest_report: None })).into_response())
 }
 
@@ -249,20 +221,8 @@ pub(crate) async fn register_recording(
     report: IngestReport,
     origin: Option<GeoOrigin>,
 ) -> AppResult<Response> {
-    if recording.tracks.iter().all(|t| !t.class.is_vehicle()) {
-        return Err(ApiError::invalid("recording.tracks", "holds no vehicle track to induce movements from"));
-    }
-    if !state.registry.add_inducing_site(&recording).await? {
-        return Err(conflict("site_id", format!("site {} is already registered", recording.site_id)));
-    }
-    let site_id = recording.site_id.clone();
-    // Stored: free it before the induction job loads its own copy.
-    drop(recording);
-    if let Some(origin) = origin {
-        state.registry.set_site_origin(&site_id, origin).await?;
-    }
-    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": site_id })).await?;
-    let site = state.registry.site(&site_id).await?.ok_or_else(|| ApiError::internal("site vanished"))?;
+    let site = state.registry.admit_recording_site(recording, origin).await?;
+    let job = state.jobs.submit(JobKind::InduceGeometry, serde_json::json!({ "site_id": site.id })).await?;
     Ok((StatusCode::ACCEPTED, Json(Registered { site, job: Some(job), ingest_report: Some(report) })).into_response())
 }
 
@@ -272,8 +232,9 @@ pub async fn list_sites(State(state): St) -> AppResult<Json<Vec<SiteRecord>>> {
     Ok(Json(state.registry.sites().await?))
 }
 
+/// The site `id`, or 404 naming `field`.
 pub(crate) async fn site_or_404(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
-    state.registry.site(id).await?.ok_or_else(|| ApiError::not_found(field, format!("no site {id:?}")))
+    Ok(state.registry.site_or_not_found(id, field).await?)
 }
 
 /// One site; with `Accept: application/geo+json` its geometry as a GeoJSON FeatureCollection
