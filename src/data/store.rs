@@ -104,14 +104,14 @@ fn tracks_batch(tracks: &[Track]) -> Result<RecordBatch, arrow_schema::ArrowErro
     )
 }
 
-/// Writes `path` through a temporary sibling and a rename.
+/// Writes `path` atomically ([`crate::util::atomic`]).
 pub fn write_atomically(path: &Path, write: impl FnOnce(&mut File) -> Result<(), String>) -> Result<(), ImportError> {
     let name = path.display().to_string();
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
-    let mut file = File::create(&tmp).map_err(|e| ImportError::unreadable(&name, e))?;
-    write(&mut file).map_err(|e| ImportError::unreadable(&name, e))?;
-    file.sync_all().map_err(|e| ImportError::unreadable(&name, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| ImportError::unreadable(&name, e))
+    crate::util::atomic::replace_via_path(path, |tmp| {
+        let mut file = File::create(tmp)?;
+        write(&mut file).map_err(std::io::Error::other)
+    })
+    .map_err(|e| ImportError::unreadable(&name, e))
 }
 
 /// Reads a recording directory written by [`write_dir`], validating it as every importer does.

@@ -372,9 +372,9 @@ fn evaluate_extra_site(
     Ok(rows)
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename.
+/// Writes `bytes` to `path` atomically.
 fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    Ok(crate::data::store::write_atomically(path, |f| std::io::Write::write_all(f, bytes).map_err(|e| e.to_string()))?)
+    crate::util::atomic::replace_bytes(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Scores the checkpoints the service routes among — pooled at every site, each leave-one-out
@@ -494,8 +494,5 @@ fn evaluate_site(
 pub fn write_report(report: &Report, dir: &Path) -> anyhow::Result<()> {
     write_atomically(&dir.join("report.json"), &serde_json::to_vec_pretty(report)?)?;
     write_atomically(&dir.join("report.md"), report.to_markdown("heatmap.png").as_bytes())?;
-    let tmp = dir.join(".heatmap.tmp.png");
-    report.draw_heatmap(&tmp)?;
-    std::fs::rename(&tmp, dir.join("heatmap.png"))?;
-    Ok(())
+    crate::util::atomic::replace_via_path(&dir.join("heatmap.png"), |tmp| report.draw_heatmap(tmp))
 }

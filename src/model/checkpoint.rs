@@ -1,6 +1,6 @@
 //! Checkpoints: `<name>.safetensors` (the [`VarMap`]) + `<name>.json` (preset, config and the
-//! caller's metadata). Both are written to a temporary file in the same directory and renamed
-//! into place, the weights first, so a reader never sees a half-written checkpoint.
+//! caller's metadata). Both are replaced atomically ([`crate::util::atomic`]), the weights
+//! first, so a reader never sees a half-written checkpoint.
 
 use std::path::{Path, PathBuf};
 
@@ -46,23 +46,11 @@ pub fn checkpoint_paths(base: &Path) -> (PathBuf, PathBuf) {
     (base.with_extension("safetensors"), base.with_extension("json"))
 }
 
-fn temporary(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
 /// Writes `varmap` and `meta` as checkpoint `base`, atomically (temp file + rename each).
 pub fn save_checkpoint(base: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> anyhow::Result<()> {
     let (weights, json) = checkpoint_paths(base);
-    if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    let tmp = temporary(&weights);
-    varmap.save(&tmp)?;
-    std::fs::rename(&tmp, &weights)?;
-    let tmp = temporary(&json);
-    std::fs::write(&tmp, serde_json::to_vec_pretty(meta)?)?;
-    std::fs::rename(&tmp, &json)?;
+    crate::util::atomic::replace_via_path(&weights, |tmp| Ok::<_, anyhow::Error>(varmap.save(tmp)?))?;
+    crate::util::atomic::replace_bytes(&json, &serde_json::to_vec_pretty(meta)?)?;
     Ok(())
 }
 

@@ -104,20 +104,7 @@ pub fn write_atomically_with(
     path: &Path,
     write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> std::io::Result<()>,
 ) -> Result<(), RegistryError> {
-    use std::io::Write;
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    }
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}-{:08x}", std::process::id(), rand::random::<u32>()));
-    let file = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-    let mut w = std::io::BufWriter::with_capacity(1 << 16, file);
-    let written = write(&mut w).and_then(|()| w.flush()).and_then(|()| w.get_ref().sync_all()).map_err(|e| io_err(&tmp, e));
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    crate::util::atomic::replace_with(path, write).map_err(|e| io_err(path, e))
 }
 
 /// The training regime a checkpoint came from: the training side's own enum.

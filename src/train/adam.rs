@@ -59,10 +59,7 @@ impl Adam {
             tensors.insert(format!("m.{name}"), self.first[i].clone());
             tensors.insert(format!("v.{name}"), self.second[i].clone());
         }
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&tensors, &tmp)?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
+        crate::util::atomic::replace_via_path(path, |tmp| Ok(candle_core::safetensors::save(&tensors, tmp)?))
     }
 
     /// Restores moments written by [`Adam::save`], and the step count.

@@ -327,10 +327,7 @@ impl RunFiles {
 
 /// Saves the varmap to `path` atomically.
 fn save_varmap(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
-    let tmp = path.with_extension("safetensors.tmp");
-    varmap.save(&tmp)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+    crate::util::atomic::replace_via_path(path, |tmp| Ok(varmap.save(tmp)?))
 }
 
 /// Trains `model` (whose weights are `varmap`) on `train`, selecting by teacher-forced NLL on
@@ -527,9 +524,7 @@ pub fn fit_selecting(
         if let Some(f) = &files {
             save_varmap(varmap, &f.weights)?;
             adam.save(&f.adam)?;
-            let tmp = f.state.with_extension("json.tmp");
-            std::fs::write(&tmp, serde_json::to_vec_pretty(&outcome)?)?;
-            std::fs::rename(&tmp, &f.state)?;
+            crate::util::atomic::replace_bytes(&f.state, &serde_json::to_vec_pretty(&outcome)?)?;
         }
     }
     bar.finish_and_clear();

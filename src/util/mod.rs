@@ -1,4 +1,5 @@
-//! Small process-level helpers that know no domain type.
+//! Small helpers that know no domain type: atomic file replacement ([`atomic`]), the figures'
+//! font ([`figure`]), quantiles, angle wrapping, and returning freed memory.
 
 /// Hands the memory the allocator holds free back to the operating system.
 ///
@@ -15,6 +16,7 @@ pub fn release_freed_memory() {
     }
 }
 
+pub mod atomic;
 pub mod figure;
 
 /// `a` wrapped into (-π, π].
