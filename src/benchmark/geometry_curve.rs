@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::geometry_check::{self as check, geometry_interval, lateral_errors, match_cost, site_dirs, truth_path};
 use crate::benchmark::truth::SiteTruth;
 use crate::data::{ImportError, Recording, store};
-use crate::geometry::induce::{self, InduceConfig, Prepared};
+use crate::geometry::induce::{self, InduceConfig, SmoothedTrack};
 use crate::geometry::path::P;
 use crate::util::quantile;
 
@@ -69,7 +69,8 @@ pub fn curve_site(recording: &Recording, truth: &SiteTruth, cfg: &InduceConfig) 
     let paths: Vec<Vec<P>> = truth.movements.iter().map(|m| truth_path(m, fov)).collect();
     // Match each group (by its full-support path) to a truth movement, one to one.
     let mut candidates = Vec::new();
-    let groups: Vec<Vec<&Prepared>> = grouping.groups.values().map(|idx| idx.iter().map(|&i| &grouping.prepared[i]).collect()).collect();
+    let groups: Vec<Vec<&SmoothedTrack>> =
+        grouping.groups.values().map(|idx| idx.iter().map(|&i| &grouping.prepared[i]).collect()).collect();
     for (gi, tracks) in groups.iter().enumerate() {
         if let Some(poly) = induce::representative(tracks, cfg) {
             for (t, p) in paths.iter().enumerate() {

@@ -14,19 +14,19 @@ pub const SITE_IDS: [&str; 5] = ["s7", "s8", "s9", "s10", "s22"];
 
 /// Driver population.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Region {
+pub enum DriverRegion {
     /// Gainesville-like: Krauss car following, moderate speed factor, 1.0–1.5 s headways.
     R1,
     /// South-Florida-like: Wiedemann 99 car following, faster, shorter headways, bolder gaps.
     R2,
 }
 
-impl Region {
+impl DriverRegion {
     /// `R1` / `R2`.
     pub fn as_str(self) -> &'static str {
         match self {
-            Region::R1 => "R1",
-            Region::R2 => "R2",
+            DriverRegion::R1 => "R1",
+            DriverRegion::R2 => "R2",
         }
     }
 }
@@ -96,7 +96,7 @@ pub struct SiteSpec {
     pub id: String,
     /// Driver population; `None` for a randomized site, whose population is drawn per site
     /// ([`super::random`]).
-    pub region: Option<Region>,
+    pub region: Option<DriverRegion>,
     /// Demand, veh/h per (entry leg, exit leg).
     pub demand: Vec<(&'static str, &'static str, f64)>,
     /// Factor on `demand` that compensates what the sensing layer loses (fragmented, late and
@@ -158,7 +158,7 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // 4-leg arterial × arterial, left-turn bays, protected lefts; 12 + 4 U-turns.
         "s7" => SiteSpec {
             id: "s7".into(),
-            region: Some(Region::R1),
+            region: Some(DriverRegion::R1),
             demand: four_leg(&[
                 // entry: (through, right, left, u-turn)
                 ("N", 470.0, 120.0, 115.0, 18.0),
@@ -195,7 +195,7 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // 4-leg, permissive lefts on the E–W street, split phasing N/S, S→W banned; 11 movements.
         "s8" => SiteSpec {
             id: "s8".into(),
-            region: Some(Region::R1),
+            region: Some(DriverRegion::R1),
             demand: four_leg(&[
                 ("N", 190.0, 55.0, 50.0, 0.0),
                 ("S", 215.0, 70.0, 0.0, 0.0),
@@ -229,7 +229,7 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // T junction: main road W–E (permissive left E→S), minor road S; 6 + 2 U-turns.
         "s9" => SiteSpec {
             id: "s9".into(),
-            region: Some(Region::R1),
+            region: Some(DriverRegion::R1),
             demand: vec![
                 ("W", "E", 345.0),
                 ("W", "S", 85.0),
@@ -266,7 +266,7 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // left (NEMA 5, flashing yellow arrow), split-phased side street; 12 + 2 U-turns.
         "s10" => SiteSpec {
             id: "s10".into(),
-            region: Some(Region::R1),
+            region: Some(DriverRegion::R1),
             demand: four_leg(&[
                 ("W", 330.0, 60.0, 90.0, 12.0),
                 ("E", 320.0, 55.0, 85.0, 12.0),
@@ -303,7 +303,7 @@ pub fn site(id: &str) -> Option<SiteSpec> {
         // 5-leg high-volume arterial junction, dual lefts, fixed-time; 25 − 1 movements.
         "s22" => SiteSpec {
             id: "s22".into(),
-            region: Some(Region::R2),
+            region: Some(DriverRegion::R2),
             demand: vec![
                 ("N", "S", 1180.0),
                 ("N", "W", 150.0),

@@ -2,9 +2,9 @@
 //! whose red holds its queue at the stop line and whose green (or yellow) its vehicles cross the
 //! line under.
 
-use super::induce::{Grouping, spread};
 use super::path;
 use super::stop_lines::{NEAR_LINE_M, StopEstimate};
+use super::tracks::{Grouping, spread};
 use super::{Movement, Turn, movements_conflict};
 use crate::data::{CanonicalSignal, Recording};
 use std::collections::BTreeSet;

@@ -13,6 +13,7 @@ pub mod induce;
 pub mod maps;
 pub mod path;
 pub mod stop_lines;
+pub mod tracks;
 pub mod zones;
 
 use std::collections::HashSet;

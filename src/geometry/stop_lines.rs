@@ -5,8 +5,8 @@
 
 use std::collections::BTreeMap;
 
-use super::induce::{Grouping, InduceConfig, Prepared};
 use super::path::{self, P};
+use super::tracks::{Grouping, InduceConfig, SmoothedTrack};
 use super::{Movement, StopLine};
 use crate::data::AgentClass;
 
@@ -36,7 +36,7 @@ pub struct Episode {
 }
 
 /// The stops of one prepared track.
-pub fn episodes(track_idx: usize, p: &Prepared, cfg: &InduceConfig) -> Vec<Episode> {
+pub fn episodes(track_idx: usize, p: &SmoothedTrack, cfg: &InduceConfig) -> Vec<Episode> {
     let mut out = Vec::new();
     let mut i = 0;
     while i < p.t.len() {

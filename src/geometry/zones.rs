@@ -13,18 +13,18 @@ const BINS: usize = 180;
 
 /// The observed region as seen from its centre: the farthest observed sample per direction.
 #[derive(Debug, Clone)]
-pub struct Region {
+pub struct ObservedRegion {
     /// Estimated centre of the observed region (site frame).
     pub center: P,
     r_max: Vec<f64>,
     radius: f64,
 }
 
-impl Region {
+impl ObservedRegion {
     /// Estimates the region from all vehicle sample positions and the track end points: the
     /// centre is a least-squares circle through the outermost end points (exact for a circular
     /// field of view, a fair centre otherwise), the edge the farthest sample in each direction.
-    pub fn estimate(samples: &[P], endpoints: &[P]) -> Region {
+    pub fn estimate(samples: &[P], endpoints: &[P]) -> ObservedRegion {
         let mean = mean_point(samples).unwrap_or([0.0, 0.0]);
         let mut center = mean;
         for _ in 0..3 {
@@ -55,7 +55,7 @@ impl Region {
         let mut sorted: Vec<f64> = r_max.iter().copied().filter(|r| *r > 0.0).collect();
         sorted.sort_by(f64::total_cmp);
         let radius = if sorted.is_empty() { 0.0 } else { sorted[(sorted.len() * 9 / 10).min(sorted.len() - 1)] };
-        Region { center, r_max, radius }
+        ObservedRegion { center, r_max, radius }
     }
 
     /// The edge distance in the direction of `p`.

@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use super::{BenchError, io_err};
-use crate::benchmark::sites::{Region, SiteSpec};
+use crate::benchmark::sites::{DriverRegion, SiteSpec};
 use crate::data::AgentClass;
 use crate::data::sumo::ClassMap;
 
@@ -20,10 +20,10 @@ struct VType {
 
 /// The demand's road-user types of a region, each class once (so a sensed track's class names
 /// its body length), and the vehicle mix.
-fn vtype_table(region: Region) -> (&'static [VType], &'static str) {
+fn vtype_table(region: DriverRegion) -> (&'static [VType], &'static str) {
     use AgentClass::*;
     match region {
-        Region::R1 => (
+        DriverRegion::R1 => (
             &[
                 VType {
                     id: "r1_car",
@@ -58,7 +58,7 @@ fn vtype_table(region: Region) -> (&'static [VType], &'static str) {
             ],
             r#"<vTypeDistribution id="r1_mix" vTypes="r1_car r1_truck r1_bus r1_moto" probabilities="0.90 0.05 0.02 0.03"/>"#,
         ),
-        Region::R2 => (
+        DriverRegion::R2 => (
             &[
                 VType {
                     id: "r2_car",
@@ -112,7 +112,7 @@ pub struct Population {
 }
 
 /// The population of one of the paper's regions.
-pub(super) fn vtypes(region: Region) -> Population {
+pub(super) fn vtypes(region: DriverRegion) -> Population {
     let (table, mix) = vtype_table(region);
     let mut xml = String::new();
     for v in table {
@@ -122,7 +122,7 @@ pub(super) fn vtypes(region: Region) -> Population {
     let _ = writeln!(xml, "    {mix}");
     let classes = table.iter().map(|v| (v.id.to_string(), v.class)).collect();
     let lengths = table.iter().filter_map(|v| Some((v.class, v.length_m?))).collect();
-    let prefix = if region == Region::R1 { "r1" } else { "r2" };
+    let prefix = if region == DriverRegion::R1 { "r1" } else { "r2" };
     Population { xml, mix_id: format!("{prefix}_mix"), ped_id: format!("{prefix}_ped"), classes, lengths }
 }
 
