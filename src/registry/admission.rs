@@ -4,7 +4,7 @@
 //! service adapters only map it to their status codes.
 
 use super::refine::{Refinement, confirm_movements};
-use super::{Registry, RegistryError, RoutingPolicy, SiteRecord};
+use super::{Registry, RegistryError, RoutingPolicy, SiteRecord, SiteStatus};
 use crate::data::Recording;
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
@@ -66,6 +66,16 @@ impl Registry {
     /// The site `id` or 404 naming `field`.
     pub async fn site_or_not_found(&self, id: &str, field: &str) -> Result<SiteRecord, Refused> {
         self.site(id).await?.ok_or_else(|| Refused::NotFound { field: field.into(), message: format!("no site {id:?}") })
+    }
+
+    /// The site `id`, ready to predict at: 404 naming `field` when unknown, 409 while its
+    /// geometry is being induced or failed.
+    pub async fn ready_site(&self, id: &str, field: &str) -> Result<SiteRecord, Refused> {
+        let site = self.site_or_not_found(id, field).await?;
+        if site.status != SiteStatus::Ready {
+            return Err(Refused::conflict(field, format!("site {} is not ready ({})", site.id, site.status.as_str())));
+        }
+        Ok(site)
     }
 
     /// Registers a site from its geometry, ready at once with its `origin`, and routes it; a

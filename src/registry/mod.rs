@@ -78,6 +78,14 @@ pub enum RegistryError {
     Config(String),
 }
 
+impl RegistryError {
+    /// Whether the database does not answer (down, unreachable, pool exhausted): a retry, or
+    /// another replica, may succeed.
+    pub fn is_unavailable(&self) -> bool {
+        matches!(self, RegistryError::Db(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_)))
+    }
+}
+
 fn io_err(path: &Path, e: impl std::fmt::Display) -> RegistryError {
     RegistryError::Io { path: path.display().to_string(), message: e.to_string() }
 }

@@ -13,11 +13,13 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::batcher::{BatchConfig, BatchError, Batcher};
+use super::outcomes::{LiveConfig, Outcomes};
 use super::predict::{self, PredictRequest, Prepared, TargetOutput};
 use crate::data::hints::HintWarning;
 use crate::data::windows::HISTORY_STEPS;
 use crate::harmonize::HarmonizeConfig;
 use crate::harmonize::map::SceneMap;
+use crate::registry::admission::Refused;
 use crate::registry::{self, CheckpointRecord, Regime, Registry, RegistryError, RoutingPolicy, SiteRecord};
 
 /// Most checkpoints whose model a replica keeps loaded (a `cpu`-preset model is about 0.6 MB,
@@ -56,6 +58,10 @@ pub enum ServeError {
         /// Seconds after which a retry may succeed.
         retry_after_s: u32,
     },
+    /// A registry rule refused the request (an unknown or unready site, an outcome for an
+    /// unknown or closed prediction).
+    #[error(transparent)]
+    Refused(#[from] Refused),
     /// The registry failed.
     #[error(transparent)]
     Registry(#[from] RegistryError),
@@ -64,9 +70,73 @@ pub enum ServeError {
     Internal(String),
 }
 
+/// What went wrong, as a client is told: the body of every API error and the data of a
+/// stream's `error` event.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Machine-readable code (`invalid_field`, `not_found`, `unauthorized`, ...).
+    pub code: String,
+    /// Human-readable explanation.
+    pub message: String,
+    /// JSON path of the offending field, when one is to blame.
+    pub field: Option<String>,
+}
+
 impl ServeError {
-    fn internal(e: impl std::fmt::Display) -> Self {
+    pub(super) fn internal(e: impl std::fmt::Display) -> Self {
         ServeError::Internal(e.to_string())
+    }
+
+    /// Whether it is the server's fault (logged; the client learns only that it happened).
+    pub fn is_internal(&self) -> bool {
+        match self {
+            ServeError::Internal(_) => true,
+            ServeError::Registry(e) | ServeError::Refused(Refused::Registry(e)) => !e.is_unavailable(),
+            _ => false,
+        }
+    }
+
+    /// Seconds after which a retry may succeed, for a "not now".
+    pub fn retry_after_s(&self) -> Option<u32> {
+        match self {
+            ServeError::Unavailable { retry_after_s, .. } => Some(*retry_after_s),
+            ServeError::Registry(e) | ServeError::Refused(Refused::Registry(e)) if e.is_unavailable() => Some(5),
+            _ => None,
+        }
+    }
+
+    /// Its stable machine-readable code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            ServeError::Invalid { .. } | ServeError::Refused(Refused::Invalid { .. }) => "invalid_field",
+            ServeError::Refused(Refused::NotFound { .. }) => "not_found",
+            ServeError::Refused(Refused::Conflict { .. }) => "conflict",
+            ServeError::Unavailable { code, .. } => code,
+            _ if self.retry_after_s().is_some() => "registry_unavailable",
+            _ => "internal",
+        }
+    }
+
+    /// What the client is told: the code, the message (none of an internal error's detail) and
+    /// the offending field.
+    pub fn detail(&self) -> ErrorDetail {
+        let field = match self {
+            ServeError::Invalid { field, .. }
+            | ServeError::Refused(Refused::Invalid { field, .. } | Refused::NotFound { field, .. } | Refused::Conflict { field, .. }) => {
+                Some(field.clone())
+            }
+            _ => None,
+        };
+        let message = match self {
+            ServeError::Invalid { message, .. }
+            | ServeError::Unavailable { message, .. }
+            | ServeError::Refused(
+                Refused::Invalid { message, .. } | Refused::NotFound { message, .. } | Refused::Conflict { message, .. },
+            ) => message.clone(),
+            _ if self.is_internal() => "internal error (logged)".to_string(),
+            _ => "the registry database does not answer; retry shortly".to_string(),
+        };
+        ErrorDetail { code: self.code().to_string(), message, field }
     }
 
     fn model_unavailable(checkpoint: &CheckpointRecord, e: impl std::fmt::Display) -> Self {
@@ -135,21 +205,14 @@ pub struct PredictResponse {
     pub warnings: Vec<HintWarning>,
 }
 
-/// One answered prediction.
-pub struct Served {
-    /// The answer (`prediction_id` unset: keeping a prediction open is the caller's).
-    pub answer: PredictResponse,
-    /// The request, for a [`Serving::Routed`] prediction: what its outcome will be scored on.
-    pub routed_request: Option<PredictRequest>,
-}
-
 /// The serving core of one replica.
 pub struct Core {
-    registry: Registry,
-    policy: RoutingPolicy,
+    pub(super) registry: Registry,
+    pub(super) policy: RoutingPolicy,
     batch: BatchConfig,
     models: tokio::sync::Mutex<LruCache<String, Arc<Batcher>>>,
     maps: Mutex<LruCache<String, (i64, Arc<SceneMap>)>>,
+    pub(super) outcomes: Outcomes,
 }
 
 /// The routing horizon of a request for `horizon_steps`: the smallest horizon the policy
@@ -167,16 +230,28 @@ pub fn checkpoint_history_steps(checkpoint: &CheckpointRecord) -> usize {
 }
 
 impl Core {
-    /// A core over `registry` with empty caches of [`MODEL_CACHE_CAPACITY`] models and
-    /// [`MAP_CACHE_CAPACITY`] maps.
-    pub fn new(registry: Registry, policy: RoutingPolicy, batch: BatchConfig) -> Self {
+    /// A core of `replica` over `registry` with empty caches of [`MODEL_CACHE_CAPACITY`] models
+    /// and [`MAP_CACHE_CAPACITY`] maps, and no open prediction; its live-outcome scorer starts
+    /// with [`Core::spawn_scorer`].
+    pub fn new(registry: Registry, policy: RoutingPolicy, batch: BatchConfig, live: LiveConfig, replica: &str) -> Self {
         Core {
             registry,
             policy,
             batch,
             models: tokio::sync::Mutex::new(LruCache::new(MODEL_CACHE_CAPACITY)),
             maps: Mutex::new(LruCache::new(MAP_CACHE_CAPACITY)),
+            outcomes: Outcomes::new(live, replica),
         }
+    }
+
+    /// The registry it serves from.
+    pub fn registry(&self) -> &Registry {
+        &self.registry
+    }
+
+    /// The live-outcome configuration it keeps predictions open under.
+    pub fn live_config(&self) -> &LiveConfig {
+        &self.outcomes.config
     }
 
     /// The routing policy it serves under.
@@ -244,14 +319,16 @@ impl Core {
     }
 
     /// Picks the checkpoint, validates and prepares `request` at the ready `site`, and samples
-    /// it on the checkpoint's batching queue (or the physics sampler) before `deadline`.
+    /// it on the checkpoint's batching queue (or the physics sampler) before `deadline`; a
+    /// [`Serving::Routed`] prediction is kept open for its outcome ([`super::outcomes`]) and
+    /// answered with its id.
     pub async fn predict(
         &self,
         site: SiteRecord,
         request: PredictRequest,
         serving: Serving,
         deadline: Instant,
-    ) -> Result<Served, ServeError> {
+    ) -> Result<PredictResponse, ServeError> {
         let routed = routed_horizon(&self.policy, request.horizon_steps);
         let routed_request = matches!(serving, Serving::Routed).then(|| request.clone());
         let (checkpoint, reason) = match serving {
@@ -279,8 +356,12 @@ impl Core {
             })?,
         };
         let served_by = ServedBy { checkpoint_id: checkpoint.id, regime: checkpoint.regime, routed_horizon_steps: routed, reason };
-        let answer = PredictResponse { site_id: site.id, horizon_steps, samples, seed, served_by, prediction_id: None, targets, warnings };
-        Ok(Served { answer, routed_request })
+        let mut answer =
+            PredictResponse { site_id: site.id, horizon_steps, samples, seed, served_by, prediction_id: None, targets, warnings };
+        if let Some(request) = routed_request {
+            answer.prediction_id = Some(self.open_for_outcome(request, &answer));
+        }
+        Ok(answer)
     }
 
     /// Samples `prepared` with physics candidate `id` at `site` (its IDM calibration read when needed).

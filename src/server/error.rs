@@ -9,22 +9,13 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use utoipa::ToSchema;
 
+pub use crate::serve::ErrorDetail;
+
 /// The body of every error answer.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ErrorBody {
     /// The error.
     pub error: ErrorDetail,
-}
-
-/// What went wrong.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct ErrorDetail {
-    /// Machine-readable code (`invalid_field`, `not_found`, `unauthorized`, ...).
-    pub code: String,
-    /// Human-readable explanation.
-    pub message: String,
-    /// JSON path of the offending field, when one is to blame.
-    pub field: Option<String>,
 }
 
 /// An error answer: status, code, message, field, and optionally `Retry-After` seconds.
@@ -71,29 +62,33 @@ impl ApiError {
 }
 
 impl From<crate::serve::ServeError> for ApiError {
-    /// An invalid field is 422 naming it, "not now" is 503 with `Retry-After`, a registry
-    /// failure as [`crate::registry::RegistryError`] maps, anything else 500.
+    /// An invalid field is 422 naming it, an unknown id 404, a site or prediction not in the
+    /// state the request needs 409, "not now" (a full queue, a registry that does not answer)
+    /// 503 with `Retry-After`, anything else 500 (logged).
     fn from(e: crate::serve::ServeError) -> Self {
+        use crate::registry::admission::Refused;
         use crate::serve::ServeError;
-        match e {
-            ServeError::Invalid { field, message } => ApiError::invalid(field, message),
-            ServeError::Unavailable { code, message, retry_after_s } => ApiError::unavailable(code, message, retry_after_s),
-            ServeError::Registry(e) => e.into(),
-            ServeError::Internal(detail) => ApiError::internal(detail),
+        let status = match &e {
+            ServeError::Invalid { .. } | ServeError::Refused(Refused::Invalid { .. }) => StatusCode::UNPROCESSABLE_ENTITY,
+            ServeError::Refused(Refused::NotFound { .. }) => StatusCode::NOT_FOUND,
+            ServeError::Refused(Refused::Conflict { .. }) => StatusCode::CONFLICT,
+            _ if e.is_internal() => StatusCode::INTERNAL_SERVER_ERROR,
+            _ => StatusCode::SERVICE_UNAVAILABLE,
+        };
+        if e.is_internal() {
+            tracing::error!(error = %e, "internal error");
+        } else if e.code() == "registry_unavailable" {
+            tracing::warn!(error = %e, "registry database unavailable");
         }
+        let ErrorDetail { message, field, .. } = e.detail();
+        ApiError { status, code: e.code(), message, field, retry_after_s: e.retry_after_s() }
     }
 }
 
 impl From<crate::registry::admission::Refused> for ApiError {
-    /// 422 malformed, 404 an unknown id, 409 a site not in the state the request needs.
+    /// As the serving core's refusals map.
     fn from(e: crate::registry::admission::Refused) -> Self {
-        use crate::registry::admission::Refused;
-        match e {
-            Refused::Invalid { field, message } => ApiError::invalid(field, message),
-            Refused::NotFound { field, message } => ApiError::not_found(field, message),
-            Refused::Conflict { field, message } => super::routes::conflict(&field, message),
-            Refused::Registry(e) => e.into(),
-        }
+        crate::serve::ServeError::Refused(e).into()
     }
 }
 
@@ -101,14 +96,7 @@ impl From<crate::registry::RegistryError> for ApiError {
     /// A database that does not answer (down, unreachable, pool exhausted) is 503 with
     /// `Retry-After`: the request may succeed on a retry or another replica. Anything else is 500.
     fn from(e: crate::registry::RegistryError) -> Self {
-        use crate::registry::RegistryError;
-        match e {
-            RegistryError::Db(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_)) => {
-                tracing::warn!(error = %e, "registry database unavailable");
-                ApiError::unavailable("registry_unavailable", "the registry database does not answer; retry shortly", 5)
-            }
-            e => ApiError::internal(e),
-        }
+        crate::serve::ServeError::Registry(e).into()
     }
 }
 

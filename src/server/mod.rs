@@ -8,16 +8,16 @@
 //! * [`grpc`]: the same core over gRPC on its own port (the protocol's `GRPCInferenceService`,
 //!   `phaseshift.v1`, `grpc.health.v1`);
 //! * [`viewer`]: the built-in browser viewer at `/viewer`, a client of `/v1`;
-//! * [`live`]: prediction ids, outcomes reported after them and their background scoring
-//!   ([`live::spawn_scorer`]);
 //! * [`stream`]: live feeds a dashboard posts to and the server-sent prediction streams it
-//!   subscribes to.
+//!   subscribes to (the buffers and tasks are [`crate::serve::stream`]'s).
+//!
+//! Prediction ids, the outcomes reported after them and their background scoring are the
+//! serving core's ([`crate::serve::outcomes`]).
 
 pub mod auth;
 pub mod error;
 pub mod geojson;
 pub mod grpc;
-pub mod live;
 pub mod oip;
 pub mod openapi;
 pub mod routes;
@@ -43,6 +43,7 @@ use crate::registry::work::{self, Work};
 use crate::registry::{Registry, RoutingPolicy};
 use crate::serve::Core;
 use crate::serve::batcher::BatchConfig;
+use crate::serve::stream::Streams;
 
 /// Everything `serve` is configured with.
 #[derive(Debug, Clone)]
@@ -75,9 +76,9 @@ pub struct ServeConfig {
     /// Limit of any request.
     pub request_timeout: Duration,
     /// Live outcomes: open predictions, scoring share, retention.
-    pub live: live::LiveConfig,
+    pub live: crate::serve::outcomes::LiveConfig,
     /// Prediction streams' queues and keep-alives.
-    pub stream: stream::StreamConfig,
+    pub stream: crate::serve::stream::StreamConfig,
 }
 
 impl ServeConfig {
@@ -97,8 +98,8 @@ impl ServeConfig {
             job_workers: 1,
             predict_deadline: Duration::from_secs(10),
             request_timeout: Duration::from_secs(30),
-            live: live::LiveConfig::default(),
-            stream: stream::StreamConfig::default(),
+            live: crate::serve::outcomes::LiveConfig::default(),
+            stream: crate::serve::stream::StreamConfig::default(),
         }
     }
 }
@@ -120,16 +121,15 @@ pub struct AppState {
     pub jobs: JobRunner,
     /// Accepted API keys.
     pub api_keys: Vec<String>,
-    /// The serving core: routing, the loaded models behind their batching queues, the maps.
-    pub core: Core,
+    /// The serving core: routing, the loaded models behind their batching queues, the maps,
+    /// the predictions open for their outcome.
+    pub core: Arc<Core>,
     /// Prediction deadline.
     pub predict_deadline: Duration,
     /// The Prometheus recorder.
     pub metrics: PrometheusHandle,
-    /// Open predictions and the live-outcome scorer's state.
-    pub live: live::Live,
     /// Live buffers and prediction streams.
-    pub streams: stream::Streams,
+    pub streams: Arc<Streams>,
 }
 
 /// The process-wide Prometheus recorder (installed once).
@@ -173,17 +173,17 @@ pub async fn build_state(config: &ServeConfig) -> anyhow::Result<Arc<AppState>> 
     if config.api_keys.is_empty() {
         tracing::warn!("no API keys configured (PHASESHIFT_API_KEYS): mutating routes answer 401");
     }
+    let core = Arc::new(Core::new(registry.clone(), config.policy.clone(), config.batch, config.live, &config.queue.replica_id));
+    core.spawn_scorer();
     let state = Arc::new(AppState {
-        core: Core::new(registry.clone(), config.policy.clone(), config.batch),
+        streams: Arc::new(Streams::new(core.clone(), config.stream, config.predict_deadline)),
+        core,
         registry,
         jobs,
         api_keys: config.api_keys.clone(),
         predict_deadline: config.predict_deadline,
         metrics: metrics_handle(),
-        live: live::Live::new(config.live, &config.queue.replica_id),
-        streams: stream::Streams::new(config.stream),
     });
-    live::spawn_scorer(state.clone());
     Ok(state)
 }
 

@@ -10,7 +10,8 @@ use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
 use super::AppState;
-use super::{live, oip, routes, stream};
+use super::{oip, routes, stream};
+use crate::serve::stream as serve_stream;
 
 struct Security;
 
@@ -98,13 +99,13 @@ impl Modify for DescribedResponses {
     paths(
         routes::health, routes::ready, routes::metrics_text,
         routes::register_site, routes::list_sites, routes::get_site, routes::add_site_tracks, routes::get_routing, routes::get_recording,
-        routes::predict_route, live::post_outcome, live::get_outcome, routes::list_checkpoints, routes::get_checkpoint,
+        routes::predict_route, routes::post_outcome, routes::get_outcome, routes::list_checkpoints, routes::get_checkpoint,
         routes::submit_job, routes::list_jobs, routes::get_job, routes::cancel_job, routes::cancel_job_deprecated,
         stream::post_live, stream::stream,
         oip::server_live, oip::server_ready, oip::server_metadata, oip::model_metadata, oip::model_version_metadata,
         oip::model_ready, oip::model_version_ready, oip::infer, oip::infer_version,
     ),
-    components(schemas(stream::Subscribed, stream::LiveUpdate, stream::LiveWaiting, stream::LiveError, stream::Dropped)),
+    components(schemas(serve_stream::Subscribed, serve_stream::LiveUpdate, serve_stream::LiveWaiting, serve_stream::LiveError, serve_stream::Dropped)),
     modifiers(&Security, &ClosedJobVariants, &DescribedResponses),
     tags(
         (name = "predict", description = "Sampled futures with likelihoods"),

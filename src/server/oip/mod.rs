@@ -5,7 +5,7 @@
 //! routed model (unversioned: routing picks the checkpoint per horizon, as `/v1/predict` does;
 //! version `<checkpoint id>`: that checkpoint at this site). An infer request's tensors are
 //! decoded into a [`PredictRequest`](crate::serve::predict::PredictRequest) and served by the same
-//! core as `/v1/predict` ([`routes::predict_at`]); the answer's samples come back as tensors.
+//! core as `/v1/predict` ([`crate::serve::Core::predict`]); the answer's samples come back as tensors.
 //! Errors are the protocol's `{"error": "<field>: <message>"}`: bad input 400, unknown model
 //! 404.
 //! gRPC's `ModelInfer` ([`super::grpc`]) is decoded into the same [`InferenceRequest`] and served
@@ -309,9 +309,9 @@ async fn infer_resolved(
         let i = body.outputs.iter().flatten().position(|o| o.name == "observed_future_nll_nats").unwrap_or(0);
         return Err(OipError::bad(format!("outputs[{i}].name"), "observed_future_nll_nats needs the input observed_future_m"));
     }
-    let site = routes::ready_site(state, &site_id, "site_id").await?;
+    let site = state.registry.ready_site(&site_id, "site_id").await.map_err(ApiError::from)?;
     let request = decoded.into_request(site_id, &body.parameters);
-    let answer = routes::predict_at(state, site, request, serving, deadline).await?;
+    let answer = state.core.predict(site, request, serving, deadline).await.map_err(ApiError::from)?;
     let outputs = encode(&answer, &wanted);
     let warnings = (!answer.warnings.is_empty())
         .then(|| answer.warnings.iter().map(|w| format!("{}: {}", w.track_id, w.message)).collect::<Vec<_>>().join("; "));

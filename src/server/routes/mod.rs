@@ -25,16 +25,18 @@ use utoipa::ToSchema;
 
 use super::auth::ApiKey;
 use super::error::{ApiError, ErrorBody, JsonBody, parse_json};
+use super::geojson;
 use super::{AppState, Health};
-use super::{geojson, live};
 use crate::data::repair::{self, IngestReport, RepairConfig};
 use crate::data::{CanonicalSignal, ImportError, Recording, Track};
 use crate::geometry::SiteGeometry;
 use crate::geometry::geo::GeoOrigin;
+use crate::registry::live::OutcomeView;
 use crate::registry::work::JobParams;
-use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord, SiteStatus};
+use crate::registry::{self, CheckpointRecord, Decision, JobKind, JobRecord, JobState, Objective, Regime, SiteRecord};
+use crate::serve::outcomes::{OutcomeAccepted, OutcomeRequest};
 use crate::serve::predict::{self, PredictRequest};
-use crate::serve::{PredictResponse, Served, Serving};
+use crate::serve::{PredictResponse, Serving};
 
 /// Body limits per route.
 pub const PREDICT_BODY_LIMIT: usize = 4 << 20;
@@ -62,10 +64,7 @@ pub fn routes() -> Router<Arc<AppState>> {
         .route("/v1/sites/{id}/routing", get(get_routing))
         .route("/v1/sites/{id}/recording", get(get_recording))
         .route("/v1/predict", post(predict_route).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
-        .route(
-            "/v1/predictions/{id}/outcome",
-            post(live::post_outcome).get(live::get_outcome).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)),
-        )
+        .route("/v1/predictions/{id}/outcome", post(post_outcome).get(get_outcome).layer(DefaultBodyLimit::max(PREDICT_BODY_LIMIT)))
         .route("/v1/checkpoints", get(list_checkpoints))
         .route("/v1/checkpoints/{id}", get(get_checkpoint))
         .route("/v1/jobs", post(submit_job).get(list_jobs).layer(DefaultBodyLimit::max(JOBS_BODY_LIMIT)))

@@ -1,4 +1,5 @@
-//! `/v1/predict`: a routed prediction, as JSON or GeoJSON.
+//! `/v1/predict`: a routed prediction, as JSON or GeoJSON; and `/v1/predictions/{id}/outcome`:
+//! what happened after it, reported and scored.
 
 use super::*;
 
@@ -25,7 +26,7 @@ pub(crate) async fn predict_answer(
     accept_geojson: bool,
     deadline: Instant,
 ) -> AppResult<Response> {
-    let site = ready_site(state, &request.site_id, "site_id").await?;
+    let site = state.registry.ready_site(&request.site_id, "site_id").await?;
     let geo = match request.format {
         Some(predict::AnswerFormat::Geojson) => true,
         Some(predict::AnswerFormat::Json) => false,
@@ -34,38 +35,45 @@ pub(crate) async fn predict_answer(
     let geo = if geo { Some(geojson::origin_of(&site, "site_id")?) } else { None };
     let starts: Vec<(f64, [f64; 2])> =
         request.targets.iter().map(|t| t.history.last().map_or((0.0, [0.0; 2]), |s| (s.t_s, [s.x_m, s.y_m]))).collect();
-    let answer = predict_at(state, site, request, Serving::Routed, deadline).await?;
+    let answer = state.core.predict(site, request, Serving::Routed, deadline).await?;
     Ok(match geo {
         Some(origin) => geojson::response(geojson::prediction(&answer, &starts, &origin)),
         None => Json(answer).into_response(),
     })
 }
 
-/// A registered site that is ready to predict at: 404 naming `field` when unknown, 409 while
-/// its geometry is being induced or failed.
-pub(crate) async fn ready_site(state: &AppState, id: &str, field: &str) -> AppResult<SiteRecord> {
-    let site = site_or_404(state, id, field).await?;
-    if site.status != SiteStatus::Ready {
-        return Err(conflict(field, format!("site {} is not ready ({})", site.id, site.status.as_str())));
-    }
-    Ok(site)
+/// Reports what one or more targets of an earlier prediction did; every candidate the site has
+/// is scored on it in the background (`GET` the same path for the scores), and routing may
+/// switch on this live evidence.
+#[utoipa::path(post, path = "/v1/predictions/{id}/outcome", tag = "predict", request_body = OutcomeRequest,
+    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
+    security(("api_key" = []), ("api_key_header" = [])),
+    responses((status = 202, body = OutcomeAccepted, description = "Stored; scored in the background", headers(("Location" = String, description = "Where the scores will be"))),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody, description = "unknown prediction, its outcome window passed, or another replica answered it"),
+        (status = 409, body = ErrorBody, description = "the prediction already has an outcome"),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody),
+        (status = 503, body = ErrorBody, description = "the scoring backlog is full, or the registry does not answer; see Retry-After")))]
+pub async fn post_outcome(
+    State(state): St,
+    _key: ApiKey,
+    Path(id): Path<String>,
+    JsonBody(body): JsonBody<OutcomeRequest>,
+) -> AppResult<Response> {
+    let accepted = state.core.report_outcome(&id, body).await?;
+    Ok((StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/predictions/{id}/outcome"))], Json(accepted)).into_response())
 }
 
-/// Predicts with the serving core and, for a routed prediction, keeps it open for its outcome
-/// ([`super::live`]): the one path behind `/v1/predict`, the OIP infer routes, the streams and
-/// the live scorer.
-pub(crate) async fn predict_at(
-    state: &AppState,
-    site: SiteRecord,
-    request: PredictRequest,
-    serving: Serving,
-    deadline: Instant,
-) -> AppResult<PredictResponse> {
-    let Served { mut answer, routed_request } = state.core.predict(site, request, serving, deadline).await?;
-    if let Some(request) = routed_request {
-        let by = &answer.served_by;
-        answer.prediction_id =
-            Some(state.live.open_prediction(request, by.routed_horizon_steps, &by.checkpoint_id, &answer.targets, answer.seed));
-    }
-    Ok(answer)
+/// The outcome of a prediction: its scoring state and every candidate's score per target.
+#[utoipa::path(get, path = "/v1/predictions/{id}/outcome", tag = "predict",
+    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
+    responses((status = 200, body = OutcomeView), (status = 404, body = ErrorBody, description = "no outcome was received for this prediction"),
+        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
+pub async fn get_outcome(State(state): St, Path(id): Path<String>) -> AppResult<Json<OutcomeView>> {
+    state
+        .registry
+        .live_outcome(&id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found("id", format!("no outcome received for prediction {id:?}")))
 }

@@ -14,25 +14,17 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use axum::Json;
-use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
-use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::AppState;
-use super::auth::ApiKey;
-use super::error::{ApiError, ErrorBody, JsonBody};
-use super::routes;
+use super::core::{Core, ServeError, checkpoint_history_steps};
+use super::predict::{self, PredictRequest, TargetOutput};
 use crate::data::{DT_S, Sample};
-use crate::registry::live::{LiveOutcome, LiveRetention, OutcomeState, OutcomeView};
+use crate::registry::admission::Refused;
+use crate::registry::live::{LiveOutcome, LiveRetention, OutcomeState};
 use crate::registry::now_unix_s;
-use crate::serve::predict::{self, PredictRequest, TargetOutput};
 
 mod scorer;
-
-pub use scorer::spawn_scorer;
 
 /// How live outcomes are kept and scored.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -188,7 +180,7 @@ type Found = (Arc<OpenPrediction>, Vec<(usize, usize, Vec<Sample>)>);
 const FOUND_QUEUE: usize = 256;
 
 /// The live-outcome state of a replica: its open predictions, the scorer's wake-up and config.
-pub struct Live {
+pub struct Outcomes {
     /// Predictions waiting for their outcome.
     pub open: OpenPredictions,
     /// Wakes the scorer when an outcome arrives.
@@ -201,11 +193,11 @@ pub struct Live {
     found_rx: Mutex<Option<tokio::sync::mpsc::Receiver<Found>>>,
 }
 
-impl Live {
+impl Outcomes {
     /// The live state for `replica` under `config`.
     pub fn new(config: LiveConfig, replica: &str) -> Self {
         let (found, found_rx) = tokio::sync::mpsc::channel(FOUND_QUEUE);
-        Live {
+        Outcomes {
             open: OpenPredictions::new(config),
             wake: tokio::sync::Notify::new(),
             config,
@@ -218,7 +210,7 @@ impl Live {
     /// Opens the routed prediction `answer` of `request` (seed as answered) for its outcome,
     /// after taking as outcomes the open predictions at its site that `request`'s tracks cover.
     /// Returns its id.
-    pub(super) fn open_prediction(
+    fn open_prediction(
         &self,
         mut request: PredictRequest,
         routed_horizon_steps: u32,
@@ -316,118 +308,123 @@ pub struct OutcomeAccepted {
     pub targets: usize,
 }
 
-/// Reports what one or more targets of an earlier prediction did; every candidate the site has
-/// is scored on it in the background (`GET` the same path for the scores), and routing may
-/// switch on this live evidence.
-#[utoipa::path(post, path = "/v1/predictions/{id}/outcome", tag = "predict", request_body = OutcomeRequest,
-    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
-    security(("api_key" = []), ("api_key_header" = [])),
-    responses((status = 202, body = OutcomeAccepted, description = "Stored; scored in the background", headers(("Location" = String, description = "Where the scores will be"))),
-        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody, description = "unknown prediction, its outcome window passed, or another replica answered it"),
-        (status = 409, body = ErrorBody, description = "the prediction already has an outcome"),
-        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody),
-        (status = 503, body = ErrorBody, description = "the scoring backlog is full, or the registry does not answer; see Retry-After")))]
-pub async fn post_outcome(
-    State(state): State<Arc<AppState>>,
-    _key: ApiKey,
-    Path(id): Path<String>,
-    JsonBody(body): JsonBody<OutcomeRequest>,
-) -> Result<Response, ApiError> {
-    let Some(open) = state.live.open.get(&id) else {
-        if state.registry.has_live_outcome(&id).await? {
-            return Err(routes::conflict("id", format!("prediction {id} already has an outcome")));
-        }
-        return Err(ApiError::not_found(
-            "id",
-            format!(
-                "unknown prediction {id:?}: ids stay open for {} s on the replica that answered them",
-                state.live.config.open_ttl.as_secs()
-            ),
-        ));
-    };
-    if body.targets.is_empty() || body.targets.len() > predict::MAX_TARGETS {
-        return Err(ApiError::invalid("targets", format!("needs 1–{} targets", predict::MAX_TARGETS)));
+impl Core {
+    /// Opens the routed prediction `answer` of `request` for its outcome (after taking as
+    /// outcomes the open predictions its tracks cover) and returns its id.
+    pub(super) fn open_for_outcome(&self, request: PredictRequest, answer: &super::PredictResponse) -> String {
+        let by = &answer.served_by;
+        self.outcomes.open_prediction(request, by.routed_horizon_steps, &by.checkpoint_id, &answer.targets, answer.seed)
     }
-    let horizon = open.request.horizon_steps as usize;
-    let mut futures = Vec::with_capacity(body.targets.len());
-    let mut seen = HashSet::new();
-    for (i, t) in body.targets.into_iter().enumerate() {
-        let Some(j) = open.request.targets.iter().position(|p| p.id == t.id) else {
-            return Err(ApiError::invalid(format!("targets[{i}].id"), format!("{:?} is no target of prediction {id}", t.id)));
+
+    /// Stores what one or more targets of the open prediction `id` did, to be scored in the
+    /// background against every candidate the site has: 404 for a prediction unknown here or
+    /// expired, 409 for one that has its outcome, 422 naming the field of a future that is not
+    /// the prediction's target or horizon, 503 while the scoring backlog is full.
+    pub async fn report_outcome(&self, id: &str, outcome: OutcomeRequest) -> Result<OutcomeAccepted, ServeError> {
+        let already = || Refused::conflict("id", format!("prediction {id} already has an outcome"));
+        let Some(open) = self.outcomes.open.get(id) else {
+            if self.registry.has_live_outcome(id).await? {
+                return Err(already().into());
+            }
+            return Err(Refused::NotFound {
+                field: "id".into(),
+                message: format!(
+                    "unknown prediction {id:?}: ids stay open for {} s on the replica that answered them",
+                    self.outcomes.config.open_ttl.as_secs()
+                ),
+            }
+            .into());
         };
-        if !seen.insert(j) {
-            return Err(ApiError::invalid(format!("targets[{i}].id"), format!("duplicate target {:?}", t.id)));
+        let invalid = |field: String, message: String| ServeError::Invalid { field, message };
+        if outcome.targets.is_empty() || outcome.targets.len() > predict::MAX_TARGETS {
+            return Err(invalid("targets".into(), format!("needs 1–{} targets", predict::MAX_TARGETS)));
         }
-        if t.observed_future.len() != horizon {
-            return Err(ApiError::invalid(
-                format!("targets[{i}].observed_future"),
-                format!("needs exactly {horizon} samples, the prediction's horizon (got {})", t.observed_future.len()),
-            ));
+        let horizon = open.request.horizon_steps as usize;
+        let mut futures = Vec::with_capacity(outcome.targets.len());
+        let mut seen = HashSet::new();
+        for (i, t) in outcome.targets.into_iter().enumerate() {
+            let Some(j) = open.request.targets.iter().position(|p| p.id == t.id) else {
+                return Err(invalid(format!("targets[{i}].id"), format!("{:?} is no target of prediction {id}", t.id)));
+            };
+            if !seen.insert(j) {
+                return Err(invalid(format!("targets[{i}].id"), format!("duplicate target {:?}", t.id)));
+            }
+            if t.observed_future.len() != horizon {
+                return Err(invalid(
+                    format!("targets[{i}].observed_future"),
+                    format!("needs exactly {horizon} samples, the prediction's horizon (got {})", t.observed_future.len()),
+                ));
+            }
+            futures.push((i, j, t.observed_future));
         }
-        futures.push((i, j, t.observed_future));
+        if self.registry.live_backlog().await? >= self.outcomes.config.max_backlog {
+            metrics::counter!("phaseshift_live_outcomes_refused_total", "reason" => "backlog_full").increment(1);
+            return Err(ServeError::Unavailable {
+                code: "live_backlog_full",
+                message: "too many outcomes wait to be scored; retry later".into(),
+                retry_after_s: 10,
+            });
+        }
+        let stored = self.checked_outcome(&open, &futures).await?;
+        if !self.registry.put_live_outcome(&stored).await? {
+            return Err(already().into());
+        }
+        self.outcomes.open.remove(id);
+        self.outcomes.wake.notify_one();
+        metrics::counter!("phaseshift_live_outcomes_total", "source" => "client", "result" => "stored").increment(1);
+        Ok(OutcomeAccepted { prediction_id: id.to_string(), state: OutcomeState::Pending, targets: futures.len() })
     }
-    if state.registry.live_backlog().await? >= state.live.config.max_backlog {
-        metrics::counter!("phaseshift_live_outcomes_refused_total", "reason" => "backlog_full").increment(1);
-        return Err(ApiError::unavailable("live_backlog_full", "too many outcomes wait to be scored; retry later", 10));
-    }
-    let outcome = checked_outcome(&state, &open, &futures).await?;
-    if !state.registry.put_live_outcome(&outcome).await? {
-        return Err(routes::conflict("id", format!("prediction {id} already has an outcome")));
-    }
-    state.live.open.remove(&id);
-    state.live.wake.notify_one();
-    metrics::counter!("phaseshift_live_outcomes_total", "source" => "client", "result" => "stored").increment(1);
-    let accepted = OutcomeAccepted { prediction_id: id.clone(), state: OutcomeState::Pending, targets: futures.len() };
-    Ok((StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/predictions/{id}/outcome"))], Json(accepted)).into_response())
-}
 
-/// The outcome of a prediction: its scoring state and every candidate's score per target.
-#[utoipa::path(get, path = "/v1/predictions/{id}/outcome", tag = "predict",
-    params(("id" = String, Path, description = "The prediction's `prediction_id`")),
-    responses((status = 200, body = OutcomeView), (status = 404, body = ErrorBody, description = "no outcome was received for this prediction"),
-        (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
-pub async fn get_outcome(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Result<Json<OutcomeView>, ApiError> {
-    state
-        .registry
-        .live_outcome(&id)
-        .await?
-        .map(Json)
-        .ok_or_else(|| ApiError::not_found("id", format!("no outcome received for prediction {id:?}")))
-}
-
-/// Validates the observed futures `futures` (outcome index, target index, samples) of `open`
-/// the way `/v1/predict` validates an observed future, and builds the outcome to store.
-async fn checked_outcome(
-    state: &AppState,
-    open: &OpenPrediction,
-    futures: &[(usize, usize, Vec<Sample>)],
-) -> Result<LiveOutcome, ApiError> {
-    let site = routes::ready_site(state, &open.site_id, "id").await?;
-    let serving = state.registry.checkpoint(&open.serving_checkpoint).await?;
-    let history_steps = serving.as_ref().map_or(crate::data::windows::HISTORY_STEPS, crate::serve::core::checkpoint_history_steps);
-    let mut request = open.request.clone();
-    for (_, j, samples) in futures {
-        request.targets[*j].observed_future = Some(samples.clone());
+    /// Validates the observed futures `futures` (outcome index, target index, samples) of `open`
+    /// the way `/v1/predict` validates an observed future, and builds the outcome to store.
+    async fn checked_outcome(&self, open: &OpenPrediction, futures: &[(usize, usize, Vec<Sample>)]) -> Result<LiveOutcome, ServeError> {
+        let site = self.registry.ready_site(&open.site_id, "id").await?;
+        let serving = self.registry.checkpoint(&open.serving_checkpoint).await?;
+        let history_steps = serving.as_ref().map_or(crate::data::windows::HISTORY_STEPS, checkpoint_history_steps);
+        let mut request = open.request.clone();
+        for (_, j, samples) in futures {
+            request.targets[*j].observed_future = Some(samples.clone());
+        }
+        let map = self.scene_map(&site).await?;
+        let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
+        let checked = request.clone();
+        let index: Vec<(usize, usize)> = futures.iter().map(|(i, j, _)| (*i, *j)).collect();
+        tokio::task::spawn_blocking(move || predict::prepare(checked, map, &mapping, history_steps, 0))
+            .await
+            .map_err(ServeError::internal)?
+            .map_err(|e| ServeError::Invalid { field: outcome_field(&e.field, &index), message: e.message })?;
+        let answer: Vec<&TargetOutput> = futures.iter().map(|(_, j, _)| &open.answer[*j]).collect();
+        Ok(LiveOutcome {
+            id: open.id.clone(),
+            site_id: open.site_id.clone(),
+            routed_horizon_steps: open.routed_horizon_steps,
+            serving_checkpoint: open.serving_checkpoint.clone(),
+            request: serde_json::to_value(&request).map_err(ServeError::internal)?,
+            answer: serde_json::to_value(answer).map_err(ServeError::internal)?,
+            predicted_unix_s: open.predicted_unix_s,
+        })
     }
-    let map = state.core.scene_map(&site).await?;
-    let mapping = site.geometry.as_ref().map(|g| g.signal_mapping.clone()).unwrap_or_default();
-    let checked = request.clone();
-    let index: Vec<(usize, usize)> = futures.iter().map(|(i, j, _)| (*i, *j)).collect();
-    tokio::task::spawn_blocking(move || predict::prepare(checked, map, &mapping, history_steps, 0))
-        .await
-        .map_err(ApiError::internal)?
-        .map_err(|e| ApiError::invalid(outcome_field(&e.field, &index), e.message))?;
-    let answer: Vec<&TargetOutput> = futures.iter().map(|(_, j, _)| &open.answer[*j]).collect();
-    Ok(LiveOutcome {
-        id: open.id.clone(),
-        site_id: open.site_id.clone(),
-        routed_horizon_steps: open.routed_horizon_steps,
-        serving_checkpoint: open.serving_checkpoint.clone(),
-        request: serde_json::to_value(&request).map_err(ApiError::internal)?,
-        answer: serde_json::to_value(answer).map_err(ApiError::internal)?,
-        predicted_unix_s: open.predicted_unix_s,
-    })
+
+    /// Checks and stores the outcomes found in later requests, one at a time.
+    async fn store_found(&self, mut found: tokio::sync::mpsc::Receiver<Found>) {
+        while let Some((open, futures)) = found.recv().await {
+            let stored = async {
+                let outcome = self.checked_outcome(&open, &futures).await?;
+                if self.registry.live_backlog().await? >= self.outcomes.config.max_backlog {
+                    return Ok::<_, ServeError>("backlog_full");
+                }
+                Ok(if self.registry.put_live_outcome(&outcome).await? { "stored" } else { "duplicate" })
+            };
+            let result = stored.await.unwrap_or_else(|e| {
+                tracing::debug!(prediction = %open.id, error = %e, "a later request's track is no usable outcome");
+                "invalid"
+            });
+            metrics::counter!("phaseshift_live_outcomes_total", "source" => "request", "result" => result).increment(1);
+            if result == "stored" {
+                self.outcomes.wake.notify_one();
+            }
+        }
+    }
 }
 
 /// `targets[j].observed_future…` of the prediction as the outcome body's `targets[i].observed_future…`.
@@ -438,27 +435,6 @@ fn outcome_field(field: &str, index: &[(usize, usize)]) -> String {
         }
     }
     field.to_string()
-}
-
-/// Checks and stores the outcomes found in later requests, one at a time.
-async fn store_found(state: Arc<AppState>, mut found: tokio::sync::mpsc::Receiver<Found>) {
-    while let Some((open, futures)) = found.recv().await {
-        let stored = async {
-            let outcome = checked_outcome(&state, &open, &futures).await?;
-            if state.registry.live_backlog().await? >= state.live.config.max_backlog {
-                return Ok::<_, ApiError>("backlog_full");
-            }
-            Ok(if state.registry.put_live_outcome(&outcome).await? { "stored" } else { "duplicate" })
-        };
-        let result = stored.await.unwrap_or_else(|e| {
-            tracing::debug!(prediction = %open.id, error = %e.message, "a later request's track is no usable outcome");
-            "invalid"
-        });
-        metrics::counter!("phaseshift_live_outcomes_total", "source" => "request", "result" => result).increment(1);
-        if result == "stored" {
-            state.live.wake.notify_one();
-        }
-    }
 }
 
 /// The `horizon_steps` samples of `samples` on consecutive 10 Hz steps after `last_t_s`, if all
