@@ -280,6 +280,30 @@ impl Recording {
         })
     }
 
+    /// The recording over `[from_s, to_s]`, for replay: the tracks with a sample inside, cut to
+    /// it, and each signal group's changes inside, led by the one in force at `from_s`.
+    pub fn window(self, from_s: f64, to_s: f64) -> Recording {
+        let inside = |t: f64| t >= from_s && t <= to_s;
+        let tracks = self
+            .tracks
+            .into_iter()
+            .filter_map(|t| {
+                let samples: Vec<_> = t.samples.into_iter().filter(|s| inside(s.t_s)).collect();
+                (!samples.is_empty()).then_some(Track { samples, ..t })
+            })
+            .collect();
+        let signals = self
+            .signals
+            .into_iter()
+            .map(|log| {
+                let first = log.changes.partition_point(|c| c.t_s <= from_s).saturating_sub(1);
+                let changes = log.changes.into_iter().skip(first).take_while(|c| c.t_s <= to_s).collect();
+                SignalLog { changes, ..log }
+            })
+            .collect();
+        Recording { site_id: self.site_id, tracks, signals, signal_mapping: self.signal_mapping }
+    }
+
     /// The canonical state of `group_id` at `t_s` (`Unknown` before its first change or for
     /// an unknown group).
     pub fn signal_at(&self, group_id: &str, t_s: f64) -> CanonicalSignal {
@@ -338,5 +362,29 @@ mod tests {
         assert_eq!(log.raw_state_at(1.0), Some("0"));
         assert_eq!(log.raw_state_at(4.9), Some("0"));
         assert_eq!(log.raw_state_at(5.0), Some("1"));
+    }
+
+    #[test]
+    fn a_window_cuts_tracks_and_leads_each_signal_log_with_the_state_in_force() {
+        let at = |t_s: f64| Sample { t_s, x_m: t_s, y_m: 0.0, heading_rad: None, speed_mps: None };
+        let change = |t_s: f64, raw: &str| SignalChange { t_s, raw_state: raw.into() };
+        let recording = Recording {
+            site_id: "s".into(),
+            tracks: vec![
+                Track { id: "a".into(), class: AgentClass::Car, samples: (0..100).map(|i| at(i as f64 * 0.1)).collect() },
+                Track { id: "gone".into(), class: AgentClass::Car, samples: vec![at(9.5)] },
+            ],
+            signals: vec![SignalLog {
+                group_id: "1".into(),
+                changes: vec![change(0.0, "r"), change(2.0, "g"), change(4.0, "y"), change(6.0, "r")],
+            }],
+            signal_mapping: SignalMapping::default(),
+        };
+        let window = recording.window(3.0, 5.0);
+        assert_eq!(window.tracks.len(), 1, "a track with no sample inside goes");
+        let times: Vec<f64> = window.tracks[0].samples.iter().map(|s| s.t_s).collect();
+        assert!(times.iter().all(|t| (3.0..=5.0).contains(t)) && times.len() == 21, "both ends inclusive: {times:?}");
+        let raws: Vec<&str> = window.signals[0].changes.iter().map(|c| c.raw_state.as_str()).collect();
+        assert_eq!(raws, ["g", "y"], "led by the change in force at the start, none after the end");
     }
 }

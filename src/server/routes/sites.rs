@@ -368,38 +368,27 @@ pub struct SignalStateChange {
     pub state: CanonicalSignal,
 }
 
-/// Cuts `recording` to `[from_s, to_s]`: tracks with a sample inside, and each signal group's
-/// changes inside, led by the one in force at `from_s`.
+/// The answer for `recording`'s window `[from_s, to_s]` ([`Recording::window`]), each signal
+/// change with its canonical state.
 fn recording_window(recording: Recording, from_s: f64, to_s: f64) -> RecordingWindow {
     let (start_s, end_s) = recording.time_span_s().unwrap_or((0.0, 0.0));
-    let inside = |t: f64| t >= from_s && t <= to_s;
-    let tracks = recording
-        .tracks
+    let Recording { site_id, tracks, signals, signal_mapping } = recording.window(from_s, to_s);
+    let signals = signals
         .into_iter()
-        .filter_map(|t| {
-            let samples: Vec<_> = t.samples.into_iter().filter(|s| inside(s.t_s)).collect();
-            (!samples.is_empty()).then_some(Track { samples, ..t })
-        })
-        .collect();
-    let mapping = &recording.signal_mapping;
-    let signals = recording
-        .signals
-        .iter()
         .map(|log| {
-            let first = log.changes.partition_point(|c| c.t_s <= from_s).saturating_sub(1);
-            let changes = log.changes[first..]
-                .iter()
-                .take_while(|c| c.t_s <= to_s)
+            let changes = log
+                .changes
+                .into_iter()
                 .map(|c| SignalStateChange {
                     t_s: c.t_s,
-                    raw_state: c.raw_state.clone(),
-                    state: mapping.canonical(&log.group_id, &c.raw_state),
+                    state: signal_mapping.canonical(&log.group_id, &c.raw_state),
+                    raw_state: c.raw_state,
                 })
                 .collect();
-            SignalWindow { group_id: log.group_id.clone(), changes }
+            SignalWindow { group_id: log.group_id, changes }
         })
         .collect();
-    RecordingWindow { site_id: recording.site_id, from_s, to_s, start_s, end_s, max_window_s: MAX_RECORDING_WINDOW_S, tracks, signals }
+    RecordingWindow { site_id, from_s, to_s, start_s, end_s, max_window_s: MAX_RECORDING_WINDOW_S, tracks, signals }
 }
 
 /// A window of the recording a site was registered with (or given as a map site's tracks), for
