@@ -244,6 +244,10 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
     let job = server.wait_job(&cancel_id, Duration::from_secs(60));
     assert_eq!(job["state"], "cancelled", "{job}");
     assert!(!data.path().join("jobs").join(&cancel_id).exists(), "the run directory is removed");
+    let again = server.request("POST", &format!("/v1/jobs/{cancel_id}/cancel"), &[("authorization", &format!("Bearer {KEY}"))], None);
+    assert_eq!((again.status, again.json()["error"]["field"].clone()), (409, json!("id")), "an ended job: {}", again.text());
+    let unknown = server.request("POST", "/v1/jobs/no-such-job/cancel", &[("authorization", &format!("Bearer {KEY}"))], None);
+    assert_eq!(unknown.status, 404, "{}", unknown.text());
     assert_eq!(common::learned_checkpoints(&server.get("/v1/checkpoints").json()).len(), 2, "the pooled model and one specialist");
 }
 

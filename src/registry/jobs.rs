@@ -25,6 +25,7 @@ use sqlx::Row;
 use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
+use super::admission::Refused;
 use super::{Backend, Registry, RegistryError, now_unix_ms, now_unix_s};
 
 /// What a job does.
@@ -518,15 +519,20 @@ impl JobRunner {
     }
 
     /// Cancels job `id`: a queued job ends at once, a running one at its next check (on this
-    /// replica) or heartbeat (on another). Returns the job afterwards (`None` if unknown).
-    pub async fn cancel(&self, id: &str) -> Result<Option<JobRecord>, RegistryError> {
+    /// replica) or heartbeat (on another). Returns the job afterwards; an unknown job is not
+    /// found, one that has ended a conflict.
+    pub async fn cancel(&self, id: &str) -> Result<JobRecord, Refused> {
+        let job = self.store.get(id).await?.ok_or_else(|| Refused::NotFound { field: "id".into(), message: format!("no job {id:?}") })?;
+        if job.state.is_final() {
+            return Err(Refused::conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
+        }
         if !self.store.cancel_queued(id).await? {
             self.store.request_cancel(id).await?;
             if let Some(ctx) = self.running.lock().expect("job table").get(id) {
                 ctx.cancelled.store(true, Ordering::Relaxed);
             }
         }
-        self.store.get(id).await
+        Ok(self.store.get(id).await?.unwrap_or(job))
     }
 
     async fn run_one(&self, id: &str, body: &JobBody) -> Result<(), RegistryError> {

@@ -109,11 +109,7 @@ pub async fn get_job(State(state): St, Path(id): Path<String>) -> AppResult<Json
     responses((status = 200, body = JobRecord), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 503, body = ErrorBody, description = "the registry does not answer; see Retry-After")))]
 pub async fn cancel_job(State(state): St, _key: ApiKey, Path(id): Path<String>) -> AppResult<Json<JobRecord>> {
-    let job = state.jobs.store().get(&id).await?.ok_or_else(|| ApiError::not_found("id", format!("no job {id:?}")))?;
-    if job.state.is_final() {
-        return Err(conflict("id", format!("job {id} has already ended ({})", job.state.as_str())));
-    }
-    Ok(Json(state.jobs.cancel(&id).await?.ok_or_else(|| ApiError::internal("job vanished"))?))
+    Ok(Json(state.jobs.cancel(&id).await?))
 }
 
 /// The former spelling of [`cancel_job`]: `DELETE` cancels but does not remove the job, which a
