@@ -6,6 +6,7 @@
 
 pub mod baselines;
 pub mod benchmark;
+pub mod checkpoint;
 pub mod cli;
 pub mod data;
 pub mod dataset;

@@ -17,6 +17,7 @@ const LAYERS: &[&str] = &[
     "harmonize",
     "dataset",
     "model",
+    "checkpoint",
     "baselines",
     "eval",
     "train",

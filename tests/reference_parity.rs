@@ -8,10 +8,9 @@ use std::path::Path;
 use std::process::Command;
 
 use candle_core::{DType, Device, Tensor};
+use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
 use phaseshift::harmonize::{Pose, SceneTokens};
-use phaseshift::model::{
-    Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout, save_checkpoint,
-};
+use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout};
 use phaseshift::perf::model::synthetic_track;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -254,7 +254,8 @@ fn kill_9_during_a_job_then_restart_keeps_everything_and_resumes_it() {
 #[ignore]
 fn write_load_test_checkpoint() {
     use candle_core::{DType, Device};
-    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
+    use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
+    use phaseshift::model::{ModelConfig, PhaseShift};
     let dir = std::path::PathBuf::from(std::env::var("PHASESHIFT_LOADTEST_MODELS").expect("PHASESHIFT_LOADTEST_MODELS"));
     let cfg = ModelConfig::cpu();
     let (_, varmap) = PhaseShift::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();

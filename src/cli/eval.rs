@@ -62,7 +62,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let (results, coverage) = match args.method.as_str() {
         "model" => {
             let base = args.checkpoint.context("--checkpoint is required for --method model")?;
-            let (model, _, _) = crate::model::load_checkpoint(&base, candle_core::DType::F32, &candle_core::Device::Cpu)?;
+            let (model, _, _) = crate::checkpoint::load_checkpoint(&base, candle_core::DType::F32, &candle_core::Device::Cpu)?;
             (evaluate_model(&model, &set, SAMPLES, args.seed, 32)?, Some(coverage(&model, &set.windows, 200, args.seed)?))
         }
         "cv" => (evaluate_baseline(&set, crate::baselines::cv::predict), None),

@@ -17,14 +17,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::baselines::calibrate::{Calibration, CalibrationConfig, calibrate};
 use crate::baselines::{cv, idm};
+use crate::checkpoint::{CheckpointMeta, checkpoint_paths, load_checkpoint};
 use crate::data::partition::Split;
 use crate::dataset::{SiteData, load_sites};
 use crate::eval::{
     SAMPLES, SCENARIOS_METRIC, ScenarioResult, ScenarioSet, coverage, evaluate_baseline, evaluate_model, summarize, validation_metrics,
 };
 use crate::experiment::report::{MainRow, Report, RunRow, SweepRow};
-use crate::model::checkpoint::checkpoint_paths;
-use crate::model::{CheckpointMeta, ModelConfig, load_checkpoint};
+use crate::model::ModelConfig;
 use crate::train::FitOutcome;
 use crate::train::regimes::{Budget, Corpus, ExtraSites, Regime, RunResult, execute, protocol};
 use generalization::{GeneralizationReport, Group};

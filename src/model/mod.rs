@@ -9,13 +9,12 @@
 //!   the temporal cross-attention decoder with the relative-position embedding, the GMM head;
 //! * [`gmm`]: the masked mixture NLL and sampling;
 //! * [`rollout`]: seeded autoregressive rollout of N samples batched together, with the
-//!   context replayed by a caller-supplied [`rollout::SceneSource`];
-//! * [`checkpoint`]: safetensors weights + JSON metadata, written atomically.
+//!   context replayed by a caller-supplied [`rollout::SceneSource`].
 //!
-//! The model never reads recordings or knows about sites: it sees tokens and poses only.
+//! The model never reads recordings or knows about sites: it sees tokens and poses only. Saving
+//! and loading its weights is [`crate::checkpoint`]'s.
 
 pub mod batch;
-pub mod checkpoint;
 pub mod gmm;
 mod kernels;
 pub mod phaseshift;
@@ -24,7 +23,6 @@ pub mod rollout;
 use serde::{Deserialize, Serialize};
 
 pub use batch::{Batch, SceneTensors, Window};
-pub use checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 pub use gmm::{Gmm, HostMixture};
 pub use kernels::cpu::ops::{configure_cpu_threads, split_gemm_across_threads};
 pub use phaseshift::{Mode, PhaseShift};

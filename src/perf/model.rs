@@ -17,8 +17,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::checkpoint::{CheckpointMeta, save_checkpoint};
 use crate::harmonize::{Pose, SceneTokens};
-use crate::model::{Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout, save_checkpoint};
+use crate::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout};
 use crate::train::adam::Adam;
 use crate::util::quantile;
 

@@ -10,7 +10,7 @@ use utoipa::ToSchema;
 
 use super::decisions::insert_evaluation;
 use super::{Evaluation, Regime, Registry, RegistryError, SCENARIOS_METRIC, now_unix_s, physics, store, valid_id, write_file_atomically};
-use crate::model::CheckpointMeta;
+use crate::checkpoint::CheckpointMeta;
 
 /// What a checkpoint's metadata `extra` carries (the training side's contract).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -39,8 +39,8 @@ use serde::Serialize;
 use sqlx::AnyPool;
 use sqlx::Row;
 
+use crate::checkpoint::CheckpointMeta;
 use crate::geometry::SiteGeometry;
-use crate::model::CheckpointMeta;
 
 pub use checkpoints::{CheckpointExtra, CheckpointRecord};
 pub use db::{Backend, Db};

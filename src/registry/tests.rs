@@ -4,8 +4,9 @@
 use candle_core::{DType, Device};
 
 use super::*;
+use crate::checkpoint::save_checkpoint;
 use crate::geometry::geo::GeoOrigin;
-use crate::model::{ModelConfig, PhaseShift, save_checkpoint};
+use crate::model::{ModelConfig, PhaseShift};
 
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
@@ -77,7 +78,7 @@ fn shipped_models_import_once_and_feed_routing() {
         assert!(unseen.iter().all(|d| d.checkpoint_id == "pooled-v1"));
         // Loading verifies the hash: intact weights load, a flipped byte is refused by name.
         let base = reg.checkpoint_files(&ft).await.unwrap();
-        assert!(crate::model::checkpoint::load_for_serving(&base).is_ok());
+        assert!(crate::checkpoint::load_for_serving(&base).is_ok());
         let mut bytes = shipped.clone();
         let middle = bytes.len() / 2;
         bytes[middle] ^= 0x01;

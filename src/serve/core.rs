@@ -212,7 +212,7 @@ impl Core {
             return Ok(b.clone());
         }
         let base = self.registry.checkpoint_files(checkpoint).await.map_err(|e| ServeError::model_unavailable(checkpoint, e))?;
-        let model = tokio::task::spawn_blocking(move || crate::model::checkpoint::load_for_serving(&base))
+        let model = tokio::task::spawn_blocking(move || crate::checkpoint::load_for_serving(&base))
             .await
             .map_err(ServeError::internal)?
             .map_err(|e| ServeError::model_unavailable(checkpoint, e))?;

@@ -19,9 +19,10 @@ use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
 use super::{FitOutcome, Progress, RolloutValidation, Selection, TrainConfig, fit_selecting};
+use crate::checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::dataset::SiteData;
 use crate::dataset::TokenWindow;
-use crate::model::{CheckpointMeta, ModelConfig, PhaseShift, load_checkpoint, save_checkpoint};
+use crate::model::{ModelConfig, PhaseShift};
 
 /// Which regime a run belongs to (also what the registry records of a checkpoint).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]

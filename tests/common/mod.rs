@@ -55,7 +55,8 @@ pub fn lane_predict_request() -> Value {
 /// Writes an untrained `tiny` pooled checkpoint `name` into a models directory.
 pub fn ship_untrained(models: &Path, name: &str) {
     use candle_core::{DType, Device};
-    use phaseshift::model::{CheckpointMeta, ModelConfig, PhaseShift, save_checkpoint};
+    use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
+    use phaseshift::model::{ModelConfig, PhaseShift};
     let cfg = ModelConfig::tiny();
     let (_, varmap) = PhaseShift::init(&cfg, 4, DType::F32, &Device::Cpu).unwrap();
     save_checkpoint(&models.join(name), &varmap, &CheckpointMeta::new("tiny", &cfg, serde_json::json!({"regime": "pooled"}))).unwrap();
@@ -278,9 +279,10 @@ pub fn train_tiny(
 ) {
     use candle_core::{DType, Device};
     use candle_nn::{Optimizer, ParamsAdamW};
+    use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
     use phaseshift::harmonize::map::SceneMap;
     use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
-    use phaseshift::model::{Batch, CheckpointMeta, Mode, ModelConfig, PhaseShift, Window, save_checkpoint};
+    use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, Window};
     use rand::SeedableRng;
     use rand::seq::SliceRandom;
 

@@ -6,6 +6,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
+use crate::checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::harmonize::{HarmonizeConfig, Harmonizer};
 
 // ---------------------------------------------------------------- training

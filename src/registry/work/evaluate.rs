@@ -84,7 +84,7 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let mut out = Vec::new();
         for (ci, base) in bases.iter().enumerate() {
             let model = match base {
-                Some(base) => Some(crate::model::checkpoint::load_for_serving(base).map_err(|e| format!("loading the checkpoint: {e}"))?),
+                Some(base) => Some(crate::checkpoint::load_for_serving(base).map_err(|e| format!("loading the checkpoint: {e}"))?),
                 None => None,
             };
             for (hi, (set, &h)) in sets.iter().zip(&horizons2).enumerate() {

@@ -17,9 +17,9 @@ use utoipa::ToSchema;
 
 use super::mirror::RunMirror;
 use super::{Stop, Work, params, site_with_tracks, split};
+use crate::checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::data::partition::Split;
 use crate::eval::{ScenarioSet, validation_metrics};
-use crate::model::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::registry::jobs::{JobContext, JobRecord};
 use crate::registry::{Backend, CheckpointRecord, Regime, Registry, SCENARIOS_METRIC, write_file_atomically};
 use crate::train::regimes::{Corpus, RunSpec, run_metadata};

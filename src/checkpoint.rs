@@ -1,6 +1,10 @@
-//! Checkpoints: `<name>.safetensors` (the [`VarMap`]) + `<name>.json` (preset, config and the
-//! caller's metadata). Both are replaced atomically ([`crate::util::atomic`]), the weights
-//! first, so a reader never sees a half-written checkpoint.
+//! Checkpoints on disk: `<name>.safetensors` (the [`VarMap`]) + `<name>.json` (preset, config
+//! and the caller's metadata). Both are replaced atomically ([`crate::util::atomic`]), the
+//! weights first, so a reader never sees a half-written checkpoint.
+//!
+//! The room sits right above [`crate::model`]: the model is the network alone and never touches
+//! a file; this is where its weights and metadata are saved and loaded (for training, the
+//! experiment, the registry and serving).
 
 use std::path::{Path, PathBuf};
 
@@ -8,8 +12,7 @@ use candle_core::{DType, Device};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use super::ModelConfig;
-use super::phaseshift::PhaseShift;
+use crate::model::{ModelConfig, PhaseShift};
 
 /// The JSON half of a checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
