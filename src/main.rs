@@ -4,7 +4,7 @@ use clap::Parser;
 
 fn main() -> anyhow::Result<()> {
     // SAFETY: no other thread exists yet.
-    unsafe { phaseshift::model::configure_cpu_threads() };
+    unsafe { phaseshift::cli::configure_cpu_threads() };
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)

@@ -1,4 +1,5 @@
-//! The `phaseshift` command line, one module per command: its arguments and its `run`.
+//! The `phaseshift` command line, one module per command: its arguments and its `run`; and the
+//! process's thread set-up that `main` applies first ([`threads`]).
 
 pub mod baselines;
 pub mod bench;
@@ -6,7 +7,10 @@ pub mod eval;
 pub mod experiment;
 pub mod geometry;
 pub mod serve;
+pub mod threads;
 pub mod train;
+
+pub use threads::configure_cpu_threads;
 
 use clap::{Parser, Subcommand};
 

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 pub use batch::{Batch, SceneTensors, Window};
 pub use gmm::{Gmm, HostMixture};
-pub use kernels::cpu::ops::{configure_cpu_threads, split_gemm_across_threads};
+pub use kernels::cpu::ops::split_gemm_across_threads;
 pub use phaseshift::{Mode, PhaseShift};
 pub use rollout::{RolloutConfig, Rollouts, Scenario, SceneSource, rollout};
 

@@ -19,36 +19,11 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape
 /// candle hands each product to the `gemm` crate with rayon parallelism, which splits any
 /// product above 48·48·256 multiply-adds per block across threads. The backbone's products
 /// are thin (k, n ≤ 2·d_model), so splitting buys little and every split wakes rayon workers
-/// that then spin. On the shared two-core machine, with [`configure_cpu_threads`]' settings, a
-/// `cpu`-preset rollout (N = 6, 100 steps) took about 110 ms instead of 586 ms and a 64-window
-/// training update about 1.8 s instead of 4.5 s.
+/// that then spin. On the shared two-core machine, with `main`'s thread settings
+/// (`cli::configure_cpu_threads`), a `cpu`-preset rollout (N = 6, 100 steps) took about 110 ms
+/// instead of 586 ms and a 64-window training update about 1.8 s instead of 4.5 s.
 pub fn split_gemm_across_threads(split: bool) {
     gemm::set_threading_threshold(if split { gemm::DEFAULT_THREADING_THRESHOLD } else { usize::MAX });
-}
-
-/// The process's CPU threading for the model, unless the environment already sets it:
-/// RAYON_NUM_THREADS to the available cores, CANDLE_NUM_THREADS to 1, products unsplit.
-///
-/// candle asks for its thread count on every matrix product, and without RAYON_NUM_THREADS
-/// that re-reads /proc/cpuinfo each time (most of a `cpu`-preset rollout's wall time on the
-/// shared machine); rayon's own pool keeps every core for data-parallel work. candle splits
-/// element-wise kernels of ≥ 64 Ki elements over a pool of spinning workers sized by
-/// CANDLE_NUM_THREADS, which on two shared cores costs more than it gives, as does
-/// splitting products ([`split_gemm_across_threads`]).
-///
-/// # Safety
-/// Sets environment variables: call it before any other thread starts.
-pub unsafe fn configure_cpu_threads() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        // SAFETY: the caller guarantees no other thread runs.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", cores.to_string()) };
-    }
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        // SAFETY: as above.
-        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
-    }
-    split_gemm_across_threads(false);
 }
 
 /// Whether `xs` can take the fused f32 inference kernels ([`super::attend`],
