@@ -10,7 +10,7 @@ use std::process::Command;
 use candle_core::{DType, Device, Tensor};
 use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
 use phaseshift::harmonize::{Pose, SceneTokens};
-use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, Window, rollout};
+use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, SceneTensors, WindowView, rollout};
 use phaseshift::perf::model::synthetic_track;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -74,7 +74,7 @@ fn reference_mixtures_match_within_1e_4() {
     let dir = tempfile::tempdir().unwrap();
     let (model, base) = model(dir.path());
     let tracks: Vec<_> = (0..3).map(|i| synthetic_track(40, 10 + i)).collect();
-    let windows: Vec<Window> = tracks.iter().map(|(tokens, poses)| Window { tokens: &tokens[..39], poses, valid: None }).collect();
+    let windows: Vec<WindowView> = tracks.iter().map(|(tokens, poses)| WindowView { tokens: &tokens[..39], poses, valid: None }).collect();
     let batch = Batch::new(&windows, &model.config, DType::F32, &Device::Cpu).unwrap();
     let mut inputs = HashMap::new();
     scene_fields("", &batch.scene, &mut inputs);

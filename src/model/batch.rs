@@ -1,10 +1,10 @@
 //! Windows of scene tokens and ego poses → tensors, once per batch.
 //!
-//! A [`Window`] is one ego's consecutive scene-steps: its tokens and its pose in the site frame
-//! at every step. Teacher forcing queries every step `t ≥ T_h − 1` that has a successor: the
-//! query is the embedding of step t, the keys/values the embeddings of steps t−T_h+1..=t with
-//! their poses relative to pose t, and the target the displacement from pose t to pose t+1,
-//! in the frame of pose t, metres.
+//! A [`WindowView`] borrows one ego's consecutive scene-steps: its tokens and its pose in the
+//! site frame at every step. Teacher forcing queries every step `t ≥ T_h − 1` that has a
+//! successor: the query is the embedding of step t, the keys/values the embeddings of steps
+//! t−T_h+1..=t with their poses relative to pose t, and the target the displacement from pose t
+//! to pose t+1, in the frame of pose t, metres.
 
 use candle_core::{DType, Device, Result, Tensor};
 
@@ -27,9 +27,11 @@ pub const RPE_FEATURES: usize = 5;
 /// Additive attention bias of a masked key.
 pub const MASKED: f32 = -1e9;
 
-/// One ego's consecutive scene-steps.
+/// One ego's consecutive scene-steps, borrowed: what a [`Batch`] is built from (a
+/// [`TokenWindow`] lends its own by [`TokenWindow::view`]). Not the data room's
+/// [`crate::data::windows::Window`], which only names a window (track and anchor).
 #[derive(Debug, Clone, Copy)]
-pub struct Window<'a> {
+pub struct WindowView<'a> {
     /// Tokens at every step.
     pub tokens: &'a [SceneTokens],
     /// The ego's pose at every step, site frame.
@@ -41,12 +43,12 @@ pub struct Window<'a> {
 
 impl TokenWindow {
     /// The model's view of it (teacher forcing).
-    pub fn view(&self) -> Window<'_> {
-        Window { tokens: &self.tokens, poses: &self.poses, valid: None }
+    pub fn view(&self) -> WindowView<'_> {
+        WindowView { tokens: &self.tokens, poses: &self.poses, valid: None }
     }
 }
 
-impl Window<'_> {
+impl WindowView<'_> {
     fn is_valid(&self, t: usize) -> bool {
         self.valid.is_none_or(|v| v[t])
     }
@@ -155,7 +157,7 @@ pub struct Batch {
 impl Batch {
     /// Builds the teacher-forced batch of `windows`, which must all have the same length
     /// n ≥ T_h + 1 (so that there is at least one query).
-    pub fn new(windows: &[Window<'_>], cfg: &ModelConfig, dtype: DType, device: &Device) -> Result<Self> {
+    pub fn new(windows: &[WindowView<'_>], cfg: &ModelConfig, dtype: DType, device: &Device) -> Result<Self> {
         let Some(first) = windows.first() else { candle_core::bail!("empty batch") };
         let n = first.poses.len();
         let h = cfg.history_steps;

@@ -3,8 +3,9 @@
 //! One file per piece, in the candle-transformers style: a [`ModelConfig`] with the paper's
 //! presets, `load(vb, cfg)` constructors, and forward methods that read like the equations.
 //!
-//! * [`batch`]: a slice of windows of [`SceneTokens`](crate::harmonize::SceneTokens) plus ego
-//!   poses → tensors, once per batch (teacher forcing);
+//! * [`batch`]: a slice of [`WindowView`]s (windows of
+//!   [`SceneTokens`](crate::harmonize::SceneTokens) plus ego poses) → tensors, once per batch
+//!   (teacher forcing);
 //! * [`phaseshift`]: tokenizers, additive composition, the NeighborAttention spatial encoder,
 //!   the temporal cross-attention decoder with the relative-position embedding, the GMM head;
 //! * [`gmm`]: the masked mixture NLL and sampling;
@@ -22,7 +23,11 @@ pub mod rollout;
 
 use serde::{Deserialize, Serialize};
 
-pub use batch::{Batch, SceneTensors, Window};
+pub use batch::{Batch, SceneTensors, WindowView};
+
+/// [`WindowView`]'s former name, kept only while `serve::predict` (being edited elsewhere) still
+/// names it; remove it once that file says `WindowView`.
+pub type Window<'a> = WindowView<'a>;
 pub use gmm::{Gmm, HostMixture};
 pub use kernels::cpu::ops::split_gemm_across_threads;
 pub use phaseshift::{Mode, PhaseShift};

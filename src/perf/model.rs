@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use crate::checkpoint::{CheckpointMeta, save_checkpoint};
 use crate::harmonize::{Pose, SceneTokens};
-use crate::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, Window, rollout};
+use crate::model::{Batch, Mode, ModelConfig, PhaseShift, RolloutConfig, Scenario, WindowView, rollout};
 use crate::train::adam::Adam;
 use crate::util::quantile;
 
@@ -192,8 +192,8 @@ fn train_windows_per_s(cfg: &ModelConfig, updates: usize, device: &Device) -> Re
     let (model, varmap) = PhaseShift::init(cfg, 0, DType::F32, device)?;
     let mut adam = Adam::new(&varmap)?;
     let tracks: Vec<_> = (0..TRAIN_WINDOWS).map(|i| synthetic_track(TRAIN_WINDOW_STEPS, 1000 + i as u64)).collect();
-    let windows: Vec<Window> =
-        tracks.iter().map(|(tokens, poses)| Window { tokens: &tokens[..TRAIN_WINDOW_STEPS - 1], poses, valid: None }).collect();
+    let windows: Vec<WindowView> =
+        tracks.iter().map(|(tokens, poses)| WindowView { tokens: &tokens[..TRAIN_WINDOW_STEPS - 1], poses, valid: None }).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut step = || -> Result<()> {
         let batch = Batch::new(&windows, cfg, DType::F32, device)?;

@@ -282,7 +282,7 @@ pub fn train_tiny(
     use phaseshift::checkpoint::{CheckpointMeta, save_checkpoint};
     use phaseshift::harmonize::map::SceneMap;
     use phaseshift::harmonize::{HarmonizeConfig, Harmonizer};
-    use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, Window};
+    use phaseshift::model::{Batch, Mode, ModelConfig, PhaseShift, WindowView};
     use rand::SeedableRng;
     use rand::seq::SliceRandom;
 
@@ -318,9 +318,9 @@ pub fn train_tiny(
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let picked: Vec<Window> = order[cursor..cursor + batch_size]
+        let picked: Vec<WindowView> = order[cursor..cursor + batch_size]
             .iter()
-            .map(|&i| Window { tokens: &windows[i].0, poses: &windows[i].1, valid: None })
+            .map(|&i| WindowView { tokens: &windows[i].0, poses: &windows[i].1, valid: None })
             .collect();
         cursor += batch_size;
         let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();

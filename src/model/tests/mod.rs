@@ -151,8 +151,8 @@ struct OwnedWindow {
 }
 
 impl OwnedWindow {
-    fn view(&self) -> Window<'_> {
-        Window { tokens: &self.tokens, poses: &self.poses, valid: None }
+    fn view(&self) -> WindowView<'_> {
+        WindowView { tokens: &self.tokens, poses: &self.poses, valid: None }
     }
 }
 
@@ -174,7 +174,7 @@ fn windows(h: &Harmonizer, recording: &Recording, len: usize, stride: usize, kee
 }
 
 fn batch(ws: &[OwnedWindow], cfg: &ModelConfig, dtype: DType) -> Batch {
-    let views: Vec<Window> = ws.iter().map(|w| w.view()).collect();
+    let views: Vec<WindowView> = ws.iter().map(|w| w.view()).collect();
     Batch::new(&views, cfg, dtype, &Device::Cpu).unwrap()
 }
 

@@ -55,7 +55,7 @@ fn tiny_model_learns_the_synthetic_site() {
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let picked: Vec<Window> = order[cursor..cursor + batch_size].iter().map(|&i| train[i].view()).collect();
+        let picked: Vec<WindowView> = order[cursor..cursor + batch_size].iter().map(|&i| train[i].view()).collect();
         cursor += batch_size;
         let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();
         // The transformer warm-up–decay schedule, 30 warm-up updates.
