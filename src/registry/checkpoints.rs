@@ -9,7 +9,7 @@ use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
 use super::decisions::insert_evaluation;
-use super::{Evaluation, Regime, Registry, RegistryError, SCENARIOS_METRIC, now_unix_s, physics, store, valid_id, write_file_atomically};
+use super::{Evaluation, Regime, Registry, RegistryError, SCENARIOS_METRIC, blobs, now_unix_s, physics, valid_id, write_file_atomically};
 use crate::checkpoint::CheckpointMeta;
 
 /// What a checkpoint's metadata `extra` carries (the training side's contract).
@@ -114,7 +114,7 @@ impl Registry {
         if self.checkpoint(id).await?.is_some() {
             return Err(RegistryError::Exists(id.to_string()));
         }
-        let sha = store::sha256_hex(weights);
+        let sha = blobs::sha256_hex(weights);
         let base = format!("checkpoints/{id}/{sha}");
         self.blobs.put(&format!("{base}.safetensors"), weights.to_vec()).await?;
         let meta_text = serde_json::to_string_pretty(meta).map_err(|e| RegistryError::Corrupt(e.to_string()))?;

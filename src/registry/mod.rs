@@ -1,6 +1,6 @@
 //! The persistent registry: sites, checkpoints, evaluations, routing decisions and jobs in a
 //! database ([`db`]: embedded SQLite under the data directory by default, PostgreSQL for several
-//! replicas), with checkpoint weights and registered recordings in an object store ([`store`]: the
+//! replicas), with checkpoint weights and registered recordings in an object store ([`blobs`]: the
 //! data directory by default, an S3-compatible bucket by URL). Checkpoint objects are immutable
 //! and content-addressed (`checkpoints/<id>/<sha256>.{safetensors,json}`), their hash verified on
 //! every load.
@@ -20,13 +20,13 @@
 //! no-op for what is already registered.
 
 pub mod admission;
+pub mod blobs;
 pub mod db;
 pub mod jobs;
 pub mod live;
 pub mod physics;
 pub mod refine;
 pub mod routing;
-pub mod store;
 pub mod work;
 
 mod checkpoints;
@@ -42,13 +42,13 @@ use sqlx::Row;
 use crate::checkpoint::CheckpointMeta;
 use crate::geometry::SiteGeometry;
 
+pub use blobs::BlobStore;
 pub use checkpoints::{CheckpointExtra, CheckpointRecord};
 pub use db::{Backend, Db};
 pub use decisions::Evaluation;
 pub use jobs::{JobKind, JobRecord, JobState};
 pub use routing::{Candidate, Decision, Objective, RoutingPolicy};
 pub use sites::{SiteIdm, SiteRecord, SiteStatus};
-pub use store::BlobStore;
 
 /// Errors of the registry.
 #[derive(Debug, thiserror::Error)]
@@ -186,7 +186,7 @@ impl Registry {
         let rows = sqlx::query("SELECT id, base_path FROM checkpoints WHERE weights_sha256 IS NULL").fetch_all(self.pool()).await?;
         for row in &rows {
             let (id, base): (String, String) = (row.get("id"), row.get("base_path"));
-            let sha = store::sha256_hex(&self.blobs.get(&format!("{base}.safetensors")).await?);
+            let sha = blobs::sha256_hex(&self.blobs.get(&format!("{base}.safetensors")).await?);
             sqlx::query("UPDATE checkpoints SET weights_sha256 = $1 WHERE id = $2").bind(&sha).bind(&id).execute(self.pool()).await?;
             tracing::info!(checkpoint = %id, sha256 = %sha, "recorded the weights hash of a checkpoint registered before hashes were");
         }

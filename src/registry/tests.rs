@@ -51,7 +51,7 @@ fn shipped_models_import_once_and_feed_routing() {
         // Content-addressed: the object's key holds the hash the row records.
         let ft = reg.checkpoint("ft-a").await.unwrap().unwrap();
         let shipped = std::fs::read(models.path().join("ft-a.safetensors")).unwrap();
-        assert_eq!(ft.weights_sha256, store::sha256_hex(&shipped));
+        assert_eq!(ft.weights_sha256, blobs::sha256_hex(&shipped));
         let object = data.path().join(format!("checkpoints/ft-a/{}.safetensors", ft.weights_sha256));
         assert_eq!(std::fs::read(&object).unwrap(), shipped);
         // Later starts (a new pool on the same directory) import nothing.
