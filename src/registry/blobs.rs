@@ -116,7 +116,6 @@ impl BlobStore {
     /// streamed from the remote store into this replica's cache (never whole in memory).
     pub async fn file(&self, key: &str) -> Result<PathBuf, RegistryError> {
         use futures_util::StreamExt;
-        use std::io::Write;
         if let Some(root) = &self.local_root {
             let path = root.join(key);
             return match path.exists() {
@@ -126,18 +125,12 @@ impl BlobStore {
         }
         let mut stream = self.store.get(&ObjectPath::from(key)).await.map_err(|e| store_err(key, e))?.into_stream();
         let path = self.cache_dir.join(key);
-        let part =
-            path.with_file_name(format!(".{}.part-{:08x}", path.file_name().unwrap_or_default().to_string_lossy(), rand::random::<u32>()));
-        if let Some(dir) = part.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| store_err(key, e))?;
-        }
-        let mut out = std::fs::File::create(&part).map_err(|e| store_err(key, e))?;
+        let mut out = crate::util::atomic::StagedFile::create(&path).await.map_err(|e| store_err(key, e))?;
         while let Some(chunk) = stream.next().await {
             let chunk = chunk.map_err(|e| store_err(key, e))?;
-            out.write_all(&chunk).map_err(|e| store_err(key, e))?;
+            out.write_all(&chunk).await.map_err(|e| store_err(key, e))?;
         }
-        out.sync_all().map_err(|e| store_err(key, e))?;
-        std::fs::rename(&part, &path).map_err(|e| store_err(key, e))?;
+        out.commit().await.map_err(|e| store_err(key, e))?;
         Ok(path)
     }
 

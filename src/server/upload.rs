@@ -26,6 +26,7 @@ use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, ImportError, Recording, interaction};
 use crate::geometry::geo::{GeoOrigin, ProjectedFrame, georeference_recording};
 use crate::geometry::maps::{self, MapFormat, MapImport, MapOptions};
+use crate::util::atomic::StagedFile;
 
 enum Format {
     Sumo,
@@ -120,12 +121,10 @@ pub async fn site_from_multipart(req: Request, state: &Arc<AppState>, known_site
     result
 }
 
-/// Streams one uploaded file to `path` chunk by chunk, so an upload's size costs disk, not
+/// Streams one uploaded file into `file` chunk by chunk, so an upload's size costs disk, not
 /// memory. Returns the file's first bytes (up to 8), for sniffing its format. A body over the
 /// route's limit is 413, naming the field being read.
-async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, path: &std::path::Path) -> Result<Vec<u8>, ApiError> {
-    use tokio::io::AsyncWriteExt;
-    let mut file = tokio::fs::File::create(path).await.map_err(ApiError::internal)?;
+async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, file: &mut StagedFile) -> Result<Vec<u8>, ApiError> {
     let mut head = Vec::new();
     while let Some(chunk) = field
         .chunk()
@@ -137,7 +136,6 @@ async fn save_field(mut field: axum::extract::multipart::Field<'_>, name: &str, 
         }
         file.write_all(&chunk).await.map_err(ApiError::internal)?;
     }
-    file.flush().await.map_err(ApiError::internal)?;
     Ok(head)
 }
 
@@ -161,8 +159,8 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
             // that errors name it, the others are named by field, with the extension the
             // importers pick their parser by.
             let own: String = field_file_name.chars().filter(|c| c.is_ascii_alphanumeric() || "_-.".contains(*c)).take(80).collect();
-            let part = dir.join(format!("{name}-{}.part", tracks.len()));
-            let head = save_field(field, &name, &part).await?;
+            let mut staged = StagedFile::create(&dir.join(format!("{name}-{}", tracks.len()))).await.map_err(ApiError::internal)?;
+            let head = save_field(field, &name, &mut staged).await?;
             let parquet = file_name.ends_with(".parquet") || head.starts_with(b"PAR1");
             let ext = match name.as_str() {
                 "fcd" if parquet => "parquet",
@@ -174,7 +172,7 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
                 "tracks" if !own.is_empty() => dir.join(format!("{}-{own}", tracks.len())),
                 _ => dir.join(format!("{name}-{}.{ext}", tracks.len())),
             };
-            std::fs::rename(&part, &path).map_err(ApiError::internal)?;
+            staged.commit_as(&path).await.map_err(ApiError::internal)?;
             match name.as_str() {
                 "fcd" => fcd = Some(path),
                 "tls" => tls = Some(path),
