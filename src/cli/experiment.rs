@@ -46,8 +46,9 @@ pub struct ExperimentArgs {
     /// Reuse finished runs and continue interrupted ones.
     #[arg(long)]
     resume: bool,
-    /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out` (no `--data`
-    /// needed): a change to the report's layout without re-running the experiment.
+    /// Only rewrite `report.md` and `heatmap.png` from the `report.json` in `--out`, and
+    /// `generalization.md` from its `generalization.json` when there is one (no `--data`
+    /// needed): a change to the reports' layout without re-running the experiment.
     #[arg(long)]
     render_only: bool,
     /// Randomized sites (`bench generate --random`) beside the benchmark: Pooled also trains
@@ -72,7 +73,14 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         let path = args.out.join("report.json");
         let report: crate::experiment::report::Report =
             serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?)?;
-        return crate::experiment::write_report(&report, &args.out);
+        crate::experiment::write_report(&report, &args.out)?;
+        let path = args.out.join("generalization.json");
+        if path.exists() {
+            let generalization: crate::experiment::generalization::GeneralizationReport =
+                serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?)?;
+            crate::experiment::write_generalization(&generalization, &args.out)?;
+        }
+        return Ok(());
     }
     let mut budget = if args.preset == "cpu" { Budget::cpu() } else { Budget::paper() };
     if let Some(w) = args.windows {

@@ -9,6 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::report::{budget_rows, duration, setup_section, setup_value};
 use crate::eval::{ScenarioResult, by_displacement_at};
 
 /// Which kind of site a row is about.
@@ -297,8 +298,45 @@ impl GeneralizationReport {
                 class(2)
             ));
         }
-        md.push_str(&format!("\n## Set-up\n\n```json\n{}\n```\n", serde_json::to_string_pretty(&self.setup).unwrap_or_default()));
+        md.push_str(&setup_section(&self.setup_rows(), "The set-up as the run recorded it is in `generalization.json`."));
         md
+    }
+
+    /// The set-up in a few lines for the Markdown table, in the experiment report's style:
+    /// preset, each group's sites, the budget, scenario counts, seed and wall time. Reads
+    /// whatever of `setup` is there.
+    fn setup_rows(&self) -> Vec<(String, String)> {
+        let s = &self.setup;
+        let g = |k: &str| s.get(k).map(setup_value).unwrap_or_else(|| "–".into());
+        let mut rows: Vec<(String, String)> = Vec::new();
+        if let Some(p) = s.get("preset") {
+            rows.push(("preset".into(), format!("`{}`", setup_value(p))));
+        }
+        for group in [Group::Paper, Group::RandomTrain, Group::RandomHeldout, Group::Real] {
+            if let Some(sites) = s.pointer(&format!("/sites/{}", group.as_str())).and_then(|v| v.as_array()) {
+                let mut sites: Vec<String> = sites.iter().map(setup_value).collect();
+                sites.sort_by_key(|x| (x.len(), x.clone()));
+                let listed = if sites.is_empty() { String::new() } else { format!(" ({})", sites.join(", ")) };
+                rows.push((format!("`{}` sites", group.as_str()), format!("{}{listed}", sites.len())));
+            }
+        }
+        if let Some(b) = s.get("budget").filter(|b| b.is_object()) {
+            rows.extend(budget_rows(b));
+        }
+        rows.push((
+            "test scenarios per site and horizon".into(),
+            format!(
+                "{} at the paper's sites, {} at the others; N = {} rollouts each",
+                g("paper_scenarios_per_site"),
+                g("generalization_scenarios_per_site"),
+                g("samples")
+            ),
+        ));
+        rows.push(("seed".into(), g("seed")));
+        if let Some(w) = s.get("wall_s").and_then(|w| w.as_f64()) {
+            rows.push(("wall time until this report".into(), duration(w)));
+        }
+        rows
     }
 }
 
@@ -356,5 +394,37 @@ mod tests {
         assert_eq!((t.value, t.met), (Some(0.6), true));
         assert!(report.targets.iter().skip(1).all(|t| t.value.is_none() && !t.met));
         assert!(report.to_markdown().contains("| held-out: pooled minADE / CV ADE, recorded, 2 s | 0.600 | 0.70 | yes |"));
+    }
+
+    #[test]
+    fn the_set_up_is_a_short_table_not_a_json_dump() {
+        let report = GeneralizationReport {
+            setup: serde_json::json!({
+                "preset": "cpu", "seed": 0, "samples": 6, "wall_s": 2957.2,
+                "paper_scenarios_per_site": 500, "generalization_scenarios_per_site": 200,
+                "sites": {"paper": ["s8", "s10", "s7"], "random_train": ["r-001"], "random_heldout": ["r-002"], "real": []},
+                "budget": {"windows_per_site": 800, "validation_per_site": 50, "fine_tune_windows": 100,
+                           "sweep_site": "s7", "sweep_target_shares": [1.0, 0.5],
+                           "pretrain": {"max_epochs": 5, "batch_size": 32, "learning_rate": 0.001, "warmup_steps": 10,
+                                        "patience_epochs": 2, "seed": 0, "selection": {"criterion": "teacher_forced_nll"}}}
+            }),
+            rows: Vec::new(),
+            targets: Vec::new(),
+        };
+        let md = report.to_markdown();
+        let setup = &md[md.find("## Set-up").unwrap()..];
+        assert!(!md.contains("```"), "the set-up is a table, not a JSON dump");
+        for row in [
+            "| preset | `cpu` |",
+            "| `paper` sites | 3 (s7, s8, s10) |",
+            "| `real` sites | 0 |",
+            "| windows per site | 800 training, 50 validation, 100 fine-tune |",
+            "| composition sweep | at s7, its share of the windows 1.0, 0.5 |",
+            "| test scenarios per site and horizon | 500 at the paper's sites, 200 at the others; N = 6 rollouts each |",
+            "| wall time until this report | 49 min 17 s |",
+        ] {
+            assert!(setup.contains(row), "{row} missing from\n{setup}");
+        }
+        assert!(setup.lines().count() < 20, "the set-up table is short:\n{setup}");
     }
 }

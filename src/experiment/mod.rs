@@ -282,8 +282,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
             targets: Vec::new(),
         };
         generalization.check_targets();
-        write_atomically(&cfg.out_dir.join("generalization.json"), &serde_json::to_vec_pretty(&generalization)?)?;
-        write_atomically(&cfg.out_dir.join("generalization.md"), generalization.to_markdown().as_bytes())?;
+        write_generalization(&generalization, &cfg.out_dir)?;
     }
     Ok(report)
 }
@@ -495,4 +494,10 @@ pub fn write_report(report: &Report, dir: &Path) -> anyhow::Result<()> {
     write_atomically(&dir.join("report.json"), &serde_json::to_vec_pretty(report)?)?;
     write_atomically(&dir.join("report.md"), report.to_markdown("heatmap.png").as_bytes())?;
     crate::util::atomic::replace_via_path(&dir.join("heatmap.png"), |tmp| report.draw_heatmap(tmp))
+}
+
+/// Writes `generalization.json` and `generalization.md` into `dir`, each atomically.
+pub fn write_generalization(report: &GeneralizationReport, dir: &Path) -> anyhow::Result<()> {
+    write_atomically(&dir.join("generalization.json"), &serde_json::to_vec_pretty(report)?)?;
+    write_atomically(&dir.join("generalization.md"), report.to_markdown().as_bytes())
 }

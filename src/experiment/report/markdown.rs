@@ -12,12 +12,7 @@ impl Report {
     /// relative to where the run started, never by an absolute path.
     fn setup_rows(&self) -> Vec<(String, String)> {
         let s = &self.setup;
-        let num = |v: &serde_json::Value| match v {
-            serde_json::Value::Number(n) => n.to_string(),
-            serde_json::Value::String(x) => x.clone(),
-            serde_json::Value::Bool(b) => b.to_string(),
-            _ => "–".into(),
-        };
+        let num = setup_value;
         let mut rows: Vec<(String, String)> = Vec::new();
         let mut row = |what: &str, value: String| rows.push((what.to_string(), value));
         if let Some(p) = s.get("preset") {
@@ -51,43 +46,9 @@ impl Report {
         });
         row("sites", format!("{} ({}){}", sites.len(), sites.join(", "), data.unwrap_or_default()));
         if let Some(b) = s.get("budget").filter(|b| b.is_object()) {
-            let g = |k: &str| b.get(k).map(num).unwrap_or_else(|| "–".into());
-            row(
-                "windows per site",
-                format!(
-                    "{} training, {} validation, {} fine-tune",
-                    g("windows_per_site"),
-                    g("validation_per_site"),
-                    g("fine_tune_windows")
-                ),
-            );
-            for (key, label) in [("pretrain", "pre-training"), ("fine_tune", "fine-tuning")] {
-                if let Some(t) = b.get(key) {
-                    let f = |k: &str| t.get(k).map(num).unwrap_or_else(|| "–".into());
-                    let selection = t
-                        .get("selection")
-                        .and_then(|v| serde_json::from_value::<crate::train::Selection>(v.clone()).ok())
-                        .unwrap_or_default()
-                        .label();
-                    row(
-                        label,
-                        format!(
-                            "at most {} epochs, batch {}, learning rate {}, {} warm-up steps, patience {}; selected on {selection}; seed {}",
-                            f("max_epochs"),
-                            f("batch_size"),
-                            f("learning_rate"),
-                            f("warmup_steps"),
-                            f("patience_epochs"),
-                            f("seed")
-                        ),
-                    );
-                }
-            }
-            if let (Some(site), Some(shares)) = (b.get("sweep_site"), b.get("sweep_target_shares").and_then(|x| x.as_array())) {
-                let shares: Vec<String> = shares.iter().map(num).collect();
-                row("composition sweep", format!("at {}, its share of the windows {}", num(site), shares.join(", ")));
-            }
+            rows.extend(budget_rows(b));
         }
+        let mut row = |what: &str, value: String| rows.push((what.to_string(), value));
         let steps: Vec<String> =
             s.get("horizons_steps").and_then(|h| h.as_array()).map(|h| h.iter().map(num).collect()).unwrap_or_default();
         let seconds: Vec<String> = self.horizons().iter().map(|h| format!("{h}")).collect();
@@ -171,14 +132,10 @@ impl Report {
         for t in &self.targets {
             let _ = writeln!(md, "| {} | {:.3} | {:.2} | {} |", t.name, t.value, t.threshold, if t.met { "yes" } else { "no" });
         }
-        let _ = writeln!(md, "\n## Set-up\n\n| | |\n| --- | --- |");
-        for (what, value) in self.setup_rows() {
-            let _ = writeln!(md, "| {what} | {value} |");
-        }
-        let _ = writeln!(
-            md,
-            "\nThe whole set-up (model configuration, budget, every IDM calibration with its diagnostics) is in `report.json`."
-        );
+        md.push_str(&setup_section(
+            &self.setup_rows(),
+            "The whole set-up (model configuration, budget, every IDM calibration with its diagnostics) is in `report.json`.",
+        ));
         let _ = writeln!(
             md,
             "\n## Relative to Local\n\n![relative to Local]({heatmap})\n\nEach cell: the method's minADE or minFDE at a site and horizon divided by Local's there, minus one, in per cent. Blue: lower error than Local (better), red: higher; full colour at ±50 %.\n"
@@ -311,8 +268,71 @@ impl Report {
     }
 }
 
+/// A set-up value as its table shows it: a number, string or boolean as written, anything
+/// else `–`.
+pub(in crate::experiment) fn setup_value(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::Number(n) => n.to_string(),
+        serde_json::Value::String(x) => x.clone(),
+        serde_json::Value::Bool(b) => b.to_string(),
+        _ => "–".into(),
+    }
+}
+
+/// The rows of a set-up table that a training budget (`train::regimes::Budget` as JSON) gives:
+/// windows per site, pre-training, fine-tuning and the composition sweep, one line each. A key
+/// an older report lacks shows as `–`; a part it lacks gives no row.
+pub(in crate::experiment) fn budget_rows(b: &serde_json::Value) -> Vec<(String, String)> {
+    let num = setup_value;
+    let mut rows: Vec<(String, String)> = Vec::new();
+    let mut row = |what: &str, value: String| rows.push((what.to_string(), value));
+    let g = |k: &str| b.get(k).map(num).unwrap_or_else(|| "–".into());
+    row(
+        "windows per site",
+        format!("{} training, {} validation, {} fine-tune", g("windows_per_site"), g("validation_per_site"), g("fine_tune_windows")),
+    );
+    for (key, label) in [("pretrain", "pre-training"), ("fine_tune", "fine-tuning")] {
+        if let Some(t) = b.get(key) {
+            let f = |k: &str| t.get(k).map(num).unwrap_or_else(|| "–".into());
+            let selection = t
+                .get("selection")
+                .and_then(|v| serde_json::from_value::<crate::train::Selection>(v.clone()).ok())
+                .unwrap_or_default()
+                .label();
+            row(
+                label,
+                format!(
+                    "at most {} epochs, batch {}, learning rate {}, {} warm-up steps, patience {}; selected on {selection}; seed {}",
+                    f("max_epochs"),
+                    f("batch_size"),
+                    f("learning_rate"),
+                    f("warmup_steps"),
+                    f("patience_epochs"),
+                    f("seed")
+                ),
+            );
+        }
+    }
+    if let (Some(site), Some(shares)) = (b.get("sweep_site"), b.get("sweep_target_shares").and_then(|x| x.as_array())) {
+        let shares: Vec<String> = shares.iter().map(num).collect();
+        row("composition sweep", format!("at {}, its share of the windows {}", num(site), shares.join(", ")));
+    }
+    rows
+}
+
+/// A report's `## Set-up` section: `rows` as a two-column table (what → value), then the
+/// sentence `whole` (where the whole set-up is).
+pub(in crate::experiment) fn setup_section(rows: &[(String, String)], whole: &str) -> String {
+    let mut md = String::from("\n## Set-up\n\n| | |\n| --- | --- |\n");
+    for (what, value) in rows {
+        let _ = writeln!(md, "| {what} | {value} |");
+    }
+    let _ = writeln!(md, "\n{whole}");
+    md
+}
+
 /// Seconds as `1 h 2 min 3 s`, `44 min 58 s` or `12 s`.
-fn duration(seconds: f64) -> String {
+pub(in crate::experiment) fn duration(seconds: f64) -> String {
     let t = seconds.round() as u64;
     let (h, m, s) = (t / 3600, t / 60 % 60, t % 60);
     if h > 0 {

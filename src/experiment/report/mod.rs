@@ -5,6 +5,8 @@
 mod heatmap;
 mod markdown;
 
+pub(super) use markdown::{budget_rows, duration, setup_section, setup_value};
+
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
