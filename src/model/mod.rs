@@ -3,19 +3,19 @@
 //! One file per piece, in the candle-transformers style: a [`ModelConfig`] with the paper's
 //! presets, `load(vb, cfg)` constructors, and forward methods that read like the equations.
 //!
-//! * [`batch`]: a slice of windows of [`SceneTokens`](crate::harmonize::SceneTokens) plus ego
-//!   poses → tensors, once per batch (teacher forcing);
+//! * [`batch`]: a slice of [`WindowView`]s (windows of
+//!   [`SceneTokens`](crate::harmonize::SceneTokens) plus ego poses) → tensors, once per batch
+//!   (teacher forcing);
 //! * [`phaseshift`]: tokenizers, additive composition, the NeighborAttention spatial encoder,
 //!   the temporal cross-attention decoder with the relative-position embedding, the GMM head;
 //! * [`gmm`]: the masked mixture NLL and sampling;
 //! * [`rollout`]: seeded autoregressive rollout of N samples batched together, with the
-//!   context replayed by a caller-supplied [`rollout::SceneSource`];
-//! * [`checkpoint`]: safetensors weights + JSON metadata, written atomically.
+//!   context replayed by a caller-supplied [`rollout::SceneSource`].
 //!
-//! The model never reads recordings or knows about sites: it sees tokens and poses only.
+//! The model never reads recordings or knows about sites: it sees tokens and poses only. Saving
+//! and loading its weights is [`crate::checkpoint`]'s.
 
 pub mod batch;
-pub mod checkpoint;
 pub mod gmm;
 mod kernels;
 pub mod phaseshift;
@@ -23,10 +23,13 @@ pub mod rollout;
 
 use serde::{Deserialize, Serialize};
 
-pub use batch::{Batch, SceneTensors, Window};
-pub use checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
+pub use batch::{Batch, SceneTensors, WindowView};
+
+/// [`WindowView`]'s former name, kept only while `serve::predict` (being edited elsewhere) still
+/// names it; remove it once that file says `WindowView`.
+pub type Window<'a> = WindowView<'a>;
 pub use gmm::{Gmm, HostMixture};
-pub use kernels::cpu::ops::{configure_cpu_threads, split_gemm_across_threads};
+pub use kernels::cpu::ops::split_gemm_across_threads;
 pub use phaseshift::{Mode, PhaseShift};
 pub use rollout::{RolloutConfig, Rollouts, Scenario, SceneSource, rollout};
 

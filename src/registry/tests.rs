@@ -4,8 +4,9 @@
 use candle_core::{DType, Device};
 
 use super::*;
+use crate::checkpoint::save_checkpoint;
 use crate::geometry::geo::GeoOrigin;
-use crate::model::{ModelConfig, PhaseShift, save_checkpoint};
+use crate::model::{ModelConfig, PhaseShift};
 
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
@@ -50,7 +51,7 @@ fn shipped_models_import_once_and_feed_routing() {
         // Content-addressed: the object's key holds the hash the row records.
         let ft = reg.checkpoint("ft-a").await.unwrap().unwrap();
         let shipped = std::fs::read(models.path().join("ft-a.safetensors")).unwrap();
-        assert_eq!(ft.weights_sha256, store::sha256_hex(&shipped));
+        assert_eq!(ft.weights_sha256, blobs::sha256_hex(&shipped));
         let object = data.path().join(format!("checkpoints/ft-a/{}.safetensors", ft.weights_sha256));
         assert_eq!(std::fs::read(&object).unwrap(), shipped);
         // Later starts (a new pool on the same directory) import nothing.
@@ -77,7 +78,7 @@ fn shipped_models_import_once_and_feed_routing() {
         assert!(unseen.iter().all(|d| d.checkpoint_id == "pooled-v1"));
         // Loading verifies the hash: intact weights load, a flipped byte is refused by name.
         let base = reg.checkpoint_files(&ft).await.unwrap();
-        assert!(crate::model::checkpoint::load_for_serving(&base).is_ok());
+        assert!(crate::checkpoint::load_for_serving(&base).is_ok());
         let mut bytes = shipped.clone();
         let middle = bytes.len() / 2;
         bytes[middle] ^= 0x01;

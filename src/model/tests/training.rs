@@ -6,6 +6,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
+use crate::checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use crate::harmonize::{HarmonizeConfig, Harmonizer};
 
 // ---------------------------------------------------------------- training
@@ -54,7 +55,7 @@ fn tiny_model_learns_the_synthetic_site() {
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let picked: Vec<Window> = order[cursor..cursor + batch_size].iter().map(|&i| train[i].view()).collect();
+        let picked: Vec<WindowView> = order[cursor..cursor + batch_size].iter().map(|&i| train[i].view()).collect();
         cursor += batch_size;
         let b = Batch::new(&picked, &cfg, DType::F32, &Device::Cpu).unwrap();
         // The transformer warm-up–decay schedule, 30 warm-up updates.
