@@ -136,6 +136,22 @@ pub fn georeference_recording(recording: &mut crate::data::Recording, frame: Pro
     Ok(origin)
 }
 
+/// Reads the SUMO network `net`'s `<location>`; when it names a projection, moves `recording`
+/// onto the east-north plane at the network's (0, 0) and returns that origin (a network without
+/// one leaves the recording in its own frame: `None`).
+pub fn georeference_by_sumo_net(
+    recording: &mut crate::data::Recording,
+    net: &std::path::Path,
+) -> Result<Option<GeoOrigin>, crate::data::ImportError> {
+    use crate::data::{ImportError, Location};
+    let location = crate::data::sumo::read_location(net)?;
+    let Some(proj) = location.proj else { return Ok(None) };
+    let at = || Location::file(&net.display().to_string());
+    let [x, y] = location.net_offset_m;
+    let frame = ProjectedFrame::new(&proj, [-x, -y], 0.0).map_err(|e| ImportError::invalid(at(), e))?;
+    georeference_recording(recording, frame).map(Some).map_err(|e| ImportError::invalid(at(), e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

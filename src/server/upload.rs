@@ -24,7 +24,7 @@ use crate::data::repair::{self, IngestReport, RepairConfig, RowChecks};
 use crate::data::signals::{Epoch, SignalFormat};
 use crate::data::sumo::ClassMap;
 use crate::data::{AgentClass, ImportError, Recording, interaction};
-use crate::geometry::geo::{GeoOrigin, ProjectedFrame, georeference_recording};
+use crate::geometry::geo::{GeoOrigin, georeference_by_sumo_net};
 use crate::geometry::maps::{self, MapFormat, MapImport, MapOptions};
 use crate::util::atomic::StagedFile;
 
@@ -290,11 +290,14 @@ async fn read_form(form: &mut Multipart, dir: PathBuf, known_site: Option<&str>)
             let form_origin = origin.is_some();
             let read = move || {
                 let mut recording = crate::data::sumo::read_recording(&site_id, &fcd, tls.as_deref(), &classes).map_err(|e| ("fcd", e))?;
-                let own = match net {
-                    Some(net) => georeference_sumo(&mut recording, &net, form_origin).map_err(|e| ("net", e))?,
-                    None => None,
-                };
-                Ok((recording, own))
+                let Some(net) = net else { return Ok((recording, None)) };
+                let at = || crate::data::Location::file(&net.display().to_string());
+                let own = georeference_by_sumo_net(&mut recording, &net).map_err(|e| ("net", e))?;
+                if own.is_some() && form_origin {
+                    let message = "the network is georeferenced (projParameter); give no origin_lat_deg/origin_lon_deg";
+                    return Err(("net", ImportError::invalid(at(), message)));
+                }
+                Ok((recording, own.map(|o| OwnOrigin { lat_deg: o.lat_deg, lon_deg: o.lon_deg, field: "net" })))
             };
             (Box::new(read) as Read, "fcd")
         }
@@ -357,22 +360,6 @@ struct OwnOrigin {
     lat_deg: f64,
     lon_deg: f64,
     field: &'static str,
-}
-
-/// Reads the SUMO network's `<location>`; when it names a projection, moves `recording` onto the
-/// east-north plane at the network's (0, 0) and returns that origin. A form origin beside a
-/// georeferenced network is an error (the tracks' frame is the network's).
-fn georeference_sumo(recording: &mut Recording, net: &std::path::Path, form_origin: bool) -> Result<Option<OwnOrigin>, ImportError> {
-    let location = crate::data::sumo::read_location(net)?;
-    let Some(proj) = location.proj else { return Ok(None) };
-    let at = || crate::data::Location::file(&net.display().to_string());
-    if form_origin {
-        return Err(ImportError::invalid(at(), "the network is georeferenced (projParameter); give no origin_lat_deg/origin_lon_deg"));
-    }
-    let [x, y] = location.net_offset_m;
-    let frame = ProjectedFrame::new(&proj, [-x, -y], 0.0).map_err(|e| ImportError::invalid(at(), e))?;
-    let origin = georeference_recording(recording, frame).map_err(|e| ImportError::invalid(at(), e))?;
-    Ok(Some(OwnOrigin { lat_deg: origin.lat_deg, lon_deg: origin.lon_deg, field: "net" }))
 }
 
 /// The recording with its signal logs and mapping replaced by those of the `signals` file, when
