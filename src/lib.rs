@@ -1,8 +1,11 @@
 //! PhaseShift: one trajectory backbone shared across signalized intersections.
 //!
-//! The rooms follow the data flow of `DESIGN.md`: [`data`] (recordings, importers, partitions,
-//! windows) → geometry → harmonize → model → eval; [`bench`] builds the SUMO benchmark that
-//! stands in for field data, and [`server`] is the thin HTTP adapter over the library.
+//! The rooms are layers, lowest first, each importing only those below it (`docs/design.md`;
+//! `tests/architecture.rs` keeps the order): [`util`] → [`data`] (recordings, importers,
+//! partitions, windows) → [`geometry`] → [`harmonize`] → [`dataset`] → [`model`] →
+//! [`checkpoint`] → [`baselines`] → [`eval`] → [`train`] → [`benchmark`] (the SUMO benchmark
+//! that stands in for field data) → [`experiment`] → [`registry`] → [`serve`] (the inference
+//! core) → [`server`] (the thin HTTP adapter) → [`perf`] and [`cli`].
 
 pub mod baselines;
 pub mod benchmark;

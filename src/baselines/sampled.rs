@@ -12,7 +12,7 @@
 //! ```
 //!
 //! * **Mean** μ_k: the step of the deterministic baseline, which advances along the ego's
-//!   movement polyline to arc lengths s_1..s_H ([`cv::fit`] + [`travel`], or
+//!   movement polyline to arc lengths s_1..s_H ([`cv::fit`] + `travel`, or
 //!   [`idm::rollout_arc`]). The step from s_{k−1} to s_k on the lane (world vector) is applied
 //!   from where the sample is, so the mean trajectory is the baseline's lane path translated to
 //!   start at the observed anchor position rather than jumping onto the centreline at the first

@@ -19,7 +19,7 @@ use crate::geometry::induce::{InduceConfig, induce};
 use crate::geometry::path::{self, P};
 use crate::util::quantile;
 
-/// Targets of the issue.
+/// Induced geometry's targets: lateral median (m) of the induced paths from the truth lanes.
 pub const LATERAL_MEDIAN_TARGET_M: f64 = 0.5;
 /// p95 lateral target.
 pub const LATERAL_P95_TARGET_M: f64 = 1.5;

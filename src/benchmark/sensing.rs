@@ -80,7 +80,7 @@ pub fn box_centre(front_m: [f64; 2], heading_rad: Option<f64>, length_m: f64) ->
 /// Shortest sensed track kept, samples.
 pub const MIN_TRACK_SAMPLES: usize = 10;
 
-/// Senses one simulated road user with the paper sites' camera ([`observe`]: AR(1) noise on
+/// Senses one simulated road user with the paper sites' camera (`observe`: AR(1) noise on
 /// 10-Hz samples, heading and speed from the causal backward chord): returns zero or more
 /// tracks (samples in the site frame). The five sites' recordings, and the checkpoints trained
 /// on them, depend on this exact output; randomized sites use [`super::camera`] instead.

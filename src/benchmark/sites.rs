@@ -1,4 +1,4 @@
-//! The five benchmark site definitions (BENCHMARK.md, "Sites").
+//! The five benchmark site definitions (`docs/benchmark.md`, "The sites").
 //!
 //! The road layouts live in the repository as netconvert inputs under `bench/sites/<site>/`
 //! (written by `bench/sites/make_defs.py`); this module holds everything else a site needs:

@@ -50,7 +50,7 @@ pub struct SiteTable {
     pub randomized: Vec<RandomSiteStats>,
 }
 
-/// A benchmark target row (BENCHMARK.md).
+/// A benchmark site's target characteristics (`docs/benchmark.md`, "The sites").
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SiteTarget {
     /// Site id.
@@ -74,7 +74,7 @@ pub const MOVEMENT_TOLERANCE: usize = 2;
 /// Absolute tolerance on a zero CoV target (a fixed-time plan).
 pub const ZERO_COV_TOLERANCE: f64 = 0.02;
 
-/// The five targets of BENCHMARK.md.
+/// The target characteristics of the paper's five sites.
 pub const TARGETS: [SiteTarget; 5] = [
     SiteTarget { site: "s7", movements: 16, flow_veh_per_h: 2670.0, cycle_s: 150.0, cycle_cov: 0.1, mean_green_split: 0.20 },
     SiteTarget { site: "s8", movements: 11, flow_veh_per_h: 1130.0, cycle_s: 131.0, cycle_cov: 0.3, mean_green_split: 0.28 },

@@ -9,7 +9,7 @@
 //!   (`signal_group_id, timestamp_ms, movement_state`) → [`super::interaction_signals`].
 //!
 //! Each importer turns its rows into state events on the source's own clock (integer
-//! microseconds, see [`super::clock`]); [`build_logs`] orders them, keeps only the changes and
+//! microseconds, see [`super::clock`]); `build_logs` orders them, keeps only the changes and
 //! moves them onto the recording's time axis, `t_s = (t − epoch) / 10⁶`. The [`Epoch`] is the
 //! source-clock instant that becomes `t_s = 0`: by default the first event for the wall-clock
 //! forms (J2735, ATSPM) and 0 for the TAF-BW CSV, whose `timestamp_ms` already shares the clock

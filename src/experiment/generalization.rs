@@ -133,7 +133,7 @@ pub fn rows(site: &str, group: Group, method: &str, horizon_s: f64, displacement
     out
 }
 
-/// One target of the table, checked on the rows.
+/// One target of the generalization report (`docs/experiment.md`), checked on the rows.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Target {
     /// What is compared.
@@ -190,7 +190,7 @@ impl GeneralizationReport {
         Some(of(methods.0)? / of(methods.1)?)
     }
 
-    /// Fills [`GeneralizationReport::targets`] with the thresholds.
+    /// Fills [`GeneralizationReport::targets`] with the report's thresholds.
     pub fn check_targets(&mut self) {
         use Group::*;
         use Truth::*;

@@ -118,7 +118,7 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 /// timing tie; ties are broken by two priors: a signal head faces one approach (a group already
 /// holding movements of another entry zone is avoided, one holding this zone's is preferred),
 /// and an approach with a movement that must yield to a conflicting movement green at the same
-/// time ([`permissive_zones`]) is served by a permissive green, any other by a protected one.
+/// time (`permissive_zones`) is served by a permissive green, any other by a protected one.
 pub fn associate(
     recording: &Recording,
     grouping: &Grouping,

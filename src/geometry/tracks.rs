@@ -1,6 +1,6 @@
 //! The vehicle tracks induction reads, prepared once: the induction's knobs, each track smoothed
 //! with speeds from its positions, and the complete tracks grouped by entry and exit zone. The
-//! movement paths ([`super::induce`]), stop lines ([`super::stop_lines`]) and the signal
+//! movement paths ([`super::induce`](mod@super::induce)), stop lines ([`super::stop_lines`]) and the signal
 //! association ([`super::association`]) all read these, so none of them imports another.
 
 use std::collections::BTreeMap;

@@ -9,7 +9,7 @@
 //! * [`phaseshift`]: tokenizers, additive composition, the NeighborAttention spatial encoder,
 //!   the temporal cross-attention decoder with the relative-position embedding, the GMM head;
 //! * [`gmm`]: the masked mixture NLL and sampling;
-//! * [`rollout`]: seeded autoregressive rollout of N samples batched together, with the
+//! * [`rollout`](mod@rollout): seeded autoregressive rollout of N samples batched together, with the
 //!   context replayed by a caller-supplied [`rollout::SceneSource`].
 //!
 //! The model never reads recordings or knows about sites: it sees tokens and poses only. Saving
@@ -84,8 +84,8 @@ impl ModelConfig {
         }
     }
 
-    /// Sized so that the whole protocol runs on two cores in about an hour (NOTES.md's d64
-    /// 2+2 row): d_model 64, 2 + 2 layers of 4 heads, K = 25.
+    /// Sized so that the whole protocol runs on two cores in about an hour (`bench perf`
+    /// measures its cost): d_model 64, 2 + 2 layers of 4 heads, K = 25.
     pub fn cpu() -> Self {
         ModelConfig { d_model: 64, spatial_layers: 2, temporal_layers: 2, ..Self::paper() }
     }

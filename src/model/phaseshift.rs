@@ -237,7 +237,7 @@ impl CrossAttentionLayer {
 /// Stage 1: tokenizers, additive composition and stacked NeighborAttention layers → one ego
 /// embedding per scene-step. Each tokenizer φ = Dropout(LeakyReLU(W x + b)) into d_model is
 /// held as its linear layer; activation and dropout are applied where the token types are
-/// composed ([`SpatialEncoder::token_types`]).
+/// composed (`SpatialEncoder::token_types`).
 #[derive(Debug, Clone)]
 pub struct SpatialEncoder {
     /// φ_kin of every actor (ego, neighbours, pedestrians): shared across contexts.

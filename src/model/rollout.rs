@@ -69,7 +69,7 @@ pub struct RolloutConfig {
     /// Divides the generated speed in the ego descriptor (the harmonizer's speed scale).
     pub speed_scale_mps: f64,
     /// Steps k back to the pose whose chord to the generated position gives the generated
-    /// heading and speed (see [`chord_kinematics`]; the data's 0.5 s,
+    /// heading and speed (see `chord_kinematics`; the data's 0.5 s,
     /// [`crate::data::kinematics::CHORD_STEPS`]).
     pub kinematics_chord_steps: usize,
     /// Below this chord length the heading is kept, as the sensing layer keeps it through

@@ -1,6 +1,6 @@
 //! Prediction for the service, without HTTP: a request (ego histories, replayed context, horizon,
 //! samples) is validated and turned into [`Recording`]s, harmonized with the site's
-//! [`SceneMap`], and rolled out by [`model::rollout`]; several prepared requests for one
+//! [`SceneMap`], and rolled out by [`model::rollout`](mod@crate::model::rollout); several prepared requests for one
 //! checkpoint roll out together in [`run_batch`].
 //!
 //! * Each sample's log-likelihood is the sum, over its generated steps, of the log-density of

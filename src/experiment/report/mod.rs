@@ -76,7 +76,7 @@ pub struct RunRow {
     pub windows_per_s: f64,
 }
 
-/// One target of the issue, measured.
+/// One of the report's targets (Pooled against IDM and Local), measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TargetCheck {
     /// What is compared.
@@ -141,7 +141,7 @@ impl Report {
         ))
     }
 
-    /// Computes the issue's targets from the main table.
+    /// Computes the report's targets from the main table.
     pub fn check_targets(&mut self) {
         let mut targets = Vec::new();
         let ratio = |m: &Report, metric: usize, h: f64| -> Option<f64> {

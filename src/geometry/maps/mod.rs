@@ -120,7 +120,7 @@ impl MapPath {
         format!("{}-{}", self.entry_lane, self.exit_lane)
     }
 
-    /// The turn, from the heading change between the path's first and last [`HEADING_SPAN_M`].
+    /// The turn, from the heading change between the path's first and last `HEADING_SPAN_M`.
     pub fn turn(&self) -> Turn {
         Turn::from_heading_change(path::heading_change(&dedup_points(self.polyline.iter().copied()), HEADING_SPAN_M), false)
     }
@@ -149,7 +149,7 @@ fn square(c: [f64; 2]) -> Vec<[f64; 2]> {
     vec![[c[0] - h, c[1] - h], [c[0] + h, c[1] - h], [c[0] + h, c[1] + h], [c[0] - h, c[1] + h]]
 }
 
-/// Drops vertices within [`MIN_STEP_M`] of the previous kept one.
+/// Drops vertices within `MIN_STEP_M` of the previous kept one.
 pub fn dedup_points(points: impl IntoIterator<Item = [f64; 2]>) -> Vec<[f64; 2]> {
     let mut out: Vec<[f64; 2]> = Vec::new();
     for p in points {

@@ -16,22 +16,22 @@
 //!
 //! | input | datatype | shape | |
 //! | --- | --- | --- | --- |
-//! | `history_m` | FP32 | [T, H, 2] | required: x, y of each target, oldest first, step k at `t0_s + 0.1 k` |
-//! | `heading_rad` | FP32 | [T, H] | optional heading hints |
-//! | `target_class` | BYTES | [T] | optional vehicle classes (default `car`) |
-//! | `observed_future_m` | FP32 | [T, F, 2] | optional observed future after the history |
-//! | `context_m` | FP32 | [N, S, 2] | optional neighbours, step k at `t0_s + 0.1 k` |
-//! | `context_valid` | BOOL | [N, S] | optional: which context steps were observed (default all) |
-//! | `context_class` | BYTES | [N] | optional context classes (default `car`) |
-//! | `signal_groups` | BYTES | [G] | optional signal group ids (with `signal_states`) |
-//! | `signal_states` | BYTES | [G, S] | the controller's raw state per step; `""` = unknown |
+//! | `history_m` | FP32 | `[T, H, 2]` | required: x, y of each target, oldest first, step k at `t0_s + 0.1 k` |
+//! | `heading_rad` | FP32 | `[T, H]` | optional heading hints |
+//! | `target_class` | BYTES | `[T]` | optional vehicle classes (default `car`) |
+//! | `observed_future_m` | FP32 | `[T, F, 2]` | optional observed future after the history |
+//! | `context_m` | FP32 | `[N, S, 2]` | optional neighbours, step k at `t0_s + 0.1 k` |
+//! | `context_valid` | BOOL | `[N, S]` | optional: which context steps were observed (default all) |
+//! | `context_class` | BYTES | `[N]` | optional context classes (default `car`) |
+//! | `signal_groups` | BYTES | `[G]` | optional signal group ids (with `signal_states`) |
+//! | `signal_states` | BYTES | `[G, S]` | the controller's raw state per step; `""` = unknown |
 //!
 //! | output | datatype | shape |
 //! | --- | --- | --- |
-//! | `trajectories_m` | FP32 | [T, N, horizon_steps, 2] |
-//! | `headings_rad` | FP32 | [T, N, horizon_steps] |
-//! | `log_likelihood_nats` | FP32 | [T, N] |
-//! | `observed_future_nll_nats` | FP32 | [T] (only with `observed_future_m`) |
+//! | `trajectories_m` | FP32 | `[T, N, horizon_steps, 2]` |
+//! | `headings_rad` | FP32 | `[T, N, horizon_steps]` |
+//! | `log_likelihood_nats` | FP32 | `[T, N]` |
+//! | `observed_future_nll_nats` | FP32 | `[T]` (only with `observed_future_m`) |
 
 mod error;
 mod tensors;
