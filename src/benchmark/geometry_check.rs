@@ -47,10 +47,12 @@ pub struct SiteCheck {
     pub stop_line_error_median_m: f64,
     /// Share of matched movements whose inferred signal group governs them in truth, or shows
     /// the same canonical state as a group that does at least 99 % of the interval (groups the
-    /// data cannot tell apart).
-    pub signal_association_accuracy: f64,
-    /// Share of matched movements whose inferred group label is exactly one that governs them.
-    pub signal_association_exact: f64,
+    /// data cannot tell apart). `None` where the recording has no signal log: there is nothing
+    /// to associate, and the target does not apply.
+    pub signal_association_accuracy: Option<f64>,
+    /// Share of matched movements whose inferred group label is exactly one that governs them
+    /// (`None` without a signal log).
+    pub signal_association_exact: Option<f64>,
     /// Median signed stop-line error along the movement (positive: the induced line lies beyond
     /// the truth stop point in the driving direction), metres.
     pub stop_line_signed_median_m: f64,
@@ -88,14 +90,14 @@ impl CheckReport {
         );
         for s in &self.sites {
             out.push_str(&format!(
-                "| {} | {} / {} | {:.2} | {:.2} | {:.2} | {:.1} % | {} |\n",
+                "| {} | {} / {} | {:.2} | {:.2} | {:.2} | {} | {} |\n",
                 s.site,
                 s.movements_induced,
                 s.movements_truth,
                 s.lateral_error_median_m,
                 s.lateral_error_p95_m,
                 s.stop_line_error_median_m,
-                100.0 * s.signal_association_accuracy,
+                s.signal_association_accuracy.map_or("– (no signal log)".to_string(), |a| format!("{:.1} %", 100.0 * a)),
                 if s.misses.is_empty() { "met".to_string() } else { format!("missed: {}", s.misses.join(", ")) }
             ));
         }
@@ -291,6 +293,7 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
     let matched_t: Vec<usize> = pairs.iter().map(|p| p.1).collect();
     let matched_i: Vec<usize> = pairs.iter().map(|p| p.0).collect();
     let share = |n: usize| if pairs.is_empty() { 0.0 } else { n as f64 / pairs.len() as f64 };
+    let has_signals = !recording.signals.is_empty();
     let mut row = SiteCheck {
         site: truth.site_id.clone(),
         movements_induced: geometry.movements.len(),
@@ -298,8 +301,8 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
         lateral_error_median_m: quantile(&lateral, 0.5),
         lateral_error_p95_m: quantile(&lateral, 0.95),
         stop_line_error_median_m: quantile(&stop_errors, 0.5),
-        signal_association_accuracy: share(assoc_ok),
-        signal_association_exact: share(assoc_exact),
+        signal_association_accuracy: has_signals.then(|| share(assoc_ok)),
+        signal_association_exact: has_signals.then(|| share(assoc_exact)),
         stop_line_signed_median_m: quantile(&signed, 0.5),
         movements_matched: pairs.len(),
         turn_accuracy: share(turn_ok),
@@ -348,7 +351,7 @@ pub fn misses(row: &SiteCheck) -> Vec<String> {
     if bad(row.stop_line_error_median_m, STOP_LINE_TARGET_M) {
         out.push("stop_line_error_median_m".into());
     }
-    if !(row.signal_association_accuracy >= ASSOCIATION_TARGET) {
+    if row.signal_association_accuracy.is_some_and(|a| !(a >= ASSOCIATION_TARGET)) {
         out.push("signal_association_accuracy".into());
     }
     out
@@ -398,6 +401,20 @@ pub fn truth_support(recording: &Recording, truth: &SiteTruth, paths: &[Vec<P>])
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn association_does_not_apply_without_a_signal_log() {
+        let mut fx = crate::benchmark::fixture::four_leg(11, 12.0, 0.7, [3512.0, -1877.0], (3, 0), 2);
+        let cfg = InduceConfig { min_support: 3, ..InduceConfig::default() };
+        let with_log = check_site(&fx.recording, &induce(&fx.recording, &cfg), &fx.truth);
+        assert!(with_log.signal_association_accuracy.is_some_and(|a| a >= 0.99), "{with_log:?}");
+        fx.recording.signals.clear();
+        let without = check_site(&fx.recording, &induce(&fx.recording, &cfg), &fx.truth);
+        assert_eq!((without.signal_association_accuracy, without.signal_association_exact), (None, None), "{without:?}");
+        assert!(!without.misses.iter().any(|m| m.contains("association")), "{without:?}");
+        let table = CheckReport { sites: vec![without] }.to_markdown();
+        assert!(table.contains("– (no signal log)"), "{table}");
+    }
 
     /// Developer aid: `GEO_DIR=/tmp/bench cargo test --release --lib whole_recording -- --ignored
     /// --nocapture` checks induction on whole recordings (not only their geometry interval).

@@ -111,7 +111,7 @@ mod tests {
         assert!(check.lateral_error_median_m < 0.3, "{check:?}");
         assert!(check.lateral_error_p95_m < 0.8, "{check:?}");
         assert!(check.stop_line_error_median_m < 1.0, "{check:?}");
-        assert!(check.signal_association_accuracy >= 0.99, "{check:?}");
+        assert!(check.signal_association_accuracy.is_some_and(|a| a >= 0.99), "{check:?}");
         assert!(check.turn_accuracy >= 0.99, "{check:?}");
     }
 }
