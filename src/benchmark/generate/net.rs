@@ -25,6 +25,9 @@ pub(super) struct Net {
     /// foes[i][j]: links i and j conflict.
     pub(super) foes: Vec<Vec<bool>>,
     pub(super) links: BTreeMap<usize, LinkKind>,
+    /// A turn-bay leg's approach lane by the leg's lane it feeds straight on (`L1_in_1` →
+    /// `[L1_up_1, :bL1_0_0]`): the lanes a vehicle drives before it reaches the bay.
+    pub(super) approach: HashMap<String, Vec<String>>,
 }
 
 fn leg_of(edge: &str) -> Option<&str> {
@@ -89,6 +92,10 @@ pub(super) fn read_net(path: &Path, site: &str) -> Result<Net, BenchError> {
                         if from.starts_with(':') {
                             let via = attrs.get("via").cloned();
                             internal.insert(format!("{from}_{fl}"), (via, format!("{to}_{tl_lane}")));
+                        } else if from.ends_with("_up") && get("dir") == "s" {
+                            let to_lane = format!("{to}_{tl_lane}");
+                            let lanes = [format!("{from}_{fl}"), get("via")].into_iter().filter(|l| !l.is_empty()).collect();
+                            net.approach.entry(to_lane).or_insert(lanes);
                         } else if get("tl") == "C" {
                             let idx: usize =
                                 get("linkIndex").parse().map_err(|_| net_err(format!("connection {from}→{to} without linkIndex")))?;

@@ -125,14 +125,16 @@ pub(super) fn site_truth(
                 continue;
             }
             turn = *t;
+            // A turn bay's lane starts at the bay: the path begins on the approach lane before it.
+            let path_ids: Vec<String> = net.approach.get(&ids[0]).into_iter().flatten().chain(ids).cloned().collect();
             let shape: Vec<[f64; 2]> =
-                ids.iter().flat_map(|lane| net.lane_shapes.get(lane).cloned().unwrap_or_default()).map(to_site).collect();
+                path_ids.iter().flat_map(|lane| net.lane_shapes.get(lane).cloned().unwrap_or_default()).map(to_site).collect();
             if let Some(stop) = net.lane_shapes.get(&ids[0]).and_then(|s| s.last()).copied().map(to_site)
                 && !stops.contains(&stop)
             {
                 stops.push(stop);
             }
-            lanes.push(TruthLanePath { lane_ids: ids.clone(), shape, vehicles: counts.get(&i).copied().unwrap_or(0) });
+            lanes.push(TruthLanePath { lane_ids: path_ids, shape, vehicles: counts.get(&i).copied().unwrap_or(0) });
         }
         movements.push(TruthMovement {
             id: format!("{a}-{b}"),
