@@ -61,6 +61,13 @@ fn random_sites_meet_their_declared_parameters() {
         assert!(
             rec.tracks.iter().flat_map(|t| &t.samples).all(|s| (s.x_m - fov.center[0]).hypot(s.y_m - fov.center[1]) < fov.radius_m + 3.0)
         );
+        // every truth lane path crosses the whole field of view, turn-bay legs included (their
+        // path starts on the approach lane before the bay)
+        let r = |p: &[f64; 2]| (p[0] - fov.center[0]).hypot(p[1] - fov.center[1]);
+        for lane in truth.movements.iter().flat_map(|m| &m.lanes) {
+            let (first, last) = (lane.shape.first().unwrap(), lane.shape.last().unwrap());
+            assert!(r(first) > fov.radius_m && r(last) > fov.radius_m, "{site} {:?}: {first:?} … {last:?}", lane.lane_ids);
+        }
     }
     let text = Command::new(env!("CARGO_BIN_EXE_phaseshift")).args(["bench", "stats"]).arg(dir.path()).output().unwrap();
     let text = String::from_utf8_lossy(&text.stdout);
