@@ -61,13 +61,7 @@ fn random_sites_meet_their_declared_parameters() {
         assert!(
             rec.tracks.iter().flat_map(|t| &t.samples).all(|s| (s.x_m - fov.center[0]).hypot(s.y_m - fov.center[1]) < fov.radius_m + 3.0)
         );
-        // every truth lane path crosses the whole field of view, turn-bay legs included (their
-        // path starts on the approach lane before the bay)
-        let r = |p: &[f64; 2]| (p[0] - fov.center[0]).hypot(p[1] - fov.center[1]);
-        for lane in truth.movements.iter().flat_map(|m| &m.lanes) {
-            let (first, last) = (lane.shape.first().unwrap(), lane.shape.last().unwrap());
-            assert!(r(first) > fov.radius_m && r(last) > fov.radius_m, "{site} {:?}: {first:?} … {last:?}", lane.lane_ids);
-        }
+        assert_truth_paths_cross_the_field_of_view(&truth);
     }
     let text = Command::new(env!("CARGO_BIN_EXE_phaseshift")).args(["bench", "stats"]).arg(dir.path()).output().unwrap();
     let text = String::from_utf8_lossy(&text.stdout);
@@ -90,9 +84,22 @@ fn random_generation_is_deterministic_for_a_seed() {
         let fb = std::fs::read(b.path().join("r21-001").join(file)).unwrap();
         assert!(fa == fb, "{file} differs between two runs with the same seed");
     }
+    // r21-001's three turn bays start about 60 m out, inside its 78-m field of view
+    assert_truth_paths_cross_the_field_of_view(&SiteTruth::read(&a.path().join("r21-001")).unwrap());
     let da = SiteDeclaration::read(&a.path().join("r21-001")).unwrap();
     let dc = SiteDeclaration::read(&c.path().join("r22-001")).unwrap();
     assert_ne!(da.legs, dc.legs, "a different seed draws the same site");
+}
+
+/// Every truth lane path starts and ends outside the field of view, turn-bay legs included
+/// (their path starts on the approach lane before the bay), so the truth covers every track.
+fn assert_truth_paths_cross_the_field_of_view(truth: &SiteTruth) {
+    let fov = &truth.field_of_view;
+    let r = |p: &[f64; 2]| (p[0] - fov.center[0]).hypot(p[1] - fov.center[1]);
+    for lane in truth.movements.iter().flat_map(|m| &m.lanes) {
+        let (first, last) = (lane.shape.first().unwrap(), lane.shape.last().unwrap());
+        assert!(r(first) > fov.radius_m && r(last) > fov.radius_m, "{} {:?}: {first:?} … {last:?}", truth.site_id, lane.lane_ids);
+    }
 }
 
 /// The first seed from 100 on whose first randomized site has no position noise and whose
