@@ -7,6 +7,7 @@ use std::path::Path;
 use anyhow::Context;
 use rayon::prelude::*;
 
+use crate::data::hints::{self, HintField, HintTolerance};
 use crate::data::partition::{PartitionSpec, Partitions, Split, partition};
 use crate::data::windows::{BalancedPool, HISTORY_STEPS, Window, eligible_windows};
 use crate::data::{Recording, store};
@@ -39,9 +40,25 @@ impl SiteData {
         SiteData { site_id: recording.site_id.clone(), parts, geometry, map, harmonize }
     }
 
-    /// Reads a recording directory (`tracks.parquet` + `recording.json`) and prepares it.
+    /// Reads a recording directory (`tracks.parquet` + `recording.json`) and prepares it. Its
+    /// speed and heading fields are checked against its positions first, as the service checks
+    /// a registered recording's ([`hints::check_tracks`]): a field that disagrees is dropped from
+    /// its track and re-derived from positions, so no training or evaluation run sees a hint the
+    /// service would not trust.
     pub fn load(dir: &Path) -> anyhow::Result<SiteData> {
-        let recording = store::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+        let mut recording = store::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+        let check = hints::check_tracks(&mut recording.tracks, &HintTolerance::default());
+        if !check.verdicts.is_empty() {
+            let speed = check.verdicts.iter().filter(|v| v.field == HintField::SpeedMps).count();
+            tracing::info!(
+                site = %recording.site_id,
+                tracks_checked = check.tracks_checked,
+                speed_rederived = speed,
+                heading_rederived = check.verdicts.len() - speed,
+                median_speed_ratio = hints::median(&mut check.speed_ratios.clone()),
+                "hints that disagree with the positions dropped"
+            );
+        }
         Ok(SiteData::new(&recording, None))
     }
 
@@ -132,4 +149,55 @@ pub fn draw_tokenized(harmonizer: &Harmonizer<'_>, pool: &BalancedPool, n: usize
         out.extend(got);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{AgentClass, DT_S, Sample, Track};
+
+    /// A car entering at `t0_s` and driving 8 s at 8 m/s along +y, stating `factor` × its speed.
+    fn car(id: &str, t0_s: f64, factor: f64) -> Track {
+        let samples = (0..80)
+            .map(|k| Sample {
+                t_s: t0_s + k as f64 * DT_S,
+                x_m: 0.0,
+                y_m: 0.8 * k as f64,
+                heading_rad: None,
+                speed_mps: Some(8.0 * factor),
+            })
+            .collect();
+        Track { id: id.into(), class: AgentClass::Car, samples }
+    }
+
+    #[test]
+    fn a_stored_speed_field_that_disagrees_with_the_positions_is_not_trained_on() {
+        let recording = Recording {
+            site_id: "hints".into(),
+            // Every 10 s a car (one in two stating 1.8 × its speed), so each split holds both kinds.
+            tracks: (0..40)
+                .map(|i| {
+                    if i % 2 == 0 {
+                        car(&format!("scaled-{i}"), 10.0 * i as f64, 1.8)
+                    } else {
+                        car(&format!("honest-{i}"), 10.0 * i as f64, 1.0)
+                    }
+                })
+                .collect(),
+            signals: Vec::new(),
+            signal_mapping: Default::default(),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        store::write_dir(&recording, dir.path()).unwrap();
+        let site = SiteData::load(dir.path()).unwrap();
+        let mut seen = 0;
+        for split in Split::ALL {
+            for track in &site.recording(split).tracks {
+                seen += 1;
+                let want = if track.id.starts_with("scaled") { None } else { Some(8.0) };
+                assert!(track.samples.iter().all(|s| s.speed_mps == want), "{} in {split:?}", track.id);
+            }
+        }
+        assert!(seen >= 30, "most cars lie inside one split ({seen} kept)");
+    }
 }
