@@ -30,11 +30,18 @@ pub struct SiteData {
 }
 
 impl SiteData {
-    /// Partitions `recording` with the default 10 % geometry + 80/10/10 split and builds the map
-    /// from `geometry`, or from geometry induced on the geometry-building interval when `None`.
+    /// Partitions `recording` with the default 15 % geometry + 80/10/10 split and builds the map
+    /// from `geometry`, or, when `None`, from geometry induced on everything before the
+    /// validation split (the geometry-building interval and the training split).
+    ///
+    /// Induction reads trajectories only, never a window's future, and nothing at or after the
+    /// validation split's start, so no scored window informs the map. The geometry-building
+    /// interval alone is 4.5 minutes of a 30-minute recording: at three 5-leg sites of the
+    /// randomized benchmark it associated 23–60 % of the stop lines with the right signal group,
+    /// so a model trained there saw red stop lines that vehicles crossed.
     pub fn new(recording: &Recording, geometry: Option<SiteGeometry>) -> SiteData {
         let parts = partition(recording, &PartitionSpec::default());
-        let geometry = geometry.unwrap_or_else(|| induce(&parts.get(Split::Geometry).recording, &InduceConfig::default()));
+        let geometry = geometry.unwrap_or_else(|| induce(&before_validation(recording, &parts), &InduceConfig::default()));
         let harmonize = HarmonizeConfig::default();
         let map = SceneMap::from_geometry(&geometry, harmonize.map_radius_m);
         SiteData { site_id: recording.site_id.clone(), parts, geometry, map, harmonize }
@@ -77,6 +84,19 @@ impl SiteData {
     pub fn pool(&self, split: Split, future_steps: usize, global_seed: u64) -> BalancedPool {
         BalancedPool::new(&self.site_id, eligible_windows(self.recording(split), future_steps), global_seed)
     }
+}
+
+/// `recording` before `parts`' validation split: the geometry-building interval and the
+/// training split (a track running into the validation split cut at its start). What
+/// [`SiteData::new`] induces a site's geometry from.
+pub fn before_validation(recording: &Recording, parts: &Partitions) -> Recording {
+    let validation_start_s = parts.get(Split::Validation).interval.start_s;
+    let mut before = recording.clone().window(f64::NEG_INFINITY, validation_start_s);
+    for track in &mut before.tracks {
+        track.samples.retain(|s| s.t_s < validation_start_s);
+    }
+    before.tracks.retain(|t| !t.samples.is_empty());
+    before
 }
 
 /// Reads every site directory under `dir` (those holding a recording), sorted by site id;
@@ -199,5 +219,27 @@ mod tests {
             }
         }
         assert!(seen >= 30, "most cars lie inside one split ({seen} kept)");
+    }
+
+    #[test]
+    fn geometry_is_induced_from_everything_before_the_validation_split() {
+        use crate::benchmark::fixture::four_leg;
+        use crate::benchmark::geometry_check::check_site;
+        let fx = four_leg(11, 12.0, 0.7, [3512.0, -1877.0], (3, 0), 2);
+        let site = SiteData::new(&fx.recording, None);
+        let geometry_interval_only = induce(&site.recording(Split::Geometry), &InduceConfig::default());
+        let check = check_site(&fx.recording, &site.geometry, &fx.truth);
+        assert!(check.spurious.is_empty(), "{check:?}");
+        let support = |g: &SiteGeometry| g.movements.iter().map(|m| m.support).sum::<usize>();
+        // The training split is 4.5 times the geometry-building interval.
+        assert!(
+            support(&site.geometry) > 4 * support(&geometry_interval_only),
+            "{} vs {}",
+            support(&site.geometry),
+            support(&geometry_interval_only)
+        );
+        let validation_start_s = site.parts.get(Split::Validation).interval.start_s;
+        let late = before_validation(&fx.recording, &site.parts);
+        assert!(late.tracks.iter().flat_map(|t| &t.samples).all(|s| s.t_s < validation_start_s));
     }
 }

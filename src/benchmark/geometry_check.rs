@@ -126,14 +126,36 @@ pub fn geometry_interval(recording: &Recording) -> Recording {
     partition(recording, &PartitionSpec::default()).get(Split::Geometry).recording.clone()
 }
 
-/// Checks every site under `dir`.
-pub fn check_dir(dir: &Path, cfg: &InduceConfig) -> Result<CheckReport, ImportError> {
+/// Which part of a recording a check induces from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InductionSpan {
+    /// The geometry-building interval (15 %): induction from little data.
+    GeometryInterval,
+    /// Everything before the validation split, as a site prepared for training and
+    /// evaluation induces it ([`crate::dataset::SiteData::new`]).
+    BeforeValidation,
+}
+
+impl InductionSpan {
+    /// The part of `recording` this span names.
+    pub fn of(self, recording: &Recording) -> Recording {
+        match self {
+            InductionSpan::GeometryInterval => geometry_interval(recording),
+            InductionSpan::BeforeValidation => {
+                crate::dataset::before_validation(recording, &partition(recording, &PartitionSpec::default()))
+            }
+        }
+    }
+}
+
+/// Checks every site under `dir`, inducing from `span` of each recording.
+pub fn check_dir(dir: &Path, cfg: &InduceConfig, span: InductionSpan) -> Result<CheckReport, ImportError> {
     let sites = site_dirs(dir)?
         .iter()
         .map(|d| {
             let recording = store::read_dir(d)?;
             let truth = SiteTruth::read(d)?;
-            let part = geometry_interval(&recording);
+            let part = span.of(&recording);
             let geometry = induce(&part, cfg);
             Ok(check_site_with(&part, &geometry, &truth, cfg.min_support))
         })

@@ -4,9 +4,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use crate::benchmark::geometry_check::InductionSpan;
 use crate::benchmark::truth::SiteTruth;
 use crate::benchmark::{geometry_check, geometry_curve, geometry_render};
 use crate::data::store;
+use crate::dataset::SiteData;
 use crate::geometry::{InduceConfig, induce};
 
 /// The `phaseshift geometry` subcommands.
@@ -22,6 +24,11 @@ pub enum GeometryCommand {
         /// Minimum complete tracks for a movement.
         #[arg(long, default_value_t = InduceConfig::default().min_support)]
         min_support: usize,
+        /// Induce from everything before the validation split (the geometry-building interval
+        /// and the training split), as `experiment`, `train` and `eval` do, instead of the
+        /// interval alone.
+        #[arg(long)]
+        before_validation: bool,
     },
     /// Lateral error and movement recall against tracks per movement, per site.
     Curve {
@@ -42,7 +49,8 @@ pub enum GeometryCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Induce each site's geometry from its geometry-building interval and write it as JSON.
+    /// Induce each site's geometry as `experiment` trains on it (from everything before the
+    /// validation split) and write it as JSON.
     Induce {
         /// Directory written by `bench generate`.
         dir: PathBuf,
@@ -55,9 +63,10 @@ pub enum GeometryCommand {
 /// Runs the geometry command, printing to stdout.
 pub fn run(command: GeometryCommand) -> anyhow::Result<()> {
     match command {
-        GeometryCommand::Check { dir, json, min_support } => {
+        GeometryCommand::Check { dir, json, min_support, before_validation } => {
             let cfg = InduceConfig { min_support, ..InduceConfig::default() };
-            let report = geometry_check::check_dir(&dir, &cfg)?;
+            let span = if before_validation { InductionSpan::BeforeValidation } else { InductionSpan::GeometryInterval };
+            let report = geometry_check::check_dir(&dir, &cfg, span)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -84,8 +93,7 @@ pub fn run(command: GeometryCommand) -> anyhow::Result<()> {
         GeometryCommand::Induce { dir, out } => {
             std::fs::create_dir_all(&out)?;
             for site_dir in geometry_check::site_dirs(&dir)? {
-                let recording = store::read_dir(&site_dir)?;
-                let geometry = induce(&geometry_check::geometry_interval(&recording), &InduceConfig::default());
+                let geometry = SiteData::load(&site_dir)?.geometry;
                 let path = out.join(format!("{}.json", geometry.site_id));
                 store::write_atomically(&path, |f| serde_json::to_writer_pretty(f, &geometry).map_err(|e| e.to_string()))?;
                 eprintln!("wrote {} ({} movements, {} stop lines)", path.display(), geometry.movements.len(), geometry.stop_lines.len());
