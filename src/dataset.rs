@@ -227,7 +227,7 @@ mod tests {
         use crate::benchmark::geometry_check::check_site;
         let fx = four_leg(11, 12.0, 0.7, [3512.0, -1877.0], (3, 0), 2);
         let site = SiteData::new(&fx.recording, None);
-        let geometry_interval_only = induce(&site.recording(Split::Geometry), &InduceConfig::default());
+        let geometry_interval_only = induce(site.recording(Split::Geometry), &InduceConfig::default());
         let check = check_site(&fx.recording, &site.geometry, &fx.truth);
         assert!(check.spurious.is_empty(), "{check:?}");
         let support = |g: &SiteGeometry| g.movements.iter().map(|m| m.support).sum::<usize>();
