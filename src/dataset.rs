@@ -7,8 +7,9 @@ use std::path::Path;
 use anyhow::Context;
 use rayon::prelude::*;
 
-use crate::data::hints::{self, HintField, HintTolerance};
+use crate::data::hints::{self, HintTolerance};
 use crate::data::partition::{PartitionSpec, Partitions, Split, partition};
+use crate::data::repair::HintSummary;
 use crate::data::windows::{BalancedPool, HISTORY_STEPS, Window, eligible_windows};
 use crate::data::{Recording, store};
 use crate::geometry::{InduceConfig, SiteGeometry, induce};
@@ -56,13 +57,13 @@ impl SiteData {
         let mut recording = store::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
         let check = hints::check_tracks(&mut recording.tracks, &HintTolerance::default());
         if !check.verdicts.is_empty() {
-            let speed = check.verdicts.iter().filter(|v| v.field == HintField::SpeedMps).count();
+            let hints = HintSummary::of(&check);
             tracing::info!(
                 site = %recording.site_id,
-                tracks_checked = check.tracks_checked,
-                speed_rederived = speed,
-                heading_rederived = check.verdicts.len() - speed,
-                median_speed_ratio = hints::median(&mut check.speed_ratios.clone()),
+                tracks_checked = hints.tracks_checked,
+                speed_rederived = hints.speed_rederived,
+                heading_rederived = hints.heading_rederived,
+                median_speed_ratio = hints.median_speed_ratio,
                 "hints that disagree with the positions dropped"
             );
         }

@@ -26,7 +26,7 @@ use std::collections::HashSet;
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::hints::{self, HintField, HintTolerance};
+use super::hints::{self, HintCheck, HintField, HintTolerance};
 use super::{ImportError, Recording, Sample, Track};
 
 /// Examples kept per repair kind.
@@ -126,7 +126,7 @@ impl Counts {
 }
 
 /// The check of the recording's speed and heading hints.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, ToSchema)]
 pub struct HintSummary {
     /// Tracks with enough comparable samples to be judged.
     pub tracks_checked: usize,
@@ -136,6 +136,19 @@ pub struct HintSummary {
     pub heading_rederived: usize,
     /// Median over judged moving tracks of (median stated speed / median position-derived speed).
     pub median_speed_ratio: Option<f64>,
+}
+
+impl HintSummary {
+    /// The counts and median ratio of what [`hints::check_tracks`] found.
+    pub fn of(check: &HintCheck) -> HintSummary {
+        let speed_rederived = check.verdicts.iter().filter(|v| v.field == HintField::SpeedMps).count();
+        HintSummary {
+            tracks_checked: check.tracks_checked,
+            speed_rederived,
+            heading_rederived: check.verdicts.len() - speed_rederived,
+            median_speed_ratio: hints::median(&mut check.speed_ratios.clone()),
+        }
+    }
 }
 
 /// What ingest received, repaired and kept.
@@ -182,13 +195,13 @@ pub fn ingest(mut recording: Recording, source: &str, repair: Option<RepairConfi
         received: Counts::of(&recording.tracks),
         kept: Counts { tracks: 0, samples: 0 },
         repairs: Vec::from(RepairKind::ALL.map(|kind| RepairTally { kind, count: 0, examples: Vec::new() })),
-        hints: HintSummary { tracks_checked: 0, speed_rederived: 0, heading_rederived: 0, median_speed_ratio: None },
+        hints: HintSummary::default(),
     };
     if let Some(cfg) = repair {
         recording.tracks = repair_tracks(std::mem::take(&mut recording.tracks), &cfg, &mut report);
     }
     recording.validate(source)?;
-    let mut check = hints::check_tracks(&mut recording.tracks, &HintTolerance::default());
+    let check = hints::check_tracks(&mut recording.tracks, &HintTolerance::default());
     for v in &check.verdicts {
         let kind = match v.field {
             HintField::SpeedMps => RepairKind::SpeedRederived,
@@ -196,12 +209,7 @@ pub fn ingest(mut recording: Recording, source: &str, repair: Option<RepairConfi
         };
         report.note(kind, &v.track_id, None, v.message());
     }
-    report.hints = HintSummary {
-        tracks_checked: check.tracks_checked,
-        speed_rederived: report.tally(RepairKind::SpeedRederived).count,
-        heading_rederived: report.tally(RepairKind::HeadingRederived).count,
-        median_speed_ratio: hints::median(&mut check.speed_ratios),
-    };
+    report.hints = HintSummary::of(&check);
     report.kept = Counts::of(&recording.tracks);
     Ok((recording, report))
 }
