@@ -7,7 +7,9 @@
 //!
 //! A candidate competes only with validation evidence *at this site and horizon* (an
 //! [`Evaluation`]); without any, the site is served zero-shot by the newest pooled checkpoint.
-//! The physics candidates follow the same rule: before evidence, pooled serves.
+//! The physics candidates follow the same rule: before evidence, pooled serves. Where the
+//! objective picks a learned model that a physics candidate beats on both minADE and minFDE
+//! (on the same evidence), the physics candidate serves instead ([`distance_guard`]).
 //!
 //! Live evidence ([`super::live`]: every candidate scored on the outcomes clients report) takes
 //! over once it is enough: when at least two candidates each have
@@ -203,6 +205,49 @@ impl Decision {
     }
 }
 
+/// A physics candidate that serves instead of the objective's learned winner.
+struct Guarded {
+    checkpoint_id: String,
+    reason: String,
+}
+
+/// The service does not serve a learned model that physics beats on distance: when the
+/// objective's winner `best` is learned and a physics candidate, on the same `basis`'s evidence,
+/// has both a lower minADE and a lower minFDE, that physics candidate serves (the one with the
+/// lowest minADE when several do: the guard is a rule about distance). A better likelihood
+/// alone does not keep a model whose samples all land farther from the truth than a straight
+/// line's.
+fn distance_guard(candidates: &[Candidate], best: &Candidate, basis: Basis, min_live: u64) -> Option<Guarded> {
+    if best.regime == Regime::Physics {
+        return None;
+    }
+    let distances = |c: &Candidate| {
+        let metrics = match basis {
+            Basis::Validation => &c.metrics,
+            Basis::Live => &c.live_metrics,
+        };
+        c.value(basis, min_live)?;
+        Some((*metrics.get("min_ade_m")?, *metrics.get("min_fde_m")?)).filter(|(a, f)| a.is_finite() && f.is_finite())
+    };
+    let (ade, fde) = distances(best)?;
+    let (physics, (p_ade, p_fde)) = candidates
+        .iter()
+        .filter(|c| c.regime == Regime::Physics)
+        .filter_map(|c| distances(c).filter(|&(a, f)| a < ade && f < fde).map(|d| (c, d)))
+        .min_by(|a, b| {
+            a.1.0.total_cmp(&b.1.0).then_with(|| a.1.1.total_cmp(&b.1.1)).then_with(|| a.0.checkpoint_id.cmp(&b.0.checkpoint_id))
+        })?;
+    Some(Guarded {
+        checkpoint_id: physics.checkpoint_id.clone(),
+        reason: format!(
+            "served by the physics baseline {} instead: on the same {} evidence it beats {} on both minADE ({p_ade:.4} < {ade:.4} m) and minFDE ({p_fde:.4} < {fde:.4} m)",
+            physics.checkpoint_id,
+            basis.as_str(),
+            best.checkpoint_id
+        ),
+    })
+}
+
 /// The checkpoints that compete to serve `site`: the newest pooled one, the site's zero-shot and
 /// fine-tuned specialists, and the physics baselines (IDM only when `idm_calibrated`).
 pub fn candidate_checkpoints<'a>(site: &str, checkpoints: &'a [CheckpointRecord], idm_calibrated: bool) -> Vec<&'a CheckpointRecord> {
@@ -290,7 +335,10 @@ pub fn decide(
                     None => format!("; the physics baseline {} is the only evaluated candidate", c.checkpoint_id),
                 };
             }
-            (c.checkpoint_id.clone(), reason)
+            match distance_guard(&candidates, c, basis, min_live) {
+                Some(guard) => (guard.checkpoint_id, format!("{reason}; {}", guard.reason)),
+                None => (c.checkpoint_id.clone(), reason),
+            }
         }
         (None, Some(p)) => (
             p.id.clone(),
@@ -460,6 +508,52 @@ mod tests {
         assert_eq!(d.checkpoint_id, "pool");
         assert!(d.reason.contains("zero-shot"), "{}", d.reason);
         assert_eq!(d.candidates.len(), 3, "pooled and both physics candidates, none evaluated");
+    }
+
+    fn scored(id: &str, site: &str, h: u32, nll: f64, min_ade_m: f64, min_fde_m: f64) -> Evaluation {
+        let metrics = [("nll".to_string(), nll), ("min_ade_m".to_string(), min_ade_m), ("min_fde_m".to_string(), min_fde_m)].into();
+        Evaluation { metrics, ..eval(id, site, h, nll) }
+    }
+
+    #[test]
+    fn a_learned_winner_by_likelihood_that_physics_beats_on_both_distances_does_not_serve() {
+        let mut zoo = zoo();
+        zoo.push(crate::registry::physics::record(physics::CV_ID, serde_json::Value::Null));
+        zoo.push(crate::registry::physics::record(physics::IDM_ID, serde_json::Value::Null));
+        let policy = RoutingPolicy::default();
+        // As at a held-out randomized site at 2 s: pooled has the better NLL, CV both distances.
+        let evals = vec![scored("pool", "a", 20, -3.88, 0.245, 0.367), scored(physics::CV_ID, "a", 20, -3.41, 0.174, 0.196)];
+        let d = decide("a", 20, &zoo, &evals, false, &policy, 0).unwrap();
+        assert_eq!(d.checkpoint_id, physics::CV_ID);
+        assert!(d.reason.starts_with("lowest validation nll (-3.8800)"), "{}", d.reason);
+        assert!(
+            d.reason.contains("served by the physics baseline physics-cv instead: on the same validation evidence it beats pool on both minADE (0.1740 < 0.2450 m) and minFDE (0.1960 < 0.3670 m)"),
+            "{}",
+            d.reason
+        );
+        assert!(d.residual.unwrap() < 0.0 && !d.domain_flag, "{d:?}");
+        // Better on one distance only: the likelihood's winner stays.
+        let one = vec![scored("pool", "a", 20, -3.88, 0.245, 0.367), scored(physics::CV_ID, "a", 20, -3.41, 0.174, 0.400)];
+        assert_eq!(decide("a", 20, &zoo, &one, false, &policy, 0).unwrap().checkpoint_id, "pool");
+        // Several dominate: the one with the lower minADE serves, whatever its objective.
+        let both = [evals.clone(), vec![scored(physics::IDM_ID, "a", 20, -2.0, 0.1, 0.3)]].concat();
+        assert_eq!(decide("a", 20, &zoo, &both, true, &policy, 0).unwrap().checkpoint_id, physics::IDM_ID);
+        let worse = [evals.clone(), vec![scored(physics::IDM_ID, "a", 20, -2.0, 0.2, 0.1)]].concat();
+        assert_eq!(decide("a", 20, &zoo, &worse, true, &policy, 0).unwrap().checkpoint_id, physics::CV_ID);
+        // On live evidence the live distances decide, and a physics candidate without enough
+        // outcomes is no replacement.
+        let live_policy = RoutingPolicy { live_min_outcomes: 30, ..policy.clone() };
+        let lived = |outcomes| {
+            vec![
+                Evaluation { source: LIVE_SOURCE.into(), windows: 40, ..scored("pool", "a", 20, -3.8, 0.42, 0.71) },
+                Evaluation { source: LIVE_SOURCE.into(), windows: 40, ..scored("ft-a", "a", 20, -3.0, 0.5, 0.8) },
+                Evaluation { source: LIVE_SOURCE.into(), windows: outcomes, ..scored(physics::CV_ID, "a", 20, -3.2, 0.31, 0.59) },
+            ]
+        };
+        let d = decide("a", 20, &zoo, &lived(40), false, &live_policy, 0).unwrap();
+        assert_eq!((d.checkpoint_id.as_str(), d.basis), (physics::CV_ID, Basis::Live));
+        assert!(d.reason.contains("on the same live evidence it beats pool"), "{}", d.reason);
+        assert_eq!(decide("a", 20, &zoo, &lived(10), false, &live_policy, 0).unwrap().checkpoint_id, "pool");
     }
 
     fn live(id: &str, site: &str, h: u32, nll: f64, outcomes: u64) -> Evaluation {
