@@ -227,7 +227,8 @@ fn distance_guard(candidates: &[Candidate], best: &Candidate, basis: Basis, min_
             Basis::Live => &c.live_metrics,
         };
         c.value(basis, min_live)?;
-        Some((*metrics.get("min_ade_m")?, *metrics.get("min_fde_m")?)).filter(|(a, f)| a.is_finite() && f.is_finite())
+        let metric = |o: Objective| metrics.get(o.metric_key()).copied().filter(|v| v.is_finite());
+        Some((metric(Objective::MinAde)?, metric(Objective::MinFde)?))
     };
     let (ade, fde) = distances(best)?;
     let (physics, (p_ade, p_fde)) = candidates
