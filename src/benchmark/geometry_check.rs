@@ -68,6 +68,9 @@ pub struct SiteCheck {
     pub movements_supported_recovered: usize,
     /// Induced movements matching no truth movement.
     pub spurious: Vec<String>,
+    /// Matched movements whose inferred group is neither one that governs them nor one showing
+    /// the same states, as `induced id (truth id): inferred group, governed by groups`.
+    pub association_misses: Vec<String>,
     /// Truth stop points of matched movements with no induced stop line.
     pub stop_points_without_line: usize,
     /// Targets this site misses, by field name.
@@ -265,8 +268,10 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
     let mut without_line = 0;
     let mut assoc_ok = 0;
     let mut assoc_exact = 0;
+    let mut association_misses = Vec::new();
     let mut signed = Vec::new();
     let mut turn_ok = 0;
+    let has_signals = !recording.signals.is_empty();
     let mut truth_groups: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
     for (g, ids) in &truth.signal_groups {
         for id in ids {
@@ -310,12 +315,14 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
         }
         if exact || equivalent {
             assoc_ok += 1;
+        } else if has_signals {
+            let governed = governs.map_or("none".to_string(), |gs| gs.join(", "));
+            association_misses.push(format!("{} ({}): {}, governed by {governed}", m.id, tm.id, inferred.unwrap_or("none")));
         }
     }
     let matched_t: Vec<usize> = pairs.iter().map(|p| p.1).collect();
     let matched_i: Vec<usize> = pairs.iter().map(|p| p.0).collect();
     let share = |n: usize| if pairs.is_empty() { 0.0 } else { n as f64 / pairs.len() as f64 };
-    let has_signals = !recording.signals.is_empty();
     let mut row = SiteCheck {
         site: truth.site_id.clone(),
         movements_induced: geometry.movements.len(),
@@ -335,6 +342,7 @@ pub fn check_site_with(recording: &Recording, geometry: &SiteGeometry, truth: &S
         movements_truth_supported: support.iter().filter(|&&n| n >= min_support).count(),
         movements_supported_recovered: (0..truth.movements.len()).filter(|&t| support[t] >= min_support && matched_t.contains(&t)).count(),
         spurious: (0..geometry.movements.len()).filter(|i| !matched_i.contains(i)).map(|i| geometry.movements[i].id.clone()).collect(),
+        association_misses,
         stop_points_without_line: without_line,
         misses: Vec::new(),
     };
