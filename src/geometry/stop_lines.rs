@@ -154,11 +154,19 @@ const DEEP_M: f64 = 4.0;
 /// side of the line's reference point, metres (a wide approach with dual turn lanes).
 const APPROACH_HALF_WIDTH_M: f64 = 15.0;
 
+/// An approach's reference movement needs at least this many heads held at its own estimate
+/// (or as many as the best-held movement of the approach has, where that is fewer).
+const MIN_REFERENCE_HELD: usize = 3;
+
 /// Puts every movement of an entry zone on its approach's stop line.
 ///
-/// An approach's line is taken from its movement whose queue heads are most often held at its
-/// own estimate (at a signalized approach, the through movement stopped by red): the point and
-/// the driving direction there. A movement whose own estimate lies deeper than that line —
+/// An approach's line is taken from the most upstream of its movements whose queue heads are
+/// held at their own estimate at least a third as often as the best-held movement's, and at
+/// least [`MIN_REFERENCE_HELD`] times: the point and the driving direction there. A signal holds
+/// its queue at the line, so no approach's line lies beyond one that red holds; the best-held
+/// movement alone can be a turn that waits for gaps inside the junction more often than red
+/// holds it (at the randomized site r11-010 a right turn's heads stood 33 m past its
+/// approach's line 11 times, at the line 4 times, and the approach's line followed it). A movement whose own estimate lies deeper than that line —
 /// left-turners waiting for a gap inside the junction — and a movement with no queue of its own
 /// get the arc length where their path crosses it instead. Heads are kept, so a yield stop
 /// stays visible as a head beyond the line.
@@ -169,11 +177,12 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
     zones.dedup();
     for zone in zones {
         let members: Vec<usize> = (0..movements.len()).filter(|&i| movements[i].entry_zone == zone).collect();
-        let Some(reference) = members
-            .iter()
-            .filter_map(|&i| Some((held(stops[i].as_ref()?), i)))
-            .max_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)))
-            .map(|(_, i)| i)
+        let candidates: Vec<(usize, usize, f64)> =
+            members.iter().filter_map(|&i| stops[i].as_ref().map(|stop| (i, held(stop), stop.s))).collect();
+        let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
+        let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
+        let Some(reference) =
+            candidates.iter().filter(|c| c.1 >= needed).min_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0))).map(|c| c.0)
         else {
             continue;
         };
@@ -333,4 +342,48 @@ pub fn intersect(p1: P, p2: P, q1: P, q2: P) -> Option<P> {
     let t = (qp[0] * s[1] - qp[1] * s[0]) / den;
     let v = (qp[0] * r[1] - qp[1] * r[0]) / den;
     ((0.0..=1.0).contains(&t) && (0.0..=1.0).contains(&v)).then(|| [p1[0] + t * r[0], p1[1] + t * r[1]])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Turn;
+
+    /// A movement of entry zone `L0.in` driving along +x from x = 0 to 100 m, then bending.
+    fn movement(id: &str, turn: Turn, bend_y_m: f64) -> Movement {
+        let mut polyline: Vec<P> = (0..=50).map(|k| [2.0 * k as f64, 0.0]).collect();
+        polyline.extend((1..=10).map(|k| [100.0 + 2.0 * k as f64, bend_y_m * k as f64 / 10.0]));
+        Movement { id: id.into(), entry_zone: "L0.in".into(), exit_zone: format!("{id}.out"), turn, polyline, support: 20 }
+    }
+
+    fn estimate(at_m: &[f64]) -> Option<StopEstimate> {
+        let heads: Vec<Head> = at_m.iter().enumerate().map(|(k, &s)| Head { s, t0: 10.0 * k as f64, t1: 10.0 * k as f64 + 5.0 }).collect();
+        Some(StopEstimate { s: densest(at_m)?, heads })
+    }
+
+    #[test]
+    fn an_approach_line_is_where_red_holds_the_queue_not_where_a_turn_waits_for_gaps() {
+        // As at r11-010: the through is held at 57 m five times; a right turn waits at 90 m
+        // eleven times (and at 57 m four times); a left turn only ever waited at 68 m.
+        let movements =
+            [movement("through", Turn::Through, 0.0), movement("right", Turn::Right, -20.0), movement("left", Turn::Left, 20.0)];
+        let mut right = vec![57.0; 4];
+        right.extend([90.0; 11]);
+        let mut stops = vec![estimate(&[57.0; 5]), estimate(&right), estimate(&[68.0; 5])];
+        assert_eq!(stops[1].as_ref().unwrap().s, 90.0, "the right turn's own densest cluster is its gap wait");
+        align_to_approaches(&movements, &mut stops);
+        for (m, stop) in movements.iter().zip(&stops) {
+            let s = stop.as_ref().unwrap().s;
+            assert!((s - 57.0).abs() < 0.5, "{}: {s}", m.id);
+        }
+        // A movement held at its line less than a third as often as the best-held one does not
+        // set the approach's line, even when it lies upstream (a stop-and-go wave's heads).
+        let mut through = vec![36.0; 24];
+        through.extend([5.0; 4]);
+        let mut stops = vec![estimate(&through), estimate(&[5.0, 5.0, 5.0, 36.0]), estimate(&[36.0; 3])];
+        stops[1].as_mut().unwrap().s = 5.0;
+        align_to_approaches(&movements, &mut stops);
+        assert!((stops[2].as_ref().unwrap().s - 36.0).abs() < 0.5, "{:?}", stops[2].as_ref().unwrap().s);
+        assert_eq!(stops[1].as_ref().unwrap().s, 5.0, "a movement short of the line keeps its own estimate");
+    }
 }
