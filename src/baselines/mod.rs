@@ -42,6 +42,10 @@
 //! point projects further along the polyline than its first). A track farther than
 //! [`MAX_MATCH_DISTANCE_M`] on average from every movement has no movement and no scene.
 //!
+//! That knows where the ego will go: the report's CV and IDM rows follow the paper so. A served
+//! physics candidate cannot, and neither may the evidence that routes to it:
+//! [`Scene::from_past`] assigns the movement from the samples up to the anchor only.
+//!
 //! # Projection
 //!
 //! The anchor position is projected onto the nearest point of the polyline. Both predictors then
@@ -68,7 +72,7 @@ pub const SCENE_CONTEXT_STEPS: usize = 100;
 pub const MATCH_POINTS: usize = 24;
 /// A track whose mean distance to every movement polyline exceeds this has no movement, metres.
 pub const MAX_MATCH_DISTANCE_M: f64 = 6.0;
-/// The movement id of a [`Scene::new_or_straight_ahead`] scene whose track matches no movement.
+/// The movement id of a [`Scene::from_past`] scene whose track lies on no movement.
 pub const STRAIGHT_AHEAD: &str = "straight_ahead";
 /// Length of the straight-ahead lane, metres (farther than 10 s at any urban speed).
 pub const STRAIGHT_AHEAD_LENGTH_M: f64 = 1000.0;
@@ -235,10 +239,15 @@ impl Scene {
         Scene::with_context_steps(recording, geometry, harmonizer, track, anchor, SCENE_CONTEXT_STEPS)
     }
 
-    /// [`Scene::new`] for a track that may match no movement (a served request sees only the
-    /// history: a queued car that has not moved matches none): such a track drives along
-    /// [`STRAIGHT_AHEAD`], a straight lane along its anchor heading with no stop line.
-    pub fn new_or_straight_ahead(
+    /// The scene a served physics candidate sees: [`Scene::new`], but the movement is assigned
+    /// from the track's samples up to the anchor only, never after (a request holds nothing
+    /// else). A past that runs along no movement in driving order (a queued car that has not
+    /// moved) takes the movement whose polyline passes nearest its anchor, within
+    /// [`POSE_MATCH_DISTANCE_M`] and with its tangent within [`POSE_MATCH_HEADING_RAD`] of the
+    /// anchor heading ([`movement_under`]); a track on none drives along [`STRAIGHT_AHEAD`], a
+    /// straight lane along its anchor heading with no stop line. `evaluate` jobs score physics
+    /// candidates with it too, so their routing evidence is what serving would do.
+    pub fn from_past(
         recording: &Recording,
         geometry: &SiteGeometry,
         harmonizer: &Harmonizer<'_>,
@@ -268,7 +277,7 @@ impl Scene {
         track: usize,
         anchor: usize,
         context_steps: usize,
-        straight_fallback: bool,
+        from_past: bool,
     ) -> Result<Scene, SceneError> {
         let ego = recording.tracks.get(track).ok_or(SceneError::TrackOutOfRange { track, tracks: recording.tracks.len() })?;
         let samples = &ego.samples;
@@ -287,9 +296,15 @@ impl Scene {
             .collect::<Result<Vec<_>, SceneError>>()?;
 
         let at = [samples[anchor].x_m, samples[anchor].y_m];
-        let (movement_id, lane) = match assign_movement(geometry, samples) {
+        let assigned = if from_past {
+            let anchor_pose = &history.last().expect("a history").pose;
+            assign_movement(geometry, &samples[..=anchor]).or_else(|| movement_under(geometry, anchor_pose))
+        } else {
+            assign_movement(geometry, samples)
+        };
+        let (movement_id, lane) = match assigned {
             Some(m) => (m.id.clone(), Lane::new(&m.polyline).expect("validated geometry has lanes of two points")),
-            None if straight_fallback => {
+            None if from_past => {
                 let heading = history.last().expect("a history").pose.heading_rad;
                 let ahead = [at[0] + STRAIGHT_AHEAD_LENGTH_M * heading.cos(), at[1] + STRAIGHT_AHEAD_LENGTH_M * heading.sin()];
                 (STRAIGHT_AHEAD.to_string(), Lane::new(&[at, ahead]).expect("a lane of positive length"))
@@ -401,6 +416,30 @@ pub fn assign_movement<'g>(geometry: &'g SiteGeometry, samples: &[Sample]) -> Op
             }
             let mean_m = probe.iter().map(|&p| lane.project(p).1).sum::<f64>() / probe.len() as f64;
             (mean_m <= MAX_MATCH_DISTANCE_M).then_some((mean_m, m))
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, m)| m)
+}
+
+/// A [`Scene::from_past`] anchor farther than this from every movement polyline lies on none,
+/// metres (about half a lane either side of a movement's path).
+pub const POSE_MATCH_DISTANCE_M: f64 = 2.0;
+/// Largest angle between the anchor heading and a movement's tangent under it for
+/// [`movement_under`], radians (45°).
+pub const POSE_MATCH_HEADING_RAD: f64 = std::f64::consts::FRAC_PI_4;
+
+/// The movement whose polyline passes nearest `pose` (within [`POSE_MATCH_DISTANCE_M`], before
+/// the polyline's end, its tangent there within [`POSE_MATCH_HEADING_RAD`] of the heading): the
+/// lane a standing car stands on, where its past shows no progress along any movement.
+pub fn movement_under<'g>(geometry: &'g SiteGeometry, pose: &Pose) -> Option<&'g crate::geometry::Movement> {
+    geometry
+        .movements
+        .iter()
+        .filter_map(|m| {
+            let lane = Lane::new(&m.polyline)?;
+            let (s_m, distance_m) = lane.project([pose.x_m, pose.y_m]);
+            let aligned = path::wrap(lane.pose_at(s_m).heading_rad - pose.heading_rad).abs() <= POSE_MATCH_HEADING_RAD;
+            (distance_m <= POSE_MATCH_DISTANCE_M && s_m < lane.length_m() && aligned).then_some((distance_m, m))
         })
         .min_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, m)| m)

@@ -465,3 +465,48 @@ fn the_sampled_idm_draws_parameter_sets_from_the_stored_posterior() {
     let old = calibrate::Calibration { posterior_draws: vec![], ..cal };
     assert!(PhysicsModel::idm(&old).is_none());
 }
+
+#[test]
+fn a_served_scene_takes_its_movement_from_the_past_only() {
+    // One approach, two movements: straight on along +x, or a left turn north at x = 0.
+    let geometry = geometry(
+        vec![
+            movement("W-E", vec![[-400.0, 0.0], [0.0, 0.0], [400.0, 0.0]]),
+            movement("W-N", vec![[-400.0, 0.6], [0.0, 0.6], [0.0, 400.0]]),
+        ],
+        Some(0.0),
+    );
+    let map = SceneMap::from_geometry(&geometry, 15.0);
+    let anchor = HISTORY_STEPS - 1;
+    // 2 s approaching at 10 m/s (x = -40 → -21 m), then 8 s straight on or turning north.
+    let approach: Vec<P> = (0..HISTORY_STEPS).map(|i| [-40.0 + i as f64, 0.0]).collect();
+    let ahead: Vec<P> = (1..=80).map(|k| [-21.0 + k as f64, 0.0]).collect();
+    let turn: Vec<P> = (1..=80).map(|k| if k <= 21 { [-21.0 + k as f64, 0.0] } else { [0.4, (k - 21) as f64] }).collect();
+    let scenes = [ahead, turn].map(|future| {
+        let positions: Vec<P> = approach.iter().chain(&future).copied().collect();
+        let rec = recording(vec![car("ego", 0, &positions, &vec![10.0; positions.len()])], signal(&[(0.0, "r")]));
+        let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
+        (Scene::new(&rec, &geometry, &h, 0, anchor).unwrap(), Scene::from_past(&rec, &geometry, &h, 0, anchor).unwrap())
+    });
+    // The evaluation scene reads the whole track and knows the turn; the served one cannot.
+    assert_eq!((scenes[0].0.movement_id.as_str(), scenes[1].0.movement_id.as_str()), ("W-E", "W-N"));
+    assert_eq!(scenes[0].1, scenes[1].1, "the future changed the served scene");
+    assert_eq!(scenes[1].1.movement_id, "W-E");
+
+    // A car standing 8 m before the line for its whole past shows no progress along any
+    // movement: it takes the one under it, with its red stop line, not a straight lane.
+    let standing = |heading_rad: f64| {
+        let mut ego = car("ego", 0, &vec![[-8.0, 0.1]; 40], &[0.0; 40]);
+        ego.samples.iter_mut().for_each(|s| s.heading_rad = Some(heading_rad));
+        let rec = recording(vec![ego], signal(&[(0.0, "r")]));
+        let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
+        Scene::from_past(&rec, &geometry, &h, 0, anchor).unwrap()
+    };
+    let s = standing(0.0);
+    assert_eq!((s.movement_id.as_str(), s.stop_line_s_m.is_some(), s.signal(0)), ("W-E", true, Some(CanonicalSignal::Red)));
+    let held = idm::predict(&s, &IdmParams::default(), 100);
+    assert!(held.iter().all(|p| p.x_m + CAR_HALF_M <= 0.0), "IDM drove the standing car through its red line");
+    // Facing the other way it lies on no movement: straight ahead, no stop line.
+    let s = standing(std::f64::consts::PI);
+    assert_eq!((s.movement_id.as_str(), s.stop_line_s_m), (STRAIGHT_AHEAD, None));
+}

@@ -19,8 +19,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::baselines::Scene;
 use crate::baselines::sampled::{self, PhysicsModel};
+use crate::baselines::{Scene, SceneError};
 use crate::data::Track;
 use crate::data::partition::Split;
 use crate::dataset::{SiteData, TokenWindow, draw_tokenized};
@@ -463,8 +463,15 @@ pub fn validation_metrics(
 
 /// [`validation_metrics`] of a sampled physics baseline ([`sampled`]): the same scenarios,
 /// [`SAMPLES`] samples each, the same metric keys, its NLL under the stated noise model.
-pub fn physics_validation_metrics(model: PhysicsModel<'_>, set: &ScenarioSet<'_>, seed: u64) -> Option<(BTreeMap<String, f64>, usize)> {
-    (!set.windows.is_empty()).then(|| routing_metrics(&evaluate_physics(set, model, SAMPLES, seed), seed))
+pub fn physics_validation_metrics(
+    model: PhysicsModel<'_>,
+    set: &ScenarioSet<'_>,
+    seed: u64,
+) -> Result<Option<(BTreeMap<String, f64>, usize)>, SceneError> {
+    if set.windows.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(routing_metrics(&evaluate_physics(set, model, SAMPLES, seed)?, seed)))
 }
 
 /// The metrics routing reads of scored scenarios, with their count.
@@ -485,19 +492,29 @@ fn routing_metrics(results: &[ScenarioResult], seed: u64) -> (BTreeMap<String, f
 
 /// Samples a physics baseline `samples` times on every scenario (seeded per scenario), with
 /// each sample's log-likelihood and the NLL of the ground truth under the sampler's step
-/// densities (see [`sampled`]): the learned model's definitions.
-pub fn evaluate_physics(set: &ScenarioSet<'_>, model: PhysicsModel<'_>, samples: usize, seed: u64) -> Vec<ScenarioResult> {
-    set.scenes
+/// densities (see [`sampled`]): the learned model's definitions. Each scenario's scene is the
+/// one serving would build ([`Scene::from_past`]: the movement from the ego's past only), not
+/// the set's own, whose movement is read from the whole track.
+pub fn evaluate_physics(
+    set: &ScenarioSet<'_>,
+    model: PhysicsModel<'_>,
+    samples: usize,
+    seed: u64,
+) -> Result<Vec<ScenarioResult>, SceneError> {
+    let recording = set.site.recording(set.split);
+    let harmonizer = set.site.harmonizer(set.split);
+    set.windows
         .iter()
         .enumerate()
-        .map(|(i, scene)| {
+        .map(|(i, w)| {
+            let scene = Scene::from_past(recording, &set.site.geometry, &harmonizer, w.window.track as usize, w.window.anchor as usize)?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-            let rollout = sampled::sample(scene, model, set.horizon_steps, samples, &mut rng);
+            let rollout = sampled::sample(&scene, model, set.horizon_steps, samples, &mut rng);
             let truth = set.truth(i);
             let mut result = set.score(i, &rollout.trajectories);
             result.nll = Some(rollout.nll(&set.windows[i].poses[crate::data::windows::HISTORY_STEPS - 1], truth));
             result.sample_log_lik = Some(rollout.log_likelihood);
-            result
+            Ok(result)
         })
         .collect()
 }

@@ -3,9 +3,9 @@
 //! answer: per target its seed, the samples with their log-likelihoods (nats, the sum of each
 //! step displacement's log-density) and, given an observed future, its mean per-step NLL.
 //!
-//! A target whose history matches no movement of the site (a queued car that has not moved,
-//! a car off every mapped lane) drives along a straight lane ahead of it
-//! ([`Scene::new_or_straight_ahead`]). Target j samples from its own generator seeded
+//! A target's movement comes from its history alone; one whose history runs along no movement
+//! takes the movement under its last position, and a car off every mapped lane drives along a
+//! straight lane ahead of it ([`Scene::from_past`]). Target j samples from its own generator seeded
 //! [`super::predict::target_seed`]`(seed, j)`, as with the learned model.
 
 use rand::SeedableRng;
@@ -27,7 +27,7 @@ pub fn run(prepared: &Prepared, geometry: &SiteGeometry, model: PhysicsModel<'_>
     for (j, &track) in prepared.targets.iter().enumerate() {
         let samples = &prepared.recording.tracks[track].samples;
         let anchor = samples.len() - 1;
-        let scene = Scene::new_or_straight_ahead(&prepared.recording, geometry, &h, track, anchor)
+        let scene = Scene::from_past(&prepared.recording, geometry, &h, track, anchor)
             .map_err(|e| field_err(format!("targets[{j}].history"), e.to_string()))?;
         let mut rng = ChaCha8Rng::seed_from_u64(prepared.seeds[j]);
         let rollout = sampled::sample(&scene, model, prepared.horizon_steps, prepared.samples, &mut rng);

@@ -91,7 +91,8 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
                 ctx2.check()?;
                 let score = match &model {
                     Some(model) => validation_metrics(model, set, split::SCENARIO_SEED).map_err(|e| e.to_string())?,
-                    None => physics_validation_metrics(physics::sampler(&ids[ci], calibration.as_ref())?, set, split::SCENARIO_SEED),
+                    None => physics_validation_metrics(physics::sampler(&ids[ci], calibration.as_ref())?, set, split::SCENARIO_SEED)
+                        .map_err(|e| format!("scoring {}: {e}", ids[ci]))?,
                 };
                 out.push((ci, h, score));
                 ctx2.set_progress((ci * sets.len() + hi + 1) as f64 / total as f64 * 0.95);
