@@ -166,10 +166,11 @@ const MIN_REFERENCE_HELD: usize = 3;
 /// its queue at the line, so no approach's line lies beyond one that red holds; the best-held
 /// movement alone can be a turn that waits for gaps inside the junction more often than red
 /// holds it (at the randomized site r11-010 a right turn's heads stood 33 m past its
-/// approach's line 11 times, at the line 4 times, and the approach's line followed it). A movement whose own estimate lies deeper than that line —
-/// left-turners waiting for a gap inside the junction — and a movement with no queue of its own
-/// get the arc length where their path crosses it instead. Heads are kept, so a yield stop
-/// stays visible as a head beyond the line.
+/// approach's line 11 times, at the line 4 times, and the approach's line followed it).
+///
+/// A movement whose own estimate lies deeper than that line (a turn waiting for a gap inside
+/// the junction) and a movement with no queue of its own get the arc length where their path
+/// crosses it instead. Heads are kept, so a yield stop stays visible as a head beyond the line.
 pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstimate>]) {
     let held = |stop: &StopEstimate| stop.heads.iter().filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M).count();
     let mut zones: Vec<&str> = movements.iter().map(|m| m.entry_zone.as_str()).collect();
