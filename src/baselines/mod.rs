@@ -294,18 +294,18 @@ impl Scene {
                 Ok(EgoState { t_s: samples[i].t_s, pose, speed_mps: speed_mps(samples, i).unwrap_or(0.0) })
             })
             .collect::<Result<Vec<_>, SceneError>>()?;
+        let anchor_pose = history.last().expect("a history of HISTORY_STEPS states").pose;
 
         let at = [samples[anchor].x_m, samples[anchor].y_m];
         let assigned = if from_past {
-            let anchor_pose = &history.last().expect("a history").pose;
-            assign_movement(geometry, &samples[..=anchor]).or_else(|| movement_under(geometry, anchor_pose))
+            assign_movement(geometry, &samples[..=anchor]).or_else(|| movement_under(geometry, &anchor_pose))
         } else {
             assign_movement(geometry, samples)
         };
         let (movement_id, lane) = match assigned {
             Some(m) => (m.id.clone(), Lane::new(&m.polyline).expect("validated geometry has lanes of two points")),
             None if from_past => {
-                let heading = history.last().expect("a history").pose.heading_rad;
+                let heading = anchor_pose.heading_rad;
                 let ahead = [at[0] + STRAIGHT_AHEAD_LENGTH_M * heading.cos(), at[1] + STRAIGHT_AHEAD_LENGTH_M * heading.sin()];
                 (STRAIGHT_AHEAD.to_string(), Lane::new(&[at, ahead]).expect("a lane of positive length"))
             }
@@ -328,8 +328,7 @@ impl Scene {
         }
 
         let (neighbor_offsets, neighbors) = replayed_vehicles(recording, track, anchor_step, context_steps);
-        let origin = history.last().expect("a history").pose;
-        let neighbor_offsets_m = neighbors.iter().map(|n| [(n.x_m - origin.x_m) as f32, (n.y_m - origin.y_m) as f32]).collect();
+        let neighbor_offsets_m = neighbors.iter().map(|n| [(n.x_m - anchor_pose.x_m) as f32, (n.y_m - anchor_pose.y_m) as f32]).collect();
         Ok(Scene {
             track,
             anchor,

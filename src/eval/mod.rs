@@ -267,6 +267,19 @@ impl<'a> ScenarioSet<'a> {
         ScenarioSet { site, split, horizon_steps, windows, scenes, clean_futures: None }
     }
 
+    /// The scene a served physics candidate builds for each scenario ([`Scene::from_past`]: the
+    /// movement from the ego's past only), not the set's own [`ScenarioSet::scenes`], whose
+    /// movement is read from the whole track: what an `evaluate` job scores physics candidates
+    /// on, so that their routing evidence is what serving would do.
+    pub fn served_scenes(&self) -> Result<Vec<Scene>, SceneError> {
+        let recording = self.site.recording(self.split);
+        let harmonizer = self.site.harmonizer(self.split);
+        self.windows
+            .iter()
+            .map(|w| Scene::from_past(recording, &self.site.geometry, &harmonizer, w.window.track as usize, w.window.anchor as usize))
+            .collect()
+    }
+
     /// Makes every scenario also scored against its ego's clean future, from `clean` (the
     /// site's clean tracks: one per recorded track, under the same id, on the recorded
     /// samples' 10-Hz steps; the splits keep track ids). An error names the recorded track of
@@ -461,17 +474,16 @@ pub fn validation_metrics(
     Ok(Some(routing_metrics(&evaluate_model(model, set, SAMPLES, seed, VALIDATION_CHUNK)?, seed)))
 }
 
-/// [`validation_metrics`] of a sampled physics baseline ([`sampled`]): the same scenarios,
-/// [`SAMPLES`] samples each, the same metric keys, its NLL under the stated noise model.
+/// [`validation_metrics`] of a sampled physics baseline ([`sampled`]): the same scenarios, on
+/// their served `scenes` ([`ScenarioSet::served_scenes`]), [`SAMPLES`] samples each, the same
+/// metric keys, its NLL under the stated noise model.
 pub fn physics_validation_metrics(
     model: PhysicsModel<'_>,
     set: &ScenarioSet<'_>,
+    scenes: &[Scene],
     seed: u64,
-) -> Result<Option<(BTreeMap<String, f64>, usize)>, SceneError> {
-    if set.windows.is_empty() {
-        return Ok(None);
-    }
-    Ok(Some(routing_metrics(&evaluate_physics(set, model, SAMPLES, seed)?, seed)))
+) -> Option<(BTreeMap<String, f64>, usize)> {
+    (!set.windows.is_empty()).then(|| routing_metrics(&evaluate_physics(set, scenes, model, SAMPLES, seed), seed))
 }
 
 /// The metrics routing reads of scored scenarios, with their count.
@@ -490,31 +502,28 @@ fn routing_metrics(results: &[ScenarioResult], seed: u64) -> (BTreeMap<String, f
     (metrics, cell.scenarios)
 }
 
-/// Samples a physics baseline `samples` times on every scenario (seeded per scenario), with
-/// each sample's log-likelihood and the NLL of the ground truth under the sampler's step
-/// densities (see [`sampled`]): the learned model's definitions. Each scenario's scene is the
-/// one serving would build ([`Scene::from_past`]: the movement from the ego's past only), not
-/// the set's own, whose movement is read from the whole track.
+/// Samples a physics baseline `samples` times on every scenario of `set` (seeded per scenario),
+/// from its scene in `scenes` (one per scenario, in order), with each sample's log-likelihood and
+/// the NLL of the ground truth under the sampler's step densities (see [`sampled`]): the learned
+/// model's definitions.
 pub fn evaluate_physics(
     set: &ScenarioSet<'_>,
+    scenes: &[Scene],
     model: PhysicsModel<'_>,
     samples: usize,
     seed: u64,
-) -> Result<Vec<ScenarioResult>, SceneError> {
-    let recording = set.site.recording(set.split);
-    let harmonizer = set.site.harmonizer(set.split);
-    set.windows
+) -> Vec<ScenarioResult> {
+    scenes
         .iter()
         .enumerate()
-        .map(|(i, w)| {
-            let scene = Scene::from_past(recording, &set.site.geometry, &harmonizer, w.window.track as usize, w.window.anchor as usize)?;
+        .map(|(i, scene)| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-            let rollout = sampled::sample(&scene, model, set.horizon_steps, samples, &mut rng);
+            let rollout = sampled::sample(scene, model, set.horizon_steps, samples, &mut rng);
             let truth = set.truth(i);
             let mut result = set.score(i, &rollout.trajectories);
             result.nll = Some(rollout.nll(&set.windows[i].poses[crate::data::windows::HISTORY_STEPS - 1], truth));
             result.sample_log_lik = Some(rollout.log_likelihood);
-            Ok(result)
+            result
         })
         .collect()
 }

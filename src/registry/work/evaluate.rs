@@ -7,6 +7,7 @@ use serde::Deserialize;
 use utoipa::ToSchema;
 
 use super::{Stop, Work, params, site_with_tracks, split};
+use crate::baselines::Scene;
 use crate::data::partition::Split;
 use crate::eval::{ScenarioSet, physics_validation_metrics, validation_metrics};
 use crate::registry::jobs::{JobContext, JobRecord};
@@ -80,6 +81,15 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let site = split::service_site(&recording, geometry);
         let sets: Vec<ScenarioSet> =
             horizons2.iter().map(|&h| ScenarioSet::draw(&site, Split::Validation, h as usize, max_windows, split::SCENARIO_SEED)).collect();
+        // The physics candidates' scenes, built once per horizon for all of them.
+        let served: Vec<Vec<Scene>> = if bases.iter().any(Option::is_none) {
+            sets.iter()
+                .map(ScenarioSet::served_scenes)
+                .collect::<Result<_, _>>()
+                .map_err(|e| format!("building the physics candidates' scenes: {e}"))?
+        } else {
+            Vec::new()
+        };
         let total = (bases.len() * sets.len()).max(1);
         let mut out = Vec::new();
         for (ci, base) in bases.iter().enumerate() {
@@ -91,8 +101,12 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
                 ctx2.check()?;
                 let score = match &model {
                     Some(model) => validation_metrics(model, set, split::SCENARIO_SEED).map_err(|e| e.to_string())?,
-                    None => physics_validation_metrics(physics::sampler(&ids[ci], calibration.as_ref())?, set, split::SCENARIO_SEED)
-                        .map_err(|e| format!("scoring {}: {e}", ids[ci]))?,
+                    None => physics_validation_metrics(
+                        physics::sampler(&ids[ci], calibration.as_ref())?,
+                        set,
+                        &served[hi],
+                        split::SCENARIO_SEED,
+                    ),
                 };
                 out.push((ci, h, score));
                 ctx2.set_progress((ci * sets.len() + hi + 1) as f64 / total as f64 * 0.95);
