@@ -162,7 +162,9 @@ const MIN_REFERENCE_HELD: usize = 3;
 ///
 /// An approach's line is taken from the most upstream of its movements whose queue heads are
 /// held at their own estimate at least a third as often as the best-held movement's, and at
-/// least [`MIN_REFERENCE_HELD`] times: the point and the driving direction there. A signal holds
+/// least [`MIN_REFERENCE_HELD`] times (as often as the best-held one, where that is fewer):
+/// the point and the driving direction there. "Upstream" is measured along the approach's
+/// entry direction, so movements whose polylines start at different points compare alike. A signal holds
 /// its queue at the line, so no approach's line lies beyond one that red holds; the best-held
 /// movement alone can be a turn that waits for gaps inside the junction more often than red
 /// holds it (at the randomized site r11-010 a right turn's heads stood 33 m past its
@@ -180,17 +182,25 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
         let members: Vec<usize> = (0..movements.len()).filter(|&i| movements[i].entry_zone == zone).collect();
         let candidates: Vec<(usize, usize, f64)> =
             members.iter().filter_map(|&i| stops[i].as_ref().map(|stop| (i, held(stop), stop.s))).collect();
+        // "Upstream" is measured along the approach's entry direction (its movements' mean
+        // direction where their polylines begin): each movement's arc length runs along its own
+        // polyline, from its own first point.
         let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
+        let entry = members.iter().map(|&i| line_at(&movements[i].polyline, 0.0).1).fold([0.0, 0.0], |a, t| [a[0] + t[0], a[1] + t[1]]);
+        let upstream_m = |&(i, _, s): &(usize, usize, f64)| {
+            let p = line_at(&movements[i].polyline, s).0;
+            p[0] * entry[0] + p[1] * entry[1]
+        };
         let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
-        let Some(reference) =
-            candidates.iter().filter(|c| c.1 >= needed).min_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0))).map(|c| c.0)
+        let Some(reference) = candidates
+            .iter()
+            .filter(|c| c.1 >= needed)
+            .min_by(|a, b| upstream_m(a).total_cmp(&upstream_m(b)).then(a.0.cmp(&b.0)))
+            .map(|c| c.0)
         else {
             continue;
         };
-        let poly = &movements[reference].polyline;
-        let cum = path::cumulative(poly);
-        let s_ref = stops[reference].as_ref().expect("reference has an estimate").s;
-        let (at, along) = (path::point_at(poly, &cum, s_ref), path::tangent_at(poly, &cum, s_ref, 3.0));
+        let (at, along) = line_at(&movements[reference].polyline, stops[reference].as_ref().expect("reference has an estimate").s);
         for &i in &members {
             let Some(s_line) = crossing_s(&movements[i].polyline, at, along) else { continue };
             match &mut stops[i] {
@@ -200,6 +210,12 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
             }
         }
     }
+}
+
+/// The point at arc length `s` of `poly` and the driving direction there (a unit vector).
+fn line_at(poly: &[P], s: f64) -> (P, P) {
+    let cum = path::cumulative(poly);
+    (path::point_at(poly, &cum, s), path::tangent_at(poly, &cum, s, 3.0))
 }
 
 /// Arc length at which `poly` first crosses, in direction `along`, the line through `at`
@@ -386,5 +402,13 @@ mod tests {
         align_to_approaches(&movements, &mut stops);
         assert!((stops[2].as_ref().unwrap().s - 36.0).abs() < 0.5, "{:?}", stops[2].as_ref().unwrap().s);
         assert_eq!(stops[1].as_ref().unwrap().s, 5.0, "a movement short of the line keeps its own estimate");
+        // Upstream is a place, not an arc length: the left turn's polyline starts 20 m earlier,
+        // so its line at 75 m of its own path lies 2 m before the through's at 57 m.
+        let mut movements = movements;
+        movements[2].polyline.splice(0..0, (1..=10).rev().map(|k| [-2.0 * k as f64, 0.0]));
+        let mut stops = vec![estimate(&[57.0; 5]), estimate(&[90.0; 11]), estimate(&[75.0; 5])];
+        align_to_approaches(&movements, &mut stops);
+        let s: Vec<f64> = stops.iter().map(|stop| stop.as_ref().unwrap().s).collect();
+        assert!((s[1] - 55.0).abs() < 0.5 && s[0] == 57.0 && s[2] == 75.0, "{s:?}");
     }
 }
