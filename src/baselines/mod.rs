@@ -6,6 +6,7 @@
 //!
 //! ```text
 //! baselines::Scene::new(&recording, &geometry, &harmonizer, track, anchor) -> Result<Scene, SceneError>
+//! baselines::Scene::from_past(&recording, &geometry, &harmonizer, track, anchor) -> Result<Scene, SceneError>
 //! baselines::cv::predict(&scene, horizon_steps) -> Vec<Pose>
 //! baselines::idm::predict(&scene, &IdmParams, horizon_steps) -> Vec<Pose>
 //! baselines::calibrate::calibrate(&train_recording, &geometry, &CalibrationConfig)
@@ -44,7 +45,7 @@
 //!
 //! That knows where the ego will go: the report's CV and IDM rows follow the paper so. A served
 //! physics candidate cannot, and neither may the evidence that routes to it:
-//! [`Scene::from_past`] assigns the movement from the samples up to the anchor only.
+//! [`Scene::from_past`] assigns the movement from the ego's history samples only.
 //!
 //! # Projection
 //!
@@ -240,13 +241,14 @@ impl Scene {
     }
 
     /// The scene a served physics candidate sees: [`Scene::new`], but the movement is assigned
-    /// from the track's samples up to the anchor only, never after (a request holds nothing
-    /// else). A past that runs along no movement in driving order (a queued car that has not
-    /// moved) takes the movement whose polyline passes nearest its anchor, within
-    /// [`POSE_MATCH_DISTANCE_M`] and with its tangent within [`POSE_MATCH_HEADING_RAD`] of the
-    /// anchor heading ([`movement_under`]); a track on none drives along [`STRAIGHT_AHEAD`], a
-    /// straight lane along its anchor heading with no stop line. `evaluate` jobs score physics
-    /// candidates with it too, so their routing evidence is what serving would do.
+    /// from the ego's [`HISTORY_STEPS`] history samples only, never from before them or after
+    /// the anchor (a request holds no more than that for certain). A history that moved at
+    /// least a heading chord ([`kinematics::min_heading_chord_m`]) takes the movement it runs
+    /// along in driving order; one that did not (a queued car) takes the movement whose
+    /// polyline passes nearest its anchor, within 2 m; a track on none drives along
+    /// [`STRAIGHT_AHEAD`], a straight lane along its anchor heading with no stop line.
+    /// `evaluate` jobs score physics candidates with it too, so their routing evidence is what
+    /// serving would do with the same 20 samples.
     pub fn from_past(
         recording: &Recording,
         geometry: &SiteGeometry,
@@ -298,7 +300,7 @@ impl Scene {
 
         let at = [samples[anchor].x_m, samples[anchor].y_m];
         let assigned = if from_past {
-            assign_movement(geometry, &samples[..=anchor]).or_else(|| movement_under(geometry, &anchor_pose))
+            movement_from_history(geometry, &samples[first..=anchor], kinematics::min_heading_chord_m(ego.class))
         } else {
             assign_movement(geometry, samples)
         };
@@ -422,22 +424,39 @@ pub fn assign_movement<'g>(geometry: &'g SiteGeometry, samples: &[Sample]) -> Op
 
 /// A [`Scene::from_past`] anchor farther than this from every movement polyline lies on none,
 /// metres (about half a lane either side of a movement's path).
-pub const POSE_MATCH_DISTANCE_M: f64 = 2.0;
-/// Largest angle between the anchor heading and a movement's tangent under it for
-/// [`movement_under`], radians (45°).
-pub const POSE_MATCH_HEADING_RAD: f64 = std::f64::consts::FRAC_PI_4;
+const POSE_MATCH_DISTANCE_M: f64 = 2.0;
+/// Largest angle between a moving history's direction and a movement's tangent under its
+/// anchor for [`movement_under`], radians (45°).
+const POSE_MATCH_HEADING_RAD: f64 = std::f64::consts::FRAC_PI_4;
 
-/// The movement whose polyline passes nearest `pose` (within [`POSE_MATCH_DISTANCE_M`], before
-/// the polyline's end, its tangent there within [`POSE_MATCH_HEADING_RAD`] of the heading): the
-/// lane a standing car stands on, where its past shows no progress along any movement.
-pub fn movement_under<'g>(geometry: &'g SiteGeometry, pose: &Pose) -> Option<&'g crate::geometry::Movement> {
+/// The movement a served history (the [`HISTORY_STEPS`] samples a request gives, nothing
+/// before them) runs along. A history that moved at least `min_progress_m` from its first
+/// sample to its last takes [`assign_movement`]'s match, else the movement under its anchor in
+/// its direction of travel. One that moved less (a queued car, whose positions are noise: a
+/// centimetre backwards would match the oncoming lane) takes the movement under its anchor
+/// whatever its heading, which positions that stand still cannot tell.
+fn movement_from_history<'g>(geometry: &'g SiteGeometry, history: &[Sample], min_progress_m: f64) -> Option<&'g crate::geometry::Movement> {
+    let (first, last) = (history.first()?, history.last()?);
+    let at = [last.x_m, last.y_m];
+    let (dx_m, dy_m) = (last.x_m - first.x_m, last.y_m - first.y_m);
+    if dx_m.hypot(dy_m) >= min_progress_m {
+        assign_movement(geometry, history).or_else(|| movement_under(geometry, at, Some(dy_m.atan2(dx_m))))
+    } else {
+        movement_under(geometry, at, None)
+    }
+}
+
+/// The movement whose polyline passes nearest `at` (within [`POSE_MATCH_DISTANCE_M`], before
+/// the polyline's end, and, given a `heading_rad`, its tangent there within
+/// [`POSE_MATCH_HEADING_RAD`] of it).
+fn movement_under(geometry: &SiteGeometry, at: P, heading_rad: Option<f64>) -> Option<&crate::geometry::Movement> {
     geometry
         .movements
         .iter()
         .filter_map(|m| {
             let lane = Lane::new(&m.polyline)?;
-            let (s_m, distance_m) = lane.project([pose.x_m, pose.y_m]);
-            let aligned = path::wrap(lane.pose_at(s_m).heading_rad - pose.heading_rad).abs() <= POSE_MATCH_HEADING_RAD;
+            let (s_m, distance_m) = lane.project(at);
+            let aligned = heading_rad.is_none_or(|h| path::wrap(lane.pose_at(s_m).heading_rad - h).abs() <= POSE_MATCH_HEADING_RAD);
             (distance_m <= POSE_MATCH_DISTANCE_M && s_m < lane.length_m() && aligned).then_some((distance_m, m))
         })
         .min_by(|a, b| a.0.total_cmp(&b.0))

@@ -493,20 +493,31 @@ fn a_served_scene_takes_its_movement_from_the_past_only() {
     assert_eq!(scenes[0].1, scenes[1].1, "the future changed the served scene");
     assert_eq!(scenes[1].1.movement_id, "W-E");
 
-    // A car standing 8 m before the line for its whole past shows no progress along any
-    // movement: it takes the one under it, with its red stop line, not a straight lane.
-    let standing = |heading_rad: f64| {
-        let mut ego = car("ego", 0, &vec![[-8.0, 0.1]; 40], &[0.0; 40]);
-        ego.samples.iter_mut().for_each(|s| s.heading_rad = Some(heading_rad));
+    // A car standing 8 m before the line, its positions jittering by a centimetre and ending a
+    // little behind where its history began, with no stated heading: its past runs backwards
+    // along its own lane (forwards along the oncoming one 3.5 m away), so it takes the movement
+    // under it, with its red stop line, not the oncoming lane nor a straight lane. The same
+    // with or without 3 s of approach before its history: a request holds only the history.
+    let oncoming = movement("E-W", vec![[400.0, 3.5], [-400.0, 3.5]]);
+    let with_oncoming = SiteGeometry { movements: [geometry.movements.clone(), vec![oncoming]].concat(), ..geometry.clone() };
+    let map = SceneMap::from_geometry(&with_oncoming, 15.0);
+    let standing = |approach_steps: usize, at: P| {
+        let approach = (0..approach_steps).map(|i| [at[0] - 0.3 * (approach_steps - i) as f64, at[1]]);
+        let jitter =
+            (0..40).map(|i| [at[0] + 0.01 * ((i * 7 % 5) as f64 - 2.0) - 0.0005 * i as f64, at[1] + 0.01 * ((i * 3 % 4) as f64 - 1.5)]);
+        let positions: Vec<P> = approach.chain(jitter).collect();
+        let mut ego = car("ego", 0, &positions, &vec![0.0; positions.len()]);
+        ego.samples.iter_mut().for_each(|s| (s.heading_rad, s.speed_mps) = (None, None));
         let rec = recording(vec![ego], signal(&[(0.0, "r")]));
         let h = Harmonizer::new(&rec, &map, HarmonizeConfig::default());
-        Scene::from_past(&rec, &geometry, &h, 0, anchor).unwrap()
+        Scene::from_past(&rec, &with_oncoming, &h, 0, approach_steps + anchor + 1).unwrap()
     };
-    let s = standing(0.0);
+    let s = standing(0, [-8.0, 0.1]);
     assert_eq!((s.movement_id.as_str(), s.stop_line_s_m.is_some(), s.signal(0)), ("W-E", true, Some(CanonicalSignal::Red)));
+    assert_eq!(standing(30, [-8.0, 0.1]).movement_id, "W-E", "the past before the history chose the movement");
     let held = idm::predict(&s, &IdmParams::default(), 100);
     assert!(held.iter().all(|p| p.x_m + CAR_HALF_M <= 0.0), "IDM drove the standing car through its red line");
-    // Facing the other way it lies on no movement: straight ahead, no stop line.
-    let s = standing(std::f64::consts::PI);
+    // Standing on no movement: straight ahead, no stop line.
+    let s = standing(0, [-8.0, -5.0]);
     assert_eq!((s.movement_id.as_str(), s.stop_line_s_m), (STRAIGHT_AHEAD, None));
 }

@@ -268,7 +268,7 @@ impl<'a> ScenarioSet<'a> {
     }
 
     /// The scene a served physics candidate builds for each scenario ([`Scene::from_past`]: the
-    /// movement from the ego's past only), not the set's own [`ScenarioSet::scenes`], whose
+    /// movement from the ego's history samples only), not the set's own [`ScenarioSet::scenes`], whose
     /// movement is read from the whole track: what an `evaluate` job scores physics candidates
     /// on, so that their routing evidence is what serving would do.
     pub fn served_scenes(&self) -> Result<Vec<Scene>, SceneError> {
@@ -505,7 +505,7 @@ fn routing_metrics(results: &[ScenarioResult], seed: u64) -> (BTreeMap<String, f
 /// Samples a physics baseline `samples` times on every scenario of `set` (seeded per scenario),
 /// from its scene in `scenes` (one per scenario, in order), with each sample's log-likelihood and
 /// the NLL of the ground truth under the sampler's step densities (see [`sampled`]): the learned
-/// model's definitions.
+/// model's definitions. Panics unless `scenes` has one scene per scenario.
 pub fn evaluate_physics(
     set: &ScenarioSet<'_>,
     scenes: &[Scene],
@@ -513,6 +513,7 @@ pub fn evaluate_physics(
     samples: usize,
     seed: u64,
 ) -> Vec<ScenarioResult> {
+    assert_eq!(scenes.len(), set.windows.len(), "one served scene per scenario");
     scenes
         .iter()
         .enumerate()
