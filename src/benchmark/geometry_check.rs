@@ -70,6 +70,7 @@ pub struct SiteCheck {
     pub spurious: Vec<String>,
     /// Matched movements whose inferred group is neither one that governs them nor one showing
     /// the same states, as `induced id (truth id): inferred group, governed by groups`.
+    #[serde(default)]
     pub association_misses: Vec<String>,
     /// Truth stop points of matched movements with no induced stop line.
     pub stop_points_without_line: usize,

@@ -81,6 +81,7 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let site = split::service_site(&recording, geometry);
         let sets: Vec<ScenarioSet> =
             horizons2.iter().map(|&h| ScenarioSet::draw(&site, Split::Validation, h as usize, max_windows, split::SCENARIO_SEED)).collect();
+        ctx2.check()?;
         // The physics candidates' scenes, built once per horizon for all of them.
         let served: Vec<Vec<Scene>> = if bases.iter().any(Option::is_none) {
             sets.iter()
