@@ -3,9 +3,10 @@
 //! answer: per target its seed, the samples with their log-likelihoods (nats, the sum of each
 //! step displacement's log-density) and, given an observed future, its mean per-step NLL.
 //!
-//! A target's movement comes from its history alone; one whose history runs along no movement
-//! takes the movement under its last position, and a car off every mapped lane drives along a
-//! straight lane ahead of it ([`Scene::from_past`]). Target j samples from its own generator seeded
+//! A target's movement comes from its 20 history samples alone; one whose history runs along
+//! none, or moved less than a heading chord (a queued car), takes the movement under its last
+//! position, and a car off every mapped lane drives along a straight lane ahead of it
+//! ([`Scene::from_past`]). Target j samples from its own generator seeded
 //! [`super::predict::target_seed`]`(seed, j)`, as with the learned model.
 
 use rand::SeedableRng;
