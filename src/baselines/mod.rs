@@ -405,19 +405,22 @@ pub fn assign_movement<'g>(geometry: &'g SiteGeometry, samples: &[Sample]) -> Op
     let points: Vec<P> = samples.iter().map(|s| [s.x_m, s.y_m]).collect();
     let probe = path::resample_n(&points, MATCH_POINTS);
     let (first, last) = (probe[0], *probe.last()?);
+    nearest_movement(geometry, |lane| {
+        if lane.project(last).0 <= lane.project(first).0 {
+            return None;
+        }
+        let mean_m = probe.iter().map(|&p| lane.project(p).1).sum::<f64>() / probe.len() as f64;
+        (mean_m <= MAX_MATCH_DISTANCE_M).then_some(mean_m)
+    })
+}
+
+/// The movement with the smallest `distance_m` to its lane (the first of equals); a movement
+/// whose `distance_m` is `None` does not qualify.
+fn nearest_movement(geometry: &SiteGeometry, distance_m: impl Fn(&Lane) -> Option<f64>) -> Option<&crate::geometry::Movement> {
     geometry
         .movements
         .iter()
-        .filter_map(|m| {
-            let lane = Lane::new(&m.polyline)?;
-            let (s_first, _) = lane.project(first);
-            let (s_last, _) = lane.project(last);
-            if s_last <= s_first {
-                return None;
-            }
-            let mean_m = probe.iter().map(|&p| lane.project(p).1).sum::<f64>() / probe.len() as f64;
-            (mean_m <= MAX_MATCH_DISTANCE_M).then_some((mean_m, m))
-        })
+        .filter_map(|m| Some((distance_m(&Lane::new(&m.polyline)?)?, m)))
         .min_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, m)| m)
 }
@@ -450,17 +453,11 @@ fn movement_from_history<'g>(geometry: &'g SiteGeometry, history: &[Sample], min
 /// the polyline's end, and, given a `heading_rad`, its tangent there within
 /// [`POSE_MATCH_HEADING_RAD`] of it).
 fn movement_under(geometry: &SiteGeometry, at: P, heading_rad: Option<f64>) -> Option<&crate::geometry::Movement> {
-    geometry
-        .movements
-        .iter()
-        .filter_map(|m| {
-            let lane = Lane::new(&m.polyline)?;
-            let (s_m, distance_m) = lane.project(at);
-            let aligned = heading_rad.is_none_or(|h| path::wrap(lane.pose_at(s_m).heading_rad - h).abs() <= POSE_MATCH_HEADING_RAD);
-            (distance_m <= POSE_MATCH_DISTANCE_M && s_m < lane.length_m() && aligned).then_some((distance_m, m))
-        })
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|(_, m)| m)
+    nearest_movement(geometry, |lane| {
+        let (s_m, distance_m) = lane.project(at);
+        let aligned = heading_rad.is_none_or(|h| path::wrap(lane.pose_at(s_m).heading_rad - h).abs() <= POSE_MATCH_HEADING_RAD);
+        (distance_m <= POSE_MATCH_DISTANCE_M && s_m < lane.length_m() && aligned).then_some(distance_m)
+    })
 }
 
 /// Arc length at which the stop line `segment` crosses the lane; the projection of its centre

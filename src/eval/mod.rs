@@ -24,7 +24,7 @@ use crate::baselines::{Scene, SceneError};
 use crate::data::Track;
 use crate::data::partition::Split;
 use crate::dataset::{SiteData, TokenWindow, draw_tokenized};
-use crate::harmonize::Pose;
+use crate::harmonize::{Harmonizer, Pose};
 use crate::model::batch::displacement;
 use crate::model::{Batch, PhaseShift, RolloutConfig, Scenario, rollout};
 
@@ -268,15 +268,16 @@ impl<'a> ScenarioSet<'a> {
     }
 
     /// The scene a served physics candidate builds for each scenario ([`Scene::from_past`]: the
-    /// movement from the ego's history samples only), not the set's own [`ScenarioSet::scenes`], whose
-    /// movement is read from the whole track: what an `evaluate` job scores physics candidates
-    /// on, so that their routing evidence is what serving would do.
-    pub fn served_scenes(&self) -> Result<Vec<Scene>, SceneError> {
+    /// movement from the ego's history samples only), not the set's own [`ScenarioSet::scenes`],
+    /// whose movement is read from the whole track: what an `evaluate` job scores physics
+    /// candidates on, so that their routing evidence is what serving would do. `harmonizer` is
+    /// the site's over the set's split (`site.harmonizer(split)`), built once by the caller for
+    /// all its sets.
+    pub fn served_scenes(&self, harmonizer: &Harmonizer<'_>) -> Result<Vec<Scene>, SceneError> {
         let recording = self.site.recording(self.split);
-        let harmonizer = self.site.harmonizer(self.split);
         self.windows
             .iter()
-            .map(|w| Scene::from_past(recording, &self.site.geometry, &harmonizer, w.window.track as usize, w.window.anchor as usize))
+            .map(|w| Scene::from_past(recording, &self.site.geometry, harmonizer, w.window.track as usize, w.window.anchor as usize))
             .collect()
     }
 

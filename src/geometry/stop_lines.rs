@@ -180,23 +180,22 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
     zones.dedup();
     for zone in zones {
         let members: Vec<usize> = (0..movements.len()).filter(|&i| movements[i].entry_zone == zone).collect();
-        let candidates: Vec<(usize, usize, f64)> =
-            members.iter().filter_map(|&i| stops[i].as_ref().map(|stop| (i, held(stop), stop.s))).collect();
         // "Upstream" is measured along the approach's entry direction (its movements' mean
         // direction where their polylines begin): each movement's arc length runs along its own
-        // polyline, from its own first point.
-        let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
+        // polyline, from its own first point. Candidates: (movement, heads held, upstream m).
         let entry = members.iter().map(|&i| line_at(&movements[i].polyline, 0.0).1).fold([0.0, 0.0], |a, t| [a[0] + t[0], a[1] + t[1]]);
-        let upstream_m = |&(i, _, s): &(usize, usize, f64)| {
-            let p = line_at(&movements[i].polyline, s).0;
-            p[0] * entry[0] + p[1] * entry[1]
-        };
-        let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
-        let Some(reference) = candidates
+        let candidates: Vec<(usize, usize, f64)> = members
             .iter()
-            .filter(|c| c.1 >= needed)
-            .min_by(|a, b| upstream_m(a).total_cmp(&upstream_m(b)).then(a.0.cmp(&b.0)))
-            .map(|c| c.0)
+            .filter_map(|&i| {
+                let stop = stops[i].as_ref()?;
+                let p = line_at(&movements[i].polyline, stop.s).0;
+                Some((i, held(stop), p[0] * entry[0] + p[1] * entry[1]))
+            })
+            .collect();
+        let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
+        let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
+        let Some(reference) =
+            candidates.iter().filter(|c| c.1 >= needed).min_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0))).map(|c| c.0)
         else {
             continue;
         };

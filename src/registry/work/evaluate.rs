@@ -84,8 +84,9 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         ctx2.check()?;
         // The physics candidates' scenes, built once per horizon for all of them.
         let served: Vec<Vec<Scene>> = if bases.iter().any(Option::is_none) {
+            let harmonizer = site.harmonizer(Split::Validation);
             sets.iter()
-                .map(ScenarioSet::served_scenes)
+                .map(|set| set.served_scenes(&harmonizer))
                 .collect::<Result<_, _>>()
                 .map_err(|e| format!("building the physics candidates' scenes: {e}"))?
         } else {
