@@ -173,19 +173,20 @@ pub fn draw_tokenized(harmonizer: &Harmonizer<'_>, pool: &BalancedPool, n: usize
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::data::{AgentClass, DT_S, Sample, Track};
 
-    /// A car entering at `t0_s` and driving 8 s at 8 m/s along +y, stating `factor` × its speed.
-    fn car(id: &str, t0_s: f64, factor: f64) -> Track {
+    /// A car entering at `t0_s` and driving 8 s at 8 m/s along +y, stating the speed
+    /// `stated_mps`, its x wobbling by up to `wobble_m` (a sensing noise's stand-in).
+    pub(crate) fn car(id: &str, t0_s: f64, stated_mps: Option<f64>, wobble_m: f64) -> Track {
         let samples = (0..80)
             .map(|k| Sample {
                 t_s: t0_s + k as f64 * DT_S,
-                x_m: 0.0,
+                x_m: wobble_m * (k as f64 * 0.7).sin(),
                 y_m: 0.8 * k as f64,
                 heading_rad: None,
-                speed_mps: Some(8.0 * factor),
+                speed_mps: stated_mps,
             })
             .collect();
         Track { id: id.into(), class: AgentClass::Car, samples }
@@ -199,9 +200,9 @@ mod tests {
             tracks: (0..40)
                 .map(|i| {
                     if i % 2 == 0 {
-                        car(&format!("scaled-{i}"), 10.0 * i as f64, 1.8)
+                        car(&format!("scaled-{i}"), 10.0 * i as f64, Some(8.0 * 1.8), 0.0)
                     } else {
-                        car(&format!("honest-{i}"), 10.0 * i as f64, 1.0)
+                        car(&format!("honest-{i}"), 10.0 * i as f64, Some(8.0), 0.0)
                     }
                 })
                 .collect(),

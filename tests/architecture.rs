@@ -40,7 +40,11 @@ fn code_of(source: &str) -> String {
     let mut lines = source.lines().peekable();
     while let Some(line) = lines.next() {
         let trimmed = line.trim_start();
-        if trimmed.starts_with("#[cfg(test)]") && lines.peek().is_some_and(|next| next.trim_start().starts_with("mod ")) {
+        let is_module = |next: &&str| {
+            let next = next.trim_start();
+            ["mod ", "pub mod ", "pub(crate) mod "].iter().any(|m| next.starts_with(m))
+        };
+        if trimmed.starts_with("#[cfg(test)]") && lines.peek().is_some_and(is_module) {
             break;
         }
         let code = match line.find("//") {
@@ -184,5 +188,7 @@ fn the_checker_sees_the_back_edges_the_house_once_had() {
     // Comments, unit tests and names ending in `crate` are not imports.
     let quiet = "//! see [`crate::server`]\nlet x = 1; // crate::cli\nlet y = my_crate::cli::X;\n#[cfg(test)]\nmod tests {\n    use crate::cli;\n}\n";
     assert_eq!(back_edges("data", quiet).unwrap(), []);
+    let shared_tests = "#[cfg(test)]\npub(crate) mod tests {\n    use crate::benchmark::fixture;\n}\n";
+    assert_eq!(back_edges("dataset", shared_tests).unwrap(), []);
     assert!(back_edges("data", "use crate::nowhere::X;").is_err());
 }

@@ -37,6 +37,19 @@ pub fn read_clean_tracks(dir: &Path) -> Result<Vec<crate::data::Track>, ImportEr
     crate::data::store::read_tracks(&dir.join(CLEAN_TRACKS_FILE))
 }
 
+/// The clean tracks of each of `sites` that has them under `dir` (`dir/<site id>/`), by site
+/// id: what [`crate::train::regimes::Corpus::draw`] puts training targets on.
+pub fn clean_tracks_of(dir: &Path, sites: &[crate::dataset::SiteData]) -> Result<BTreeMap<String, Vec<crate::data::Track>>, ImportError> {
+    let mut out = BTreeMap::new();
+    for site in sites {
+        let site_dir = dir.join(&site.site_id);
+        if site_dir.join(CLEAN_TRACKS_FILE).exists() {
+            out.insert(site.site_id.clone(), read_clean_tracks(&site_dir)?);
+        }
+    }
+    Ok(out)
+}
+
 /// One SUMO lane path (incoming lane → junction-internal lane(s) → outgoing lane) serving a
 /// movement, with how many simulated vehicles drove it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -92,7 +92,8 @@ pub fn run(command: BaselinesCommand) -> anyhow::Result<()> {
 }
 
 /// ADE and FDE of CV and the calibrated IDM on the first `scenarios` test windows (seeded
-/// balanced order) that give a scene, at every evaluation horizon.
+/// balanced order) that give a scene from their history ([`Scene::from_past`]), at every
+/// evaluation horizon.
 fn score(site: &SiteData, calibration: &Calibration, seed: u64, scenarios: usize) -> Vec<Score> {
     if scenarios == 0 {
         return Vec::new();
@@ -106,7 +107,7 @@ fn score(site: &SiteData, calibration: &Calibration, seed: u64, scenarios: usize
             .draw(pool.len())
             .expect("the whole pool")
             .iter()
-            .filter_map(|w| Scene::new(test, geometry, &harmonizer, w.track as usize, w.anchor as usize).ok())
+            .filter_map(|w| Scene::from_past(test, geometry, &harmonizer, w.track as usize, w.anchor as usize).ok())
             .take(scenarios)
             .collect();
         let methods: [(&'static str, &dyn Fn(&Scene) -> Vec<crate::harmonize::Pose>); 2] =

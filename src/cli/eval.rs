@@ -33,10 +33,14 @@ pub struct EvalArgs {
     /// into a model without touching the test split).
     #[arg(long, default_value = "test")]
     split: String,
-    /// Also split the cell by how far each ego truly went (`by_displacement`: stayed under 5 m,
+    /// Also split the cell by how far each ego truly went (`by_displacement`, by default: stayed under 5 m,
     /// 5–40 m, beyond 40 m), to see where the error comes from.
     #[arg(long)]
     by_displacement: bool,
+    /// Upper edges of the `--by-displacement` classes, metres, increasing; the last class is
+    /// open (the generalization report's classes are `1,10`).
+    #[arg(long, value_delimiter = ',', default_values_t = crate::eval::DISPLACEMENT_CLASS_EDGES_M)]
+    class_edges_m: Vec<f64>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -45,7 +49,7 @@ pub struct EvalArgs {
 /// Evaluates the cell `args` names and prints its metrics.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     use crate::data::partition::Split;
-    use crate::eval::{SAMPLES, ScenarioSet, by_displacement, coverage, evaluate_baseline, evaluate_model, summarize};
+    use crate::eval::{SAMPLES, ScenarioResult, ScenarioSet, by_displacement_at, coverage, evaluate_baseline, evaluate_model, summarize};
     let site = crate::dataset::SiteData::load(&args.data.join(&args.site))?;
     let horizon_steps = (args.horizon_s / crate::data::DT_S).round() as usize;
     anyhow::ensure!((1..=100).contains(&horizon_steps), "--horizon-s must lie in (0, 10]");
@@ -54,6 +58,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         "validation" => Split::Validation,
         other => anyhow::bail!("unknown --split {other} (test, validation)"),
     };
+    let edges = &args.class_edges_m;
+    anyhow::ensure!(
+        !edges.is_empty() && edges[0] > 0.0 && edges.windows(2).all(|w| w[0] < w[1]),
+        "--class-edges-m must be positive and increasing (got {edges:?})"
+    );
     let mut set = ScenarioSet::draw(&site, split, horizon_steps, args.scenarios, args.seed);
     let site_dir = args.data.join(&args.site);
     if site_dir.join(crate::benchmark::truth::CLEAN_TRACKS_FILE).exists() {
@@ -76,14 +85,19 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         other => anyhow::bail!("unknown --method {other} (model, idm, cv)"),
     };
     let metrics = summarize(&results, coverage, args.seed);
-    let classes = args.by_displacement.then(|| {
-        let displacements_m: Vec<f64> = (0..results.len()).map(|i| set.true_displacement_m(i)).collect();
-        by_displacement(&displacements_m, &results)
-    });
+    let displacements_m: Vec<f64> = (0..results.len()).map(|i| set.true_displacement_m(i)).collect();
+    let classes = args.by_displacement.then(|| by_displacement_at(edges, &displacements_m, &results));
+    // The same classes against the clean future, where every scenario has it.
+    let clean_classes =
+        args.by_displacement.then(|| results.iter().map(ScenarioResult::against_clean).collect::<Option<Vec<_>>>()).flatten();
+    let clean_classes = clean_classes.filter(|c| !c.is_empty()).map(|c| by_displacement_at(edges, &displacements_m, &c));
     if args.json {
         let mut out = serde_json::to_value(&metrics)?;
         if let Some(classes) = &classes {
             out["by_displacement"] = serde_json::to_value(classes)?;
+        }
+        if let Some(classes) = &clean_classes {
+            out["by_displacement_clean"] = serde_json::to_value(classes)?;
         }
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -97,16 +111,18 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
                 c.min_ade, c.min_fde, c.noise_floor_ade_m
             );
         }
-        for c in classes.iter().flatten() {
-            let to = c.to_m.map_or("∞".to_string(), |m| format!("{m}"));
-            println!(
-                "  went {}–{to} m: {} scenarios, minADE {:.3} m, minFDE {:.3} m, {:.0} % of the minADE",
-                c.from_m,
-                c.scenarios,
-                c.min_ade,
-                c.min_fde,
-                100.0 * c.share_of_min_ade
-            );
+        for (truth, list) in [("", &classes), (" (clean truth)", &clean_classes)] {
+            for c in list.iter().flatten() {
+                let to = c.to_m.map_or("∞".to_string(), |m| format!("{m}"));
+                println!(
+                    "  went {}–{to} m{truth}: {} scenarios, minADE {:.3} m, minFDE {:.3} m, {:.0} % of the minADE",
+                    c.from_m,
+                    c.scenarios,
+                    c.min_ade,
+                    c.min_fde,
+                    100.0 * c.share_of_min_ade
+                );
+            }
         }
     }
     Ok(())

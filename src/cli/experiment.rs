@@ -64,6 +64,11 @@ pub struct ExperimentArgs {
     /// Test scenarios per horizon at each randomized and real site.
     #[arg(long, default_value_t = 200)]
     generalization_scenarios: usize,
+    /// Train on the clean future where a site keeps clean tracks (`truth_tracks.parquet`): the
+    /// targets after each window's history follow the simulator's positions, the history stays
+    /// as sensed.
+    #[arg(long)]
+    clean_future: bool,
 }
 
 /// Runs the protocol `args` configures (or re-renders its report) and prints the targets.
@@ -93,6 +98,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         use crate::train::regimes::{CPU_SELECTION_SCENARIOS, PAPER_SELECTION_SCENARIOS};
         budget.select_on_rollout(if args.preset == "cpu" { CPU_SELECTION_SCENARIOS } else { PAPER_SELECTION_SCENARIOS });
     }
+    budget.clean_future = args.clean_future;
     let train_seed = args.train_seed.unwrap_or(args.seed);
     budget.pretrain.seed = train_seed;
     budget.fine_tune.seed = train_seed;

@@ -40,6 +40,11 @@ pub struct TrainArgs {
     /// Continue an interrupted run from its last epoch.
     #[arg(long)]
     resume: bool,
+    /// Train on the clean future where a site has clean tracks (a benchmark site's
+    /// `truth_tracks.parquet`): the targets after each window's history follow the simulator's
+    /// positions, the history stays as sensed.
+    #[arg(long)]
+    clean_future: bool,
 }
 
 /// Trains the run `args` describes and prints its result as JSON.
@@ -82,7 +87,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         train,
     };
     let used: Vec<_> = sites.into_iter().filter(|s| sources.contains(&s.site_id) || validation_sites.contains(&s.site_id)).collect();
-    let corpus = Corpus::draw(&used, &sources, args.windows, args.validation, args.seed);
+    let clean_futures = if args.clean_future { crate::benchmark::truth::clean_tracks_of(&args.data, &used)? } else { Default::default() };
+    let corpus = Corpus::draw(&used, &sources, args.windows, args.validation, args.seed, &clean_futures)?;
     let result = execute(&spec, &corpus, &used, &args.preset, &model_cfg, args.init.as_deref(), &args.out, args.resume, &mut |_| true)?;
     println!("{}", serde_json::to_string_pretty(&result)?);
     Ok(())

@@ -123,6 +123,12 @@ impl Track {
     pub fn time_span_s(&self) -> Option<(f64, f64)> {
         Some((self.samples.first()?.t_s, self.samples.last()?.t_s))
     }
+
+    /// The sample at 10-Hz `step`, if the track has one there.
+    pub fn sample_at_step(&self, step: i64) -> Option<&Sample> {
+        let at = self.samples.partition_point(|s| s.step() < step);
+        self.samples.get(at).filter(|s| s.step() == step)
+    }
 }
 
 /// A site-independent signal state, the only form of signal the model sees.

@@ -19,12 +19,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::Scene;
 use crate::baselines::sampled::{self, PhysicsModel};
-use crate::baselines::{Scene, SceneError};
 use crate::data::Track;
 use crate::data::partition::Split;
 use crate::dataset::{SiteData, TokenWindow, draw_tokenized};
-use crate::harmonize::{Harmonizer, Pose};
+use crate::harmonize::Pose;
 use crate::model::batch::displacement;
 use crate::model::{Batch, PhaseShift, RolloutConfig, Scenario, rollout};
 
@@ -218,9 +218,8 @@ pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed:
 }
 
 /// A site's fixed scenarios of one split at one horizon: the first `count` windows of the split
-/// (balanced order under the seed) that tokenize throughout and give a baseline [`Scene`] (the
-/// ego lies on a movement), so that every method, learned or not, is scored on the same
-/// scenarios. The test split scores the report; the validation split gives routing its evidence.
+/// (balanced order under the seed) that tokenize throughout and give a baseline [`Scene`] from
+/// their history, so that every method, learned or not, is scored on the same scenarios. The test split scores the report; the validation split gives routing its evidence.
 pub struct ScenarioSet<'a> {
     /// The site.
     pub site: &'a SiteData,
@@ -230,7 +229,9 @@ pub struct ScenarioSet<'a> {
     pub horizon_steps: usize,
     /// Windows of history + `horizon_steps` future, tokenized throughout.
     pub windows: Vec<TokenWindow>,
-    /// The baselines' view of each window.
+    /// The baselines' view of each window: the scene a served request with its history builds
+    /// ([`Scene::from_past`]), so CV, IDM and the physics candidates read no movement from the
+    /// ego's future.
     pub scenes: Vec<Scene>,
     /// Each scenario's clean future positions (metres, one per future step), once
     /// [`ScenarioSet::attach_clean_truth`] has found them.
@@ -238,7 +239,10 @@ pub struct ScenarioSet<'a> {
 }
 
 impl<'a> ScenarioSet<'a> {
-    /// Draws the set of `count` scenarios of `site`'s `split` at `horizon_steps` under `seed`.
+    /// Draws the set of `count` scenarios of `site`'s `split` at `horizon_steps` under `seed`:
+    /// the first windows of the pool that tokenize throughout and whose history builds a scene,
+    /// so which windows are scored depends on nothing after their anchor but the future's
+    /// presence.
     pub fn draw(site: &'a SiteData, split: Split, horizon_steps: usize, count: usize, seed: u64) -> Self {
         let pool = site.pool(split, horizon_steps, seed);
         let harmonizer = site.harmonizer(split);
@@ -252,7 +256,7 @@ impl<'a> ScenarioSet<'a> {
             scenes.clear();
             for w in drawn {
                 let (track, anchor) = (w.window.track as usize, w.window.anchor as usize);
-                if let Ok(scene) = Scene::new(recording, &site.geometry, &harmonizer, track, anchor) {
+                if let Ok(scene) = Scene::from_past(recording, &site.geometry, &harmonizer, track, anchor) {
                     windows.push(w);
                     scenes.push(scene);
                 }
@@ -265,20 +269,6 @@ impl<'a> ScenarioSet<'a> {
         windows.truncate(count);
         scenes.truncate(count);
         ScenarioSet { site, split, horizon_steps, windows, scenes, clean_futures: None }
-    }
-
-    /// The scene a served physics candidate builds for each scenario ([`Scene::from_past`]: the
-    /// movement from the ego's history samples only), not the set's own [`ScenarioSet::scenes`],
-    /// whose movement is read from the whole track: what an `evaluate` job scores physics
-    /// candidates on, so that their routing evidence is what serving would do. `harmonizer` is
-    /// the site's over the set's split (`site.harmonizer(split)`), built once by the caller for
-    /// all its sets.
-    pub fn served_scenes(&self, harmonizer: &Harmonizer<'_>) -> Result<Vec<Scene>, SceneError> {
-        let recording = self.site.recording(self.split);
-        self.windows
-            .iter()
-            .map(|w| Scene::from_past(recording, &self.site.geometry, harmonizer, w.window.track as usize, w.window.anchor as usize))
-            .collect()
     }
 
     /// Makes every scenario also scored against its ego's clean future, from `clean` (the
@@ -295,12 +285,9 @@ impl<'a> ScenarioSet<'a> {
             let anchor = w.window.anchor as usize;
             let future = track.samples[anchor + 1..=anchor + self.horizon_steps]
                 .iter()
-                .map(|s| {
-                    let at = clean.samples.partition_point(|c| c.step() < s.step());
-                    match clean.samples.get(at) {
-                        Some(c) if c.step() == s.step() => Ok([c.x_m, c.y_m]),
-                        _ => anyhow::bail!("clean track {} has no sample at {} s", track.id, s.t_s),
-                    }
+                .map(|s| match clean.sample_at_step(s.step()) {
+                    Some(c) => Ok([c.x_m, c.y_m]),
+                    None => anyhow::bail!("clean track {} has no sample at {} s", track.id, s.t_s),
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             futures.push(future);
@@ -336,12 +323,12 @@ impl<'a> ScenarioSet<'a> {
     }
 }
 
-/// Upper edges, metres, of the classes [`by_displacement`] sorts scenarios into by how far the
+/// Upper edges, metres, of the default classes [`by_displacement_at`] sorts scenarios into by how far the
 /// ego truly went over the horizon: below 5 m it stayed (in a queue, say), 5–40 m it started
 /// or stopped, beyond 40 m it went through; the last class is open.
 pub const DISPLACEMENT_CLASS_EDGES_M: [f64; 2] = [5.0, 40.0];
 
-/// One class of [`by_displacement`].
+/// One class of [`by_displacement_at`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DisplacementClass {
     /// Lower edge, metres.
@@ -359,14 +346,10 @@ pub struct DisplacementClass {
     pub share_of_min_ade: f64,
 }
 
-/// The results split by [`DISPLACEMENT_CLASS_EDGES_M`] of each scenario's true displacement
-/// (`displacements_m[i]` for `results[i]`), every class listed, empty ones with NaN means.
-pub fn by_displacement(displacements_m: &[f64], results: &[ScenarioResult]) -> Vec<DisplacementClass> {
-    by_displacement_at(&DISPLACEMENT_CLASS_EDGES_M, displacements_m, results)
-}
-
-/// [`by_displacement`] with the classes' upper edges `edges_m` (increasing; the last class is
-/// open).
+/// The results split by each scenario's true displacement (`displacements_m[i]` for
+/// `results[i]`) at the classes' upper edges `edges_m` (increasing; the last class is open; the
+/// default classes are [`DISPLACEMENT_CLASS_EDGES_M`]), every class listed, empty ones with NaN
+/// means.
 pub fn by_displacement_at(edges_m: &[f64], displacements_m: &[f64], results: &[ScenarioResult]) -> Vec<DisplacementClass> {
     let total: f64 = results.iter().map(ScenarioResult::min_ade).sum();
     let edges: Vec<(f64, Option<f64>)> =
@@ -476,15 +459,10 @@ pub fn validation_metrics(
 }
 
 /// [`validation_metrics`] of a sampled physics baseline ([`sampled`]): the same scenarios, on
-/// their served `scenes` ([`ScenarioSet::served_scenes`]), [`SAMPLES`] samples each, the same
+/// the scenes serving builds ([`ScenarioSet::scenes`]), [`SAMPLES`] samples each, the same
 /// metric keys, its NLL under the stated noise model.
-pub fn physics_validation_metrics(
-    model: PhysicsModel<'_>,
-    set: &ScenarioSet<'_>,
-    scenes: &[Scene],
-    seed: u64,
-) -> Option<(BTreeMap<String, f64>, usize)> {
-    (!set.windows.is_empty()).then(|| routing_metrics(&evaluate_physics(set, scenes, model, SAMPLES, seed), seed))
+pub fn physics_validation_metrics(model: PhysicsModel<'_>, set: &ScenarioSet<'_>, seed: u64) -> Option<(BTreeMap<String, f64>, usize)> {
+    (!set.windows.is_empty()).then(|| routing_metrics(&evaluate_physics(set, model, SAMPLES, seed), seed))
 }
 
 /// The metrics routing reads of scored scenarios, with their count.
@@ -504,18 +482,10 @@ fn routing_metrics(results: &[ScenarioResult], seed: u64) -> (BTreeMap<String, f
 }
 
 /// Samples a physics baseline `samples` times on every scenario of `set` (seeded per scenario),
-/// from its scene in `scenes` (one per scenario, in order), with each sample's log-likelihood and
-/// the NLL of the ground truth under the sampler's step densities (see [`sampled`]): the learned
-/// model's definitions. Panics unless `scenes` has one scene per scenario.
-pub fn evaluate_physics(
-    set: &ScenarioSet<'_>,
-    scenes: &[Scene],
-    model: PhysicsModel<'_>,
-    samples: usize,
-    seed: u64,
-) -> Vec<ScenarioResult> {
-    assert_eq!(scenes.len(), set.windows.len(), "one served scene per scenario");
-    scenes
+/// from its scene, with each sample's log-likelihood and the NLL of the ground truth under the
+/// sampler's step densities (see [`sampled`]): the learned model's definitions.
+pub fn evaluate_physics(set: &ScenarioSet<'_>, model: PhysicsModel<'_>, samples: usize, seed: u64) -> Vec<ScenarioResult> {
+    set.scenes
         .iter()
         .enumerate()
         .map(|(i, scene)| {
@@ -581,6 +551,40 @@ pub fn coverage(model: &PhaseShift, windows: &[TokenWindow], draws: usize, seed:
 mod tests {
     use super::*;
 
+    #[test]
+    fn which_scenarios_are_scored_and_what_a_baseline_predicts_depend_on_no_future_position() {
+        use crate::benchmark::fixture::four_leg;
+        let fx = four_leg(5, 12.0, 0.3, [120.0, -40.0], (3, 0), 2);
+        let site = SiteData::new(&fx.recording, None);
+        let horizon_steps = 30;
+        let set = ScenarioSet::draw(&site, Split::Test, horizon_steps, 40, 3);
+        assert!(set.windows.len() >= 20, "{} scenarios", set.windows.len());
+        let recorded = site.recording(Split::Test);
+        let mut checked = 0;
+        for i in (0..set.windows.len()).step_by(7) {
+            // The ego turns off a quarter turn after its anchor instead of driving on.
+            let w = set.windows[i].window;
+            let track = &recorded.tracks[w.track as usize];
+            let anchor = track.samples[w.anchor as usize];
+            let mut turned = fx.recording.clone();
+            let whole = turned.tracks.iter_mut().find(|t| t.id == track.id).expect("the split keeps ids");
+            for s in whole.samples.iter_mut().filter(|s| s.t_s > anchor.t_s + 1e-6) {
+                let (dx, dy) = (s.x_m - anchor.x_m, s.y_m - anchor.y_m);
+                (s.x_m, s.y_m) = (anchor.x_m - dy, anchor.y_m + dx);
+                (s.heading_rad, s.speed_mps) = (None, None);
+            }
+            let changed = SiteData::new(&turned, Some(site.geometry.clone()));
+            let again = ScenarioSet::draw(&changed, Split::Test, horizon_steps, 40, 3);
+            let ids = |s: &ScenarioSet<'_>| s.windows.iter().map(|w| (w.window.track, w.window.anchor)).collect::<Vec<_>>();
+            assert_eq!(ids(&again), ids(&set), "the same scenarios whatever the ego did after its anchor");
+            let predict = |s: &ScenarioSet<'_>| crate::baselines::cv::predict(&s.scenes[i], horizon_steps);
+            assert_eq!(predict(&again), predict(&set), "scenario {i}: CV reads only the history");
+            assert_ne!(again.truth(i), set.truth(i), "the future did change");
+            checked += 1;
+        }
+        assert!(checked >= 3);
+    }
+
     fn result(ade_m: &[f64], fde_m: &[f64]) -> ScenarioResult {
         ScenarioResult { ade_m: ade_m.to_vec(), fde_m: fde_m.to_vec(), sample_log_lik: None, nll: None, clean: None }
     }
@@ -589,7 +593,7 @@ mod tests {
     fn by_displacement_sorts_scenarios_into_their_classes_and_shares_the_error() {
         let results = [result(&[1.0, 0.5], &[2.0, 1.0]), result(&[3.0], &[6.0]), result(&[4.5, 9.0], &[9.0, 8.0])];
         // 4.9 m stayed, exactly 5 m opens the second class, 60 m went through.
-        let classes = by_displacement(&[4.9, 5.0, 60.0], &results);
+        let classes = by_displacement_at(&DISPLACEMENT_CLASS_EDGES_M, &[4.9, 5.0, 60.0], &results);
         assert_eq!(classes.len(), 3);
         assert_eq!((classes[0].from_m, classes[0].to_m, classes[0].scenarios), (0.0, Some(5.0), 1));
         assert_eq!((classes[1].from_m, classes[1].to_m, classes[1].scenarios), (5.0, Some(40.0), 1));
@@ -599,7 +603,7 @@ mod tests {
         assert_eq!([classes[0].min_fde, classes[1].min_fde, classes[2].min_fde], [1.0, 6.0, 8.0]);
         assert_eq!([classes[0].share_of_min_ade, classes[2].share_of_min_ade], [0.0625, 0.5625]);
         // An empty class is listed, with no mean.
-        let classes = by_displacement(&[1.0, 2.0], &results[..2]);
+        let classes = by_displacement_at(&DISPLACEMENT_CLASS_EDGES_M, &[1.0, 2.0], &results[..2]);
         assert_eq!(classes[2].scenarios, 0);
         assert!(classes[2].min_ade.is_nan() && classes[2].share_of_min_ade == 0.0);
     }

@@ -420,11 +420,16 @@ mod tests {
             "| `real` sites | 0 |",
             "| windows per site | 800 training, 50 validation, 100 fine-tune |",
             "| composition sweep | at s7, its share of the windows 1.0, 0.5 |",
+            "| training targets | the recorded future |",
             "| test scenarios per site and horizon | 500 at the paper's sites, 200 at the others; N = 6 rollouts each |",
             "| wall time until this report | 49 min 17 s |",
         ] {
             assert!(setup.contains(row), "{row} missing from\n{setup}");
         }
         assert!(setup.lines().count() < 20, "the set-up table is short:\n{setup}");
+        let mut clean = report;
+        clean.setup["budget"]["clean_future"] = serde_json::json!(true);
+        let md = clean.to_markdown();
+        assert!(md.contains("| training targets | the clean future where a site keeps clean tracks, the history as sensed |"), "{md}");
     }
 }

@@ -169,7 +169,15 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
 
     let b = &cfg.budget;
     let need = b.windows_per_site.max(b.fine_tune_windows);
-    let corpus = Corpus::draw(&sites, &train_ids, need, b.validation_per_site, cfg.seed);
+    let mut clean_futures = BTreeMap::new();
+    if b.clean_future {
+        use crate::benchmark::truth::clean_tracks_of;
+        clean_futures = clean_tracks_of(&cfg.data_dir, &sites)?;
+        if let Some(random) = &cfg.random {
+            clean_futures.extend(clean_tracks_of(&random.dir, &sites)?);
+        }
+    }
+    let corpus = Corpus::draw(&sites, &train_ids, need, b.validation_per_site, cfg.seed, &clean_futures)?;
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "windows tokenized");
 
     let checkpoints = cfg.out_dir.join("checkpoints");

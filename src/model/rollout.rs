@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::data::AgentClass;
-use crate::harmonize::{Pose, SceneTokens};
+use crate::harmonize::{AGENT_FEATURES, Pose, SceneTokens};
 use crate::util::wrap_angle;
 
 use super::batch::{MASKED, RPE_FEATURES, SceneTensors, relative_pose};
@@ -122,6 +122,24 @@ pub(crate) fn chord_kinematics(recent: &VecDeque<Pose>, position_m: [f64; 2], cf
     let chord_m = dx.hypot(dy);
     let heading = if chord_m >= cfg.min_heading_chord_m { dy.atan2(dx) } else { recent[0].heading_rad };
     (heading, chord_m / (back as f64 * dt_s))
+}
+
+/// The generated state at `position_m` after `recent` (newest first), as the rollout feeds it
+/// back: the pose with the [`chord_kinematics`] heading, and `ego` (the previous step's
+/// descriptor) given the chord speed and the heading's change as the yaw rate.
+pub(crate) fn generated_state(
+    recent: &VecDeque<Pose>,
+    position_m: [f64; 2],
+    ego: &mut [f32; AGENT_FEATURES],
+    cfg: &RolloutConfig,
+    dt_s: f64,
+) -> Pose {
+    let (heading, speed_mps) = chord_kinematics(recent, position_m, cfg, dt_s);
+    ego[SPEED] = (speed_mps / cfg.speed_scale_mps) as f32;
+    ego[SPEED + 1] = (wrap_angle(heading - recent[0].heading_rad) / dt_s) as f32;
+    ego[SPEED + 2] = 1.0;
+    ego[SPEED + 3] = 1.0;
+    Pose { x_m: position_m[0], y_m: position_m[1], heading_rad: heading }
 }
 
 /// Rows per thread below which a rollout is not split across threads: under it the hand-off
@@ -272,13 +290,7 @@ fn roll_group<S: SceneSource + ?Sized>(
             let prev = poses[r][0];
             let (sin, cos) = prev.heading_rad.sin_cos();
             let (x_m, y_m) = (prev.x_m + cos * disp[0] - sin * disp[1], prev.y_m + sin * disp[0] + cos * disp[1]);
-            let (heading, speed_mps) = chord_kinematics(&poses[r], [x_m, y_m], cfg, mcfg.dt_s);
-            let next = Pose { x_m, y_m, heading_rad: heading };
-            let ego = &mut egos[r];
-            ego[SPEED] = (speed_mps / cfg.speed_scale_mps) as f32;
-            ego[SPEED + 1] = (wrap_angle(heading - prev.heading_rad) / mcfg.dt_s) as f32;
-            ego[SPEED + 2] = 1.0;
-            ego[SPEED + 3] = 1.0;
+            let next = generated_state(&poses[r], [x_m, y_m], &mut egos[r], cfg, mcfg.dt_s);
             poses[r].push_front(next);
             poses[r].truncate(w);
             out.trajectories[r / n][r % n].push(next);

@@ -15,6 +15,7 @@
 //!
 //! * [`crate::dataset`]: sites, partitions and tokenized windows (the room below this one);
 //! * [`adam`]: Adam with saveable moments;
+//! * [`clean_future`]: windows whose targets follow a simulated site's clean track;
 //! * [`regimes`]: Local, Pooled, Zero-Shot, Fine-Tuned, the matched scratch control and the
 //!   fixed-budget site mixtures.
 //!
@@ -22,6 +23,7 @@
 //! generators seeded by (seed, epoch), so a resumed run repeats the uninterrupted one.
 
 pub mod adam;
+pub mod clean_future;
 pub mod regimes;
 
 use std::path::{Path, PathBuf};

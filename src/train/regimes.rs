@@ -104,6 +104,10 @@ pub struct Budget {
     pub sweep_site: String,
     /// Target shares of the sweep; the rest is split evenly over the other sites.
     pub sweep_target_shares: Vec<f64>,
+    /// Whether training windows follow a site's clean future where it keeps clean tracks
+    /// ([`super::clean_future`]); the paper's and the default: the recorded future.
+    #[serde(default)]
+    pub clean_future: bool,
 }
 
 impl Budget {
@@ -119,6 +123,7 @@ impl Budget {
             fine_tune: TrainConfig::fine_tune(),
             sweep_site: "s7".into(),
             sweep_target_shares: vec![1.0, 0.8, 0.6, 0.4, 0.2],
+            clean_future: false,
         }
     }
 
@@ -279,6 +284,8 @@ pub struct SiteWindows {
     pub train: Vec<TokenWindow>,
     /// Validation windows in pool order.
     pub validation: Vec<TokenWindow>,
+    /// Whether the windows' futures follow the site's clean track ([`super::clean_future`]).
+    pub clean_future: bool,
 }
 
 /// Every site's windows.
@@ -290,30 +297,51 @@ pub struct Corpus {
 impl Corpus {
     /// Tokenizes, for each of `sites`, the first `train_windows` training windows (none when the
     /// site is not among `train_sites`) and the first `validation_windows` validation windows of
-    /// its balanced pools under `seed`.
+    /// its balanced pools under `seed`. A site with clean tracks in `clean_futures` (by site id)
+    /// has the targets after each window's history on its clean track
+    /// ([`super::clean_future`]), the history as observed.
     pub fn draw(
         sites: &[crate::dataset::SiteData],
         train_sites: &[String],
         train_windows: usize,
         validation_windows: usize,
         seed: u64,
-    ) -> Corpus {
+        clean_futures: &BTreeMap<String, Vec<crate::data::Track>>,
+    ) -> anyhow::Result<Corpus> {
         use crate::data::partition::Split;
         use crate::data::windows::TRAIN_FUTURE_STEPS;
         use crate::dataset::draw_tokenized;
-        let draw = |s: &crate::dataset::SiteData, split: Split, n: usize| {
-            draw_tokenized(&s.harmonizer(split), &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS)
-        };
-        Corpus {
-            sites: sites
-                .iter()
-                .map(|s| SiteWindows {
-                    site_id: s.site_id.clone(),
-                    train: if train_sites.contains(&s.site_id) { draw(s, Split::Train, train_windows) } else { Vec::new() },
-                    validation: draw(s, Split::Validation, validation_windows),
+        use anyhow::Context;
+        use rayon::prelude::*;
+        let rollout = crate::model::RolloutConfig::default();
+        let draw = |s: &crate::dataset::SiteData, split: Split, n: usize| -> anyhow::Result<Vec<TokenWindow>> {
+            let recorded = s.harmonizer(split);
+            let windows = draw_tokenized(&recorded, &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS);
+            let Some(clean_tracks) = clean_futures.get(&s.site_id) else { return Ok(windows) };
+            let clean: BTreeMap<&str, &crate::data::Track> = clean_tracks.iter().map(|t| (t.id.as_str(), t)).collect();
+            let rollout = crate::model::RolloutConfig { speed_scale_mps: s.harmonize.speed_scale_mps, ..rollout.clone() };
+            let tracks = &s.recording(split).tracks;
+            windows
+                .par_iter()
+                .map(|w| {
+                    let track = &tracks[w.window.track as usize];
+                    let clean = clean.get(track.id.as_str()).with_context(|| format!("{}: no clean track for {}", s.site_id, track.id))?;
+                    super::clean_future::with_clean_future(w, &recorded, track, clean, &rollout, crate::data::DT_S)
                 })
-                .collect(),
-        }
+                .collect()
+        };
+        let sites = sites
+            .iter()
+            .map(|s| {
+                Ok(SiteWindows {
+                    site_id: s.site_id.clone(),
+                    train: if train_sites.contains(&s.site_id) { draw(s, Split::Train, train_windows)? } else { Vec::new() },
+                    validation: draw(s, Split::Validation, validation_windows)?,
+                    clean_future: clean_futures.contains_key(&s.site_id),
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Corpus { sites })
     }
 
     fn site(&self, id: &str) -> anyhow::Result<&SiteWindows> {
@@ -419,7 +447,11 @@ pub fn execute(
     };
     let outcome = fit_selecting(&model, &varmap, &train, &validation, rollout.as_ref(), &spec.train, Some(&run_dir), resume, observer)?;
     let checkpoint = out_dir.join(&spec.name);
-    let meta = CheckpointMeta::new(&preset, &cfg, run_metadata(spec, &outcome));
+    let mut metadata = run_metadata(spec, &outcome);
+    let clean: Vec<&str> =
+        corpus.sites.iter().filter(|s| s.clean_future && spec.train_counts.contains_key(&s.site_id)).map(|s| s.site_id.as_str()).collect();
+    metadata["clean_future_sites"] = serde_json::json!(clean);
+    let meta = CheckpointMeta::new(&preset, &cfg, metadata);
     save_checkpoint(&checkpoint, &varmap, &meta)?;
     Ok(RunResult { spec: spec.clone(), checkpoint, outcome, seconds: started.elapsed().as_secs_f64() })
 }

@@ -313,6 +313,11 @@ pub(in crate::experiment) fn budget_rows(b: &serde_json::Value) -> Vec<(String, 
             );
         }
     }
+    let clean = b.get("clean_future").and_then(serde_json::Value::as_bool).unwrap_or(false);
+    row(
+        "training targets",
+        (if clean { "the clean future where a site keeps clean tracks, the history as sensed" } else { "the recorded future" }).into(),
+    );
     if let (Some(site), Some(shares)) = (b.get("sweep_site"), b.get("sweep_target_shares").and_then(|x| x.as_array())) {
         let shares: Vec<String> = shares.iter().map(num).collect();
         row("composition sweep", format!("at {}, its share of the windows {}", num(site), shares.join(", ")));

@@ -7,7 +7,6 @@ use serde::Deserialize;
 use utoipa::ToSchema;
 
 use super::{Stop, Work, params, site_with_tracks, split};
-use crate::baselines::Scene;
 use crate::data::partition::Split;
 use crate::eval::{ScenarioSet, physics_validation_metrics, validation_metrics};
 use crate::registry::jobs::{JobContext, JobRecord};
@@ -82,16 +81,6 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let sets: Vec<ScenarioSet> =
             horizons2.iter().map(|&h| ScenarioSet::draw(&site, Split::Validation, h as usize, max_windows, split::SCENARIO_SEED)).collect();
         ctx2.check()?;
-        // The physics candidates' scenes, built once per horizon for all of them.
-        let served: Vec<Vec<Scene>> = if bases.iter().any(Option::is_none) {
-            let harmonizer = site.harmonizer(Split::Validation);
-            sets.iter()
-                .map(|set| set.served_scenes(&harmonizer))
-                .collect::<Result<_, _>>()
-                .map_err(|e| format!("building the physics candidates' scenes: {e}"))?
-        } else {
-            Vec::new()
-        };
         let total = (bases.len() * sets.len()).max(1);
         let mut out = Vec::new();
         for (ci, base) in bases.iter().enumerate() {
@@ -103,12 +92,7 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
                 ctx2.check()?;
                 let score = match &model {
                     Some(model) => validation_metrics(model, set, split::SCENARIO_SEED).map_err(|e| e.to_string())?,
-                    None => physics_validation_metrics(
-                        physics::sampler(&ids[ci], calibration.as_ref())?,
-                        set,
-                        &served[hi],
-                        split::SCENARIO_SEED,
-                    ),
+                    None => physics_validation_metrics(physics::sampler(&ids[ci], calibration.as_ref())?, set, split::SCENARIO_SEED),
                 };
                 out.push((ci, h, score));
                 ctx2.set_progress((ci * sets.len() + hi + 1) as f64 / total as f64 * 0.95);

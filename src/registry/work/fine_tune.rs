@@ -156,7 +156,8 @@ async fn tune(
             .map_err(|e| format!("loading {}: {e}", base_path.display()))?;
         let site = split::service_site(&recording, geometry);
         let cfg = p2.train_config();
-        let corpus = Corpus::draw(std::slice::from_ref(&site), std::slice::from_ref(&p2.site_id), p2.windows, p2.validation_windows, cfg.seed);
+        let corpus = Corpus::draw(std::slice::from_ref(&site), std::slice::from_ref(&p2.site_id), p2.windows, p2.validation_windows, cfg.seed, &Default::default())
+            .map_err(|e| format!("drawing windows: {e}"))?;
         let windows = &corpus.sites[0];
         let (train, validation): (Vec<_>, Vec<_>) = (windows.train.iter().collect(), windows.validation.iter().collect());
         if train.len() < 16 {
