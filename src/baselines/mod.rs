@@ -43,9 +43,10 @@
 //! point projects further along the polyline than its first). A track farther than
 //! [`MAX_MATCH_DISTANCE_M`] on average from every movement has no movement and no scene.
 //!
-//! That knows where the ego will go: the report's CV and IDM rows follow the paper so. A served
-//! physics candidate cannot, and neither may the evidence that routes to it:
-//! [`Scene::from_past`] assigns the movement from the ego's history samples only.
+//! That knows where the ego will go, so only the IDM calibration, which fits on training
+//! windows, reads it. Wherever a baseline predicts (evaluation scenarios, served physics
+//! candidates and the evidence that routes to them), [`Scene::from_past`] assigns the movement
+//! from the ego's history samples only.
 //!
 //! # Projection
 //!
@@ -229,7 +230,8 @@ pub struct Scene {
 
 impl Scene {
     /// The scene of `track` anchored at sample `anchor`, with [`SCENE_CONTEXT_STEPS`] future
-    /// steps of replayed context.
+    /// steps of replayed context and the paper's movement, matched to the whole track (see
+    /// the module's "The ego's movement"); predictions use [`Scene::from_past`].
     pub fn new(
         recording: &Recording,
         geometry: &SiteGeometry,
@@ -247,8 +249,9 @@ impl Scene {
     /// along in driving order; one that did not (a queued car) takes the movement whose
     /// polyline passes nearest its anchor, within 2 m; a track on none drives along
     /// [`STRAIGHT_AHEAD`], a straight lane along its anchor heading with no stop line.
-    /// `evaluate` jobs score physics candidates with it too, so their routing evidence is what
-    /// serving would do with the same 20 samples.
+    /// Every evaluation scenario ([`crate::eval::ScenarioSet`]) is built with it too, so the
+    /// baselines' scores and the physics candidates' routing evidence are what serving would do
+    /// with the same 20 samples.
     pub fn from_past(
         recording: &Recording,
         geometry: &SiteGeometry,

@@ -33,8 +33,8 @@ pub struct EvalArgs {
     /// into a model without touching the test split).
     #[arg(long, default_value = "test")]
     split: String,
-    /// Also split the cell by how far each ego truly went (`by_displacement`, by default: stayed under 5 m,
-    /// 5–40 m, beyond 40 m), to see where the error comes from.
+    /// Also split the cell by how far each ego truly went (`by_displacement`, by default: stayed
+    /// under 5 m, 5–40 m, beyond 40 m), to see where the error comes from.
     #[arg(long)]
     by_displacement: bool,
     /// Upper edges of the `--by-displacement` classes, metres, increasing; the last class is
@@ -85,12 +85,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         other => anyhow::bail!("unknown --method {other} (model, idm, cv)"),
     };
     let metrics = summarize(&results, coverage, args.seed);
-    let displacements_m: Vec<f64> = (0..results.len()).map(|i| set.true_displacement_m(i)).collect();
+    let displacements_m = set.true_displacements_m();
     let classes = args.by_displacement.then(|| by_displacement_at(edges, &displacements_m, &results));
     // The same classes against the clean future, where every scenario has it.
-    let clean_classes =
-        args.by_displacement.then(|| results.iter().map(ScenarioResult::against_clean).collect::<Option<Vec<_>>>()).flatten();
-    let clean_classes = clean_classes.filter(|c| !c.is_empty()).map(|c| by_displacement_at(edges, &displacements_m, &c));
+    let clean_classes = ScenarioResult::all_against_clean(&results)
+        .filter(|_| args.by_displacement)
+        .map(|clean| by_displacement_at(edges, &displacements_m, &clean));
     if args.json {
         let mut out = serde_json::to_value(&metrics)?;
         if let Some(classes) = &classes {

@@ -83,6 +83,12 @@ impl ScenarioResult {
         ScenarioResult { ade_m, fde_m, sample_log_lik: None, nll: None, clean: None }
     }
 
+    /// `results` scored against the clean future, where every one of them (at least one) has
+    /// it; `None` otherwise.
+    pub fn all_against_clean(results: &[ScenarioResult]) -> Option<Vec<ScenarioResult>> {
+        results.iter().map(ScenarioResult::against_clean).collect::<Option<Vec<_>>>().filter(|c| !c.is_empty())
+    }
+
     /// The same samples scored against the clean future, where the scenario has one.
     pub fn against_clean(&self) -> Option<ScenarioResult> {
         let c = self.clean.as_ref()?;
@@ -219,7 +225,8 @@ pub fn summarize(results: &[ScenarioResult], coverage: Option<(f64, f64)>, seed:
 
 /// A site's fixed scenarios of one split at one horizon: the first `count` windows of the split
 /// (balanced order under the seed) that tokenize throughout and give a baseline [`Scene`] from
-/// their history, so that every method, learned or not, is scored on the same scenarios. The test split scores the report; the validation split gives routing its evidence.
+/// their history, so that every method, learned or not, is scored on the same scenarios. The
+/// test split scores the report; the validation split gives routing its evidence.
 pub struct ScenarioSet<'a> {
     /// The site.
     pub site: &'a SiteData,
@@ -315,6 +322,11 @@ impl<'a> ScenarioSet<'a> {
         &self.windows[i].poses[crate::data::windows::HISTORY_STEPS..]
     }
 
+    /// [`ScenarioSet::true_displacement_m`] of every scenario, in order.
+    pub fn true_displacements_m(&self) -> Vec<f64> {
+        (0..self.windows.len()).map(|i| self.true_displacement_m(i)).collect()
+    }
+
     /// How far scenario `i`'s ego truly went over the horizon: metres from its last observed
     /// position to its final one.
     pub fn true_displacement_m(&self, i: usize) -> f64 {
@@ -323,8 +335,8 @@ impl<'a> ScenarioSet<'a> {
     }
 }
 
-/// Upper edges, metres, of the default classes [`by_displacement_at`] sorts scenarios into by how far the
-/// ego truly went over the horizon: below 5 m it stayed (in a queue, say), 5–40 m it started
+/// Upper edges, metres, of the default classes [`by_displacement_at`] sorts scenarios into by
+/// how far the ego truly went over the horizon: below 5 m it stayed (in a queue, say), 5–40 m it started
 /// or stopped, beyond 40 m it went through; the last class is open.
 pub const DISPLACEMENT_CLASS_EDGES_M: [f64; 2] = [5.0, 40.0];
 

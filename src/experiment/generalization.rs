@@ -126,8 +126,7 @@ pub fn rows(site: &str, group: Group, method: &str, horizon_s: f64, displacement
         }
     };
     let mut out = vec![row(Truth::Recorded, results)];
-    let clean: Option<Vec<ScenarioResult>> = results.iter().map(ScenarioResult::against_clean).collect();
-    if let Some(clean) = clean.filter(|c| !c.is_empty()) {
+    if let Some(clean) = ScenarioResult::all_against_clean(results) {
         out.push(row(Truth::Clean, &clean));
     }
     out

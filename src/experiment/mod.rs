@@ -248,7 +248,7 @@ pub fn run(cfg: &ExperimentConfig) -> anyhow::Result<Report> {
         let dir = cfg.data_dir.join(&site.site_id);
         let mut cell = |method: &str, horizon_s: f64, set: &ScenarioSet<'_>, results: &[ScenarioResult]| {
             if matches!(method, "pooled" | "zero_shot" | "fine_tuned" | "cv" | "idm") {
-                rows.extend(generalization::rows(&site.site_id, Group::Paper, method, horizon_s, &displacements(set), results));
+                rows.extend(generalization::rows(&site.site_id, Group::Paper, method, horizon_s, &set.true_displacements_m(), results));
             }
         };
         evaluate_site(cfg, site, &dir, &calibration, &checkpoints, &results, &mut report, &mut cell)?;
@@ -304,11 +304,6 @@ fn calibrate_idm(cfg: &ExperimentConfig, site: &SiteData) -> anyhow::Result<Cali
     Ok(calibration)
 }
 
-/// How far each scenario's ego truly went, m.
-fn displacements(set: &ScenarioSet<'_>) -> Vec<f64> {
-    (0..set.windows.len()).map(|i| set.true_displacement_m(i)).collect()
-}
-
 /// A site's scenarios of `split` at `horizon_steps`, scored against clean truth too where its
 /// directory has clean tracks.
 fn scenario_set<'a>(
@@ -356,7 +351,7 @@ fn evaluate_extra_site(
         let mut moved_m = Vec::new();
         for &split in splits {
             let set = scenario_set(site, dir, split, h, cfg.generalization_scenarios, cfg.seed)?;
-            moved_m.extend(displacements(&set));
+            moved_m.extend(set.true_displacements_m());
             by_method.entry("cv").or_default().extend(evaluate_baseline(&set, cv::predict));
             if let Some(c) = &calibration {
                 by_method

@@ -164,11 +164,11 @@ const MIN_REFERENCE_HELD: usize = 3;
 /// held at their own estimate at least a third as often as the best-held movement's, and at
 /// least [`MIN_REFERENCE_HELD`] times (as often as the best-held one, where that is fewer):
 /// the point and the driving direction there. "Upstream" is measured along the approach's
-/// entry direction, so movements whose polylines start at different points compare alike. A signal holds
-/// its queue at the line, so no approach's line lies beyond one that red holds; the best-held
-/// movement alone can be a turn that waits for gaps inside the junction more often than red
-/// holds it (at the randomized site r11-010 a right turn's heads stood 33 m past its
-/// approach's line 11 times, at the line 4 times, and the approach's line followed it).
+/// entry direction, so movements whose polylines start at different points compare alike. A
+/// signal holds its queue at the line, so no approach's line lies beyond one that red holds;
+/// the best-held movement alone can be a turn that waits for gaps inside the junction more
+/// often than red holds it (at the randomized site r11-010 a right turn's heads stood 33 m past
+/// its approach's line 11 times, at the line 4 times, and the approach's line followed it).
 ///
 /// A movement whose own estimate lies deeper than that line (a turn waiting for a gap inside
 /// the junction) and a movement with no queue of its own get the arc length where their path

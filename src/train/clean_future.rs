@@ -41,7 +41,6 @@ pub fn with_clean_future(
         let pose = generated_state(&recent, [c.x_m, c.y_m], &mut ego, rollout, dt_s);
         out.poses[k] = pose;
         if let Some(tokens) = out.tokens.get_mut(k) {
-            tokens.ego = ego;
             recorded.tokens_at_pose(pose, step, Some(window.window.track as usize), tokens);
             tokens.ego = ego;
         }

@@ -313,13 +313,12 @@ impl Corpus {
         use crate::dataset::draw_tokenized;
         use anyhow::Context;
         use rayon::prelude::*;
-        let rollout = crate::model::RolloutConfig::default();
         let draw = |s: &crate::dataset::SiteData, split: Split, n: usize| -> anyhow::Result<Vec<TokenWindow>> {
             let recorded = s.harmonizer(split);
             let windows = draw_tokenized(&recorded, &s.pool(split, TRAIN_FUTURE_STEPS, seed), n, TRAIN_FUTURE_STEPS);
             let Some(clean_tracks) = clean_futures.get(&s.site_id) else { return Ok(windows) };
             let clean: BTreeMap<&str, &crate::data::Track> = clean_tracks.iter().map(|t| (t.id.as_str(), t)).collect();
-            let rollout = crate::model::RolloutConfig { speed_scale_mps: s.harmonize.speed_scale_mps, ..rollout.clone() };
+            let rollout = crate::model::RolloutConfig { speed_scale_mps: s.harmonize.speed_scale_mps, ..Default::default() };
             let tracks = &s.recording(split).tracks;
             windows
                 .par_iter()

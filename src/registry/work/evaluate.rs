@@ -80,7 +80,6 @@ pub(super) async fn run(work: &Work, job: &JobRecord, ctx: JobContext) -> Result
         let site = split::service_site(&recording, geometry);
         let sets: Vec<ScenarioSet> =
             horizons2.iter().map(|&h| ScenarioSet::draw(&site, Split::Validation, h as usize, max_windows, split::SCENARIO_SEED)).collect();
-        ctx2.check()?;
         let total = (bases.len() * sets.len()).max(1);
         let mut out = Vec::new();
         for (ci, base) in bases.iter().enumerate() {
