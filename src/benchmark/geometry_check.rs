@@ -131,13 +131,16 @@ pub fn geometry_interval(recording: &Recording) -> Recording {
 }
 
 /// Which part of a recording a check induces from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum InductionSpan {
     /// The geometry-building interval (15 %): induction from little data.
     GeometryInterval,
     /// Everything before the validation split, as a site prepared for training and
     /// evaluation induces it ([`crate::dataset::SiteData::new`]).
     BeforeValidation,
+    /// The first minutes of the recording, as a site registered after that long would have
+    /// them (tracks still under way at the end are cut there).
+    FirstMinutes(f64),
 }
 
 impl InductionSpan {
@@ -147,6 +150,10 @@ impl InductionSpan {
             InductionSpan::GeometryInterval => geometry_interval(recording),
             InductionSpan::BeforeValidation => {
                 crate::dataset::before_validation(recording, &partition(recording, &PartitionSpec::default()))
+            }
+            InductionSpan::FirstMinutes(minutes) => {
+                let start_s = recording.time_span_s().map_or(0.0, |(t0, _)| t0);
+                recording.clone().window(start_s, start_s + 60.0 * minutes)
             }
         }
     }
@@ -445,6 +452,21 @@ mod tests {
         assert!(!without.misses.iter().any(|m| m.contains("association")), "{without:?}");
         let table = CheckReport { sites: vec![without] }.to_markdown();
         assert!(table.contains("– (no signal log)"), "{table}");
+    }
+
+    #[test]
+    fn the_first_minutes_span_keeps_only_what_was_seen_by_then() {
+        let fx = crate::benchmark::fixture::four_leg(11, 12.0, 0.7, [3512.0, -1877.0], (3, 0), 2);
+        let (t0, t1) = fx.recording.time_span_s().unwrap();
+        let minutes = (t1 - t0) / 120.0;
+        let part = InductionSpan::FirstMinutes(minutes).of(&fx.recording);
+        let (p0, p1) = part.time_span_s().unwrap();
+        assert_eq!(p0, t0);
+        assert!(p1 <= t0 + 60.0 * minutes && p1 < t1, "{p1} of {t0}..{t1}");
+        assert!(part.tracks.len() < fx.recording.tracks.len(), "later tracks are left out");
+        for log in &part.signals {
+            assert!(log.changes.iter().all(|c| c.t_s <= t0 + 60.0 * minutes), "{}", log.group_id);
+        }
     }
 
     /// Developer aid: `GEO_DIR=/tmp/bench cargo test --release --lib whole_recording -- --ignored

@@ -29,6 +29,10 @@ pub enum GeometryCommand {
         /// interval alone.
         #[arg(long)]
         before_validation: bool,
+        /// Induce from the recording's first MINUTES instead (the issue-style "from 15 minutes
+        /// of data"; tracks under way at the end are cut there).
+        #[arg(long, value_name = "MINUTES", conflicts_with = "before_validation", value_parser = positive_minutes)]
+        first_minutes: Option<f64>,
     },
     /// Lateral error and movement recall against tracks per movement, per site.
     Curve {
@@ -60,12 +64,24 @@ pub enum GeometryCommand {
     },
 }
 
+/// Parses a positive, finite number of minutes.
+fn positive_minutes(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(m) if m.is_finite() && m > 0.0 => Ok(m),
+        _ => Err(format!("expected a positive number of minutes, got {s:?}")),
+    }
+}
+
 /// Runs the geometry command, printing to stdout.
 pub fn run(command: GeometryCommand) -> anyhow::Result<()> {
     match command {
-        GeometryCommand::Check { dir, json, min_support, before_validation } => {
+        GeometryCommand::Check { dir, json, min_support, before_validation, first_minutes } => {
             let cfg = InduceConfig { min_support, ..InduceConfig::default() };
-            let span = if before_validation { InductionSpan::BeforeValidation } else { InductionSpan::GeometryInterval };
+            let span = match (first_minutes, before_validation) {
+                (Some(minutes), _) => InductionSpan::FirstMinutes(minutes),
+                (None, true) => InductionSpan::BeforeValidation,
+                (None, false) => InductionSpan::GeometryInterval,
+            };
             let report = geometry_check::check_dir(&dir, &cfg, span)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);

@@ -147,6 +147,11 @@ impl CanonicalSignal {
     pub fn is_green(self) -> bool {
         matches!(self, CanonicalSignal::ProtectedGreen | CanonicalSignal::PermissiveGreen)
     }
+
+    /// Green or yellow: traffic may cross the line.
+    pub fn lets_traffic_go(self) -> bool {
+        self.is_green() || self == CanonicalSignal::Yellow
+    }
 }
 
 /// One state change of a signal group: from `t_s` on, the group shows `raw_state`.

@@ -9,33 +9,22 @@ use super::{Movement, Turn, movements_conflict};
 use crate::data::{CanonicalSignal, Recording};
 use std::collections::BTreeSet;
 
-/// How well `group` explains a movement: the share of line crossings under green or yellow
-/// plus the mean share of its queue heads' stopped time under red, plus the share of heads
-/// released by a green onset.
+/// How well `group` explains a movement: the share of the movement's evidence that agrees
+/// with the group. Each line crossing is one piece (under green or yellow), and each queue head
+/// held at the line two (the share of its stopped time under red, and whether a green onset
+/// released it), so a movement seen crossing twenty times and held once is judged mostly by
+/// its crossings.
 fn score(recording: &Recording, group: &str, passes: &[f64], held: &[(f64, f64)]) -> f64 {
-    let ok = passes
-        .iter()
-        .filter(|&&t| {
-            matches!(
-                recording.signal_at(group, t),
-                CanonicalSignal::ProtectedGreen | CanonicalSignal::PermissiveGreen | CanonicalSignal::Yellow
-            )
-        })
-        .count();
-    let pass = if passes.is_empty() { 0.0 } else { ok as f64 / passes.len() as f64 };
-    let hold = if held.is_empty() {
-        0.0
-    } else {
-        held.iter().map(|&(t0, t1)| red_share(recording, group, t0, t1)).sum::<f64>() / held.len() as f64
-    };
+    let pieces = passes.len() + 2 * held.len();
+    if pieces == 0 {
+        return 0.0;
+    }
+    let crossed = passes.iter().filter(|&&t| recording.signal_at(group, t).lets_traffic_go()).count() as f64;
+    let red_held: f64 = held.iter().map(|&(t0, t1)| red_share(recording, group, t0, t1)).sum();
     // A held queue is released by its own group's green: the head moves off within a few
     // seconds of a green onset.
-    let release = if held.is_empty() {
-        0.0
-    } else {
-        held.iter().filter(|&&(_, t1)| green_onset_near(recording, group, t1)).count() as f64 / held.len() as f64
-    };
-    pass + hold + release
+    let released = held.iter().filter(|&&(_, t1)| green_onset_near(recording, group, t1)).count() as f64;
+    (crossed + red_held + released) / pieces as f64
 }
 
 /// Whether `group` turned green in `[t - 6 s, t + 1 s]`.
@@ -62,6 +51,24 @@ fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
     red as f64 / (n + 1) as f64
 }
 
+/// Share of the logged time during which `group` lets traffic go (green or yellow), from its
+/// first change to its last.
+fn open_share(recording: &Recording, group: &str) -> f64 {
+    let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return 0.0 };
+    let (Some(first), Some(last)) = (log.changes.first(), log.changes.last()) else { return 0.0 };
+    let span_s = last.t_s - first.t_s;
+    if span_s <= 0.0 {
+        return 0.0;
+    }
+    let open_s: f64 = log
+        .changes
+        .windows(2)
+        .filter(|w| recording.signal_mapping.canonical(group, &w[0].raw_state).lets_traffic_go())
+        .map(|w| w[1].t_s - w[0].t_s)
+        .sum();
+    open_s / span_s
+}
+
 /// Share of `group`'s green changes that are protected greens.
 fn protected_share(recording: &Recording, group: &str) -> f64 {
     let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return 0.0 };
@@ -73,8 +80,9 @@ fn protected_share(recording: &Recording, group: &str) -> f64 {
     states.iter().filter(|s| **s == CanonicalSignal::ProtectedGreen).count() as f64 / greens as f64
 }
 
-/// Scores closer than this to a movement's best are ties: groups the data cannot tell apart.
-const TIE: f64 = 0.05;
+/// Scores (shares of a movement's evidence, 0 to 1) closer than this to a movement's best are
+/// ties: groups the data cannot tell apart.
+const TIE: f64 = 0.02;
 
 /// The groups a movement's scores cannot tell apart from its best.
 fn tied(scores: &[f64]) -> impl Iterator<Item = usize> + '_ {
@@ -115,10 +123,13 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 /// refines each stop estimate to the queue heads that its group's red held.
 ///
 /// Each movement scores every group from its own queue and crossings. Groups with identical
-/// timing tie; ties are broken by two priors: a signal head faces one approach (a group already
-/// holding movements of another entry zone is avoided, one holding this zone's is preferred),
-/// and an approach with a movement that must yield to a conflicting movement green at the same
-/// time (`permissive_zones`) is served by a permissive green, any other by a protected one.
+/// timing tie, and so do groups whose greens all contain the movement's crossings; ties are
+/// broken by three priors: a signal head faces one approach (a group already holding movements
+/// of another entry zone is avoided, one holding this zone's is preferred); of two groups that
+/// both explain the crossings, the one open for less of the time explains them more closely
+/// (crossings spread over a group's green are likelier under the shorter one); and an approach
+/// with a movement that must yield to a conflicting movement green at the same time
+/// (`permissive_zones`) is served by a permissive green, any other by a protected one.
 pub fn associate(
     recording: &Recording,
     grouping: &Grouping,
@@ -131,6 +142,8 @@ pub fn associate(
         return vec![None; movements.len()];
     }
     let protected: Vec<f64> = groups.iter().map(|g| protected_share(recording, g)).collect();
+    // Percent of the time open, so that groups of one timing compare equal.
+    let open_pct: Vec<i64> = groups.iter().map(|g| (open_share(recording, g) * 100.0).round() as i64).collect();
     // Scores per movement (None without a stop estimate).
     let scores: Vec<Option<Vec<f64>>> = movements
         .iter()
@@ -181,7 +194,7 @@ pub fn associate(
                     };
                     let share = (protected[g] * 10.0).round() as i64;
                     let prot = if permissive { -share } else { share };
-                    (own, prot)
+                    (own, -open_pct[g], prot)
                 };
                 rank(a).cmp(&rank(b)).then_with(|| sc[a].total_cmp(&sc[b])).then_with(|| groups[b].cmp(groups[a]))
             })
@@ -207,4 +220,72 @@ pub fn associate(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{SignalChange, SignalLog, SignalMapping};
+
+    /// Two groups over five 100-s cycles: `a` green 0–40 s of each cycle, `b` green 50–90 s.
+    fn two_phase() -> Recording {
+        let log = |id: &str, green_from_s: f64| SignalLog {
+            group_id: id.into(),
+            changes: (0..5)
+                .flat_map(|k| {
+                    let c = 100.0 * k as f64 + green_from_s;
+                    [(c, "G"), (c + 40.0, "r")]
+                })
+                .map(|(t_s, s)| SignalChange { t_s, raw_state: s.into() })
+                .collect(),
+        };
+        Recording {
+            site_id: "x".into(),
+            tracks: Vec::new(),
+            signals: vec![log("a", 0.0), log("b", 50.0)],
+            signal_mapping: SignalMapping::sumo_letters(),
+        }
+    }
+
+    #[test]
+    fn a_movement_is_judged_by_all_its_evidence_not_by_one_held_head() {
+        // As at r11-002: ten crossings, all under `a`'s green, and one head that stood under
+        // `b`'s red (a turn waiting in `a`'s green behind something else).
+        let rec = two_phase();
+        let passes: Vec<f64> = (0..10).map(|k| 100.0 * (k / 2) as f64 + 5.0 + 10.0 * (k % 2) as f64).collect();
+        let held = [(20.0, 30.0)];
+        let (a, b) = (score(&rec, "a", &passes, &held), score(&rec, "b", &passes, &held));
+        assert!(a > b + TIE, "a {a:.2} b {b:.2}");
+        // Held heads released by their group's green still decide where crossings are few.
+        let held: Vec<(f64, f64)> = (0..4).map(|k| (100.0 * k as f64 + 42.0, 100.0 * k as f64 + 50.5)).collect();
+        let (a, b) = (score(&rec, "a", &[55.0], &held), score(&rec, "b", &[55.0], &held));
+        assert!(b > a + TIE, "a {a:.2} b {b:.2}");
+    }
+
+    #[test]
+    fn crossings_inside_two_greens_tie_and_the_shorter_green_is_open_less() {
+        // As at r11-010: `wide` opens 17 s before `narrow` and both close together; a movement
+        // crossing only while both are green scores them alike, and the tie-break prefers the
+        // group open for less of the time (`associate`'s second prior).
+        let log = |id: &str, green_from_s: f64| SignalLog {
+            group_id: id.into(),
+            changes: (0..5)
+                .flat_map(|k| {
+                    let c = 100.0 * k as f64;
+                    [(c + green_from_s, "G"), (c + 60.0, "r")]
+                })
+                .map(|(t_s, s)| SignalChange { t_s, raw_state: s.into() })
+                .collect(),
+        };
+        let rec = Recording {
+            site_id: "x".into(),
+            tracks: Vec::new(),
+            signals: vec![log("wide", 0.0), log("narrow", 17.0)],
+            signal_mapping: SignalMapping::sumo_letters(),
+        };
+        let passes: Vec<f64> = (0..4).map(|k| 100.0 * k as f64 + 30.0).collect();
+        assert_eq!(score(&rec, "wide", &passes, &[]), score(&rec, "narrow", &passes, &[]));
+        let (wide, narrow) = (open_share(&rec, "wide"), open_share(&rec, "narrow"));
+        assert!((wide - 300.0 / 460.0).abs() < 1e-9 && (narrow - 215.0 / 443.0).abs() < 1e-9, "{wide} {narrow}");
+    }
 }

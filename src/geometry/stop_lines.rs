@@ -154,6 +154,26 @@ const DEEP_M: f64 = 4.0;
 /// side of the line's reference point, metres (a wide approach with dual turn lanes).
 const APPROACH_HALF_WIDTH_M: f64 = 15.0;
 
+/// An approach's line lies at most this far before the first point where one of its paths
+/// crosses another approach's, metres. On the benchmark's 17 sites the truth lines lie 4.8 to
+/// 14.3 m before it; heads further back queue behind something else (the entry of a full turn
+/// bay).
+const LINE_BAND_M: f64 = 25.0;
+
+/// Where movement `i`'s path first crosses the path of a movement from another entry zone to
+/// another exit zone (`None` where it crosses none).
+fn first_conflict(movements: &[Movement], i: usize) -> Option<P> {
+    let m = &movements[i];
+    m.polyline.windows(2).find_map(|s| {
+        movements
+            .iter()
+            .filter(|o| o.entry_zone != m.entry_zone && o.exit_zone != m.exit_zone)
+            .flat_map(|o| o.polyline.windows(2))
+            .filter_map(|t| intersect(s[0], s[1], t[0], t[1]))
+            .min_by(|a, b| path::dist(*a, s[0]).total_cmp(&path::dist(*b, s[0])))
+    })
+}
+
 /// An approach's reference movement needs at least this many heads held at its own estimate
 /// (or as many as the best-held movement of the approach has, where that is fewer).
 const MIN_REFERENCE_HELD: usize = 3;
@@ -170,9 +190,16 @@ const MIN_REFERENCE_HELD: usize = 3;
 /// often than red holds it (at the randomized site r11-010 a right turn's heads stood 33 m past
 /// its approach's line 11 times, at the line 4 times, and the approach's line followed it).
 ///
+/// Where the approach's paths cross another approach's, only estimates in the band of
+/// [`LINE_BAND_M`] before the first crossing are candidates (all are where none is): a queue
+/// head further back waits behind something else, such as the entry of a full turn bay (at
+/// r11-008 a left turn's heads stood there 41 m before the line, and the whole approach's line
+/// followed them).
+///
 /// A movement whose own estimate lies deeper than that line (a turn waiting for a gap inside
-/// the junction) and a movement with no queue of its own get the arc length where their path
-/// crosses it instead. Heads are kept, so a yield stop stays visible as a head beyond the line.
+/// the junction) or before the band, and a movement with no queue of its own, get the arc length
+/// where their path crosses the line instead. Heads are kept, so a yield stop stays visible as a
+/// head beyond the line.
 pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstimate>]) {
     let held = |stop: &StopEstimate| stop.heads.iter().filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M).count();
     let mut zones: Vec<&str> = movements.iter().map(|m| m.entry_zone.as_str()).collect();
@@ -182,16 +209,28 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
         let members: Vec<usize> = (0..movements.len()).filter(|&i| movements[i].entry_zone == zone).collect();
         // "Upstream" is measured along the approach's entry direction (its movements' mean
         // direction where their polylines begin): each movement's arc length runs along its own
-        // polyline, from its own first point. Candidates: (movement, heads held, upstream m).
+        // polyline, from its own first point. Candidates: (movement, heads held, metres along the entry).
         let entry = members.iter().map(|&i| line_at(&movements[i].polyline, 0.0).1).fold([0.0, 0.0], |a, t| [a[0] + t[0], a[1] + t[1]]);
-        let candidates: Vec<(usize, usize, f64)> = members
+        let norm = entry[0].hypot(entry[1]).max(1e-12);
+        let along_entry_m = |p: P| (p[0] * entry[0] + p[1] * entry[1]) / norm;
+        // The band before the junction where the approach's line can lie (None where no path of
+        // the approach crosses another approach's).
+        let band = members
+            .iter()
+            .filter_map(|&i| first_conflict(movements, i))
+            .map(along_entry_m)
+            .min_by(f64::total_cmp)
+            .map(|conflict| conflict - LINE_BAND_M..=conflict);
+        let all: Vec<(usize, usize, f64)> = members
             .iter()
             .filter_map(|&i| {
                 let stop = stops[i].as_ref()?;
-                let p = line_at(&movements[i].polyline, stop.s).0;
-                Some((i, held(stop), p[0] * entry[0] + p[1] * entry[1]))
+                Some((i, held(stop), along_entry_m(line_at(&movements[i].polyline, stop.s).0)))
             })
             .collect();
+        let before_band: Vec<usize> = all.iter().filter(|c| band.as_ref().is_some_and(|b| c.2 < *b.start())).map(|c| c.0).collect();
+        let in_band: Vec<(usize, usize, f64)> = all.iter().copied().filter(|c| band.as_ref().is_some_and(|b| b.contains(&c.2))).collect();
+        let candidates = if in_band.is_empty() { all } else { in_band };
         let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
         let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
         let Some(reference) =
@@ -203,7 +242,7 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
         for &i in &members {
             let Some(s_line) = crossing_s(&movements[i].polyline, at, along) else { continue };
             match &mut stops[i] {
-                Some(stop) if stop.s > s_line + DEEP_M => stop.s = s_line,
+                Some(stop) if stop.s > s_line + DEEP_M || before_band.contains(&i) => stop.s = s_line,
                 Some(_) => {}
                 None => stops[i] = Some(StopEstimate { s: s_line, heads: Vec::new() }),
             }
@@ -409,5 +448,35 @@ mod tests {
         align_to_approaches(&movements, &mut stops);
         let s: Vec<f64> = stops.iter().map(|stop| stop.as_ref().unwrap().s).collect();
         assert!((s[1] - 55.0).abs() < 0.5 && s[0] == 57.0 && s[2] == 75.0, "{s:?}");
+    }
+
+    #[test]
+    fn an_approach_line_lies_before_the_junction_not_at_a_full_bay_entry() {
+        // As at r11-008: the through is held at 95 m five times; the left turn's heads queue at
+        // its bay's entry at 50 m four times (the bay full), and at the line once. A road from
+        // another approach crosses the paths at x = 105 m, so the line lies within 25 m before it.
+        let mut movements = vec![movement("through", Turn::Through, 0.0), movement("left", Turn::Left, 20.0)];
+        let mut left = vec![50.0; 4];
+        left.push(95.0);
+        let stops = vec![estimate(&[95.0; 5]), estimate(&left)];
+        let crossing = Movement {
+            id: "cross".into(),
+            entry_zone: "L1.in".into(),
+            exit_zone: "L1.out".into(),
+            turn: Turn::Through,
+            polyline: (0..=20).map(|k| [105.0, -50.0 + 5.0 * k as f64]).collect(),
+            support: 20,
+        };
+        let mut without = stops.clone();
+        align_to_approaches(&movements, &mut without);
+        assert!((without[0].as_ref().unwrap().s - 50.0).abs() < 0.5, "without the crossing road the bay entry sets the line");
+        movements.push(crossing);
+        let mut stops = stops;
+        stops.push(None);
+        align_to_approaches(&movements, &mut stops);
+        for (m, stop) in movements.iter().zip(&stops).take(2) {
+            let s = stop.as_ref().unwrap().s;
+            assert!((s - 95.0).abs() < 0.5, "{}: {s}", m.id);
+        }
     }
 }
