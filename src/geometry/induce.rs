@@ -36,6 +36,9 @@ pub fn representative(tracks: &[&SmoothedTrack], cfg: &InduceConfig) -> Option<V
     path::resample(&smooth, cfg.segment_length_m)
 }
 
+/// A U-turn's path turns round by at least this much, radians.
+const MIN_U_TURN_RAD: f64 = std::f64::consts::FRAC_PI_2;
+
 /// Induces a site's geometry from `recording` (pass the geometry-building interval, e.g.
 /// `partition(&rec, &PartitionSpec::default()).get(Split::Geometry).recording`).
 pub fn induce(recording: &Recording, cfg: &InduceConfig) -> SiteGeometry {
@@ -50,7 +53,14 @@ pub fn induce(recording: &Recording, cfg: &InduceConfig) -> SiteGeometry {
         let tracks: Vec<&SmoothedTrack> = idx.iter().map(|&i| &grouping.prepared[i]).collect();
         let Some(polyline) = representative(&tracks, cfg) else { continue };
         let (le, lx) = (leg_of[entry.as_str()], leg_of[exit.as_str()]);
-        let turn = Turn::from_heading_change(path::heading_change(&polyline, 10.0), le == lx);
+        let heading_change_rad = path::heading_change(&polyline, 10.0);
+        // From a leg's entry zone to its exit zone without turning round is no U-turn: those
+        // are pieces of tracks that pass both zones (a track that starts on the outbound lanes
+        // inside the entry zone, after a detection gap).
+        if le == lx && heading_change_rad.abs() < MIN_U_TURN_RAD {
+            continue;
+        }
+        let turn = Turn::from_heading_change(heading_change_rad, le == lx);
         movements.push(Movement {
             id: format!("{le}-{lx}"),
             entry_zone: entry.clone(),
@@ -96,6 +106,60 @@ mod tests {
     use super::*;
     use crate::benchmark::fixture::four_leg;
     use crate::benchmark::geometry_check::check_site;
+
+    #[test]
+    fn a_path_from_a_legs_entry_to_its_exit_without_turning_round_is_no_u_turn() {
+        use crate::data::{AgentClass, Recording, Sample, Track};
+        use crate::geometry::{Zone, ZoneKind};
+        // One leg along y: its entry zone left of x = 0, its exit zone right of it, both
+        // 12 m long, as at r11-007 where tracks starting on the outbound lanes inside the
+        // entry zone ran straight into the exit zone.
+        let zone = |id: &str, kind, x0: f64| Zone {
+            id: id.into(),
+            kind,
+            leg: "A".into(),
+            polygon: vec![[x0, -10.0], [x0 + 4.0, -10.0], [x0 + 4.0, 2.0], [x0, 2.0]],
+        };
+        let cfg = InduceConfig {
+            zones: Some(vec![zone("A.in", ZoneKind::Entry, -4.0), zone("A.out", ZoneKind::Exit, 0.0)]),
+            ..InduceConfig::default()
+        };
+        let track = |id: usize, path: &dyn Fn(f64) -> [f64; 2], length_m: f64| Track {
+            id: format!("v{id}"),
+            class: AgentClass::Car,
+            samples: (0..=(length_m / 0.5) as usize)
+                .map(|k| {
+                    let [x_m, y_m] = path(0.5 * k as f64);
+                    Sample { t_s: 100.0 * id as f64 + 0.1 * k as f64, x_m, y_m, heading_rad: None, speed_mps: None }
+                })
+                .collect(),
+        };
+        // Straight from (-1, 1) to (3, -10), 11.7 m.
+        let straight = |s: f64| [-1.0 + 4.0 * s / 11.7, 1.0 - 11.0 * s / 11.7];
+        // Up the inbound lane at x = -2, round a 2-m half circle, down the outbound one.
+        let round = |s: f64| {
+            let half = std::f64::consts::PI * 2.0;
+            if s < 30.0 {
+                [-2.0, s]
+            } else if s < 30.0 + half {
+                let a = std::f64::consts::PI - (s - 30.0) / 2.0;
+                [2.0 * a.cos(), 30.0 + 2.0 * a.sin()]
+            } else {
+                [2.0, 30.0 - (s - 30.0 - half)]
+            }
+        };
+        let recording = |path: &dyn Fn(f64) -> [f64; 2], length_m: f64| Recording {
+            site_id: "x".into(),
+            tracks: (0..5).map(|k| track(k, path, length_m)).collect(),
+            signals: Vec::new(),
+            signal_mapping: Default::default(),
+        };
+        let straight = induce(&recording(&straight, 11.7), &cfg);
+        assert!(straight.movements.is_empty(), "{:?}", straight.movements.iter().map(|m| &m.id).collect::<Vec<_>>());
+        let u_turns = induce(&recording(&round, 30.0 + 2.0 * std::f64::consts::PI + 29.0), &cfg);
+        let turns: Vec<Turn> = u_turns.movements.iter().map(|m| m.turn).collect();
+        assert_eq!(turns, vec![Turn::UTurn]);
+    }
 
     #[test]
     fn induction_on_a_synthetic_fixture_recovers_every_supported_movement() {
