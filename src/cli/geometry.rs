@@ -29,8 +29,8 @@ pub enum GeometryCommand {
         /// interval alone.
         #[arg(long)]
         before_validation: bool,
-        /// Induce from the recording's first MINUTES instead (the issue-style "from 15 minutes
-        /// of data"; tracks under way at the end are cut there).
+        /// Induce from the recording's first MINUTES instead, as a site registered that long
+        /// after its recording began would have them (tracks under way then are cut there).
         #[arg(long, value_name = "MINUTES", conflicts_with = "before_validation", value_parser = positive_minutes)]
         first_minutes: Option<f64>,
     },
