@@ -80,6 +80,38 @@ fn protected_share(recording: &Recording, group: &str) -> f64 {
     states.iter().filter(|s| **s == CanonicalSignal::ProtectedGreen).count() as f64 / greens as f64
 }
 
+/// Which approach a group already serves, in increasing preference for a movement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Ownership {
+    OtherApproach,
+    Free,
+    ThisApproach,
+}
+
+/// Each group's tie-break priors, computed once per recording.
+struct Priors {
+    /// Percent of the logged time open, so that groups of one timing compare equal.
+    open_pct: Vec<i64>,
+    /// Tenths of the green changes that are protected.
+    protected_tenths: Vec<i64>,
+}
+
+impl Priors {
+    fn of(recording: &Recording, groups: &[&str]) -> Self {
+        Priors {
+            open_pct: groups.iter().map(|g| (open_share(recording, g) * 100.0).round() as i64).collect(),
+            protected_tenths: groups.iter().map(|g| (protected_share(recording, g) * 10.0).round() as i64).collect(),
+        }
+    }
+
+    /// Group `g`'s rank among tied groups (higher is preferred): approach ownership first, then
+    /// the shorter open time, then a protected green (a permissive one where the approach yields).
+    fn rank(&self, g: usize, own: Ownership, permissive: bool) -> (Ownership, i64, i64) {
+        let prot = if permissive { -self.protected_tenths[g] } else { self.protected_tenths[g] };
+        (own, -self.open_pct[g], prot)
+    }
+}
+
 /// Scores (shares of a movement's evidence, 0 to 1) closer than this to a movement's best are
 /// ties: groups the data cannot tell apart.
 const TIE: f64 = 0.02;
@@ -141,9 +173,7 @@ pub fn associate(
     if groups.is_empty() {
         return vec![None; movements.len()];
     }
-    let protected: Vec<f64> = groups.iter().map(|g| protected_share(recording, g)).collect();
-    // Percent of the time open, so that groups of one timing compare equal.
-    let open_pct: Vec<i64> = groups.iter().map(|g| (open_share(recording, g) * 100.0).round() as i64).collect();
+    let priors = Priors::of(recording, &groups);
     // Scores per movement (None without a stop estimate).
     let scores: Vec<Option<Vec<f64>>> = movements
         .iter()
@@ -188,13 +218,11 @@ pub fn associate(
             .max_by(|&a, &b| {
                 let rank = |g: usize| {
                     let own = match &owner[g] {
-                        Some(z) if z == zone => 2,
-                        None => 1,
-                        Some(_) => 0,
+                        Some(z) if z == zone => Ownership::ThisApproach,
+                        None => Ownership::Free,
+                        Some(_) => Ownership::OtherApproach,
                     };
-                    let share = (protected[g] * 10.0).round() as i64;
-                    let prot = if permissive { -share } else { share };
-                    (own, -open_pct[g], prot)
+                    priors.rank(g, own, permissive)
                 };
                 rank(a).cmp(&rank(b)).then_with(|| sc[a].total_cmp(&sc[b])).then_with(|| groups[b].cmp(groups[a]))
             })
@@ -266,7 +294,7 @@ mod tests {
     fn crossings_inside_two_greens_tie_and_the_shorter_green_is_open_less() {
         // As at r11-010: `wide` opens 17 s before `narrow` and both close together; a movement
         // crossing only while both are green scores them alike, and the tie-break prefers the
-        // group open for less of the time (`associate`'s second prior).
+        // group open for less of the time (the second prior).
         let log = |id: &str, green_from_s: f64| SignalLog {
             group_id: id.into(),
             changes: (0..5)
@@ -287,5 +315,11 @@ mod tests {
         assert_eq!(score(&rec, "wide", &passes, &[]), score(&rec, "narrow", &passes, &[]));
         let (wide, narrow) = (open_share(&rec, "wide"), open_share(&rec, "narrow"));
         assert!((wide - 300.0 / 460.0).abs() < 1e-9 && (narrow - 215.0 / 443.0).abs() < 1e-9, "{wide} {narrow}");
+        let priors = Priors::of(&rec, &["wide", "narrow"]);
+        for permissive in [false, true] {
+            assert!(priors.rank(1, Ownership::Free, permissive) > priors.rank(0, Ownership::Free, permissive));
+        }
+        // A group already serving this approach still goes first.
+        assert!(priors.rank(0, Ownership::ThisApproach, false) > priors.rank(1, Ownership::Free, false));
     }
 }
