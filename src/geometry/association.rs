@@ -5,7 +5,7 @@
 use super::path;
 use super::stop_lines::{NEAR_LINE_M, StopEstimate};
 use super::tracks::{Grouping, spread};
-use super::{Movement, Turn, movements_conflict};
+use super::{Movement, Turn, movements_conflict, paths_cross};
 use crate::data::{CanonicalSignal, Recording};
 use std::collections::BTreeSet;
 
@@ -52,19 +52,21 @@ fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
 }
 
 /// Share of the logged time during which `group` lets traffic go (green or yellow), from its
-/// first change to its last.
-fn open_share(recording: &Recording, group: &str) -> f64 {
+/// first change to `end_s`, the last change of any group (its last state lasts until then, so
+/// two groups of one timing cut at the same moment compare equal).
+fn open_share(recording: &Recording, group: &str, end_s: f64) -> f64 {
     let Some(log) = recording.signals.iter().find(|l| l.group_id == group) else { return 0.0 };
-    let (Some(first), Some(last)) = (log.changes.first(), log.changes.last()) else { return 0.0 };
-    let span_s = last.t_s - first.t_s;
+    let Some(first) = log.changes.first() else { return 0.0 };
+    let span_s = end_s - first.t_s;
     if span_s <= 0.0 {
         return 0.0;
     }
     let open_s: f64 = log
         .changes
-        .windows(2)
-        .filter(|w| recording.signal_mapping.canonical(group, &w[0].raw_state).lets_traffic_go())
-        .map(|w| w[1].t_s - w[0].t_s)
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| recording.signal_mapping.canonical(group, &c.raw_state).lets_traffic_go())
+        .map(|(i, c)| log.changes.get(i + 1).map_or(end_s, |next| next.t_s) - c.t_s)
         .sum();
     open_s / span_s
 }
@@ -90,25 +92,60 @@ enum Ownership {
 
 /// Each group's tie-break priors, computed once per recording.
 struct Priors {
-    /// Percent of the logged time open, so that groups of one timing compare equal.
-    open_pct: Vec<i64>,
+    /// The groups' names.
+    names: Vec<String>,
+    /// Share of the logged time open.
+    open: Vec<f64>,
     /// Tenths of the green changes that are protected.
     protected_tenths: Vec<i64>,
 }
 
+/// Open shares closer than this are one timing (the same seconds summed in different pieces
+/// differ by rounding).
+const SAME_OPEN: f64 = 0.005;
+
+/// Keeps the candidates whose `key` is largest.
+fn keep_max<K: Ord>(candidates: &mut Vec<usize>, key: impl Fn(usize) -> K) {
+    if let Some(best) = candidates.iter().map(|&g| key(g)).max() {
+        candidates.retain(|&g| key(g) == best);
+    }
+}
+
 impl Priors {
     fn of(recording: &Recording, groups: &[&str]) -> Self {
+        let end_s = recording.signals.iter().filter_map(|l| l.changes.last()).map(|c| c.t_s).fold(f64::NEG_INFINITY, f64::max);
         Priors {
-            open_pct: groups.iter().map(|g| (open_share(recording, g) * 100.0).round() as i64).collect(),
+            names: groups.iter().map(|g| g.to_string()).collect(),
+            open: groups.iter().map(|g| open_share(recording, g, end_s)).collect(),
             protected_tenths: groups.iter().map(|g| (protected_share(recording, g) * 10.0).round() as i64).collect(),
         }
     }
 
-    /// Group `g`'s rank among tied groups (higher is preferred): approach ownership first, then
-    /// the shorter open time, then a protected green (a permissive one where the approach yields).
-    fn rank(&self, g: usize, own: Ownership, permissive: bool) -> (Ownership, i64, i64) {
-        let prot = if permissive { -self.protected_tenths[g] } else { self.protected_tenths[g] };
-        (own, -self.open_pct[g], prot)
+    /// Of the groups a movement's evidence ties, the one the priors prefer, each applied to
+    /// what the ones before left: a group not serving another approach; the kind of green that
+    /// fits the movement's crossings best (`kind_fit`, per group); the shortest open time
+    /// (within [`SAME_OPEN`]); a group serving this approach before a free one; a protected
+    /// green (a permissive one where the approach yields). What is still tied goes to the
+    /// higher score, then to the first group by name.
+    fn choose(
+        &self,
+        tied: impl Iterator<Item = usize>,
+        own: impl Fn(usize) -> Ownership,
+        kind_fit: &[i64],
+        permissive: bool,
+        scores: &[f64],
+    ) -> usize {
+        let mut candidates: Vec<usize> = tied.collect();
+        keep_max(&mut candidates, |g| own(g) != Ownership::OtherApproach);
+        keep_max(&mut candidates, |g| kind_fit[g]);
+        let shortest = candidates.iter().map(|&g| self.open[g]).fold(f64::INFINITY, f64::min);
+        candidates.retain(|&g| self.open[g] <= shortest + SAME_OPEN);
+        keep_max(&mut candidates, &own);
+        keep_max(&mut candidates, |g| if permissive { -self.protected_tenths[g] } else { self.protected_tenths[g] });
+        candidates
+            .into_iter()
+            .max_by(|&a, &b| scores[a].total_cmp(&scores[b]).then_with(|| self.names[b].cmp(&self.names[a])))
+            .expect("a movement ties at least its best group")
     }
 }
 
@@ -122,15 +159,68 @@ fn tied(scores: &[f64]) -> impl Iterator<Item = usize> + '_ {
     (0..scores.len()).filter(move |&g| scores[g] >= best - TIE)
 }
 
+/// A movement's scores, where they tell some groups apart (not where every group ties).
+fn informative(sc: &Option<Vec<f64>>) -> Option<&Vec<f64>> {
+    sc.as_ref().filter(|sc| tied(sc).count() < sc.len())
+}
+
+/// For each turning movement that yields, how well each group's kind of green fits its
+/// crossings, in tenths of them: a permissive green where a through movement of another
+/// approach whose path it crosses was open at the time (every group tied for that movement
+/// let traffic go), a protected green where none was. A signal never gives a protected green
+/// across open through traffic, and a group with a protected phase for the turn shows it
+/// while the through is held. Zero for every group where the movement never crossed with
+/// such traffic open (a movement that never yields, whose kind of green the data cannot
+/// judge: a through group may be labelled permissive for its pedestrians).
+fn green_kind_fit(
+    recording: &Recording,
+    groups: &[&str],
+    movements: &[Movement],
+    passes: &[Option<Vec<f64>>],
+    scores: &[Option<Vec<f64>>],
+) -> Vec<Vec<i64>> {
+    movements
+        .iter()
+        .zip(passes)
+        .map(|(m, passes)| {
+            let none = vec![0; groups.len()];
+            let Some(passes) = passes.as_ref().filter(|p| !p.is_empty() && matches!(m.turn, Turn::Left | Turn::Right)) else { return none };
+            let rivals: Vec<Vec<usize>> = movements
+                .iter()
+                .zip(scores)
+                .filter(|(o, _)| o.entry_zone != m.entry_zone && o.turn == Turn::Through && paths_cross(&m.polyline, &o.polyline))
+                .filter_map(|(_, sc)| informative(sc).map(|sc| tied(sc).collect()))
+                .collect();
+            let rival_open = |t: f64| rivals.iter().any(|r| r.iter().all(|&g| recording.signal_at(groups[g], t).lets_traffic_go()));
+            let yields: Vec<bool> = passes.iter().map(|&t| rival_open(t)).collect();
+            if !yields.contains(&true) {
+                return none;
+            }
+            groups
+                .iter()
+                .map(|g| {
+                    let fitting = passes
+                        .iter()
+                        .zip(&yields)
+                        .filter(|&(&t, &yielding)| match recording.signal_at(g, t) {
+                            CanonicalSignal::PermissiveGreen => yielding,
+                            CanonicalSignal::ProtectedGreen => !yielding,
+                            _ => false,
+                        })
+                        .count();
+                    (10.0 * fitting as f64 / passes.len() as f64).round() as i64
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// Entry zones whose green must be permissive: a movement of the zone conflicts with one of
 /// another zone that outranks it and is green at the same time (their best groups overlap).
 /// U-turns are left out: they yield to everything wherever they are allowed, under protected
 /// and permissive greens alike. So are movements whose scores tie every group (no evidence of
 /// when they are green).
 fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) -> BTreeSet<&'m str> {
-    fn informative(sc: &Option<Vec<f64>>) -> Option<&Vec<f64>> {
-        sc.as_ref().filter(|sc| tied(sc).count() < sc.len())
-    }
     let mut out = BTreeSet::new();
     for (i, m) in movements.iter().enumerate() {
         let Some(mine) = informative(&scores[i]) else { continue };
@@ -156,12 +246,17 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 ///
 /// Each movement scores every group from its own queue and crossings. Groups with identical
 /// timing tie, and so do groups whose greens all contain the movement's crossings; ties are
-/// broken by three priors: a signal head faces one approach (a group already holding movements
-/// of another entry zone is avoided, one holding this zone's is preferred); of two groups that
-/// both explain the crossings, the one open for less of the time explains them more closely
-/// (crossings spread over a group's green are likelier under the shorter one); and an approach
-/// with a movement that must yield to a conflicting movement green at the same time
-/// (`permissive_zones`) is served by a permissive green, any other by a protected one.
+/// broken by priors, in this order ([`Priors::choose`]): a signal head faces one approach (a
+/// group already holding movements of another entry zone is avoided); a turn that crossed
+/// while a through movement it crosses was open takes the group whose green is permissive
+/// where it yielded and protected where it crossed alone (`green_kind_fit`); of two groups
+/// that both explain the crossings, the one open for less of the time explains them more
+/// closely (crossings spread over a group's green are likelier under the shorter one); a group
+/// holding this zone's movements is preferred to a free one; and an approach with a movement
+/// that must yield to a conflicting movement green at the same time (`permissive_zones`) is
+/// served by a permissive green, any other by a protected one. Movements are assigned the
+/// most decided first: those the kind of green leaves fewest groups, then the best supported,
+/// so that an approach's undecided movements follow its decided ones.
 pub fn associate(
     recording: &Recording,
     grouping: &Grouping,
@@ -174,8 +269,8 @@ pub fn associate(
         return vec![None; movements.len()];
     }
     let priors = Priors::of(recording, &groups);
-    // Scores per movement (None without a stop estimate).
-    let scores: Vec<Option<Vec<f64>>> = movements
+    // Line crossings and held heads per movement (None without a stop estimate).
+    let evidence: Vec<Option<(Vec<f64>, Vec<(f64, f64)>)>> = movements
         .iter()
         .zip(members)
         .zip(stops.iter())
@@ -201,34 +296,38 @@ pub fn associate(
                 })
                 .collect();
             let held: Vec<(f64, f64)> = stop.heads.iter().filter(|h| (h.s - stop.s).abs() <= NEAR_LINE_M).map(|h| (h.t0, h.t1)).collect();
-            Some(groups.iter().map(|g| score(recording, g, &passes, &held)).collect())
+            Some((passes, held))
         })
         .collect();
+    let scores: Vec<Option<Vec<f64>>> = evidence
+        .iter()
+        .map(|e| e.as_ref().map(|(passes, held)| groups.iter().map(|g| score(recording, g, passes, held)).collect()))
+        .collect();
+    let passes: Vec<Option<Vec<f64>>> = evidence.into_iter().map(|e| e.map(|(passes, _)| passes)).collect();
+    let kind_fit = green_kind_fit(recording, &groups, movements, &passes, &scores);
     let yielding = permissive_zones(movements, &scores);
-    // Most decisive movements first (largest support).
+    // Most decisive movements first: fewest groups left once the kind of green has judged the
+    // ties, then largest support.
+    let candidates = |i: usize| {
+        let best = tied(scores[i].as_ref().unwrap()).map(|g| kind_fit[i][g]).max().unwrap_or(0);
+        tied(scores[i].as_ref().unwrap()).filter(|&g| kind_fit[i][g] == best).count()
+    };
     let mut order: Vec<usize> = (0..movements.len()).filter(|&i| scores[i].is_some()).collect();
-    order.sort_by_key(|&i| std::cmp::Reverse(movements[i].support));
+    order.sort_by_key(|&i| (candidates(i), std::cmp::Reverse(movements[i].support)));
     let mut owner: Vec<Option<String>> = vec![None; groups.len()];
     let mut out: Vec<Option<String>> = vec![None; movements.len()];
     for i in order {
         let sc = scores[i].as_ref().unwrap();
         let zone = &movements[i].entry_zone;
         let permissive = yielding.contains(zone.as_str());
-        let pick = tied(sc)
-            .max_by(|&a, &b| {
-                let rank = |g: usize| {
-                    let own = match &owner[g] {
-                        Some(z) if z == zone => Ownership::ThisApproach,
-                        None => Ownership::Free,
-                        Some(_) => Ownership::OtherApproach,
-                    };
-                    priors.rank(g, own, permissive)
-                };
-                rank(a).cmp(&rank(b)).then_with(|| sc[a].total_cmp(&sc[b])).then_with(|| groups[b].cmp(groups[a]))
-            })
-            .unwrap();
+        let own = |g: usize| match &owner[g] {
+            Some(z) if z == zone => Ownership::ThisApproach,
+            None => Ownership::Free,
+            Some(_) => Ownership::OtherApproach,
+        };
+        let pick = priors.choose(tied(sc), own, &kind_fit[i], permissive, sc);
         if tracing::enabled!(tracing::Level::DEBUG) {
-            let list: Vec<String> = groups.iter().zip(sc).map(|(g, v)| format!("{g}:{v:.2}")).collect();
+            let list: Vec<String> = groups.iter().zip(sc).enumerate().map(|(k, (g, v))| format!("{g}:{v:.2}/{}", kind_fit[i][k])).collect();
             tracing::debug!("association {} ({zone}) -> {} | {}", movements[i].id, groups[pick], list.join(" "));
         }
         owner[pick].get_or_insert_with(|| zone.clone());
@@ -313,13 +412,93 @@ mod tests {
         };
         let passes: Vec<f64> = (0..4).map(|k| 100.0 * k as f64 + 30.0).collect();
         assert_eq!(score(&rec, "wide", &passes, &[]), score(&rec, "narrow", &passes, &[]));
-        let (wide, narrow) = (open_share(&rec, "wide"), open_share(&rec, "narrow"));
+        let (wide, narrow) = (open_share(&rec, "wide", 460.0), open_share(&rec, "narrow", 460.0));
         assert!((wide - 300.0 / 460.0).abs() < 1e-9 && (narrow - 215.0 / 443.0).abs() < 1e-9, "{wide} {narrow}");
         let priors = Priors::of(&rec, &["wide", "narrow"]);
+        let equal = [1.0, 1.0];
         for permissive in [false, true] {
-            assert!(priors.rank(1, Ownership::Free, permissive) > priors.rank(0, Ownership::Free, permissive));
+            assert_eq!(priors.choose(0..2, |_| Ownership::Free, &[0, 0], permissive, &equal), 1);
         }
-        // A group already serving this approach still goes first.
-        assert!(priors.rank(0, Ownership::ThisApproach, false) > priors.rank(1, Ownership::Free, false));
+        // The shorter green goes before the group that already serves this approach (at
+        // r11-002 a turn's wider group would otherwise take the approach's through)...
+        assert_eq!(priors.choose(0..2, |g| if g == 0 { Ownership::ThisApproach } else { Ownership::Free }, &[0, 0], false, &equal), 1);
+        // ...but not before a group that serves another approach,
+        assert_eq!(priors.choose(0..2, |g| if g == 1 { Ownership::OtherApproach } else { Ownership::Free }, &[0, 0], false, &equal), 0);
+        // and a kind of green that fits the crossings goes first.
+        assert_eq!(priors.choose(0..2, |_| Ownership::Free, &[10, 5], false, &equal), 0);
+    }
+
+    #[test]
+    fn a_green_still_open_at_the_logs_end_counts_until_its_last_change() {
+        // As at r11-010 cut at 15 minutes: `lead` and `perm` open together at 40 s, and `lead`
+        // changes from protected to permissive 17 s later, the log's last change. `perm`'s
+        // last change is earlier (40 s), and its green must still count until 57 s.
+        let log = |id: &str, changes: &[(f64, &str)]| SignalLog {
+            group_id: id.into(),
+            changes: changes.iter().map(|&(t_s, raw)| SignalChange { t_s, raw_state: raw.into() }).collect(),
+        };
+        let rec = Recording {
+            site_id: "x".into(),
+            tracks: Vec::new(),
+            signals: vec![log("lead", &[(0.0, "r"), (40.0, "G"), (57.0, "g")]), log("perm", &[(0.0, "r"), (40.0, "g")])],
+            signal_mapping: SignalMapping::sumo_letters(),
+        };
+        let priors = Priors::of(&rec, &["lead", "perm"]);
+        for open in &priors.open {
+            assert!((open - 17.0 / 57.0).abs() < 1e-12, "{:?}", priors.open);
+        }
+    }
+
+    /// A movement for the kind-of-green tests: a straight path from `a` to `b`.
+    fn movement(id: &str, entry: &str, turn: Turn, a: [f64; 2], b: [f64; 2]) -> Movement {
+        Movement { id: id.into(), entry_zone: entry.into(), exit_zone: format!("{id}.out"), turn, polyline: vec![a, b], support: 10 }
+    }
+
+    #[test]
+    fn a_turn_takes_the_group_whose_green_is_protected_where_it_crossed_alone_and_permissive_where_it_yielded() {
+        // As at r11-010 and r11-002, over five 100-s cycles: the opposing through's group `thru`
+        // is green 50–90 s; `lead` gives the turn a protected green 40–50 s and a permissive
+        // one 50–90 s; `perm` is permissive 40–90 s (the same open time); `cross` serves the
+        // cross street, 0–35 s. A turn that crossed at 45 s (alone) and at 60 s (across the open
+        // through) fits `lead` at both, `perm` only at 60 s, and `thru` (protected across open
+        // traffic) at neither.
+        let log = |id: &str, changes: &[(f64, &str)]| SignalLog {
+            group_id: id.into(),
+            changes: (0..5)
+                .flat_map(|k| changes.iter().map(move |&(t, raw)| SignalChange { t_s: 100.0 * k as f64 + t, raw_state: raw.into() }))
+                .collect(),
+        };
+        let rec = Recording {
+            site_id: "x".into(),
+            tracks: Vec::new(),
+            signals: vec![
+                log("thru", &[(50.0, "G"), (90.0, "r")]),
+                log("lead", &[(40.0, "G"), (50.0, "g"), (90.0, "r")]),
+                log("perm", &[(40.0, "g"), (90.0, "r")]),
+                log("cross", &[(0.0, "G"), (35.0, "r")]),
+            ],
+            signal_mapping: SignalMapping::sumo_letters(),
+        };
+        let groups = ["thru", "lead", "perm", "cross"];
+        let movements = [
+            movement("S-N", "S", Turn::Through, [0.0, -50.0], [0.0, 50.0]),
+            movement("N-W", "N", Turn::Left, [5.0, 50.0], [-50.0, -5.0]),
+            movement("W-E", "W", Turn::Through, [-50.0, 20.0], [50.0, 20.0]),
+        ];
+        let through_passes: Vec<f64> = (0..5).map(|k| 100.0 * k as f64 + 60.0).collect();
+        let passes = vec![Some(through_passes.clone()), Some(vec![45.0, 160.0, 245.0, 360.0]), Some(vec![10.0, 110.0])];
+        let scores: Vec<Option<Vec<f64>>> =
+            passes.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[])).collect())).collect();
+        let fit = green_kind_fit(&rec, &groups, &movements, &passes, &scores);
+        assert_eq!(fit[1], vec![0, 10, 5, 0], "the turn");
+        // Through movements are not judged by their kind of green: a through group may be
+        // labelled permissive for its pedestrians.
+        assert_eq!(fit[0], vec![0; 4]);
+        assert_eq!(fit[2], vec![0; 4]);
+        // A turn that never crossed with through traffic open is not judged either.
+        let alone = vec![Some(through_passes), Some(vec![45.0, 145.0]), Some(vec![10.0, 110.0])];
+        let scores: Vec<Option<Vec<f64>>> =
+            alone.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[])).collect())).collect();
+        assert_eq!(green_kind_fit(&rec, &groups, &movements, &alone, &scores)[1], vec![0; 4]);
     }
 }

@@ -82,7 +82,12 @@ pub fn movements_conflict(a: (&str, &str, &[[f64; 2]]), b: (&str, &str, &[[f64; 
     if a.1 == b.1 {
         return true;
     }
-    a.2.windows(2).any(|s| b.2.windows(2).any(|t| path::segments_cross(s[0], s[1], t[0], t[1])))
+    paths_cross(a.2, b.2)
+}
+
+/// Whether two paths cross (not merely meet at a shared end).
+pub fn paths_cross(a: &[[f64; 2]], b: &[[f64; 2]]) -> bool {
+    a.windows(2).any(|s| b.windows(2).any(|t| path::segments_cross(s[0], s[1], t[0], t[1])))
 }
 
 /// Whether a zone is where tracks enter or leave the observed region.
