@@ -11,20 +11,22 @@ use std::collections::BTreeSet;
 
 /// How well `group` explains a movement: the share of the movement's evidence that agrees
 /// with the group. Each line crossing is one piece (under green or yellow), and each queue head
-/// held at the line two (the share of its stopped time under red, and whether a green onset
-/// released it), so a movement seen crossing twenty times and held once is judged mostly by
-/// its crossings.
-fn score(recording: &Recording, group: &str, passes: &[f64], held: &[(f64, f64)]) -> f64 {
+/// held at the line two (the share of its stopped time under red, or under red or a permissive
+/// green for a turn that `yields` to through traffic and waits for gaps at the line, and
+/// whether a green onset released it), so a movement seen crossing twenty times and held once
+/// is judged mostly by its crossings.
+fn score(recording: &Recording, group: &str, passes: &[f64], held: &[(f64, f64)], yields: bool) -> f64 {
     let pieces = passes.len() + 2 * held.len();
     if pieces == 0 {
         return 0.0;
     }
     let crossed = passes.iter().filter(|&&t| recording.signal_at(group, t).lets_traffic_go()).count() as f64;
-    let red_held: f64 = held.iter().map(|&(t0, t1)| red_share(recording, group, t0, t1)).sum();
+    let holding = |state: CanonicalSignal| state == CanonicalSignal::Red || (yields && state == CanonicalSignal::PermissiveGreen);
+    let held_share: f64 = held.iter().map(|&(t0, t1)| share_of_time(recording, group, t0, t1, holding)).sum();
     // A held queue is released by its own group's green: the head moves off within a few
     // seconds of a green onset.
     let released = held.iter().filter(|&&(_, t1)| green_onset_near(recording, group, t1)).count() as f64;
-    (crossed + red_held + released) / pieces as f64
+    (crossed + held_share + released) / pieces as f64
 }
 
 /// Whether `group` turned green in `[t - 6 s, t + 1 s]`.
@@ -39,16 +41,16 @@ fn green_onset_near(recording: &Recording, group: &str, t: f64) -> bool {
     })
 }
 
-/// Share of `[t0, t1]` during which `group` shows red, sampled every 0.5 s.
-fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
+/// Share of `[t0, t1]` during which `group` shows a state that `counts`, sampled every 0.5 s.
+fn share_of_time(recording: &Recording, group: &str, t0: f64, t1: f64, counts: impl Fn(CanonicalSignal) -> bool) -> f64 {
     let n = (((t1 - t0) / 0.5).floor() as usize).max(1);
-    let red = (0..=n)
-        .filter(|k| {
-            let t = t0 + (t1 - t0) * *k as f64 / n as f64;
-            recording.signal_at(group, t) == CanonicalSignal::Red
-        })
-        .count();
-    red as f64 / (n + 1) as f64
+    let hits = (0..=n).filter(|k| counts(recording.signal_at(group, t0 + (t1 - t0) * *k as f64 / n as f64))).count();
+    hits as f64 / (n + 1) as f64
+}
+
+/// Share of `[t0, t1]` during which `group` shows red.
+fn red_share(recording: &Recording, group: &str, t0: f64, t1: f64) -> f64 {
+    share_of_time(recording, group, t0, t1, |state| state == CanonicalSignal::Red)
 }
 
 /// Share of the logged time during which `group` lets traffic go (green or yellow), from its
@@ -164,27 +166,23 @@ fn informative(sc: &Option<Vec<f64>>) -> Option<&Vec<f64>> {
     sc.as_ref().filter(|sc| tied(sc).count() < sc.len())
 }
 
-/// For each turning movement that yields, how well each group's kind of green fits its
-/// crossings, in tenths of them: a permissive green where a through movement of another
-/// approach whose path it crosses was open at the time (every group tied for that movement
-/// let traffic go), a protected green where none was. A signal never gives a protected green
-/// across open through traffic, and a group with a protected phase for the turn shows it
-/// while the through is held. Zero for every group where the movement never crossed with
-/// such traffic open (a movement that never yields, whose kind of green the data cannot
-/// judge: a through group may be labelled permissive for its pedestrians).
-fn green_kind_fit(
+/// For each turn (left or right), whether a through movement of another approach whose path it
+/// crosses was open at each of its crossings (every group that movement's evidence ties let
+/// traffic go): the turn yielded there. `None` for other movements and for turns that never
+/// crossed with such traffic open. Through movements are left out: a group holding a through
+/// may be labelled permissive for its pedestrians.
+fn yielding_crossings(
     recording: &Recording,
     groups: &[&str],
     movements: &[Movement],
     passes: &[Option<Vec<f64>>],
     scores: &[Option<Vec<f64>>],
-) -> Vec<Vec<i64>> {
+) -> Vec<Option<Vec<bool>>> {
     movements
         .iter()
         .zip(passes)
         .map(|(m, passes)| {
-            let none = vec![0; groups.len()];
-            let Some(passes) = passes.as_ref().filter(|p| !p.is_empty() && matches!(m.turn, Turn::Left | Turn::Right)) else { return none };
+            let passes = passes.as_ref().filter(|_| matches!(m.turn, Turn::Left | Turn::Right))?;
             let rivals: Vec<Vec<usize>> = movements
                 .iter()
                 .zip(scores)
@@ -193,15 +191,27 @@ fn green_kind_fit(
                 .collect();
             let rival_open = |t: f64| rivals.iter().any(|r| r.iter().all(|&g| recording.signal_at(groups[g], t).lets_traffic_go()));
             let yields: Vec<bool> = passes.iter().map(|&t| rival_open(t)).collect();
-            if !yields.contains(&true) {
-                return none;
-            }
+            yields.contains(&true).then_some(yields)
+        })
+        .collect()
+}
+
+/// How well each group's kind of green fits a yielding turn's crossings, in tenths of them: a
+/// permissive green where it yielded, a protected green where it crossed alone. A signal never
+/// gives a protected green across open through traffic, and a turn's own arrow shows protected
+/// while the through is held. Zero for every group where the movement does not yield.
+fn green_kind_fit(recording: &Recording, groups: &[&str], passes: &[Option<Vec<f64>>], yields: &[Option<Vec<bool>>]) -> Vec<Vec<i64>> {
+    passes
+        .iter()
+        .zip(yields)
+        .map(|(passes, yields)| {
+            let (Some(passes), Some(yields)) = (passes, yields) else { return vec![0; groups.len()] };
             groups
                 .iter()
                 .map(|g| {
                     let fitting = passes
                         .iter()
-                        .zip(&yields)
+                        .zip(yields)
                         .filter(|&(&t, &yielding)| match recording.signal_at(g, t) {
                             CanonicalSignal::PermissiveGreen => yielding,
                             CanonicalSignal::ProtectedGreen => !yielding,
@@ -244,7 +254,9 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 /// Infers each movement's signal group (`None` without a stop estimate or without signals) and
 /// refines each stop estimate to the queue heads that its group's red held.
 ///
-/// Each movement scores every group from its own queue and crossings. Groups with identical
+/// Each movement scores every group from its own queue and crossings (a turn that yields to
+/// through traffic, `yielding_crossings`, is scored again with its heads held under a
+/// permissive green agreeing, as under red). Groups with identical
 /// timing tie, and so do groups whose greens all contain the movement's crossings; ties are
 /// broken by priors, in this order ([`Priors::choose`]): a signal head faces one approach (a
 /// group already holding movements of another entry zone is avoided); a turn that crossed
@@ -299,12 +311,18 @@ pub fn associate(
             Some((passes, held))
         })
         .collect();
-    let scores: Vec<Option<Vec<f64>>> = evidence
-        .iter()
-        .map(|e| e.as_ref().map(|(passes, held)| groups.iter().map(|g| score(recording, g, passes, held)).collect()))
-        .collect();
-    let passes: Vec<Option<Vec<f64>>> = evidence.into_iter().map(|e| e.map(|(passes, _)| passes)).collect();
-    let kind_fit = green_kind_fit(recording, &groups, movements, &passes, &scores);
+    let score_all = |yields: &dyn Fn(usize) -> bool| -> Vec<Option<Vec<f64>>> {
+        let scored = |(i, e): (usize, &Option<(Vec<f64>, Vec<(f64, f64)>)>)| {
+            e.as_ref().map(|(passes, held)| groups.iter().map(|g| score(recording, g, passes, held, yields(i))).collect())
+        };
+        evidence.iter().enumerate().map(scored).collect()
+    };
+    // Which turns yield is judged from scores that hold every head to red; those turns are
+    // then scored again, their heads held under a permissive green agreeing too.
+    let passes: Vec<Option<Vec<f64>>> = evidence.iter().map(|e| e.as_ref().map(|(passes, _)| passes.clone())).collect();
+    let yields = yielding_crossings(recording, &groups, movements, &passes, &score_all(&|_| false));
+    let scores = score_all(&|i| yields[i].is_some());
+    let kind_fit = green_kind_fit(recording, &groups, &passes, &yields);
     let yielding = permissive_zones(movements, &scores);
     // Most decisive movements first: fewest groups left once the kind of green has judged the
     // ties, then largest support.
@@ -381,11 +399,11 @@ mod tests {
         let rec = two_phase();
         let passes: Vec<f64> = (0..10).map(|k| 100.0 * (k / 2) as f64 + 5.0 + 10.0 * (k % 2) as f64).collect();
         let held = [(20.0, 30.0)];
-        let (a, b) = (score(&rec, "a", &passes, &held), score(&rec, "b", &passes, &held));
+        let (a, b) = (score(&rec, "a", &passes, &held, false), score(&rec, "b", &passes, &held, false));
         assert!(a > b + TIE, "a {a:.2} b {b:.2}");
         // Held heads released by their group's green still decide where crossings are few.
         let held: Vec<(f64, f64)> = (0..4).map(|k| (100.0 * k as f64 + 42.0, 100.0 * k as f64 + 50.5)).collect();
-        let (a, b) = (score(&rec, "a", &[55.0], &held), score(&rec, "b", &[55.0], &held));
+        let (a, b) = (score(&rec, "a", &[55.0], &held, false), score(&rec, "b", &[55.0], &held, false));
         assert!(b > a + TIE, "a {a:.2} b {b:.2}");
     }
 
@@ -411,7 +429,7 @@ mod tests {
             signal_mapping: SignalMapping::sumo_letters(),
         };
         let passes: Vec<f64> = (0..4).map(|k| 100.0 * k as f64 + 30.0).collect();
-        assert_eq!(score(&rec, "wide", &passes, &[]), score(&rec, "narrow", &passes, &[]));
+        assert_eq!(score(&rec, "wide", &passes, &[], false), score(&rec, "narrow", &passes, &[], false));
         let (wide, narrow) = (open_share(&rec, "wide", 460.0), open_share(&rec, "narrow", 460.0));
         assert!((wide - 300.0 / 460.0).abs() < 1e-9 && (narrow - 215.0 / 443.0).abs() < 1e-9, "{wide} {narrow}");
         let priors = Priors::of(&rec, &["wide", "narrow"]);
@@ -488,8 +506,10 @@ mod tests {
         let through_passes: Vec<f64> = (0..5).map(|k| 100.0 * k as f64 + 60.0).collect();
         let passes = vec![Some(through_passes.clone()), Some(vec![45.0, 160.0, 245.0, 360.0]), Some(vec![10.0, 110.0])];
         let scores: Vec<Option<Vec<f64>>> =
-            passes.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[])).collect())).collect();
-        let fit = green_kind_fit(&rec, &groups, &movements, &passes, &scores);
+            passes.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[], false)).collect())).collect();
+        let yields = yielding_crossings(&rec, &groups, &movements, &passes, &scores);
+        assert_eq!(yields, vec![None, Some(vec![false, true, false, true]), None]);
+        let fit = green_kind_fit(&rec, &groups, &passes, &yields);
         assert_eq!(fit[1], vec![0, 10, 5, 0], "the turn");
         // Through movements are not judged by their kind of green: a through group may be
         // labelled permissive for its pedestrians.
@@ -498,7 +518,12 @@ mod tests {
         // A turn that never crossed with through traffic open is not judged either.
         let alone = vec![Some(through_passes), Some(vec![45.0, 145.0]), Some(vec![10.0, 110.0])];
         let scores: Vec<Option<Vec<f64>>> =
-            alone.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[])).collect())).collect();
-        assert_eq!(green_kind_fit(&rec, &groups, &movements, &alone, &scores)[1], vec![0; 4]);
+            alone.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[], false)).collect())).collect();
+        assert_eq!(yielding_crossings(&rec, &groups, &movements, &alone, &scores)[1], None);
+        // A yielding turn's head held under its own permissive green agrees with that group;
+        // any other movement's does not.
+        let held = [(60.0, 70.0)];
+        assert_eq!(score(&rec, "perm", &[], &held, true), 0.5);
+        assert_eq!(score(&rec, "perm", &[], &held, false), 0.0);
     }
 }
