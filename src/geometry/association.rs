@@ -1,6 +1,6 @@
 //! Signal-group ↔ movement association inferred from data: a movement belongs to the group
-//! whose red holds its queue at the stop line and whose green (or yellow) its vehicles cross the
-//! line under.
+//! whose red holds its queue at the stop line (or, for a turn that yields, whose permissive
+//! green it waits under) and whose green (or yellow) its vehicles cross the line under.
 
 use super::path;
 use super::stop_lines::{NEAR_LINE_M, StopEstimate};
@@ -175,14 +175,14 @@ fn yielding_crossings(
     recording: &Recording,
     groups: &[&str],
     movements: &[Movement],
-    passes: &[Option<Vec<f64>>],
+    passes: &[Option<&[f64]>],
     scores: &[Option<Vec<f64>>],
 ) -> Vec<Option<Vec<bool>>> {
     movements
         .iter()
         .zip(passes)
         .map(|(m, passes)| {
-            let passes = passes.as_ref().filter(|_| matches!(m.turn, Turn::Left | Turn::Right))?;
+            let passes = passes.filter(|_| matches!(m.turn, Turn::Left | Turn::Right))?;
             let rivals: Vec<Vec<usize>> = movements
                 .iter()
                 .zip(scores)
@@ -200,7 +200,7 @@ fn yielding_crossings(
 /// permissive green where it yielded, a protected green where it crossed alone. A signal never
 /// gives a protected green across open through traffic, and a turn's own arrow shows protected
 /// while the through is held. Zero for every group where the movement does not yield.
-fn green_kind_fit(recording: &Recording, groups: &[&str], passes: &[Option<Vec<f64>>], yields: &[Option<Vec<bool>>]) -> Vec<Vec<i64>> {
+fn green_kind_fit(recording: &Recording, groups: &[&str], passes: &[Option<&[f64]>], yields: &[Option<Vec<bool>>]) -> Vec<Vec<i64>> {
     passes
         .iter()
         .zip(yields)
@@ -218,7 +218,8 @@ fn green_kind_fit(recording: &Recording, groups: &[&str], passes: &[Option<Vec<f
                             _ => false,
                         })
                         .count();
-                    (10.0 * fitting as f64 / passes.len() as f64).round() as i64
+                    // `yields` holds one entry per crossing and at least one crossing.
+                    (10.0 * fitting as f64 / yields.len() as f64).round() as i64
                 })
                 .collect()
         })
@@ -260,7 +261,7 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 /// timing tie, and so do groups whose greens all contain the movement's crossings; ties are
 /// broken by priors, in this order ([`Priors::choose`]): a signal head faces one approach (a
 /// group already holding movements of another entry zone is avoided); a turn that crossed
-/// while a through movement it crosses was open takes the group whose green is permissive
+/// while a through movement of another approach that it crosses was open takes the group whose green is permissive
 /// where it yielded and protected where it crossed alone (`green_kind_fit`); of two groups
 /// that both explain the crossings, the one open for less of the time explains them more
 /// closely (crossings spread over a group's green are likelier under the shorter one); a group
@@ -311,27 +312,30 @@ pub fn associate(
             Some((passes, held))
         })
         .collect();
-    let score_all = |yields: &dyn Fn(usize) -> bool| -> Vec<Option<Vec<f64>>> {
-        let scored = |(i, e): (usize, &Option<(Vec<f64>, Vec<(f64, f64)>)>)| {
-            e.as_ref().map(|(passes, held)| groups.iter().map(|g| score(recording, g, passes, held, yields(i))).collect())
-        };
-        evidence.iter().enumerate().map(scored).collect()
+    let score_one = |(passes, held): &(Vec<f64>, Vec<(f64, f64)>), yields: bool| -> Vec<f64> {
+        groups.iter().map(|g| score(recording, g, passes, held, yields)).collect()
     };
-    // Which turns yield is judged from scores that hold every head to red; those turns are
-    // then scored again, their heads held under a permissive green agreeing too.
-    let passes: Vec<Option<Vec<f64>>> = evidence.iter().map(|e| e.as_ref().map(|(passes, _)| passes.clone())).collect();
-    let yields = yielding_crossings(recording, &groups, movements, &passes, &score_all(&|_| false));
-    let scores = score_all(&|i| yields[i].is_some());
+    // Which turns yield is judged from the through movements' scores (every head held to red);
+    // those turns are then scored again, their heads held under a permissive green agreeing.
+    let mut scores: Vec<Option<Vec<f64>>> = evidence.iter().map(|e| e.as_ref().map(|e| score_one(e, false))).collect();
+    let passes: Vec<Option<&[f64]>> = evidence.iter().map(|e| e.as_ref().map(|(passes, _)| passes.as_slice())).collect();
+    let yields = yielding_crossings(recording, &groups, movements, &passes, &scores);
+    for (i, e) in evidence.iter().enumerate() {
+        if let (Some(e), Some(_)) = (e, &yields[i]) {
+            scores[i] = Some(score_one(e, true));
+        }
+    }
     let kind_fit = green_kind_fit(recording, &groups, &passes, &yields);
     let yielding = permissive_zones(movements, &scores);
-    // Most decisive movements first: fewest groups left once the kind of green has judged the
-    // ties, then largest support.
-    let candidates = |i: usize| {
-        let best = tied(scores[i].as_ref().unwrap()).map(|g| kind_fit[i][g]).max().unwrap_or(0);
-        tied(scores[i].as_ref().unwrap()).filter(|&g| kind_fit[i][g] == best).count()
+    // Most decided movements first: fewest tied groups left with the best kind of green, then
+    // largest support.
+    let undecided = |i: usize| {
+        let tied_groups: Vec<usize> = scores[i].as_deref().map(|sc| tied(sc).collect()).unwrap_or_default();
+        let best = tied_groups.iter().map(|&g| kind_fit[i][g]).max();
+        tied_groups.iter().filter(|&&g| Some(kind_fit[i][g]) == best).count()
     };
     let mut order: Vec<usize> = (0..movements.len()).filter(|&i| scores[i].is_some()).collect();
-    order.sort_by_key(|&i| (candidates(i), std::cmp::Reverse(movements[i].support)));
+    order.sort_by_cached_key(|&i| (undecided(i), std::cmp::Reverse(movements[i].support)));
     let mut owner: Vec<Option<String>> = vec![None; groups.len()];
     let mut out: Vec<Option<String>> = vec![None; movements.len()];
     for i in order {
@@ -503,10 +507,14 @@ mod tests {
             movement("N-W", "N", Turn::Left, [5.0, 50.0], [-50.0, -5.0]),
             movement("W-E", "W", Turn::Through, [-50.0, 20.0], [50.0, 20.0]),
         ];
+        let scored = |passes: &[Option<&[f64]>]| -> Vec<Option<Vec<f64>>> {
+            passes.iter().map(|p| p.map(|p| groups.iter().map(|g| score(&rec, g, p, &[], false)).collect())).collect()
+        };
+        // The cross street's through also crosses while `thru` is green (it would yield, were
+        // throughs judged).
         let through_passes: Vec<f64> = (0..5).map(|k| 100.0 * k as f64 + 60.0).collect();
-        let passes = vec![Some(through_passes.clone()), Some(vec![45.0, 160.0, 245.0, 360.0]), Some(vec![10.0, 110.0])];
-        let scores: Vec<Option<Vec<f64>>> =
-            passes.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[], false)).collect())).collect();
+        let passes: [Option<&[f64]>; 3] = [Some(&through_passes), Some(&[45.0, 160.0, 245.0, 360.0]), Some(&[60.0, 160.0])];
+        let scores = scored(&passes);
         let yields = yielding_crossings(&rec, &groups, &movements, &passes, &scores);
         assert_eq!(yields, vec![None, Some(vec![false, true, false, true]), None]);
         let fit = green_kind_fit(&rec, &groups, &passes, &yields);
@@ -516,10 +524,8 @@ mod tests {
         assert_eq!(fit[0], vec![0; 4]);
         assert_eq!(fit[2], vec![0; 4]);
         // A turn that never crossed with through traffic open is not judged either.
-        let alone = vec![Some(through_passes), Some(vec![45.0, 145.0]), Some(vec![10.0, 110.0])];
-        let scores: Vec<Option<Vec<f64>>> =
-            alone.iter().map(|p| p.as_ref().map(|p| groups.iter().map(|g| score(&rec, g, p, &[], false)).collect())).collect();
-        assert_eq!(yielding_crossings(&rec, &groups, &movements, &alone, &scores)[1], None);
+        let alone: [Option<&[f64]>; 3] = [Some(&through_passes), Some(&[45.0, 145.0]), Some(&[10.0, 110.0])];
+        assert_eq!(yielding_crossings(&rec, &groups, &movements, &alone, &scored(&alone))[1], None);
         // A yielding turn's head held under its own permissive green agrees with that group;
         // any other movement's does not.
         let held = [(60.0, 70.0)];

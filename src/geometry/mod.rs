@@ -85,7 +85,7 @@ pub fn movements_conflict(a: (&str, &str, &[[f64; 2]]), b: (&str, &str, &[[f64; 
     paths_cross(a.2, b.2)
 }
 
-/// Whether two paths cross (not merely meet at a shared end).
+/// Whether two paths cross properly (touching, as at a shared end, does not count).
 pub fn paths_cross(a: &[[f64; 2]], b: &[[f64; 2]]) -> bool {
     a.windows(2).any(|s| b.windows(2).any(|t| path::segments_cross(s[0], s[1], t[0], t[1])))
 }
