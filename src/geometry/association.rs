@@ -178,16 +178,22 @@ fn yielding_crossings(
     passes: &[Option<&[f64]>],
     scores: &[Option<Vec<f64>>],
 ) -> Vec<Option<Vec<bool>>> {
+    // Each through movement's tied groups, where its scores tell some apart.
+    let through_groups: Vec<Option<Vec<usize>>> = movements
+        .iter()
+        .zip(scores)
+        .map(|(o, sc)| informative(sc).filter(|_| o.turn == Turn::Through).map(|sc| tied(sc).collect()))
+        .collect();
     movements
         .iter()
         .zip(passes)
         .map(|(m, passes)| {
             let passes = passes.filter(|_| matches!(m.turn, Turn::Left | Turn::Right))?;
-            let rivals: Vec<Vec<usize>> = movements
+            let rivals: Vec<&Vec<usize>> = movements
                 .iter()
-                .zip(scores)
-                .filter(|(o, _)| o.entry_zone != m.entry_zone && o.turn == Turn::Through && paths_cross(&m.polyline, &o.polyline))
-                .filter_map(|(_, sc)| informative(sc).map(|sc| tied(sc).collect()))
+                .zip(&through_groups)
+                .filter(|(o, _)| o.entry_zone != m.entry_zone && paths_cross(&m.polyline, &o.polyline))
+                .filter_map(|(_, tied_groups)| tied_groups.as_ref())
                 .collect();
             let rival_open = |t: f64| rivals.iter().any(|r| r.iter().all(|&g| recording.signal_at(groups[g], t).lets_traffic_go()));
             let yields: Vec<bool> = passes.iter().map(|&t| rival_open(t)).collect();
@@ -257,11 +263,11 @@ fn permissive_zones<'m>(movements: &'m [Movement], scores: &[Option<Vec<f64>>]) 
 ///
 /// Each movement scores every group from its own queue and crossings (a turn that yields to
 /// through traffic, `yielding_crossings`, is scored again with its heads held under a
-/// permissive green agreeing, as under red). Groups with identical
-/// timing tie, and so do groups whose greens all contain the movement's crossings; ties are
-/// broken by priors, in this order ([`Priors::choose`]): a signal head faces one approach (a
-/// group already holding movements of another entry zone is avoided); a turn that crossed
-/// while a through movement of another approach that it crosses was open takes the group whose green is permissive
+/// permissive green agreeing, as under red). Groups with identical timing tie, and so do
+/// groups whose greens all contain the movement's crossings; ties are broken by priors, in
+/// this order ([`Priors::choose`]): a signal head faces one approach (a group already holding
+/// movements of another entry zone is avoided); a turn that crossed while a through movement
+/// of another approach that it crosses was open takes the group whose green is permissive
 /// where it yielded and protected where it crossed alone (`green_kind_fit`); of two groups
 /// that both explain the crossings, the one open for less of the time explains them more
 /// closely (crossings spread over a group's green are likelier under the shorter one); a group

@@ -228,8 +228,12 @@ pub fn align_to_approaches(movements: &[Movement], stops: &mut [Option<StopEstim
                 Some((i, held(stop), along_entry_m(line_at(&movements[i].polyline, stop.s).0)))
             })
             .collect();
-        let before_band: Vec<usize> = all.iter().filter(|c| band.as_ref().is_some_and(|b| c.2 < *b.start())).map(|c| c.0).collect();
-        let in_band: Vec<(usize, usize, f64)> = all.iter().copied().filter(|c| band.as_ref().is_some_and(|b| b.contains(&c.2))).collect();
+        let (in_band, before_band): (Vec<(usize, usize, f64)>, Vec<usize>) = match &band {
+            Some(b) => {
+                (all.iter().copied().filter(|c| b.contains(&c.2)).collect(), all.iter().filter(|c| c.2 < *b.start()).map(|c| c.0).collect())
+            }
+            None => (Vec::new(), Vec::new()),
+        };
         let candidates = if in_band.is_empty() { all } else { in_band };
         let Some(most) = candidates.iter().map(|c| c.1).max() else { continue };
         let needed = most.min(MIN_REFERENCE_HELD.max(most.div_ceil(3)));
